@@ -1,0 +1,24 @@
+"""Shape letters, aliases and solver status codes used across jaxugv.
+
+Shape letters (in docstrings): ``B`` study points (batch), ``N`` agents, ``T`` logged samples
+(``n_steps + 1``), ``H`` horizon steps; ``nx = 3`` state ``(x, v, theta)``, ``nu = 2`` control
+``(F, omega)``, ``nw = 2`` disturbance. Symbols: ``s`` state, ``u`` control, ``w`` disturbance,
+``lam`` costate, ``r`` reference, ``d`` exogenous additive model term (e.g. the APF push).
+"""
+
+from __future__ import annotations
+
+import jax
+
+Array = jax.Array
+
+#: Status codes, ordered by severity so that ``max`` aggregates them.
+CONVERGED = 0
+NOT_CONVERGED = 1
+DIVERGED = 2
+STATUS_NAMES = ("converged", "not_converged", "diverged")
+
+
+def status_name(code: int) -> str:
+    """Name of a status code (``0 -> 'converged'``, ...)."""
+    return STATUS_NAMES[int(code)]

@@ -1,0 +1,212 @@
+"""Pontryagin NMPC: Hamiltonian, costate equation, shooting on the initial costate (SPEC §2).
+
+Over the horizon ``[t_k, t_k + Tp]`` the necessary conditions of thesis 2.2.1/2.2.3 are
+
+    H      = (s - r)' Q (s - r) + u' R u + lam' f(s, u, w, d)
+    u*     = clip(-R^-1 B(s)' lam / 2, -u_max, u_max),   B = df/du
+    sdot   = f(s, u*, w*, d),     lamdot = -dH/ds (s, u*, w*, lam)
+    lam(T) = 2 P (s(T) - r)
+
+``u*`` is exact under saturation because ``R`` is diagonal and ``H`` quadratic in ``u`` (separable
+box-constrained minimisation). ``w*`` is the disturbance player of :mod:`jaxugv.robust` (zero for
+plain NMPC). The costate right-hand side is ``jax.grad`` of ``H`` with ``u, w`` held (envelope
+theorem), so any running cost added to ``H`` enters the costate equation automatically.
+
+Shooting: guess ``lam(t_k)``, integrate ``z = (s, lam)`` forward with ``H`` RK4 steps of
+``Tp / H``, and drive the boundary residual ``F = lam(T) - 2P(s(T) - r)`` to zero by Newton with
+the ``nx x nx`` Jacobian from forward-mode autodiff. The loop is a ``lax.while_loop`` capped at
+``max_iter``; it never raises: failure is reported in :class:`ShootingSolution.status`.
+
+Precision: float64 throughout (enabled on import of :mod:`jaxugv`); the costate reaches ~1e3, so
+float32 would floor the residual near 1e-4, far above the 1e-10 tolerance.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv.costs import running_cost, terminal_cost
+from jaxugv.dynamics import VectorField, rk4_step, ugv
+from jaxugv.robust import worst_case_disturbance
+
+
+class ControllerParams(NamedTuple):
+    """Dynamic controller parameters of one agent (weights as diagonals)."""
+
+    Q: Array  # [nx] running state weight
+    R: Array  # [nu] control weight
+    P: Array  # [nx] terminal weight
+    u_max: Array  # [] control saturation |u_i| <= u_max
+    inv_gamma: Array  # [] 1/gamma of the min-max game; 0 = plain NMPC
+    w_bound: Array  # [nw] box on the predicted disturbance; inf = unbounded
+    tp: Array  # [] prediction horizon Tp (s)
+
+
+class ShootingSolution(NamedTuple):
+    """Result of one shooting solve at a sample ``t_k``."""
+
+    lam0: Array  # [nx] costate lam(t_k)
+    u0: Array  # [nu] optimal control u*(t_k), the one applied
+    w0: Array  # [nw] worst-case disturbance w*(t_k) of the game
+    residual: Array  # [] max |F(lam0)|
+    iterations: Array  # [] Newton steps taken
+    status: Array  # [] CONVERGED | NOT_CONVERGED | DIVERGED
+    jac_inv: Array  # [nx, nx] inverse shooting Jacobian (estimate) at lam0, seeds the next solve
+
+
+def hamiltonian(
+    s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
+    model: VectorField = ugv,
+) -> Array:
+    """``H = L(s, u) + lam' f(s, u, w, d)`` (the ``-gamma|w|^2`` term is constant in s and u)."""
+    return running_cost(s, u, r, cp.Q, cp.R) + jnp.sum(lam * model(s, u, w, d))
+
+
+def _costate_projections(model: VectorField, s, u, w, lam, d):
+    """``(f_s' lam, f_u' lam, f_w' lam)`` by one reverse pass through ``lam' f`` (elementwise)."""
+    return jax.grad(lambda s, u, w: jnp.sum(lam * model(s, u, w, d)), argnums=(0, 1, 2))(s, u, w)
+
+
+def saddle_point(
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+) -> tuple[Array, Array]:
+    """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
+
+    ``u* = clip(-B' lam / (2 R), -u_max, u_max)`` with ``B' lam = d(lam' f)/du``, and ``w*`` as in
+    :func:`jaxugv.robust.worst_case_disturbance`; exact because ``f`` is affine in ``u`` and ``w``.
+    """
+    u0 = jnp.zeros_like(cp.R)
+    w0 = jnp.zeros_like(cp.w_bound)
+    _, b_lam, d_lam = _costate_projections(model, s, u0, w0, lam, d)
+    u = jnp.clip(-0.5 * b_lam / cp.R, -cp.u_max, cp.u_max)
+    return u, worst_case_disturbance(d_lam, cp.inv_gamma, cp.w_bound)
+
+
+def optimal_control(
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+) -> Array:
+    """``u* = argmin_{|u_i| <= u_max} H`` (see :func:`saddle_point`)."""
+    return saddle_point(s, lam, d, cp, model)[0]
+
+
+def costate_rhs(
+    s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
+    model: VectorField = ugv,
+) -> Array:
+    """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
+    return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model)
+
+
+def augmented_field(
+    z: Array, r: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+) -> Array:
+    """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage."""
+    nx = r.shape[-1]
+    s, lam = z[:nx], z[nx:]
+    u, w = saddle_point(s, lam, d, cp, model)
+    return jnp.concatenate([model(s, u, w, d), costate_rhs(s, u, w, lam, r, d, cp, model)])
+
+
+def predict(
+    lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
+    horizon_steps: int, model: VectorField = ugv, keep_path: bool = False,
+) -> Array:
+    """Integrate ``z = (s, lam)`` from ``(s0, lam0)`` over ``Tp`` with ``horizon_steps`` RK4 steps.
+
+    Returns ``z(T) [2 nx]``, or the whole path ``[H + 1, 2 nx]`` when ``keep_path``.
+    """
+    dt = cp.tp / horizon_steps
+    z0 = jnp.concatenate([s0, lam0])
+
+    def step(z, _):
+        z = rk4_step(augmented_field, z, dt, r, d, cp, model)
+        return z, (z if keep_path else None)
+
+    zT, path = lax.scan(step, z0, None, length=horizon_steps)
+    return jnp.concatenate([z0[None], path]) if keep_path else zT
+
+
+def shooting_residual(
+    lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
+    horizon_steps: int, model: VectorField = ugv,
+) -> Array:
+    """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
+    nx = s0.shape[-1]
+    zT = predict(lam0, s0, r, d, cp, horizon_steps=horizon_steps, model=model)
+    return zT[nx:] - jax.grad(terminal_cost)(zT[:nx], r, cp.P)
+
+
+class _SolverState(NamedTuple):
+    lam: Array  # [nx] current iterate
+    F: Array  # [nx] residual at lam
+    M: Array  # [nx, nx] Jacobian (Newton) or inverse-Jacobian estimate (Broyden)
+    iterations: Array  # [] steps taken
+
+
+def solve_shooting(
+    s0: Array, r: Array, lam_guess: Array, d: Array, cp: ControllerParams, *,
+    jac_inv_guess: Array | None = None, horizon_steps: int = 20, max_iter: int = 20,
+    tol: float = 1e-10, lam_max: float = 1e8, model: VectorField = ugv,
+) -> ShootingSolution:
+    """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
+
+    Two iterations share the stopping rule (``max |F| <= tol`` or ``max_iter`` steps):
+
+    - **Newton** (``jac_inv_guess is None``): ``lam <- lam - J^-1 F`` with ``J = dF/dlam`` from
+      forward-mode autodiff at every iterate (quadratic convergence; the reference method).
+    - **Broyden** (``jac_inv_guess`` given, e.g. the previous sample's): "good" Broyden update
+      of the inverse Jacobian by Sherman-Morrison, ``M <- M + (dl - M dF) dl' M / (dl' M dF)``,
+      so each step costs one residual and no derivative. The receding horizon moves the
+      solution little between samples, so the carried ``M`` is accurate and convergence is
+      superlinear; the residual checked is always the true one, so the solution is as exact
+      as Newton's.
+
+    Status: ``CONVERGED`` when the tolerance is met; ``DIVERGED`` when a value is non-finite or
+    ``|lam| > lam_max`` (a costate escaping, e.g. a min-max game below its critical gamma); else
+    ``NOT_CONVERGED`` (the last iterate is still returned, as a real-time NMPC would apply it).
+    The returned ``jac_inv`` seeds the next sample's Broyden solve.
+    """
+
+    def residual(lam):
+        return shooting_residual(lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model)
+
+    def healthy(state):
+        return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
+
+    def keep_going(state):
+        return (state.iterations < max_iter) & (jnp.max(jnp.abs(state.F)) > tol) & healthy(state)
+
+    def newton_step(state):
+        lam = state.lam - jnp.linalg.solve(state.M, state.F)
+        J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(lam)
+        return _SolverState(lam, F, J, state.iterations + 1)
+
+    def broyden_step(state):
+        dl = -state.M @ state.F
+        lam = state.lam + dl
+        F = residual(lam)
+        m_df = state.M @ (F - state.F)
+        denom = dl @ m_df
+        safe = jnp.abs(denom) > 1e-300
+        M = state.M + jnp.where(safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0)
+        return _SolverState(lam, F, M, state.iterations + 1)
+
+    if jac_inv_guess is None:
+        J0, F0 = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(lam_guess)
+        init, step = _SolverState(lam_guess, F0, J0, jnp.int32(0)), newton_step
+    else:
+        init = _SolverState(lam_guess, residual(lam_guess), jac_inv_guess, jnp.int32(0))
+        step = broyden_step
+    state = lax.while_loop(keep_going, step, init)
+    jac_inv = jnp.linalg.inv(state.M) if jac_inv_guess is None else state.M
+    res = jnp.max(jnp.abs(state.F))
+    status = jnp.where(
+        ~healthy(state), DIVERGED, jnp.where(res <= tol, CONVERGED, NOT_CONVERGED)
+    ).astype(jnp.int32)
+    u0, w0 = saddle_point(s0, state.lam, d, cp, model)
+    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, jac_inv)

@@ -1,0 +1,153 @@
+"""Closed-loop receding-horizon simulation: one ``lax.scan`` over samples (SPEC §1-§2, §5).
+
+At every sample ``t_k`` all ``N`` agents of a scenario are solved as one ``vmap`` batch (the
+followers' references come from the master's current state), the first optimal control is
+applied to the plant for one sample ``Ts`` (zero-order hold, one RK4 step, true disturbance),
+and the costate warm-starts the next solve. :func:`simulate` is written for one scenario;
+batch it with ``jax.vmap(simulate, in_axes=(None, 0))`` over stacked :class:`ScenarioParams`
+(see :func:`simulate_batch`). Only :class:`Problem` is static: new values never recompile.
+
+Failure handling: if any agent's solve diverges (non-finite, exploding costate) or the plant
+state becomes non-finite or exceeds ``state_max``, the scenario is frozen from that sample on
+(state and costate held, zero control) and every later sample is logged ``DIVERGED``. The
+lane stays finite and cannot disturb other lanes of the batch.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxugv._types import DIVERGED, Array
+from jaxugv.dynamics import VectorField, rk4_step, ugv
+from jaxugv.formation import formation_references
+from jaxugv.pmp import ControllerParams, solve_shooting
+
+
+class Problem(NamedTuple):
+    """Static structure of a study (hashable; changing it recompiles)."""
+
+    n_agents: int
+    n_steps: int  # samples simulated; t_stop = n_steps * Ts
+    horizon_steps: int = 20  # RK4 steps over Tp in the prediction
+    max_iter: int = 20  # Newton iteration cap per sample
+    tol: float = 1e-10  # Newton tolerance on max |F|
+    lam_max: float = 1e8  # costate magnitude flagged as divergence
+    state_max: float = 1e6  # plant state magnitude flagged as divergence
+    method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
+    model: VectorField = ugv
+
+
+class ScenarioParams(NamedTuple):
+    """Dynamic values of one scenario (stack a leading axis to batch)."""
+
+    s0: Array  # [N, 3] initial states
+    master_ref: Array  # [3] master reference (x, v, theta)
+    Q: Array  # [N, 3]
+    R: Array  # [N, 2]
+    P: Array  # [N, 3]
+    w: Array  # [2] true plant disturbance (zeros in the ideal scenario)
+    inv_gamma: Array  # [] 1/gamma of the prediction game (0 = plain NMPC)
+    w_bound: Array  # [2] box on the predicted disturbance (inf = none)
+    u_max: Array  # [] control saturation
+    tp: Array  # [] prediction horizon
+    ts: Array  # [] sample time
+    formation_radius: Array  # [] polygon radius of the formation
+
+
+class Trajectory(NamedTuple):
+    """Logged closed loop, ``T = n_steps + 1`` samples (the last one solved, not applied)."""
+
+    s: Array  # [T, N, 3] state at t_k
+    u: Array  # [T, N, 2] control u*(t_k)
+    ref: Array  # [T, N, 3] reference held over the horizon at t_k
+    lam: Array  # [T, N, 3] costate lam(t_k)
+    w_star: Array  # [T, N, 2] worst-case disturbance w*(t_k) predicted by the game
+    iterations: Array  # [T, N] Newton steps
+    residual: Array  # [T, N] final boundary residual max |F|
+    status: Array  # [T, N] solve status (DIVERGED once the scenario froze)
+
+
+class _LoopState(NamedTuple):
+    s: Array  # [N, 3]
+    lam: Array  # [N, 3]
+    jac_inv: Array  # [N, 3, 3] inverse shooting Jacobian carried for Broyden
+    alive: Array  # [] bool
+
+
+def controller_params(params: ScenarioParams) -> ControllerParams:
+    """Per-agent :class:`ControllerParams` (leading axis N) of a scenario."""
+    n = params.Q.shape[0]
+    per_agent = lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a)))
+    return ControllerParams(
+        Q=params.Q, R=params.R, P=params.P, u_max=per_agent(params.u_max),
+        inv_gamma=per_agent(params.inv_gamma), w_bound=per_agent(params.w_bound),
+        tp=per_agent(params.tp),
+    )
+
+
+def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
+    """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
+    model = problem.model
+    cps = controller_params(params)
+    d = jnp.zeros_like(params.s0)  # exogenous model term (APF push enters here)
+    options = dict(
+        horizon_steps=problem.horizon_steps, max_iter=problem.max_iter, tol=problem.tol,
+        lam_max=problem.lam_max, model=model,
+    )
+
+    def solve_one(s, r, lam, d_i, cp, jac_inv):
+        guess = jac_inv if problem.method == "broyden" else None
+        return solve_shooting(s, r, lam, d_i, cp, jac_inv_guess=guess, **options)
+
+    def solve(s, r, lam, d_i, cp, jac_inv):
+        if jac_inv is None:  # exact Newton for the seed
+            return jax.vmap(lambda *a: solve_shooting(*a, **options))(s, r, lam, d_i, cp)
+        return jax.vmap(solve_one)(s, r, lam, d_i, cp, jac_inv)
+    plant = jax.vmap(lambda s, u, d_i: rk4_step(model, s, params.ts, u, params.w, d_i))
+
+    def step(state: _LoopState, _):
+        ref = formation_references(state.s, params.master_ref, params.formation_radius)
+        sol = solve(state.s, ref, state.lam, d, cps, state.jac_inv)
+        valid = (state.alive & (sol.status != DIVERGED))[:, None]
+        u = jnp.where(valid, sol.u0, 0.0)
+        s_next = plant(state.s, u, d)
+        ok = (
+            jnp.all(sol.status != DIVERGED)
+            & jnp.all(jnp.isfinite(s_next))
+            & (jnp.max(jnp.abs(s_next)) <= problem.state_max)
+        )
+        alive_next = state.alive & ok
+        status = jnp.where(state.alive, sol.status, DIVERGED)
+        log = Trajectory(
+            s=state.s, u=u, ref=ref, lam=jnp.where(valid, sol.lam0, state.lam),
+            w_star=jnp.where(valid, sol.w0, 0.0), iterations=sol.iterations,
+            residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf), status=status,
+        )
+        next_state = _LoopState(
+            s=jnp.where(alive_next, s_next, state.s),
+            lam=jnp.where(alive_next, sol.lam0, state.lam),
+            jac_inv=jnp.where(alive_next, sol.jac_inv, state.jac_inv),
+            alive=alive_next,
+        )
+        return next_state, log
+
+    lam0 = jnp.zeros_like(params.s0) if lam_init is None else lam_init
+    if problem.method == "broyden":  # one exact Jacobian seeds the quasi-Newton chain
+        ref0 = formation_references(params.s0, params.master_ref, params.formation_radius)
+        jac_inv0 = solve(params.s0, ref0, lam0, d, cps, None).jac_inv
+    else:
+        jac_inv0 = jnp.zeros((*params.s0.shape, params.s0.shape[-1]), params.s0.dtype)
+    init = _LoopState(params.s0, lam0, jac_inv0, jnp.array(True))
+    _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
+    return traj
+
+
+@partial(jax.jit, static_argnums=0)
+def simulate_batch(problem: Problem, params: ScenarioParams) -> Trajectory:
+    """``jit(vmap(simulate))`` over the leading axis ``B`` of every field of ``params``."""
+    return jax.vmap(simulate, in_axes=(None, 0))(problem, params)
