@@ -5,16 +5,18 @@
 - consumption: ``trapz(0:T-1, |u1|)`` over the ``T`` logged samples with unit spacing, as the
   thesis' MATLAB; ``consumption_time = Ts * consumption`` is the time integral;
 - minimum distance to any other agent over the run (``inf`` for a single agent);
-- solver health: maximum and mean Newton iterations, largest residual, worst status.
+- solver health: maximum and mean Newton iterations, largest residual, worst status. A lane
+  whose control sits at saturation over the last ``saturation_tail`` samples is also reported
+  ``DIVERGED`` (SPEC §3: pinned at saturation for the rest of the run); ``pinned`` says which.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxugv._types import Array
+from jaxugv._types import DIVERGED, Array
 from jaxugv.dynamics import planar_position
-from jaxugv.rollout import Trajectory
+from jaxugv.rollout import ScenarioParams, Trajectory
 
 
 def trapezoid_unit(y: Array, axis: int = 0) -> Array:
@@ -33,13 +35,24 @@ def pairwise_distances(s: Array) -> Array:
 def min_distance(s: Array) -> Array:
     """Smallest distance of each agent to any other agent over time, ``s [T, N, 3] -> [N]``."""
     n = s.shape[-2]
-    dist = pairwise_distances(s) + jnp.where(jnp.eye(n, dtype=bool), jnp.inf, 0.0)
+    dist = pairwise_distances(s) + jnp.where(jnp.eye(n, dtype=bool), jnp.inf, 0.0)[None]
     return jnp.min(dist, axis=(0, -1))
 
 
-def summarise(traj: Trajectory, ts: Array) -> dict[str, Array]:
-    """Metrics ``{name: [N]}`` of one scenario's trajectory (vmap for a batch)."""
+def pinned_at_saturation(u: Array, u_max: Array, tail: int) -> Array:
+    """Whether a control component of each agent is saturated at every one of the last
+    ``tail`` samples, ``u [T, N, nu] -> [N]`` bool."""
+    tail_u = jnp.abs(u[-tail:])
+    return jnp.any(jnp.all(tail_u >= u_max * (1.0 - 1e-9), axis=0), axis=-1)
+
+
+def summarise(
+    traj: Trajectory, params: ScenarioParams, saturation_tail: int = 100
+) -> dict[str, Array]:
+    """Metrics ``{name: [N]}`` of one scenario's trajectory (vmap both arguments for a batch)."""
+    ts = params.ts
     err = traj.ref[-1] - traj.s[-1]
+    pinned = pinned_at_saturation(traj.u, params.u_max, saturation_tail)
     consumption = trapezoid_unit(jnp.abs(traj.u[..., 0]))
     return {
         "err_x": err[:, 0],
@@ -49,7 +62,8 @@ def summarise(traj: Trajectory, ts: Array) -> dict[str, Array]:
         "consumption_time": ts * consumption,
         "min_distance": min_distance(traj.s),
         "newton_iters_max": jnp.max(traj.iterations, axis=0),
-        "newton_iters_mean": jnp.mean(traj.iterations, axis=0),
+        "newton_iters_mean": jnp.mean(traj.iterations.astype(traj.residual.dtype), axis=0),
         "residual_max": jnp.max(traj.residual, axis=0),
-        "status": jnp.max(traj.status, axis=0),
+        "pinned": pinned,
+        "status": jnp.where(pinned, DIVERGED, jnp.max(traj.status, axis=0)),
     }

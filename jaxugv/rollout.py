@@ -7,10 +7,14 @@ and the costate warm-starts the next solve. :func:`simulate` is written for one 
 batch it with ``jax.vmap(simulate, in_axes=(None, 0))`` over stacked :class:`ScenarioParams`
 (see :func:`simulate_batch`). Only :class:`Problem` is static: new values never recompile.
 
-Failure handling: if any agent's solve diverges (non-finite, exploding costate) or the plant
-state becomes non-finite or exceeds ``state_max``, the scenario is frozen from that sample on
-(state and costate held, zero control) and every later sample is logged ``DIVERGED``. The
-lane stays finite and cannot disturb other lanes of the batch.
+Failure handling (SPEC §3): a scenario diverges at the first sample where any agent's solve is
+non-finite or its costate exceeds ``lam_max``, where a solve has failed to converge for
+``patience`` consecutive samples (a TPBVP without solution, e.g. a min-max game below its
+critical gamma), or where the plant state is non-finite or exceeds ``state_max``. From then on
+the scenario is frozen (state and costate held, zero control) and every sample is logged
+``DIVERGED``, so the lane stays finite and cannot disturb the other lanes of the batch. Isolated
+non-converged samples are logged ``NOT_CONVERGED`` and the last iterate's control is applied,
+as a real-time NMPC would.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxugv._types import DIVERGED, Array
+from jaxugv._types import DIVERGED, NOT_CONVERGED, Array
 from jaxugv.dynamics import VectorField, rk4_step, ugv
 from jaxugv.formation import formation_references
 from jaxugv.pmp import ControllerParams, solve_shooting
@@ -38,6 +42,7 @@ class Problem(NamedTuple):
     tol: float = 1e-10  # Newton tolerance on max |F|
     lam_max: float = 1e8  # costate magnitude flagged as divergence
     state_max: float = 1e6  # plant state magnitude flagged as divergence
+    patience: int = 10  # consecutive non-converged samples flagged as divergence
     method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
     model: VectorField = ugv
 
@@ -76,6 +81,7 @@ class _LoopState(NamedTuple):
     s: Array  # [N, 3]
     lam: Array  # [N, 3]
     jac_inv: Array  # [N, 3, 3] inverse shooting Jacobian carried for Broyden
+    fail_streak: Array  # [N] consecutive non-converged samples
     alive: Array  # [] bool
 
 
@@ -116,8 +122,10 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
         valid = (state.alive & (sol.status != DIVERGED))[:, None]
         u = jnp.where(valid, sol.u0, 0.0)
         s_next = plant(state.s, u, d)
+        fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
         ok = (
             jnp.all(sol.status != DIVERGED)
+            & jnp.all(fail_streak < problem.patience)
             & jnp.all(jnp.isfinite(s_next))
             & (jnp.max(jnp.abs(s_next)) <= problem.state_max)
         )
@@ -132,6 +140,7 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
             s=jnp.where(alive_next, s_next, state.s),
             lam=jnp.where(alive_next, sol.lam0, state.lam),
             jac_inv=jnp.where(alive_next, sol.jac_inv, state.jac_inv),
+            fail_streak=fail_streak,
             alive=alive_next,
         )
         return next_state, log
@@ -142,7 +151,9 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
         jac_inv0 = solve(params.s0, ref0, lam0, d, cps, None).jac_inv
     else:
         jac_inv0 = jnp.zeros((*params.s0.shape, params.s0.shape[-1]), params.s0.dtype)
-    init = _LoopState(params.s0, lam0, jac_inv0, jnp.array(True))
+    init = _LoopState(
+        params.s0, lam0, jac_inv0, jnp.zeros(params.s0.shape[0], jnp.int32), jnp.array(True)
+    )
     _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
     return traj
 

@@ -1,0 +1,28 @@
+# One jaxugv study (SPEC §9). Any of scenario, gamma, seed given as a list is a vectorised
+# axis of ONE compiled run (the study is their cross product); `-m key=a,b` runs hydra jobs.
+scenario: ideal        # ideal | nominal | robust
+gamma: 10.0            # min-max game parameter (robust only), > 0
+seed: 42               # disturbance draw (nominal, robust), SPEC §4
+n_agents: 6            # 1 = the single UGV of thesis 3.2.1; 6 = master + pentagon
+master_ref: [20.0, 0.0, 0.5235987755982988]   # (x, v, theta) of the master
+t_stop: 40.0           # simulated time (s), a multiple of Ts
+Ts: 0.01               # sample time (s)
+Tp: 0.1                # prediction horizon (s)
+horizon_steps: 20      # RK4 steps over Tp in the prediction
+u_max: 20.0            # control saturation |u_i| <= u_max
+w_bar: [0.2, 0.2]      # plant disturbance w_i ~ U(-w_bar_i, w_bar_i)
+w_bound: null          # box on the predicted (worst-case) disturbance; null = unbounded
+Q: [10000.0, 500.0, 200.0]
+R: [15.0, 15.0]
+P: [30.0, 50.0, 50.0]
+formation_radius: 3.0  # pentagon radius around the master
+solver:
+  method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
+  max_iter: 20
+  tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
+plots: true            # write trajectory / control PNGs
+max_plots: 12          # at most this many study points get figures
+
+hydra:
+  job:
+    chdir: false

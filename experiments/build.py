@@ -1,0 +1,90 @@
+"""The one place that knows both the config and the library: :class:`Study` -> pytrees.
+
+The study points are the cross product ``scenario x gamma x seed`` (in that order). Every axis
+only changes values, so all points are one batch of one compiled call. Scenario semantics
+(SPEC §3): *ideal* has no plant disturbance and plain NMPC; *nominal* has the seed's disturbance
+in the plant and plain NMPC; *robust* adds the min-max game with ``1/gamma`` in the prediction.
+``gamma`` is only meaningful for robust points; plain points report it as ``inf``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+import jaxugv
+from experiments.config import Study
+
+
+@dataclass(frozen=True)
+class StudyPoint:
+    """Coordinates of one study point (one row block of ``metrics.csv``)."""
+
+    index: int
+    scenario: str
+    gamma: float  # inf for plain NMPC
+    seed: int | None  # None in the ideal scenario (no disturbance)
+
+    @property
+    def label(self) -> str:
+        parts = [self.scenario]
+        if self.scenario == "robust":
+            parts.append(f"gamma{self.gamma:g}")
+        if self.seed is not None:
+            parts.append(f"seed{self.seed}")
+        return "_".join(parts) + f"_p{self.index}"
+
+
+def study_points(study: Study) -> list[StudyPoint]:
+    """The cross product of the study axes, in row order."""
+    points = []
+    for i, (scenario, gamma, seed) in enumerate(
+        itertools.product(study.scenario, study.gamma, study.seed)
+    ):
+        points.append(
+            StudyPoint(
+                index=i,
+                scenario=scenario,
+                gamma=gamma if scenario == "robust" else float("inf"),
+                seed=None if scenario == "ideal" else seed,
+            )
+        )
+    return points
+
+
+def initial_states(n_agents: int) -> np.ndarray:
+    """Thesis initial states ``(5, 0, 0), (5.1, 0, 0), ...`` [N, 3]."""
+    return np.stack([[5.0 + 0.1 * i, 0.0, 0.0] for i in range(n_agents)])
+
+
+def make_problem(study: Study) -> jaxugv.Problem:
+    """Static structure (one compile per distinct value)."""
+    return jaxugv.Problem(
+        n_agents=study.n_agents, n_steps=study.n_steps, horizon_steps=study.horizon_steps,
+        max_iter=study.max_iter, tol=study.tol, method=study.method,
+    )
+
+
+def point_params(study: Study, point: StudyPoint) -> jaxugv.ScenarioParams:
+    """:class:`jaxugv.ScenarioParams` of one study point."""
+    n = study.n_agents
+    per_agent = lambda v: np.tile(np.asarray(v, dtype=np.float64), (n, 1))
+    w = np.zeros(2) if point.seed is None else jaxugv.thesis_disturbance(point.seed, study.w_bar)
+    w_bound = np.full(2, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
+    return jaxugv.ScenarioParams(
+        s0=initial_states(n), master_ref=np.asarray(study.master_ref), Q=per_agent(study.Q),
+        R=per_agent(study.R), P=per_agent(study.P), w=w,
+        inv_gamma=np.float64(0.0 if point.scenario != "robust" else 1.0 / point.gamma),
+        w_bound=w_bound, u_max=np.float64(study.u_max), tp=np.float64(study.Tp),
+        ts=np.float64(study.Ts), formation_radius=np.float64(study.formation_radius),
+    )
+
+
+def stack_params(params: list[jaxugv.ScenarioParams]) -> jaxugv.ScenarioParams:
+    """Stack per-point params on a leading batch axis ``B`` (float64 ``jnp`` arrays)."""
+    return jaxugv.ScenarioParams(
+        *(jnp.asarray(np.stack(field), dtype=jnp.float64) for field in zip(*params))
+    )

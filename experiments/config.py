@@ -1,0 +1,129 @@
+"""Validation of a study config (SPEC §9) before anything is compiled.
+
+:func:`validate` takes the plain dict of a composed hydra config and returns a :class:`Study`, or
+raises :class:`ConfigError` whose message names the offending key and value. ``scenario``,
+``gamma`` and ``seed`` may be lists: they are the vectorised axes of the study.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+SCENARIOS = ("ideal", "nominal", "robust")
+METHODS = ("broyden", "newton")
+
+
+class ConfigError(ValueError):
+    """A config value is invalid; the message names the key and the value."""
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study: axes (tuples) plus the scalar settings shared by every point."""
+
+    scenario: tuple[str, ...]
+    gamma: tuple[float, ...]
+    seed: tuple[int, ...]
+    n_agents: int
+    master_ref: tuple[float, float, float]
+    t_stop: float
+    Ts: float
+    Tp: float
+    horizon_steps: int
+    u_max: float
+    w_bar: tuple[float, float]
+    w_bound: tuple[float, float] | None
+    Q: tuple[float, float, float]
+    R: tuple[float, float]
+    P: tuple[float, float, float]
+    formation_radius: float
+    method: str
+    max_iter: int
+    tol: float
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.t_stop / self.Ts)
+
+
+def _fail(key: str, value: Any, why: str):
+    raise ConfigError(f"config key '{key}' = {value!r}: {why}")
+
+
+def _as_list(value) -> list:
+    return list(value) if isinstance(value, list | tuple) else [value]
+
+
+def _number(key: str, value, *, positive=False, nonneg=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        _fail(key, value, "must be a number")
+    value = float(value)
+    if not math.isfinite(value):
+        _fail(key, value, "must be finite")
+    if positive and value <= 0:
+        _fail(key, value, "must be > 0")
+    if nonneg and value < 0:
+        _fail(key, value, "must be >= 0")
+    return value
+
+
+def _integer(key: str, value, *, minimum: int) -> int:
+    if isinstance(value, bool) or not (
+        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+    ):
+        _fail(key, value, "must be an integer")
+    if int(value) < minimum:
+        _fail(key, value, f"must be >= {minimum}")
+    return int(value)
+
+
+def _vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) != length:
+        _fail(key, value, f"must be a list of {length} numbers")
+    return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
+
+
+def validate(cfg: dict) -> Study:
+    """Check every key of a study config; return the :class:`Study` or raise :class:`ConfigError`."""
+    scenarios = tuple(_as_list(cfg.get("scenario")))
+    for s in scenarios:
+        if s not in SCENARIOS:
+            _fail("scenario", s, f"unknown scenario; expected one of {', '.join(SCENARIOS)}")
+    if not scenarios:
+        _fail("scenario", cfg.get("scenario"), "must not be empty")
+    gammas = tuple(_number("gamma", g, positive=True) for g in _as_list(cfg.get("gamma")))
+    seeds = tuple(_integer("seed", s, minimum=0) for s in _as_list(cfg.get("seed")))
+    if not gammas or not seeds:
+        _fail("gamma" if not gammas else "seed", [], "a list axis must not be empty")
+    Ts = _number("Ts", cfg.get("Ts"), positive=True)
+    t_stop = _number("t_stop", cfg.get("t_stop"), positive=True)
+    if abs(t_stop / Ts - round(t_stop / Ts)) > 1e-9 * max(1.0, t_stop / Ts):
+        _fail("t_stop", t_stop, f"must be a multiple of Ts = {Ts}")
+    solver = cfg.get("solver") or {}
+    method = solver.get("method")
+    if method not in METHODS:
+        _fail("solver.method", method, f"expected one of {', '.join(METHODS)}")
+    w_bound = cfg.get("w_bound")
+    return Study(
+        scenario=scenarios,
+        gamma=gammas,
+        seed=seeds,
+        n_agents=_integer("n_agents", cfg.get("n_agents"), minimum=1),
+        master_ref=_vector("master_ref", cfg.get("master_ref"), 3),
+        t_stop=t_stop,
+        Ts=Ts,
+        Tp=_number("Tp", cfg.get("Tp"), positive=True),
+        horizon_steps=_integer("horizon_steps", cfg.get("horizon_steps"), minimum=1),
+        u_max=_number("u_max", cfg.get("u_max"), positive=True),
+        w_bar=_vector("w_bar", cfg.get("w_bar"), 2, nonneg=True),
+        w_bound=None if w_bound is None else _vector("w_bound", w_bound, 2, nonneg=True),
+        Q=_vector("Q", cfg.get("Q"), 3, positive=True),
+        R=_vector("R", cfg.get("R"), 2, positive=True),
+        P=_vector("P", cfg.get("P"), 3, positive=True),
+        formation_radius=_number("formation_radius", cfg.get("formation_radius"), positive=True),
+        method=method,
+        max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
+        tol=_number("solver.tol", solver.get("tol"), positive=True),
+    )

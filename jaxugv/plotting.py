@@ -1,0 +1,56 @@
+"""Figures of thesis chapter 3: numpy in, matplotlib ``Figure`` out (no jit, no config).
+
+Import this module only where figures are drawn: it selects the non-interactive ``Agg`` backend.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+
+def _agent_label(i: int) -> str:
+    return "master" if i == 0 else f"follower {i}"
+
+
+def plot_trajectories(s: np.ndarray, title: str = "") -> Figure:
+    """Paths in the plane ``(x, x tan(theta))`` of states ``s [T, N, 3]`` (thesis fig. 3.10, 3.14)."""
+    s = np.asarray(s)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for i in range(s.shape[1]):
+        x, y = s[:, i, 0], s[:, i, 0] * np.tan(s[:, i, 2])
+        (line,) = ax.plot(x, y, lw=1.8, label=_agent_label(i))
+        ax.plot(x[0], y[0], "o", color=line.get_color(), ms=4)
+        ax.plot(x[-1], y[-1], "s", color=line.get_color(), ms=5)
+    ax.set(xlabel="x", ylabel="y = x tan(theta)", title=title or "trajectories")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_controls(t: np.ndarray, u: np.ndarray, title: str = "") -> Figure:
+    """Controls ``u [T, N, 2]`` over time ``t [T]`` (thesis fig. 3.11-3.12, 3.15-3.16)."""
+    u = np.asarray(u)
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for k, (ax, name) in enumerate(zip(axes, ("u1 = F", "u2 = omega"))):
+        for i in range(u.shape[1]):
+            ax.plot(t, u[:, i, k], lw=1.2, label=_agent_label(i))
+        ax.set(ylabel=name)
+        ax.grid(True)
+    axes[0].set_title(title or "controls")
+    axes[-1].set(xlabel="t (s)")
+    axes[0].legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    return fig
+
+
+def save(fig: Figure, path) -> None:
+    """Write ``fig`` as PNG and release it."""
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
