@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import make_problem, point_params, stack_params, study_points  # noqa: E402
-from experiments.config import validate  # noqa: E402
+from experiments.config import ConfigError, validate  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,11 @@ def _write_figures(out_dir: Path, points, traj, ts: float) -> None:
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    try:
+        result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    except ConfigError as err:
+        log.error("%s", err)
+        raise SystemExit(f"config error: {err}") from None
     errors = [abs(r["err_x"]) + abs(r["err_v"]) + abs(r["err_theta"]) for r in result["rows"]]
     return float(max(errors))  # a scalar for hydra sweepers
 

@@ -1,0 +1,70 @@
+"""Config: every bad value gets one clear error naming key and value, before any compile."""
+
+import math
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from experiments.config import ConfigError, validate
+from conftest import ROOT
+
+
+def composed(*overrides: str) -> dict:
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def test_default_config_is_valid():
+    study = validate(composed())
+    assert study.n_steps == 4000 and study.n_agents == 6
+    assert math.isclose(study.master_ref[2], math.pi / 6)
+
+
+def test_list_values_become_axes():
+    study = validate(composed("scenario=[ideal,robust]", "gamma=[4,10,25]", "seed=[1,2]"))
+    assert study.scenario == ("ideal", "robust")
+    assert study.gamma == (4.0, 10.0, 25.0) and study.seed == (1, 2)
+
+
+@pytest.mark.parametrize(
+    "override, key, shown",
+    [
+        ("Q=[10000,0,200]", "Q[1]", "0"),
+        ("R=[15,-1]", "R[1]", "-1"),
+        ("P=[30,50,-50]", "P[2]", "-50"),
+        ("Tp=0", "Tp", "0"),
+        ("Tp=-0.1", "Tp", "-0.1"),
+        ("horizon_steps=0", "horizon_steps", "0"),
+        ("horizon_steps=2.5", "horizon_steps", "2.5"),
+        ("t_stop=40.005", "t_stop", "40.005"),
+        ("t_stop=-1", "t_stop", "-1"),
+        ("scenario=sideways", "scenario", "sideways"),
+        ("scenario=[ideal,bogus]", "scenario", "bogus"),
+        ("gamma=nan", "gamma", "nan"),
+        ("gamma=-4", "gamma", "-4"),
+        ("gamma=[4,0]", "gamma", "0"),
+        ("seed=-3", "seed", "-3"),
+        ("n_agents=0", "n_agents", "0"),
+        ("master_ref=[20,0]", "master_ref", "[20, 0]"),
+        ("master_ref=[20,0,nan]", "master_ref[2]", "nan"),
+        ("u_max=0", "u_max", "0"),
+        ("solver.method=gauss", "solver.method", "gauss"),
+        ("solver.tol=0", "solver.tol", "0"),
+        ("solver.max_iter=0", "solver.max_iter", "0"),
+        ("Ts=0", "Ts", "0"),
+    ],
+)
+def test_bad_values_name_key_and_value(override, key, shown):
+    with pytest.raises(ConfigError) as info:
+        validate(composed(override))
+    message = str(info.value)
+    assert f"'{key}'" in message and shown in message, message
+
+
+def test_unknown_key_is_rejected_at_compose_time():
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException):
+        composed("gama=4")

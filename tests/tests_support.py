@@ -1,0 +1,15 @@
+"""Config helpers for tests: the repo's default config as a plain dict, with overrides."""
+
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from conftest import ROOT
+
+
+def base_config(**overrides) -> dict:
+    """The composed default config (``conf/config.yaml``) with top-level keys replaced."""
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = OmegaConf.to_container(compose(config_name="config"), resolve=True)
+    cfg.pop("hydra", None)
+    cfg.update(overrides)
+    return cfg
