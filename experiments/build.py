@@ -1,7 +1,8 @@
 """The one place that knows both the config and the library: :class:`Study` -> pytrees.
 
-The study points are the cross product ``scenario x gamma x seed`` (in that order). Every axis
-only changes values, so all points are one batch of one compiled call. Scenario semantics
+The study points are the cross product ``scenario x gamma x seed x apf.radius x apf.intensity``
+(in that order). Every axis only changes values, so all points are one batch of one compiled
+call. A point with ``apf.intensity = null`` has the APF off (intensity 0 in the batch). Scenario semantics
 (SPEC §3): *ideal* has no plant disturbance and plain NMPC; *nominal* has the seed's disturbance
 in the plant and plain NMPC; *robust* adds the min-max game with ``1/gamma`` in the prediction.
 ``gamma`` is only meaningful for robust points; plain points report it as ``inf``.
@@ -27,6 +28,9 @@ class StudyPoint:
     scenario: str
     gamma: float  # inf for plain NMPC
     seed: int | None  # None in the ideal scenario (no disturbance)
+    apf_radius: float | None = None
+    apf_intensity: float | None = None  # None: APF off
+    study: str = ""  # name of the study the point belongs to (thesis job)
 
     @property
     def label(self) -> str:
@@ -35,21 +39,24 @@ class StudyPoint:
             parts.append(f"gamma{self.gamma:g}")
         if self.seed is not None:
             parts.append(f"seed{self.seed}")
+        if self.apf_intensity is not None:
+            parts.append(f"r{self.apf_radius:g}_m{self.apf_intensity:g}")
         return "_".join(parts) + f"_p{self.index}"
 
 
 def study_points(study: Study) -> list[StudyPoint]:
     """The cross product of the study axes, in row order."""
     points = []
-    for i, (scenario, gamma, seed) in enumerate(
-        itertools.product(study.scenario, study.gamma, study.seed)
-    ):
+    axes = (study.scenario, study.gamma, study.seed, study.apf_radius, study.apf_intensity)
+    for i, (scenario, gamma, seed, radius, intensity) in enumerate(itertools.product(*axes)):
         points.append(
             StudyPoint(
                 index=i,
                 scenario=scenario,
                 gamma=gamma if scenario == "robust" else float("inf"),
                 seed=None if scenario == "ideal" else seed,
+                apf_radius=None if intensity is None else radius,
+                apf_intensity=intensity,
             )
         )
     return points
@@ -65,6 +72,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
     return jaxugv.Problem(
         n_agents=study.n_agents, n_steps=study.n_steps, horizon_steps=study.horizon_steps,
         max_iter=study.max_iter, tol=study.tol, method=study.method,
+        apf_placement=study.apf_placement if study.apf_on else None, topology=study.topology,
     )
 
 
@@ -80,6 +88,9 @@ def point_params(study: Study, point: StudyPoint) -> jaxugv.ScenarioParams:
         inv_gamma=np.float64(0.0 if point.scenario != "robust" else 1.0 / point.gamma),
         w_bound=w_bound, u_max=np.float64(study.u_max), tp=np.float64(study.Tp),
         ts=np.float64(study.Ts), formation_radius=np.float64(study.formation_radius),
+        apf_radius=np.float64(1.0 if point.apf_radius is None else point.apf_radius),
+        apf_intensity=np.float64(0.0 if point.apf_intensity is None else point.apf_intensity),
+        topology_radius=np.float64(study.topology_radius),
     )
 
 

@@ -2,7 +2,8 @@
 
 :func:`validate` takes the plain dict of a composed hydra config and returns a :class:`Study`, or
 raises :class:`ConfigError` whose message names the offending key and value. ``scenario``,
-``gamma`` and ``seed`` may be lists: they are the vectorised axes of the study.
+``gamma``, ``seed``, ``apf.radius`` and ``apf.intensity`` may be lists: they are the vectorised
+axes of the study.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from typing import Any
 
 SCENARIOS = ("ideal", "nominal", "robust")
 METHODS = ("broyden", "newton")
+PLACEMENTS = ("prediction", "plant", "cost")
+TOPOLOGIES = ("star", "radius")
 
 
 class ConfigError(ValueError):
@@ -26,6 +29,8 @@ class Study:
     scenario: tuple[str, ...]
     gamma: tuple[float, ...]
     seed: tuple[int, ...]
+    apf_radius: tuple[float | None, ...]  # None: APF off
+    apf_intensity: tuple[float | None, ...]  # None: APF off
     n_agents: int
     master_ref: tuple[float, float, float]
     t_stop: float
@@ -39,6 +44,10 @@ class Study:
     R: tuple[float, float]
     P: tuple[float, float, float]
     formation_radius: float
+    apf_placement: str
+    topology: str
+    topology_radius: float
+    safety_radius: float
     method: str
     max_iter: int
     tol: float
@@ -46,6 +55,10 @@ class Study:
     @property
     def n_steps(self) -> int:
         return round(self.t_stop / self.Ts)
+
+    @property
+    def apf_on(self) -> bool:
+        return any(m is not None for m in self.apf_intensity)
 
 
 def _fail(key: str, value: Any, why: str):
@@ -106,10 +119,29 @@ def validate(cfg: dict) -> Study:
     if method not in METHODS:
         _fail("solver.method", method, f"expected one of {', '.join(METHODS)}")
     w_bound = cfg.get("w_bound")
+    apf = cfg.get("apf") or {}
+    intensities = tuple(
+        None if m is None else _number("apf.intensity", m, nonneg=True)
+        for m in _as_list(apf.get("intensity"))
+    )
+    radii = tuple(
+        None if r is None else _number("apf.radius", r, positive=True)
+        for r in _as_list(apf.get("radius"))
+    )
+    if any(m is not None for m in intensities) and any(r is None for r in radii):
+        _fail("apf.radius", apf.get("radius"), "must be > 0 when apf.intensity is set")
+    placement = apf.get("placement")
+    if placement not in PLACEMENTS:
+        _fail("apf.placement", placement, f"expected one of {', '.join(PLACEMENTS)}")
+    topology = cfg.get("topology")
+    if topology not in TOPOLOGIES:
+        _fail("topology", topology, f"expected one of {', '.join(TOPOLOGIES)}")
     return Study(
         scenario=scenarios,
         gamma=gammas,
         seed=seeds,
+        apf_radius=radii or (None,),
+        apf_intensity=intensities or (None,),
         n_agents=_integer("n_agents", cfg.get("n_agents"), minimum=1),
         master_ref=_vector("master_ref", cfg.get("master_ref"), 3),
         t_stop=t_stop,
@@ -123,6 +155,10 @@ def validate(cfg: dict) -> Study:
         R=_vector("R", cfg.get("R"), 2, positive=True),
         P=_vector("P", cfg.get("P"), 3, positive=True),
         formation_radius=_number("formation_radius", cfg.get("formation_radius"), positive=True),
+        apf_placement=placement,
+        topology=topology,
+        topology_radius=_number("topology_radius", cfg.get("topology_radius"), positive=True),
+        safety_radius=_number("safety_radius", cfg.get("safety_radius"), positive=True),
         method=method,
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),

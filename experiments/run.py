@@ -1,6 +1,7 @@
 """``python experiments/run.py KEY=VALUE ...``: one study from config (SPEC §9).
 
-List values of ``scenario``, ``gamma`` and ``seed`` are vectorised axes of one compiled
+List values of ``scenario``, ``gamma``, ``seed``, ``apf.radius`` and ``apf.intensity`` are
+vectorised axes of one compiled
 ``jit(vmap(simulate))`` call. Writes ``metrics.csv`` (one row per study point and agent) and,
 unless ``plots=false``, trajectory and control figures into the hydra run directory.
 """
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from functools import partial
 import time
 from pathlib import Path
 
@@ -38,7 +40,9 @@ def run(cfg: dict, out_dir: Path) -> dict:
     params = stack_params([point_params(study, p) for p in points])
     t0 = time.perf_counter()
     traj = jax.block_until_ready(jaxugv.simulate_batch(problem, params))
-    metrics = jax.vmap(jaxugv.summarise)(traj, params)
+    metrics = jax.vmap(partial(jaxugv.summarise, safety_radius=study.safety_radius))(
+        traj, params
+    )
     wall = time.perf_counter() - t0
     rows = metrics_rows(points, metrics)
     write_csv(out_dir / "metrics.csv", rows)

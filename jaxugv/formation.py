@@ -1,4 +1,4 @@
-"""Leader-follower formation of thesis 3.2.1 (SPEC §5): star topology, polygon slots.
+"""Leader-follower formation of thesis 3.2.1 (SPEC §5): polygon slots around the master.
 
 Agent 0 is the master and tracks the master reference. Follower ``i = 1..N-1`` tracks slot
 ``k = i`` of a regular polygon with ``N - 1`` vertices (the pentagon for six agents) of radius
@@ -18,13 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxugv._types import Array
-
-
-def star_adjacency(n_agents: int) -> np.ndarray:
-    """Adjacency matrix of thesis eq. 3.1: the master (0) linked to every follower."""
-    a = np.zeros((n_agents, n_agents))
-    a[0, 1:] = a[1:, 0] = 1.0
-    return a
 
 
 def slot_angles(n_agents: int) -> np.ndarray:

@@ -54,3 +54,64 @@ def save(fig: Figure, path) -> None:
     """Write ``fig`` as PNG and release it."""
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_master_distance(t: np.ndarray, d: np.ndarray, title: str = "") -> Figure:
+    """Master-follower distances ``d [T, N]`` over time (thesis fig. 3.18-3.19)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i in range(1, d.shape[1]):
+        ax.plot(t, d[:, i], lw=1.5, label=_agent_label(i))
+    ax.set(xlabel="t (s)", ylabel="distance to master", title=title or "master-follower distance")
+    ax.grid(True)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_disturbance(t: np.ndarray, w: dict[str, np.ndarray], title: str = "") -> Figure:
+    """Worst-case disturbances ``{label: w* [T, 2]}`` of the master (thesis fig. 3.25-3.31)."""
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for label, wk in w.items():
+        for k, ax in enumerate(axes):
+            ax.plot(t, wk[:, k], lw=1.3, label=label)
+    for k, ax in enumerate(axes):
+        ax.set(ylabel=f"w{k + 1}*")
+        ax.grid(True)
+    axes[0].set_title(title or "worst-case disturbance of the master")
+    axes[0].legend(fontsize=8)
+    axes[-1].set(xlabel="t (s)")
+    fig.tight_layout()
+    return fig
+
+
+def plot_series(x, ys: dict[str, np.ndarray], xlabel: str, ylabel: str, title: str = "",
+                logy: bool = False) -> Figure:
+    """Lines ``{label: y [len(x)]}`` with markers (consumption against gamma or agent, 3.33-3.34)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, y in ys.items():
+        ax.plot(x, y, "o-", lw=1.3, label=label)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    if logy:
+        ax.set_yscale("log")
+    ax.grid(True)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectory_grid(grid: dict[tuple, np.ndarray], rows, cols, row_name: str, col_name: str,
+                         title: str = "") -> Figure:
+    """Trajectories ``{(row, col): s [T, N, 3]}`` as a grid of panels (APF study, 3.38-3.52)."""
+    fig, axes = plt.subplots(len(rows), len(cols), figsize=(3.2 * len(cols), 2.9 * len(rows)),
+                             squeeze=False)
+    for a, r in enumerate(rows):
+        for b, c in enumerate(cols):
+            ax, s = axes[a][b], grid[(r, c)]
+            for i in range(s.shape[1]):
+                ax.plot(s[:, i, 0], s[:, i, 0] * np.tan(s[:, i, 2]), lw=1.0)
+            ax.set_title(f"{row_name}={r:g}, {col_name}={c:g}", fontsize=9)
+            ax.grid(True)
+            ax.tick_params(labelsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig

@@ -31,7 +31,8 @@ from jax import lax
 
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.costs import running_cost, terminal_cost
-from jaxugv.dynamics import VectorField, rk4_step, ugv
+from jaxugv.apf import RepulsiveField, field_potential
+from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.robust import worst_case_disturbance
 
 
@@ -61,10 +62,18 @@ class ShootingSolution(NamedTuple):
 
 def hamiltonian(
     s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
-    model: VectorField = ugv,
+    model: VectorField = ugv, field: RepulsiveField | None = None,
 ) -> Array:
-    """``H = L(s, u) + lam' f(s, u, w, d)`` (the ``-gamma|w|^2`` term is constant in s and u)."""
-    return running_cost(s, u, r, cp.Q, cp.R) + jnp.sum(lam * model(s, u, w, d))
+    """``H = L(s, u) [+ U_apf(p(s))] + lam' f(s, u, w, d)``.
+
+    The ``-gamma|w|^2`` term of the game is constant in ``s`` and ``u`` and left out. ``field``
+    (optional) adds the APF repulsive potential of the predicted planar position against
+    neighbours held at ``t_k`` (the ``cost`` placement of :mod:`jaxugv.apf`).
+    """
+    L = running_cost(s, u, r, cp.Q, cp.R)
+    if field is not None:
+        L = L + field_potential(planar_position(s), field)
+    return L + jnp.sum(lam * model(s, u, w, d))
 
 
 def _costate_projections(model: VectorField, s, u, w, lam, d):
@@ -96,25 +105,28 @@ def optimal_control(
 
 def costate_rhs(
     s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
-    model: VectorField = ugv,
+    model: VectorField = ugv, field: RepulsiveField | None = None,
 ) -> Array:
     """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
-    return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model)
+    return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model, field)
 
 
 def augmented_field(
-    z: Array, r: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+    z: Array, r: Array, d: Array, cp: ControllerParams, model: VectorField = ugv,
+    field: RepulsiveField | None = None,
 ) -> Array:
     """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage."""
     nx = r.shape[-1]
     s, lam = z[:nx], z[nx:]
     u, w = saddle_point(s, lam, d, cp, model)
-    return jnp.concatenate([model(s, u, w, d), costate_rhs(s, u, w, lam, r, d, cp, model)])
+    lamdot = costate_rhs(s, u, w, lam, r, d, cp, model, field)
+    return jnp.concatenate([model(s, u, w, d), lamdot])
 
 
 def predict(
     lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
     horizon_steps: int, model: VectorField = ugv, keep_path: bool = False,
+    field: RepulsiveField | None = None,
 ) -> Array:
     """Integrate ``z = (s, lam)`` from ``(s0, lam0)`` over ``Tp`` with ``horizon_steps`` RK4 steps.
 
@@ -124,7 +136,7 @@ def predict(
     z0 = jnp.concatenate([s0, lam0])
 
     def step(z, _):
-        z = rk4_step(augmented_field, z, dt, r, d, cp, model)
+        z = rk4_step(augmented_field, z, dt, r, d, cp, model, field)
         return z, (z if keep_path else None)
 
     zT, path = lax.scan(step, z0, None, length=horizon_steps)
@@ -133,11 +145,11 @@ def predict(
 
 def shooting_residual(
     lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
-    horizon_steps: int, model: VectorField = ugv,
+    horizon_steps: int, model: VectorField = ugv, field: RepulsiveField | None = None,
 ) -> Array:
     """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
     nx = s0.shape[-1]
-    zT = predict(lam0, s0, r, d, cp, horizon_steps=horizon_steps, model=model)
+    zT = predict(lam0, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field)
     return zT[nx:] - jax.grad(terminal_cost)(zT[:nx], r, cp.P)
 
 
@@ -152,6 +164,7 @@ def solve_shooting(
     s0: Array, r: Array, lam_guess: Array, d: Array, cp: ControllerParams, *,
     jac_inv_guess: Array | None = None, horizon_steps: int = 20, max_iter: int = 20,
     tol: float = 1e-10, lam_max: float = 1e8, model: VectorField = ugv,
+    field: RepulsiveField | None = None, active: Array | bool = True,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
@@ -169,17 +182,23 @@ def solve_shooting(
     Status: ``CONVERGED`` when the tolerance is met; ``DIVERGED`` when a value is non-finite or
     ``|lam| > lam_max`` (a costate escaping, e.g. a min-max game below its critical gamma); else
     ``NOT_CONVERGED`` (the last iterate is still returned, as a real-time NMPC would apply it).
-    The returned ``jac_inv`` seeds the next sample's Broyden solve.
+    The returned ``jac_inv`` seeds the next sample's Broyden solve. ``active = False`` takes no
+    step at all (a frozen lane of a batch must not keep the vmapped loop iterating).
     """
 
     def residual(lam):
-        return shooting_residual(lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model)
+        return shooting_residual(
+            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
+        )
 
     def healthy(state):
         return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
 
     def keep_going(state):
-        return (state.iterations < max_iter) & (jnp.max(jnp.abs(state.F)) > tol) & healthy(state)
+        return (
+            active & (state.iterations < max_iter) & (jnp.max(jnp.abs(state.F)) > tol)
+            & healthy(state)
+        )
 
     def newton_step(state):
         lam = state.lam - jnp.linalg.solve(state.M, state.F)

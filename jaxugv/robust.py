@@ -16,6 +16,7 @@ nor ``u*``, so :func:`jaxugv.pmp.hamiltonian` leaves it out.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxugv._types import Array
 
@@ -26,3 +27,86 @@ def worst_case_disturbance(d_lam: Array, inv_gamma: Array, w_bound: Array) -> Ar
     ``d_lam = D(s)' lam = d(lam' f)/dw`` (computed by :func:`jaxugv.pmp.saddle_point`).
     """
     return jnp.clip(0.5 * inv_gamma * d_lam, -w_bound, w_bound)
+
+
+# --- Critical gamma of the linearised game (host-side analysis, numpy) -------------------------
+#
+# Linearised about the reference, each channel is a linear-quadratic game
+#     edot = A e + B u + D w,   J = ∫ e'Qe + u'Ru - gamma |w|^2 dt + e(T)'P e(T),
+# whose value e'S(t)e solves  -Sdot = Q + A'S + SA - S (B R^-1 B' - D D' / gamma) S,  S(T) = P.
+# A saddle point exists over the horizon iff S stays finite on [0, Tp]; below a critical gamma
+# it escapes (a conjugate point). theta channel: A = 0, B = D = 1; x-v channel:
+# A = [[0, 1], [0, 0]], B = [0, cos(theta_ref)]', D = [0, 1]'.
+
+
+def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int):
+    """Yield ``(X, Y)`` along ``d/dtau [X; Y] = [[-A, G], [Q, A']] [X; Y]``, ``S = Y X^-1``.
+
+    This is the game Riccati equation ``dS/dtau = Q + A'S + SA - S G S`` (``tau = T - t``,
+    ``S(tau=0) = P``, ``G = B R^-1 B' - D D' / gamma``) written as a linear flow, which stays
+    finite where ``S`` escapes: ``S`` blows up exactly where ``det X`` vanishes.
+    """
+    A, B, D = (np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (A, B, D))
+    Q, R, P = (np.diag(np.atleast_1d(np.asarray(m, dtype=np.float64))) for m in (Q, R, P))
+    n = A.shape[0]
+    G = B @ np.linalg.inv(R) @ B.T - D @ D.T / gamma
+    M = np.block([[-A, G], [Q, A.T]])
+    Z, h = np.vstack([np.eye(n), P]), horizon / steps
+    for _ in range(steps):
+        k1 = M @ Z
+        k2 = M @ (Z + 0.5 * h * k1)
+        k3 = M @ (Z + 0.5 * h * k2)
+        k4 = M @ (Z + h * k3)
+        Z = Z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        yield Z[:n], Z[n:]
+
+
+def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> bool:
+    """Whether the game Riccati equation escapes to infinity within ``horizon``."""
+    flow = _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps)
+    return any(np.linalg.det(X) <= 0.0 for X, _ in flow)
+
+
+def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> np.ndarray:
+    """``S(0)`` of the game Riccati equation over ``horizon`` (``inf`` entries if it escapes).
+
+    ``gamma = inf`` gives plain LQ. The value of the channel game is ``e' S(0) e`` and its
+    costate ``lam(0) = 2 S(0) e``: the steady-state offsets of SPEC §8 follow from it.
+    """
+    X = Y = None
+    for X, Y in _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps):
+        if np.linalg.det(X) <= 0.0:
+            return np.full((X.shape[0],) * 2, np.inf)
+    return Y @ np.linalg.inv(X)
+
+
+def channel_matrices(channel: str, theta_ref: float = 0.0):
+    """``(A, B, D)`` of the linearised ``"theta"`` or ``"xv"`` channel of the UGV."""
+    if channel == "theta":
+        return [[0.0]], [[1.0]], [[1.0]]
+    if channel == "xv":
+        return [[0.0, 1.0], [0.0, 0.0]], [[0.0], [np.cos(theta_ref)]], [[0.0], [1.0]]
+    raise ValueError(f"channel = {channel!r}: expected 'theta' or 'xv'")
+
+
+def critical_gamma(
+    channel: str, Q, R, P, horizon: float, theta_ref: float = 0.0, *, lo: float = 1e-3,
+    hi: float = 1e4, iterations: int = 50,
+) -> float:
+    """Smallest gamma whose linearised ``channel`` game has a saddle point over ``horizon``.
+
+    ``Q, P`` are the channel's diagonal state weights (theta: ``[Q33]``; x-v: ``[Q11, Q22]``) and
+    ``R`` the channel's control weight. Bisection in log gamma on :func:`riccati_escapes`
+    (escaping is monotone in gamma). Defaults give about 4.12 for theta, 4.69 for x-v at
+    ``theta_ref = 0`` (SPEC §3).
+    """
+    A, B, D = channel_matrices(channel, theta_ref)
+    escapes = lambda g: riccati_escapes(A, B, D, Q, R, P, g, horizon)
+    if not escapes(lo):
+        return lo
+    if escapes(hi):
+        return float("inf")
+    for _ in range(iterations):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if escapes(mid) else (lo, mid)
+    return float(hi)

@@ -27,9 +27,11 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxugv._types import DIVERGED, NOT_CONVERGED, Array
-from jaxugv.dynamics import VectorField, rk4_step, ugv
+from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
+from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
 from jaxugv.pmp import ControllerParams, solve_shooting
+from jaxugv.topology import radius_adjacency, star_adjacency
 
 
 class Problem(NamedTuple):
@@ -43,6 +45,8 @@ class Problem(NamedTuple):
     lam_max: float = 1e8  # costate magnitude flagged as divergence
     state_max: float = 1e6  # plant state magnitude flagged as divergence
     patience: int = 10  # consecutive non-converged samples flagged as divergence
+    apf_placement: str | None = None  # None (off) | "prediction" | "plant" | "cost"
+    topology: str = "star"  # APF links: "star" (thesis eq. 3.1) | "radius" (time-varying)
     method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
     model: VectorField = ugv
 
@@ -62,6 +66,9 @@ class ScenarioParams(NamedTuple):
     tp: Array  # [] prediction horizon
     ts: Array  # [] sample time
     formation_radius: Array  # [] polygon radius of the formation
+    apf_radius: Array = 1.0  # [] APF influence radius r
+    apf_intensity: Array = 0.0  # [] APF intensity m (0 = no force)
+    topology_radius: Array = 10.0  # [] link radius of the time-varying topology
 
 
 class Trajectory(NamedTuple):
@@ -75,6 +82,7 @@ class Trajectory(NamedTuple):
     iterations: Array  # [T, N] Newton steps
     residual: Array  # [T, N] final boundary residual max |F|
     status: Array  # [T, N] solve status (DIVERGED once the scenario froze)
+    apf_force: Array  # [T, N, 2] APF force on each agent at t_k (zeros when off)
 
 
 class _LoopState(NamedTuple):
@@ -96,32 +104,65 @@ def controller_params(params: ScenarioParams) -> ControllerParams:
     )
 
 
+def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
+    """APF adjacency ``[N, N]`` at the current positions ``p [N, 2]``."""
+    if problem.topology == "radius":
+        return radius_adjacency(p, params.topology_radius)
+    if problem.topology == "star":
+        return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
+    raise ValueError(f"topology = {problem.topology!r}: expected 'star' or 'radius'")
+
+
 def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
     """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
+    if problem.apf_placement not in (None, *PLACEMENTS):
+        raise ValueError(f"apf_placement = {problem.apf_placement!r}: expected one of {PLACEMENTS}")
     model = problem.model
     cps = controller_params(params)
-    d = jnp.zeros_like(params.s0)  # exogenous model term (APF push enters here)
+    apf = ApfParams(params.apf_radius, params.apf_intensity)
     options = dict(
         horizon_steps=problem.horizon_steps, max_iter=problem.max_iter, tol=problem.tol,
         lam_max=problem.lam_max, model=model,
     )
 
-    def solve_one(s, r, lam, d_i, cp, jac_inv):
-        guess = jac_inv if problem.method == "broyden" else None
-        return solve_shooting(s, r, lam, d_i, cp, jac_inv_guess=guess, **options)
+    def solve(s, r, lam, d, fields, jac_inv, active=True):
+        def one(s, r, lam, d, cp, field, jac_inv):
+            return solve_shooting(
+                s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active, **options
+            )
 
-    def solve(s, r, lam, d_i, cp, jac_inv):
-        if jac_inv is None:  # exact Newton for the seed
-            return jax.vmap(lambda *a: solve_shooting(*a, **options))(s, r, lam, d_i, cp)
-        return jax.vmap(solve_one)(s, r, lam, d_i, cp, jac_inv)
+        return jax.vmap(one)(s, r, lam, d, cps, fields, jac_inv)
+
     plant = jax.vmap(lambda s, u, d_i: rk4_step(model, s, params.ts, u, params.w, d_i))
+
+    def exogenous(s):
+        """APF force at t_k and where it enters: (force, d_prediction, d_plant, fields)."""
+        zeros = jnp.zeros_like(s)
+        if problem.apf_placement is None:
+            return jnp.zeros_like(s[:, :2]), zeros, zeros, None
+        p = planar_position(s)
+        links = _links(problem, params, p)
+        force = repulsive_forces(p, links, apf)
+        push = zeros.at[:, 0].set(force[:, 0])  # x component on the x equation (thesis 3.3)
+        if problem.apf_placement == "prediction":
+            return force, push, zeros, None
+        if problem.apf_placement == "plant":
+            return force, zeros, push, None
+        n = s.shape[0]
+        fields = RepulsiveField(
+            points=jnp.broadcast_to(p, (n, *p.shape)), mask=links,
+            apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
+        )
+        return force, zeros, zeros, fields
 
     def step(state: _LoopState, _):
         ref = formation_references(state.s, params.master_ref, params.formation_radius)
-        sol = solve(state.s, ref, state.lam, d, cps, state.jac_inv)
+        force, d_pred, d_plant, fields = exogenous(state.s)
+        guess = state.jac_inv if problem.method == "broyden" else None
+        sol = solve(state.s, ref, state.lam, d_pred, fields, guess, state.alive)
         valid = (state.alive & (sol.status != DIVERGED))[:, None]
         u = jnp.where(valid, sol.u0, 0.0)
-        s_next = plant(state.s, u, d)
+        s_next = plant(state.s, u, d_plant)
         fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
         ok = (
             jnp.all(sol.status != DIVERGED)
@@ -135,6 +176,7 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
             s=state.s, u=u, ref=ref, lam=jnp.where(valid, sol.lam0, state.lam),
             w_star=jnp.where(valid, sol.w0, 0.0), iterations=sol.iterations,
             residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf), status=status,
+            apf_force=force,
         )
         next_state = _LoopState(
             s=jnp.where(alive_next, s_next, state.s),
@@ -148,7 +190,8 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
     lam0 = jnp.zeros_like(params.s0) if lam_init is None else lam_init
     if problem.method == "broyden":  # one exact Jacobian seeds the quasi-Newton chain
         ref0 = formation_references(params.s0, params.master_ref, params.formation_radius)
-        jac_inv0 = solve(params.s0, ref0, lam0, d, cps, None).jac_inv
+        _, d_pred, _, fields = exogenous(params.s0)
+        jac_inv0 = solve(params.s0, ref0, lam0, d_pred, fields, None).jac_inv
     else:
         jac_inv0 = jnp.zeros((*params.s0.shape, params.s0.shape[-1]), params.s0.dtype)
     init = _LoopState(
@@ -156,6 +199,19 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
     )
     _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
     return traj
+
+
+def reformation_tolerance_met(traj: Trajectory, tol: float = 0.02) -> Array:
+    """Whether every error component of every agent is below ``tol`` at the end (thesis 3.2.1)."""
+    return jnp.all(jnp.abs(traj.ref[-1] - traj.s[-1]) < tol)
+
+
+def restart_params(params: ScenarioParams, traj: Trajectory, master_ref: Array) -> ScenarioParams:
+    """Re-formation (SPEC §5): restart from the final states towards a new master reference.
+
+    Costates restart from zero (the default of :func:`simulate`), as in the thesis.
+    """
+    return params._replace(s0=traj.s[-1], master_ref=jnp.asarray(master_ref, traj.s.dtype))
 
 
 @partial(jax.jit, static_argnums=0)

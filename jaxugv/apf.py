@@ -1,0 +1,70 @@
+"""Artificial potential field between linked agents (thesis 3.3, SPEC §6).
+
+For linked agents ``i, j`` at planar distance ``d = |p_i - p_j| < r`` the force on ``i`` is
+
+    F_ij = m exp(-d) (p_i - p_j) / d,
+
+zero otherwise (and zero for ``m = 0``: APF off). It is the negative gradient of the repulsive
+potential ``U(d) = m (exp(-d) - exp(-r))`` for ``d < r`` (0 beyond; continuous at ``r``), which is
+what the ``cost`` placement adds to the running cost. Where the field acts is a static choice:
+
+- ``prediction`` (the thesis' choice, default): the x component of the total force at ``t_k`` is
+  added to the x equation of the model inside the BVP, held over the horizon; the plant is bare;
+- ``plant``: the same term pushes the real vehicle; the prediction does not know it;
+- ``cost``: ``U`` of the predicted position against the neighbours' positions at ``t_k`` enters
+  the running cost, so its gradient enters the costate equation through autodiff of ``H``
+  (the principled PMP version).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from jaxugv._types import Array
+
+PLACEMENTS = ("prediction", "plant", "cost")
+
+
+class ApfParams(NamedTuple):
+    """Dynamic APF parameters (stack a leading axis to batch)."""
+
+    radius: Array  # [] influence radius r > 0
+    intensity: Array  # [] intensity m >= 0 (0 = off)
+
+
+def _safe_norm(diff: Array) -> Array:
+    """``|diff|`` along the last axis, with a zero-safe gradient (coincident agents)."""
+    sq = jnp.sum(diff * diff, axis=-1)
+    positive = sq > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def repulsive_forces(p: Array, links: Array, apf: ApfParams) -> Array:
+    """Total APF force on every agent, ``p [N, 2]``, ``links [N, N]`` (0/1) -> ``[N, 2]``."""
+    diff = p[:, None, :] - p[None, :, :]
+    d = _safe_norm(diff)
+    active = (links > 0) & (d < apf.radius) & (d > 0.0)
+    scale = jnp.where(active, apf.intensity * jnp.exp(-d) / jnp.where(active, d, 1.0), 0.0)
+    return jnp.sum(scale[..., None] * diff, axis=1)
+
+
+class RepulsiveField(NamedTuple):
+    """Neighbours seen by one agent for the ``cost`` placement, held over the horizon."""
+
+    points: Array  # [K, 2] neighbour positions at t_k
+    mask: Array  # [K] 1 where linked (0 for the agent itself and unlinked agents)
+    apf: ApfParams
+
+
+def field_potential(p_i: Array, field: RepulsiveField) -> Array:
+    """Repulsive potential of position ``p_i [2]`` in ``field`` (see :func:`repulsive_potential`)."""
+    return repulsive_potential(p_i, field.points, field.mask, field.apf)
+
+
+def repulsive_potential(p_i: Array, neighbours: Array, mask: Array, apf: ApfParams) -> Array:
+    """``sum_j U(|p_i - p_j|)`` of one agent at ``p_i [2]`` against ``neighbours [K, 2]``."""
+    d = _safe_norm(p_i[None, :] - neighbours)
+    active = (mask > 0) & (d < apf.radius)
+    return jnp.sum(jnp.where(active, apf.intensity * (jnp.exp(-d) - jnp.exp(-apf.radius)), 0.0))

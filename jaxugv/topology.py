@@ -1,0 +1,37 @@
+"""Communication topologies as adjacency matrices (thesis 3.1, SPEC §5), jittable.
+
+- :func:`star_adjacency`: thesis eq. 3.1, the master (agent 0) linked to every follower;
+- :func:`radius_adjacency`: the time-varying graph of the thesis' ``adj__matrix``: agents closer
+  than ``radius`` (10) are linked, then every isolated agent is linked to its nearest neighbour.
+  The thesis code repairs only when exactly one node is isolated; SPEC §5 repairs any isolated
+  agent, which we follow (the repair is symmetric, so it cannot isolate another node).
+
+Masks and ``where``, no Python branches on values: the topology can be recomputed every sample.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxugv._types import Array
+
+
+def star_adjacency(n_agents: int) -> np.ndarray:
+    """Adjacency ``[N, N]`` of the star: the master (0) linked to every follower."""
+    a = np.zeros((n_agents, n_agents))
+    a[0, 1:] = a[1:, 0] = 1.0
+    return a
+
+
+def radius_adjacency(p: Array, radius: Array) -> Array:
+    """Radius graph of planar positions ``p [N, 2]`` with isolated agents repaired, ``[N, N]``."""
+    n = p.shape[0]
+    eye = jnp.eye(n, dtype=bool)
+    d = jnp.sqrt(jnp.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=-1))
+    linked = (d <= radius) & ~eye
+    isolated = ~jnp.any(linked, axis=1)
+    nearest = jnp.argmin(jnp.where(eye, jnp.inf, d), axis=1)
+    repair = isolated[:, None] & (jnp.arange(n)[None, :] == nearest[:, None])
+    linked = linked | repair | repair.T
+    return linked.astype(p.dtype)
