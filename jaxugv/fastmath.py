@@ -6,9 +6,11 @@ stand-in). Here both come from one Cody-Waite reduction ``x = n pi/2 + r``, ``|r
 (``pi/2`` split in three parts, exact products for ``|n| < 2^20``), and the classic minimax
 polynomials of fdlibm's ``__kernel_sin``/``__kernel_cos`` on ``[-pi/4, pi/4]``; a quadrant select
 finishes. Plain elementwise ``jnp`` ops, so XLA vectorises them. Accuracy: within a few ulp of
-libm for ``|x| < 1e5`` (tested); beyond, it degrades gracefully and stays finite.
-Derivatives are defined by ``custom_jvp`` (``d sin = cos dx``, ``d cos = -sin dx``) from the same
-reduction.
+libm for ``|x| < 1e5`` (tested). The reduction is exact only for ``|x| < 2^20 pi/2 ~ 1.6e6``;
+beyond, results are inaccurate but clipped to ``[-1, 1]`` (finite, never NaN for finite input).
+Such angles only arise in exploded lanes, which the rollout flags as diverged (``state_max``).
+Derivatives are defined by ``custom_jvp`` (``d sin = cos dx``, ``d cos = -sin dx``) through the
+same functions, so higher derivatives stay accurate.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def sincos(x: Array) -> tuple[Array, Array]:
     q = jnp.mod(n, 4.0)
     sin_x = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos_x = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
-    return sin_x, cos_x
+    return jnp.clip(sin_x, -1.0, 1.0), jnp.clip(cos_x, -1.0, 1.0)
 
 
 @jax.custom_jvp
@@ -63,12 +65,10 @@ def cos(x: Array) -> Array:
 @sin.defjvp
 def _sin_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
-    return s, c * dx
+    return sin(x), cos(x) * dx
 
 
 @cos.defjvp
 def _cos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
-    return c, -s * dx
+    return cos(x), -sin(x) * dx

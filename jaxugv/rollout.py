@@ -216,5 +216,9 @@ def restart_params(params: ScenarioParams, traj: Trajectory, master_ref: Array) 
 
 @partial(jax.jit, static_argnums=0)
 def simulate_batch(problem: Problem, params: ScenarioParams) -> Trajectory:
-    """``jit(vmap(simulate))`` over the leading axis ``B`` of every field of ``params``."""
-    return jax.vmap(simulate, in_axes=(None, 0))(problem, params)
+    """``jit(vmap(simulate))`` over the leading axis ``B`` of the array fields of ``params``.
+
+    Fields left at their plain-number defaults (e.g. the APF ones) are shared by every lane.
+    """
+    axes = ScenarioParams(*(None if isinstance(f, int | float) else 0 for f in params))
+    return jax.vmap(simulate, in_axes=(None, axes))(problem, params)

@@ -1,0 +1,173 @@
+"""Closed-loop NMPC speed: JAX (``jaxugv.simulate_batch``) against the plain-numpy reference.
+
+Workload (identical for both): B independent single UGVs (``Problem(n_agents=1)``), the thesis
+problem s0=(5,0,0), ref=(20,0,pi/6), Q=(1e4,500,200), R=(15,15), P=(30,50,50), u_max=20,
+Tp=0.1, Ts=0.01, plain NMPC (inv_gamma=0, w_bound=inf), float64, 20 RK4 horizon steps; lane b
+has plant disturbance ``thesis_disturbance(b)`` (a Monte-Carlo batch over seeds 0..B-1).
+
+Per batch size B: compile s = trace + lower + XLA compile (``simulate_batch.lower().compile()``),
+timed apart; run s = best of --repeats calls of the compiled loop (``block_until_ready``);
+us/UGV-step = run s / (B * (n_steps + 1)) * 1e6. The numpy loop (``numpy_reference.
+simulate_numpy``, exact Newton) is timed in the same run; speed-up = numpy us/UGV-step over JAX
+us/UGV-step at the same B, else at the nearest numpy B (named in brackets). --t-stop 4 (400
+steps, default) covers the transient, where solves take the most iterations (the expensive part);
+--t-stop 40 is the full run (B >= 1024 then runs in chunks of 512 lanes through one compiled
+function, to bound memory). Numpy at B=1 is Python-loop bound, so it runs only --numpy-b1-t-stop
+(0.5 s) of the transient: an upper bound on its per-step cost. Correctness in passing: lane 0
+(seed 0) of every numpy run must match the JAX state at the same sample to 1e-8.
+
+Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from numpy_reference import simulate_numpy  # noqa: E402
+
+S0, REF, Q, R, P = (5, 0, 0), (20, 0, np.pi / 6), (1e4, 500, 200), (15, 15), (30, 50, 50)
+U_MAX, TP, TS, RADIUS = 20.0, 0.1, 0.01, 3.0
+CHUNK, MAX_LANE_SAMPLES = 512, 4096 * 401  # above this many lane-samples per call: chunk
+
+
+ints = lambda text: [int(x) for x in text.split(",") if x]
+disturbances = lambda b: np.stack([J.thesis_disturbance(seed) for seed in range(b)])
+
+
+def scenario_params(w):
+    """ScenarioParams with leading axis B = len(w) on every field."""
+    b = len(w)
+    tile = lambda a, *shape: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (b, *shape))
+    given = dict(
+        s0=tile([S0], 1, 3), master_ref=tile(REF, 3), Q=tile([Q], 1, 3), R=tile([R], 1, 2),
+        P=tile([P], 1, 3), w=jnp.asarray(w), inv_gamma=tile(0.0), w_bound=tile([np.inf] * 2, 2),
+        u_max=tile(U_MAX), tp=tile(TP), ts=tile(TS), formation_radius=tile(RADIUS))
+    rest = {k: tile(v, *np.shape(v)) for k, v in J.ScenarioParams._field_defaults.items()
+            if k not in given}  # any defaulted field (e.g. APF off) also gets the batch axis
+    return J.ScenarioParams(**given, **rest)
+
+
+def bench_jax(method, b, n_steps, repeats):
+    problem = J.Problem(n_agents=1, n_steps=n_steps, horizon_steps=20, method=method)
+    chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
+    n_chunks = -(-b // chunk)
+    w = disturbances(n_chunks * chunk)  # last chunk padded with extra seeds (timed, not counted)
+    chunks = [scenario_params(w[i * chunk:(i + 1) * chunk]) for i in range(n_chunks)]
+    t0 = time.perf_counter()
+    compiled = J.simulate_batch.lower(problem, chunks[0]).compile()
+    compile_s = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        it_sum, n_fail, traj = 0, 0, None
+        t0 = time.perf_counter()
+        for i, par in enumerate(chunks):
+            traj = jax.block_until_ready(compiled(par))
+            if i == 0:
+                lane0 = np.asarray(traj.s[0, :, 0])  # [n+1, 3] path of seed 0
+            it_sum += int(traj.iterations.sum())
+            n_fail += int((traj.status != J.CONVERGED).sum())
+        best = min(best, time.perf_counter() - t0)
+        del traj
+    lane_steps, padded = b * (n_steps + 1), n_chunks * chunk * (n_steps + 1)
+    return dict(impl="jax", method=method, B=b, n_steps=n_steps, chunk=chunk, compile_s=compile_s,
+                run_s=best, us_per_step=best / lane_steps * 1e6, steps_per_s=lane_steps / best,
+                mean_iter=it_sum / padded, not_converged=n_fail), lane0
+
+
+def bench_numpy(b, t_stop, repeats):
+    w = disturbances(b)
+    best, out = np.inf, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = simulate_numpy([S0] * b, [REF] * b, [Q] * b, [R] * b, [P] * b, w, [0.0] * b,
+                             u_max=U_MAX, Tp=TP, Ts=TS, t_stop=t_stop, horizon_steps=20)
+        best = min(best, time.perf_counter() - t0)
+    n_steps = out["s"].shape[0] - 1
+    lane_steps = b * (n_steps + 1)
+    return dict(impl="numpy", method="newton (numpy)", B=b, n_steps=n_steps, compile_s=0.0,
+                run_s=best, us_per_step=best / lane_steps * 1e6, steps_per_s=lane_steps / best,
+                mean_iter=float(out["iterations"].mean()),
+                not_converged=int((out["residual"] > 1e-10).sum())), out["s"][:, 0]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--batch-sizes", type=ints, default=[1, 8, 64, 512, 1024, 4096])
+    ap.add_argument("--t-stop", type=float, default=4.0,
+                    help="simulated seconds (4 = 400 steps, the transient; 40 = full run)")
+    ap.add_argument("--numpy-batch-sizes", type=ints, default=[1, 64, 512])
+    ap.add_argument("--numpy-b1-t-stop", type=float, default=0.5,
+                    help="shorter t_stop for numpy at B=1 (Python-loop bound)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs, best kept (a first call carries one-off cost)")
+    ap.add_argument("--methods", default="broyden,newton")
+    ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
+    args = ap.parse_args()
+    n_steps = int(round(args.t_stop / TS))
+    print(f"jax {jax.__version__}, device {jax.devices()[0].device_kind} "
+          f"({jax.devices()[0].platform}), x64={jax.config.jax_enable_x64}, "
+          f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}", flush=True)
+
+    rows, np_paths = [], {}
+    for b in args.numpy_batch_sizes:
+        t_stop = min(args.numpy_b1_t_stop, args.t_stop) if b == 1 else args.t_stop
+        row, np_paths[b] = bench_numpy(b, t_stop, args.repeats)
+        rows.append(row)
+        print(f"  numpy B={b}: {row['run_s']:.2f} s ({row['n_steps']} steps)", flush=True)
+    np_rows = {r["B"]: r for r in rows}
+    max_diff = {}
+    for method in args.methods.split(","):
+        for b in args.batch_sizes:
+            row, lane0 = bench_jax(method, b, n_steps, args.repeats)
+            nb = b if b in np_rows else min(np_rows, key=lambda x: (abs(x - b), x), default=None)
+            if nb is not None:
+                row["speedup_vs_numpy"] = np_rows[nb]["us_per_step"] / row["us_per_step"]
+                row["numpy_B"] = nb
+            for path in np_paths.values():  # lane 0 of numpy vs JAX at the same sample
+                d = float(np.abs(path[-1] - lane0[len(path) - 1]).max())
+                max_diff[method] = max(max_diff.get(method, 0.0), d)
+            rows.append(row)
+            print(f"  jax {method} B={b}: compile {row['compile_s']:.1f} s, run "
+                  f"{row['run_s']:.2f} s", flush=True)
+
+    print("\n| method | B | compile s | run s | us/UGV-step | UGV-steps/s | speed-up vs numpy "
+          "| mean iter/sample |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        if r["impl"] == "numpy":
+            sp = "1 (ref)" + (f", {r['n_steps']} steps" if r["n_steps"] != n_steps else "")
+        elif "numpy_B" in r:
+            sp = f"{r['speedup_vs_numpy']:.1f}x" + ("" if r["numpy_B"] == r["B"]
+                                                   else f" (np B={r['numpy_B']})")
+        else:
+            sp = "-"
+        name = f"jax {r['method']}" if r["impl"] == "jax" else r["method"]
+        print(f"| {name} | {r['B']} | {r['compile_s']:.2f} | {r['run_s']:.3f} | "
+              f"{r['us_per_step']:.2f} | {r['steps_per_s']:.3g} | {sp} | {r['mean_iter']:.2f} |")
+    if 1 in np_rows and np_rows[1]["n_steps"] != n_steps:
+        print(f"\nnote: numpy B=1 ran t_stop={np_rows[1]['n_steps'] * TS:g} s "
+              f"({np_rows[1]['n_steps']} steps, transient only: its per-step cost is an upper "
+              "bound, so the B=1 speed-up is biased towards JAX).")
+    print("iterations: JAX rows count solver steps per sample (Broyden steps for broyden, after "
+          "one exact-Newton seed); numpy rows count exact Newton steps.")
+    print(f"samples not converged to 1e-10 (all rows): {sum(r['not_converged'] for r in rows)}")
+    for method, d in max_diff.items():
+        ok = d <= 1e-8
+        print(f"lane-0 state, numpy vs jax {method}: max |diff| = {d:.2e} "
+              f"{'OK (<= 1e-8)' if ok else '!!! WARNING: EXCEEDS 1e-8 !!!'}")
+    if args.out:
+        meta = dict(jax=jax.__version__, device=jax.devices()[0].device_kind, t_stop=args.t_stop)
+        args.out.write_text(json.dumps(dict(**meta, rows=rows), indent=2))
+        print(f"rows written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

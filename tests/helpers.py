@@ -1,0 +1,208 @@
+"""Shared test helpers: thesis controller, an independent Riccati integrator, a direct-method cost.
+
+Everything here that produces an *expected* value (``riccati_S0``, ``direct_cost``) is written
+from the equations of SPEC §1-§3 with numpy / scipy / plain jnp, not from jaxugv's solver code.
+The ``*_fn`` factories return jitted jaxugv entry points, cached per static shape so that every
+test module compiles each distinct shape once (``ControllerParams`` is a traced argument: new
+weights, ``inv_gamma`` or ``u_max`` never recompile).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import solve_ivp
+
+import jaxugv
+from jaxugv import pmp
+
+#: Thesis weights and horizon (SPEC §2).
+THESIS_Q = (10000.0, 500.0, 200.0)
+THESIS_R = (15.0, 15.0)
+THESIS_P = (30.0, 50.0, 50.0)
+U_MAX = 20.0
+TP = 0.1
+#: The thesis' first sample (SPEC §5): master initial state and reference of 3.2.1.
+S0_THESIS = (5.0, 0.0, 0.0)
+R_THESIS = (20.0, 0.0, np.pi / 6)
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def thesis_controller(**overrides) -> jaxugv.ControllerParams:
+    """Thesis :class:`jaxugv.ControllerParams` (plain NMPC, no w bound), fields as float64 arrays.
+
+    Any field can be overridden by keyword, e.g. ``thesis_controller(inv_gamma=0.1)``.
+    """
+    fields = dict(
+        Q=THESIS_Q, R=THESIS_R, P=THESIS_P, u_max=U_MAX, inv_gamma=0.0,
+        w_bound=(np.inf, np.inf), tp=TP,
+    )
+    unknown = set(overrides) - set(fields)
+    if unknown:
+        raise TypeError(f"unknown ControllerParams fields {unknown}")
+    fields.update(overrides)
+    return jaxugv.ControllerParams(**{k: jnp.asarray(v, jnp.float64) for k, v in fields.items()})
+
+
+def riccati_S0(A, B, Q, R, P, T, Dw=None, gamma=None) -> np.ndarray:
+    """``S(0)`` of the differential Riccati equation on ``[0, T]`` (scipy, rtol = atol = 1e-12).
+
+    Cost ``∫ e'Qe + u'Ru - gamma |w|^2 dt + e(T)' P e(T)`` for ``edot = A e + B u + Dw w``:
+
+        -Sdot = Q + A'S + SA - S B R^-1 B' S + S Dw Dw' S / gamma,      S(T) = P,
+
+    so that the value is ``e0' S(0) e0`` and the optimal initial costate ``lam(0) = 2 S(0) e0``.
+    ``Q, R, P`` may be given as matrices or as diagonals (1-D); ``Dw = None`` is plain LQ.
+    Integrated in reversed time ``tau = T - t`` with DOP853.
+    """
+    A = np.atleast_2d(np.asarray(A, float))
+    n = A.shape[0]
+    B = np.asarray(B, float).reshape(n, -1)
+    def as_mat(M):
+        return np.diag(np.atleast_1d(M).astype(float)) if np.ndim(M) <= 1 else np.asarray(M, float)
+
+    Q, R, P = as_mat(Q), as_mat(R), as_mat(P)
+    G = B @ np.linalg.solve(R, B.T)
+    if Dw is not None:
+        Dw = np.asarray(Dw, float).reshape(n, -1)
+        G = G - Dw @ Dw.T / float(gamma)
+
+    def rhs(_, s_flat):
+        S = s_flat.reshape(n, n)
+        return (Q + A.T @ S + S @ A - S @ G @ S).ravel()  # dS/dtau = -dS/dt
+
+    sol = solve_ivp(rhs, (0.0, float(T)), P.ravel(), method="DOP853", rtol=1e-12, atol=1e-12)
+    assert sol.success, sol.message
+    S0 = sol.y[:, -1].reshape(n, n)
+    return 0.5 * (S0 + S0.T)
+
+
+# ---------------------------------------------------------------- jitted jaxugv entry points
+_D0 = jnp.zeros(3)
+
+
+@functools.lru_cache(maxsize=None)
+def newton_fn(horizon_steps: int):
+    """``jit((s0, r, lam_guess, cp) -> ShootingSolution)``, Newton path."""
+    return jax.jit(lambda s0, r, lam, cp: pmp.solve_shooting(
+        s0, r, lam, _D0, cp, horizon_steps=horizon_steps))
+
+
+@functools.lru_cache(maxsize=None)
+def broyden_fn(horizon_steps: int):
+    """``jit((s0, r, lam_guess, jac_inv_guess, cp) -> ShootingSolution)``, Broyden path."""
+    return jax.jit(lambda s0, r, lam, M, cp: pmp.solve_shooting(
+        s0, r, lam, _D0, cp, jac_inv_guess=M, horizon_steps=horizon_steps))
+
+
+@functools.lru_cache(maxsize=None)
+def residual_fn(horizon_steps: int):
+    """``jit((lam0, s0, r, cp) -> F(lam0) [3])`` (:func:`jaxugv.pmp.shooting_residual`)."""
+    return jax.jit(lambda lam, s0, r, cp: pmp.shooting_residual(
+        lam, s0, r, _D0, cp, horizon_steps=horizon_steps))
+
+
+@functools.lru_cache(maxsize=None)
+def path_fn(horizon_steps: int):
+    """``jit((lam0, s0, r, cp) -> (z [H+1, 6], u* [H+1, 2]))``: PMP path and u* along it."""
+    def f(lam, s0, r, cp):
+        z = pmp.predict(lam, s0, r, _D0, cp, horizon_steps=horizon_steps, keep_path=True)
+        u = jax.vmap(lambda zi: pmp.optimal_control(zi[:3], zi[3:], _D0, cp))(z)
+        return z, u
+    return jax.jit(f)
+
+
+def pmp_cost(z: np.ndarray, u: np.ndarray, r, cp) -> float:
+    """``J`` of a PMP path (nodes ``z [H+1, 6]``, ``u* [H+1, 2]``): Simpson's rule on ``L``."""
+    z, u = np.asarray(z), np.asarray(u)
+    H = z.shape[0] - 1
+    assert H % 2 == 0, "Simpson needs an even number of steps"
+    Q, R, P = (np.asarray(a) for a in (cp.Q, cp.R, cp.P))
+    e = z[:, :3] - np.asarray(r)
+    L = (Q * e * e).sum(1) + (R * u * u).sum(1)
+    h = float(cp.tp) / H
+    return float(h / 3 * (L[0] + L[-1] + 4 * L[1:-1:2].sum() + 2 * L[2:-1:2].sum())
+                 + (P * e[-1] ** 2).sum())
+
+
+# ---------------------------------------------------------------- direct method
+def direct_cost(U, s0, r, Q, R, P, tp, n_sub: int = 2):
+    """Discretised ``J`` for piecewise-constant controls ``U [M, 2]`` on ``M`` equal intervals.
+
+    Independent of jaxugv: the model of SPEC §1 (plain ``jnp.cos``), RK4 with ``n_sub`` substeps
+    per interval on the state augmented by the running cost ``cdot = L`` (so the quadrature is
+    the RK4 one, 4th order), plus the terminal cost.
+    """
+    M = U.shape[0]
+    h = tp / (M * n_sub)
+
+    def f(z, u):
+        s = z[:3]
+        e = s - r
+        sdot = jnp.stack([s[1], u[0] * jnp.cos(s[2]), u[1]])
+        return jnp.concatenate([sdot, (jnp.sum(Q * e * e) + jnp.sum(R * u * u))[None]])
+
+    def interval(z, u):
+        for _ in range(n_sub):
+            k1 = f(z, u)
+            k2 = f(z + 0.5 * h * k1, u)
+            k3 = f(z + 0.5 * h * k2, u)
+            k4 = f(z + h * k3, u)
+            z = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return z, None
+
+    zT, _ = jax.lax.scan(interval, jnp.concatenate([s0, jnp.zeros(1)]), U)
+    e = zT[:3] - r
+    return zT[3] + jnp.sum(P * e * e)
+
+
+_direct_value_and_grad = jax.jit(jax.value_and_grad(direct_cost), static_argnames="n_sub")
+
+
+def direct_J(U, s0, r, cp) -> float:
+    """Value of :func:`direct_cost` (jitted; one compile per ``M``)."""
+    return float(_direct_value_and_grad(jnp.asarray(U), jnp.asarray(s0), jnp.asarray(r),
+                                        cp.Q, cp.R, cp.P, cp.tp)[0])
+
+
+def direct_solve(s0, r, cp, M: int):
+    """Minimise :func:`direct_cost` over ``U [M, 2]``, ``|U| <= u_max``, by scipy L-BFGS-B.
+
+    Gradients by ``jax.grad``. ``ftol = 0`` so that only the projected-gradient test
+    (``gtol = 1e-9``) stops it, or the line search at the roundoff floor of ``J`` (scipy then
+    says ``ABNORMAL``; J ~ 2e5 on the thesis sample). Convergence is therefore judged by
+    ``res.proj_grad``, the max-norm of the projected gradient (bound-active components whose
+    gradient points out of the box count as zero). Returns ``(U, J, OptimizeResult)``.
+    """
+    from scipy.optimize import minimize
+
+    s0, r = jnp.asarray(s0), jnp.asarray(r)
+    u_max = float(cp.u_max)
+
+    def fun(x):
+        v, g = _direct_value_and_grad(jnp.asarray(x).reshape(M, 2), s0, r, cp.Q, cp.R, cp.P,
+                                      cp.tp)
+        return float(v), np.asarray(g, dtype=float).ravel()
+
+    res = minimize(fun, np.zeros(2 * M), jac=True, method="L-BFGS-B",
+                   bounds=[(-u_max, u_max)] * (2 * M),
+                   options=dict(maxiter=20000, maxfun=40000, ftol=0.0, gtol=1e-9, maxcor=50))
+    x, g = res.x, fun(res.x)[1]
+    outward = ((x >= u_max) & (g < 0)) | ((x <= -u_max) & (g > 0))
+    res.proj_grad = float(np.abs(np.where(outward, 0.0, g)).max())
+    return res.x.reshape(M, 2), float(res.fun), res
+
+
+def numpy_reference():
+    """The independent numpy implementation ``benchmarks/numpy_reference.py`` (as a module)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    import numpy_reference
+
+    return numpy_reference

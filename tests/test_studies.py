@@ -1,0 +1,88 @@
+"""Thesis chapter 3 studies on six agents: offsets, robust ordering, divergence, re-formation."""
+
+import jax
+import numpy as np
+import pytest
+from scenarios import ROBUST_REF, scenario, simulate, stack
+from scipy.integrate import solve_ivp
+
+import jaxugv
+from jaxugv.metrics import master_distance
+from jaxugv.rollout import reformation_tolerance_met, restart_params
+
+W42 = jaxugv.thesis_disturbance(42)
+GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0}
+SIX = jaxugv.Problem(n_agents=6, n_steps=4000)
+
+
+@pytest.fixture(scope="module")
+def robust_batch():
+    """One batch: ideal, nominal and robust gamma = 10, 2, 3 (master to (10, 0, pi/6))."""
+    names = ["ideal", "nominal", *GAMMAS]
+    items = [scenario(6, master_ref=ROBUST_REF), scenario(6, w=W42, master_ref=ROBUST_REF)]
+    items += [scenario(6, w=W42, inv_gamma=1 / g, master_ref=ROBUST_REF) for g in GAMMAS.values()]
+    params = stack(items)
+    traj = jaxugv.simulate_batch(SIX, params)
+    metrics = {k: np.asarray(v) for k, v in jax.vmap(jaxugv.summarise)(traj, params).items()}
+    return names, items, traj, metrics
+
+
+def _theta_offset(gamma):
+    """-R22 w2 / S(0) from the scalar game Riccati -Sdot = Q33 - S^2 (1/R22 - 1/gamma)."""
+    k = 1 / 15.0 - (0.0 if gamma is None else 1 / gamma)
+    S0 = solve_ivp(lambda t, S: -(200.0 - k * S**2), (0.1, 0.0), [50.0], rtol=1e-12,
+                   atol=1e-12).y[0, -1]
+    return -15.0 * W42[1] / S0
+
+
+def test_steady_state_offsets_of_all_six_agents(robust_batch):
+    names, _, _, m = robust_batch
+    for name, gamma in [("nominal", None), ("robust10", 10.0)]:
+        b = names.index(name)
+        theta = m["err_theta"][b]
+        # SPEC §8: identical theta offset for every agent (the offset depends only on w2 and
+        # the theta-channel weights), v error 0 at rest
+        assert np.ptp(theta) < 1e-4, theta
+        assert abs(np.mean(theta) - _theta_offset(gamma)) < 5e-4
+        assert np.max(np.abs(m["err_v"][b])) < 1e-6
+    # the game moves the offset towards zero: |robust 10| < |nominal|
+    assert abs(m["err_theta"][names.index("robust10")][0]) < abs(m["err_theta"][1][0])
+
+
+def test_robust_above_critical_lies_between_ideal_and_nominal(robust_batch):
+    names, _, _, m = robust_batch
+    c = m["consumption"]
+    ideal, nominal, robust = c[names.index("ideal")], c[names.index("nominal")], c[2]
+    assert np.all(ideal < robust) and np.all(robust < nominal), (ideal, robust, nominal)
+
+
+def test_below_critical_gamma_diverges_without_disturbing_the_batch(robust_batch):
+    names, items, traj, m = robust_batch
+    for name in ("robust2", "robust3"):
+        assert np.all(m["status"][names.index(name)] == jaxugv.DIVERGED), name
+    b = names.index("robust10")
+    assert np.all(m["status"][b] == jaxugv.CONVERGED)
+    solo = simulate(SIX, items[b])
+    np.testing.assert_allclose(np.asarray(traj.s[b]), np.asarray(solo.s), atol=1e-12, rtol=0)
+    solo_m = jaxugv.summarise(solo, items[b])
+    np.testing.assert_allclose(m["consumption"][b], np.asarray(solo_m["consumption"]), rtol=1e-12)
+    for leaf in jax.tree.leaves(traj):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert not np.any(np.isnan(np.asarray(leaf)))
+
+
+def test_reformation_restarts_from_the_formed_states():
+    params = scenario(6)  # form towards (20, 0, pi/6)
+    formed = simulate(SIX, params)
+    assert bool(reformation_tolerance_met(formed, 0.02))
+    restart = restart_params(params, formed, np.array(ROBUST_REF))
+    short = jaxugv.Problem(n_agents=6, n_steps=1500)
+    traj = simulate(short, restart)
+    np.testing.assert_array_equal(np.asarray(traj.s[0]), np.asarray(formed.s[-1]))
+    m = jaxugv.summarise(traj, restart)
+    disc = np.asarray(m["discrepancy"])
+    assert disc[0] == 0.0 and np.all(np.isfinite(disc)) and np.all(disc[1:] > 0.1)
+    # the followers are back on the circle of radius 3 once the master has arrived
+    d = np.asarray(master_distance(traj.s))
+    np.testing.assert_allclose(d[-1, 1:], 3.0, atol=0.05)
+    assert np.all(disc[1:] >= np.abs(d[0, 1:] - d[-1, 1:]) - 1e-12)
