@@ -25,10 +25,11 @@ import sys
 import time
 from pathlib import Path
 
-import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_reference import simulate_numpy  # noqa: E402
@@ -47,11 +48,24 @@ def scenario_params(w):
     b = len(w)
     tile = lambda a, *shape: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (b, *shape))
     given = dict(
-        s0=tile([S0], 1, 3), master_ref=tile(REF, 3), Q=tile([Q], 1, 3), R=tile([R], 1, 2),
-        P=tile([P], 1, 3), w=jnp.asarray(w), inv_gamma=tile(0.0), w_bound=tile([np.inf] * 2, 2),
-        u_max=tile(U_MAX), tp=tile(TP), ts=tile(TS), formation_radius=tile(RADIUS))
-    rest = {k: tile(v, *np.shape(v)) for k, v in J.ScenarioParams._field_defaults.items()
-            if k not in given}  # any defaulted field (e.g. APF off) also gets the batch axis
+        s0=tile([S0], 1, 3),
+        master_ref=tile(REF, 3),
+        Q=tile([Q], 1, 3),
+        R=tile([R], 1, 2),
+        P=tile([P], 1, 3),
+        w=jnp.asarray(w),
+        inv_gamma=tile(0.0),
+        w_bound=tile([np.inf] * 2, 2),
+        u_max=tile(U_MAX),
+        tp=tile(TP),
+        ts=tile(TS),
+        formation_radius=tile(RADIUS),
+    )
+    rest = {
+        k: tile(v, *np.shape(v))
+        for k, v in J.ScenarioParams._field_defaults.items()
+        if k not in given
+    }  # any defaulted field (e.g. APF off) also gets the batch axis
     return J.ScenarioParams(**given, **rest)
 
 
@@ -60,7 +74,7 @@ def bench_jax(method, b, n_steps, repeats):
     chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
     n_chunks = -(-b // chunk)
     w = disturbances(n_chunks * chunk)  # last chunk padded with extra seeds (timed, not counted)
-    chunks = [scenario_params(w[i * chunk:(i + 1) * chunk]) for i in range(n_chunks)]
+    chunks = [scenario_params(w[i * chunk : (i + 1) * chunk]) for i in range(n_chunks)]
     t0 = time.perf_counter()
     compiled = J.simulate_batch.lower(problem, chunks[0]).compile()
     compile_s = time.perf_counter() - t0
@@ -77,9 +91,19 @@ def bench_jax(method, b, n_steps, repeats):
         best = min(best, time.perf_counter() - t0)
         del traj
     lane_steps, padded = b * (n_steps + 1), n_chunks * chunk * (n_steps + 1)
-    return dict(impl="jax", method=method, B=b, n_steps=n_steps, chunk=chunk, compile_s=compile_s,
-                run_s=best, us_per_step=best / lane_steps * 1e6, steps_per_s=lane_steps / best,
-                mean_iter=it_sum / padded, not_converged=n_fail), lane0
+    return dict(
+        impl="jax",
+        method=method,
+        B=b,
+        n_steps=n_steps,
+        chunk=chunk,
+        compile_s=compile_s,
+        run_s=best,
+        us_per_step=best / lane_steps * 1e6,
+        steps_per_s=lane_steps / best,
+        mean_iter=it_sum / padded,
+        not_converged=n_fail,
+    ), lane0
 
 
 def bench_numpy(b, t_stop, repeats):
@@ -87,34 +111,69 @@ def bench_numpy(b, t_stop, repeats):
     best, out = np.inf, None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = simulate_numpy([S0] * b, [REF] * b, [Q] * b, [R] * b, [P] * b, w, [0.0] * b,
-                             u_max=U_MAX, Tp=TP, Ts=TS, t_stop=t_stop, horizon_steps=20)
+        out = simulate_numpy(
+            [S0] * b,
+            [REF] * b,
+            [Q] * b,
+            [R] * b,
+            [P] * b,
+            w,
+            [0.0] * b,
+            u_max=U_MAX,
+            Tp=TP,
+            Ts=TS,
+            t_stop=t_stop,
+            horizon_steps=20,
+        )
         best = min(best, time.perf_counter() - t0)
     n_steps = out["s"].shape[0] - 1
     lane_steps = b * (n_steps + 1)
-    return dict(impl="numpy", method="newton (numpy)", B=b, n_steps=n_steps, compile_s=0.0,
-                run_s=best, us_per_step=best / lane_steps * 1e6, steps_per_s=lane_steps / best,
-                mean_iter=float(out["iterations"].mean()),
-                not_converged=int((out["residual"] > 1e-10).sum())), out["s"][:, 0]
+    return dict(
+        impl="numpy",
+        method="newton (numpy)",
+        B=b,
+        n_steps=n_steps,
+        compile_s=0.0,
+        run_s=best,
+        us_per_step=best / lane_steps * 1e6,
+        steps_per_s=lane_steps / best,
+        mean_iter=float(out["iterations"].mean()),
+        not_converged=int((out["residual"] > 1e-10).sum()),
+    ), out["s"][:, 0]
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--batch-sizes", type=ints, default=[1, 8, 64, 512, 1024, 4096])
-    ap.add_argument("--t-stop", type=float, default=4.0,
-                    help="simulated seconds (4 = 400 steps, the transient; 40 = full run)")
+    ap.add_argument(
+        "--t-stop",
+        type=float,
+        default=4.0,
+        help="simulated seconds (4 = 400 steps, the transient; 40 = full run)",
+    )
     ap.add_argument("--numpy-batch-sizes", type=ints, default=[1, 64, 512])
-    ap.add_argument("--numpy-b1-t-stop", type=float, default=0.5,
-                    help="shorter t_stop for numpy at B=1 (Python-loop bound)")
-    ap.add_argument("--repeats", type=int, default=3,
-                    help="timed runs, best kept (a first call carries one-off cost)")
+    ap.add_argument(
+        "--numpy-b1-t-stop",
+        type=float,
+        default=0.5,
+        help="shorter t_stop for numpy at B=1 (Python-loop bound)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="timed runs, best kept (a first call carries one-off cost)",
+    )
     ap.add_argument("--methods", default="broyden,newton")
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
     args = ap.parse_args()
     n_steps = int(round(args.t_stop / TS))
-    print(f"jax {jax.__version__}, device {jax.devices()[0].device_kind} "
-          f"({jax.devices()[0].platform}), x64={jax.config.jax_enable_x64}, "
-          f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}", flush=True)
+    print(
+        f"jax {jax.__version__}, device {jax.devices()[0].device_kind} "
+        f"({jax.devices()[0].platform}), x64={jax.config.jax_enable_x64}, "
+        f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}",
+        flush=True,
+    )
 
     rows, np_paths = [], {}
     for b in args.numpy_batch_sizes:
@@ -135,34 +194,47 @@ def main():
                 d = float(np.abs(path[-1] - lane0[len(path) - 1]).max())
                 max_diff[method] = max(max_diff.get(method, 0.0), d)
             rows.append(row)
-            print(f"  jax {method} B={b}: compile {row['compile_s']:.1f} s, run "
-                  f"{row['run_s']:.2f} s", flush=True)
+            print(
+                f"  jax {method} B={b}: compile {row['compile_s']:.1f} s, run {row['run_s']:.2f} s",
+                flush=True,
+            )
 
-    print("\n| method | B | compile s | run s | us/UGV-step | UGV-steps/s | speed-up vs numpy "
-          "| mean iter/sample |")
+    print(
+        "\n| method | B | compile s | run s | us/UGV-step | UGV-steps/s | speed-up vs numpy "
+        "| mean iter/sample |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         if r["impl"] == "numpy":
             sp = "1 (ref)" + (f", {r['n_steps']} steps" if r["n_steps"] != n_steps else "")
         elif "numpy_B" in r:
-            sp = f"{r['speedup_vs_numpy']:.1f}x" + ("" if r["numpy_B"] == r["B"]
-                                                   else f" (np B={r['numpy_B']})")
+            sp = f"{r['speedup_vs_numpy']:.1f}x" + (
+                "" if r["numpy_B"] == r["B"] else f" (np B={r['numpy_B']})"
+            )
         else:
             sp = "-"
         name = f"jax {r['method']}" if r["impl"] == "jax" else r["method"]
-        print(f"| {name} | {r['B']} | {r['compile_s']:.2f} | {r['run_s']:.3f} | "
-              f"{r['us_per_step']:.2f} | {r['steps_per_s']:.3g} | {sp} | {r['mean_iter']:.2f} |")
+        print(
+            f"| {name} | {r['B']} | {r['compile_s']:.2f} | {r['run_s']:.3f} | "
+            f"{r['us_per_step']:.2f} | {r['steps_per_s']:.3g} | {sp} | {r['mean_iter']:.2f} |"
+        )
     if 1 in np_rows and np_rows[1]["n_steps"] != n_steps:
-        print(f"\nnote: numpy B=1 ran t_stop={np_rows[1]['n_steps'] * TS:g} s "
-              f"({np_rows[1]['n_steps']} steps, transient only: its per-step cost is an upper "
-              "bound, so the B=1 speed-up is biased towards JAX).")
-    print("iterations: JAX rows count solver steps per sample (Broyden steps for broyden, after "
-          "one exact-Newton seed); numpy rows count exact Newton steps.")
+        print(
+            f"\nnote: numpy B=1 ran t_stop={np_rows[1]['n_steps'] * TS:g} s "
+            f"({np_rows[1]['n_steps']} steps, transient only: its per-step cost is an upper "
+            "bound, so the B=1 speed-up is biased towards JAX)."
+        )
+    print(
+        "iterations: JAX rows count solver steps per sample (Broyden steps for broyden, after "
+        "one exact-Newton seed); numpy rows count exact Newton steps."
+    )
     print(f"samples not converged to 1e-10 (all rows): {sum(r['not_converged'] for r in rows)}")
     for method, d in max_diff.items():
         ok = d <= 1e-8
-        print(f"lane-0 state, numpy vs jax {method}: max |diff| = {d:.2e} "
-              f"{'OK (<= 1e-8)' if ok else '!!! WARNING: EXCEEDS 1e-8 !!!'}")
+        print(
+            f"lane-0 state, numpy vs jax {method}: max |diff| = {d:.2e} "
+            f"{'OK (<= 1e-8)' if ok else '!!! WARNING: EXCEEDS 1e-8 !!!'}"
+        )
     if args.out:
         meta = dict(jax=jax.__version__, device=jax.devices()[0].device_kind, t_stop=args.t_stop)
         args.out.write_text(json.dumps(dict(**meta, rows=rows), indent=2))

@@ -22,6 +22,7 @@ integrated with the same RK4 stages, so J is the exact Jacobian of the discrete 
 Closed loop: at each sample solve (warm start from the previous lam), apply u_k = u*(s_k, lam_k)
 to the plant for one RK4 step of size Ts (zero-order hold) with the true constant w_plant.
 """
+
 import time
 
 import numpy as np
@@ -31,8 +32,12 @@ def _controls(th, l2, l3, R, umax):
     """Clipped optimal controls u1*, u2* and masks that are True where they are not saturated."""
     u1r = -l2 * np.cos(th) / (2.0 * R[:, 0])
     u2r = -l3 / (2.0 * R[:, 1])
-    return (np.clip(u1r, -umax, umax), np.clip(u2r, -umax, umax),
-            np.abs(u1r) < umax, np.abs(u2r) < umax)
+    return (
+        np.clip(u1r, -umax, umax),
+        np.clip(u2r, -umax, umax),
+        np.abs(u1r) < umax,
+        np.abs(u2r) < umax,
+    )
 
 
 def _aug_rhs(z, Z, ref, Q, R, ig, umax):
@@ -40,12 +45,17 @@ def _aug_rhs(z, Z, ref, Q, R, ig, umax):
     x, v, th, l1, l2, l3 = z.T
     u1, u2, a1, a2 = _controls(th, l2, l3, R, umax)
     c, s = np.cos(th), np.sin(th)
-    g = np.stack([v,
-                  u1 * c + 0.5 * ig * l2,
-                  u2 + 0.5 * ig * l3,
-                  -2.0 * Q[:, 0] * (x - ref[:, 0]),
-                  -2.0 * Q[:, 1] * (v - ref[:, 1]) - l1,
-                  -2.0 * Q[:, 2] * (th - ref[:, 2]) + l2 * u1 * s], axis=1)
+    g = np.stack(
+        [
+            v,
+            u1 * c + 0.5 * ig * l2,
+            u2 + 0.5 * ig * l3,
+            -2.0 * Q[:, 0] * (x - ref[:, 0]),
+            -2.0 * Q[:, 1] * (v - ref[:, 1]) - l1,
+            -2.0 * Q[:, 2] * (th - ref[:, 2]) + l2 * u1 * s,
+        ],
+        axis=1,
+    )
     # Partial derivatives of u* (zero where saturated).
     du1_dth = np.where(a1, l2 * s / (2.0 * R[:, 0]), 0.0)
     du1_dl2 = np.where(a1, -c / (2.0 * R[:, 0]), 0.0)
@@ -58,12 +68,17 @@ def _aug_rhs(z, Z, ref, Q, R, ig, umax):
     a_l3_l2 = u1 * s + l2 * du1_dl2 * s
     Zx, Zv, Zth, Zl1, Zl2, Zl3 = (Z[:, i, :] for i in range(6))
     col = lambda a: a[:, None]
-    dZ = np.stack([Zv,
-                   col(a_v_th) * Zth + col(a_v_l2) * Zl2,
-                   col(a_th_l3) * Zl3,
-                   col(-2.0 * Q[:, 0]) * Zx,
-                   col(-2.0 * Q[:, 1]) * Zv - Zl1,
-                   col(a_l3_th) * Zth + col(a_l3_l2) * Zl2], axis=1)
+    dZ = np.stack(
+        [
+            Zv,
+            col(a_v_th) * Zth + col(a_v_l2) * Zl2,
+            col(a_th_l3) * Zl3,
+            col(-2.0 * Q[:, 0]) * Zx,
+            col(-2.0 * Q[:, 1]) * Zv - Zl1,
+            col(a_l3_th) * Zth + col(a_l3_l2) * Zl2,
+        ],
+        axis=1,
+    )
     return g, dZ
 
 
@@ -123,8 +138,23 @@ def _plant_f(s, u, w):
     return np.stack([s[:, 1], u[:, 0] * np.cos(s[:, 2]) + w[:, 0], u[:, 1] + w[:, 1]], axis=1)
 
 
-def simulate_numpy(s0, ref, Q, R, P, w_plant, inv_gamma, *, u_max=20.0, Tp=0.1, Ts=0.01,
-                   t_stop=40.0, horizon_steps=20, max_iter=20, tol=1e-10):
+def simulate_numpy(
+    s0,
+    ref,
+    Q,
+    R,
+    P,
+    w_plant,
+    inv_gamma,
+    *,
+    u_max=20.0,
+    Tp=0.1,
+    Ts=0.01,
+    t_stop=40.0,
+    horizon_steps=20,
+    max_iter=20,
+    tol=1e-10,
+):
     """Receding-horizon closed loop for a batch of B UGVs; returns logs of n_steps+1 samples.
 
     Keys: 's' [n+1,B,3], 'u' [n+1,B,2], 'lam' [n+1,B,3], 'iterations' [n+1,B] (Newton steps),
@@ -135,16 +165,20 @@ def simulate_numpy(s0, ref, Q, R, P, w_plant, inv_gamma, *, u_max=20.0, Tp=0.1, 
     ig = f64(inv_gamma).reshape(-1)
     B = s.shape[0]
     n = int(round(t_stop / Ts))
-    out = {'s': np.zeros((n + 1, B, 3)), 'u': np.zeros((n + 1, B, 2)),
-           'lam': np.zeros((n + 1, B, 3)), 'iterations': np.zeros((n + 1, B), dtype=int),
-           'residual': np.zeros((n + 1, B))}
+    out = {
+        "s": np.zeros((n + 1, B, 3)),
+        "u": np.zeros((n + 1, B, 2)),
+        "lam": np.zeros((n + 1, B, 3)),
+        "iterations": np.zeros((n + 1, B), dtype=int),
+        "residual": np.zeros((n + 1, B)),
+    }
     lam = np.zeros((B, 3))
     for k in range(n + 1):
         lam, it, res = _newton(s, lam, ref, Q, R, P, ig, u_max, Tp, horizon_steps, max_iter, tol)
         u1, u2, _, _ = _controls(s[:, 2], lam[:, 1], lam[:, 2], R, u_max)
         u = np.stack([u1, u2], axis=1)
-        out['s'][k], out['u'][k], out['lam'][k] = s, u, lam
-        out['iterations'][k], out['residual'][k] = it, res
+        out["s"][k], out["u"][k], out["lam"][k] = s, u, lam
+        out["iterations"][k], out["residual"][k] = it, res
         if k == n:
             break
         k1 = _plant_f(s, u, w)
@@ -156,13 +190,20 @@ def simulate_numpy(s0, ref, Q, R, P, w_plant, inv_gamma, *, u_max=20.0, Tp=0.1, 
 
 
 if __name__ == "__main__":
-    args = dict(s0=[[5.0, 0.0, 0.0]], ref=[[20.0, 0.0, np.pi / 6]], Q=[[10000.0, 500.0, 200.0]],
-                R=[[15.0, 15.0]], P=[[30.0, 50.0, 50.0]])
+    args = dict(
+        s0=[[5.0, 0.0, 0.0]],
+        ref=[[20.0, 0.0, np.pi / 6]],
+        Q=[[10000.0, 500.0, 200.0]],
+        R=[[15.0, 15.0]],
+        P=[[30.0, 50.0, 50.0]],
+    )
     for name, w in [("ideal", [0.0, 0.0]), ("nominal", [-0.050183952461055, 0.180285722563966])]:
         t0 = time.perf_counter()
         out = simulate_numpy(**args, w_plant=[w], inv_gamma=[0.0], t_stop=40.0)
         wall = time.perf_counter() - t0
-        err = np.asarray(args['ref'])[0] - out['s'][-1, 0]
-        print(f"{name}: final error ref - s = {err}, wall {wall:.2f} s, "
-              f"max residual {out['residual'].max():.2e}, "
-              f"median iterations {np.median(out['iterations']):.0f}")
+        err = np.asarray(args["ref"])[0] - out["s"][-1, 0]
+        print(
+            f"{name}: final error ref - s = {err}, wall {wall:.2f} s, "
+            f"max residual {out['residual'].max():.2e}, "
+            f"median iterations {np.median(out['iterations']):.0f}"
+        )

@@ -2,7 +2,8 @@
 
 The study points are the cross product ``scenario x gamma x seed x apf.radius x apf.intensity``
 (in that order). Every axis only changes values, so all points are one batch of one compiled
-call. A point with ``apf.intensity = null`` has the APF off (intensity 0 in the batch). Scenario semantics
+call. A point with ``apf.intensity = null`` has the APF off (intensity 0 in the batch).
+Scenario semantics
 (SPEC §3): *ideal* has no plant disturbance and plain NMPC; *nominal* has the seed's disturbance
 in the plant and plain NMPC; *robust* adds the min-max game with ``1/gamma`` in the prediction.
 ``gamma`` is only meaningful for robust points; plain points report it as ``inf``.
@@ -70,9 +71,14 @@ def initial_states(n_agents: int) -> np.ndarray:
 def make_problem(study: Study) -> jaxugv.Problem:
     """Static structure (one compile per distinct value)."""
     return jaxugv.Problem(
-        n_agents=study.n_agents, n_steps=study.n_steps, horizon_steps=study.horizon_steps,
-        max_iter=study.max_iter, tol=study.tol, method=study.method,
-        apf_placement=study.apf_placement if study.apf_on else None, topology=study.topology,
+        n_agents=study.n_agents,
+        n_steps=study.n_steps,
+        horizon_steps=study.horizon_steps,
+        max_iter=study.max_iter,
+        tol=study.tol,
+        method=study.method,
+        apf_placement=study.apf_placement if study.apf_on else None,
+        topology=study.topology,
     )
 
 
@@ -83,11 +89,18 @@ def point_params(study: Study, point: StudyPoint) -> jaxugv.ScenarioParams:
     w = np.zeros(2) if point.seed is None else jaxugv.thesis_disturbance(point.seed, study.w_bar)
     w_bound = np.full(2, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
     return jaxugv.ScenarioParams(
-        s0=initial_states(n), master_ref=np.asarray(study.master_ref), Q=per_agent(study.Q),
-        R=per_agent(study.R), P=per_agent(study.P), w=w,
+        s0=initial_states(n),
+        master_ref=np.asarray(study.master_ref),
+        Q=per_agent(study.Q),
+        R=per_agent(study.R),
+        P=per_agent(study.P),
+        w=w,
         inv_gamma=np.float64(0.0 if point.scenario != "robust" else 1.0 / point.gamma),
-        w_bound=w_bound, u_max=np.float64(study.u_max), tp=np.float64(study.Tp),
-        ts=np.float64(study.Ts), formation_radius=np.float64(study.formation_radius),
+        w_bound=w_bound,
+        u_max=np.float64(study.u_max),
+        tp=np.float64(study.Tp),
+        ts=np.float64(study.Ts),
+        formation_radius=np.float64(study.formation_radius),
         apf_radius=np.float64(1.0 if point.apf_radius is None else point.apf_radius),
         apf_intensity=np.float64(0.0 if point.apf_intensity is None else point.apf_intensity),
         topology_radius=np.float64(study.topology_radius),

@@ -12,10 +12,12 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from jaxugv.apf import PLACEMENTS
+from jaxugv.topology import TOPOLOGIES
+
 SCENARIOS = ("ideal", "nominal", "robust")
 METHODS = ("broyden", "newton")
-PLACEMENTS = ("prediction", "plant", "cost")
-TOPOLOGIES = ("star", "radius")
+MAX_SEED = 2**32 - 1  # numpy's RandomState (MATLAB-compatible draw) takes 32-bit seeds
 
 
 class ConfigError(ValueError):
@@ -99,7 +101,7 @@ def _vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
 
 
 def validate(cfg: dict) -> Study:
-    """Check every key of a study config; return the :class:`Study` or raise :class:`ConfigError`."""
+    """Check a study config; return a :class:`Study` or raise :class:`ConfigError`."""
     scenarios = tuple(_as_list(cfg.get("scenario")))
     for s in scenarios:
         if s not in SCENARIOS:
@@ -108,6 +110,9 @@ def validate(cfg: dict) -> Study:
         _fail("scenario", cfg.get("scenario"), "must not be empty")
     gammas = tuple(_number("gamma", g, positive=True) for g in _as_list(cfg.get("gamma")))
     seeds = tuple(_integer("seed", s, minimum=0) for s in _as_list(cfg.get("seed")))
+    for s in seeds:
+        if s > MAX_SEED:
+            _fail("seed", s, f"must be <= {MAX_SEED}")
     if not gammas or not seeds:
         _fail("gamma" if not gammas else "seed", [], "a list axis must not be empty")
     Ts = _number("Ts", cfg.get("Ts"), positive=True)
@@ -128,11 +133,17 @@ def validate(cfg: dict) -> Study:
         None if r is None else _number("apf.radius", r, positive=True)
         for r in _as_list(apf.get("radius"))
     )
+    for key, axis in (("apf.radius", radii), ("apf.intensity", intensities)):
+        if not axis:
+            _fail(key, apf.get(key.split(".")[1]), "a list axis must not be empty")
     if any(m is not None for m in intensities) and any(r is None for r in radii):
         _fail("apf.radius", apf.get("radius"), "must be > 0 when apf.intensity is set")
     placement = apf.get("placement")
     if placement not in PLACEMENTS:
         _fail("apf.placement", placement, f"expected one of {', '.join(PLACEMENTS)}")
+    if not isinstance(cfg.get("plots", True), bool):
+        _fail("plots", cfg.get("plots"), "must be true or false")
+    _integer("max_plots", cfg.get("max_plots", 12), minimum=0)
     topology = cfg.get("topology")
     if topology not in TOPOLOGIES:
         _fail("topology", topology, f"expected one of {', '.join(TOPOLOGIES)}")
@@ -140,8 +151,8 @@ def validate(cfg: dict) -> Study:
         scenario=scenarios,
         gamma=gammas,
         seed=seeds,
-        apf_radius=radii or (None,),
-        apf_intensity=intensities or (None,),
+        apf_radius=radii,
+        apf_intensity=intensities,
         n_agents=_integer("n_agents", cfg.get("n_agents"), minimum=1),
         master_ref=_vector("master_ref", cfg.get("master_ref"), 3),
         t_stop=t_stop,

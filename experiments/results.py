@@ -14,14 +14,40 @@ from experiments.build import StudyPoint
 from jaxugv import STATUS_NAMES
 
 COLUMNS = (
-    "scenario", "gamma", "apf_radius", "apf_intensity", "seed", "agent",
-    "err_x", "err_v", "err_theta", "consumption", "min_distance", "status",
-    "study", "point", "consumption_time", "close_samples", "discrepancy", "newton_iters_max",
-    "newton_iters_mean", "residual_max",
+    "scenario",
+    "gamma",
+    "apf_radius",
+    "apf_intensity",
+    "seed",
+    "agent",
+    "err_x",
+    "err_v",
+    "err_theta",
+    "consumption",
+    "min_distance",
+    "status",
+    "study",
+    "point",
+    "consumption_time",
+    "close_samples",
+    "discrepancy",
+    "newton_iters_max",
+    "newton_iters_mean",
+    "residual_max",
 )
-_METRICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "consumption_time",
-            "close_samples", "discrepancy", "newton_iters_max", "newton_iters_mean",
-            "residual_max")
+_METRICS = (
+    "err_x",
+    "err_v",
+    "err_theta",
+    "consumption",
+    "min_distance",
+    "consumption_time",
+    "close_samples",
+    "discrepancy",
+    "newton_iters_max",
+    "newton_iters_mean",
+    "residual_max",
+)
 
 
 def metrics_rows(points: list[StudyPoint], metrics: dict[str, np.ndarray]) -> list[dict]:
@@ -31,11 +57,14 @@ def metrics_rows(points: list[StudyPoint], metrics: dict[str, np.ndarray]) -> li
     for b, point in enumerate(points):
         for agent in range(metrics["status"].shape[1]):
             row = {
-                "scenario": point.scenario, "gamma": point.gamma,
+                "scenario": point.scenario,
+                "gamma": point.gamma,
                 "apf_radius": "" if point.apf_radius is None else point.apf_radius,
                 "apf_intensity": "" if point.apf_intensity is None else point.apf_intensity,
                 "seed": "" if point.seed is None else point.seed,
-                "agent": agent, "point": point.index, "study": point.study,
+                "agent": agent,
+                "point": point.index,
+                "study": point.study,
                 "status": STATUS_NAMES[int(metrics["status"][b, agent])],
             }
             row.update({k: float(metrics[k][b, agent]) for k in _METRICS})

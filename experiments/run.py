@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import logging
 import sys
-from functools import partial
 import time
+from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -40,21 +40,29 @@ def run(cfg: dict, out_dir: Path) -> dict:
     params = stack_params([point_params(study, p) for p in points])
     t0 = time.perf_counter()
     traj = jax.block_until_ready(jaxugv.simulate_batch(problem, params))
-    metrics = jax.vmap(partial(jaxugv.summarise, safety_radius=study.safety_radius))(
-        traj, params
-    )
+    metrics = jax.vmap(partial(jaxugv.summarise, safety_radius=study.safety_radius))(traj, params)
     wall = time.perf_counter() - t0
     rows = metrics_rows(points, metrics)
     write_csv(out_dir / "metrics.csv", rows)
     log.info(
         "%d study points x %d agents x %d steps in %.2f s (compile included)",
-        len(points), study.n_agents, study.n_steps, wall,
+        len(points),
+        study.n_agents,
+        study.n_steps,
+        wall,
     )
     for row in rows:
         log.info(
             "%-8s gamma=%-5s seed=%-4s agent %d: e=(%+.4f, %+.4f, %+.4f) consumption %.2f %s",
-            row["scenario"], row["gamma"], row["seed"], row["agent"], row["err_x"],
-            row["err_v"], row["err_theta"], row["consumption"], row["status"],
+            row["scenario"],
+            row["gamma"],
+            row["seed"],
+            row["agent"],
+            row["err_x"],
+            row["err_v"],
+            row["err_theta"],
+            row["consumption"],
+            row["status"],
         )
     if cfg.get("plots", True):
         _write_figures(out_dir, points[: int(cfg.get("max_plots", 12))], traj, study.Ts)
@@ -69,10 +77,12 @@ def _write_figures(out_dir: Path, points, traj, ts: float) -> None:
     for point in points:
         title = point.label.rsplit("_p", 1)[0].replace("_", " ")
         plotting.save(
-            plotting.plot_trajectories(s[point.index], title), out_dir / f"trajectory_{point.label}.png"
+            plotting.plot_trajectories(s[point.index], title),
+            out_dir / f"trajectory_{point.label}.png",
         )
         plotting.save(
-            plotting.plot_controls(t, u[point.index], title), out_dir / f"controls_{point.label}.png"
+            plotting.plot_controls(t, u[point.index], title),
+            out_dir / f"controls_{point.label}.png",
         )
 
 

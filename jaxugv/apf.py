@@ -58,11 +58,6 @@ class RepulsiveField(NamedTuple):
     apf: ApfParams
 
 
-def field_potential(p_i: Array, field: RepulsiveField) -> Array:
-    """Repulsive potential of position ``p_i [2]`` in ``field`` (see :func:`repulsive_potential`)."""
-    return repulsive_potential(p_i, field.points, field.mask, field.apf)
-
-
 def repulsive_potential(p_i: Array, neighbours: Array, mask: Array, apf: ApfParams) -> Array:
     """``sum_j U(|p_i - p_j|)`` of one agent at ``p_i [2]`` against ``neighbours [K, 2]``."""
     d = _safe_norm(p_i[None, :] - neighbours)

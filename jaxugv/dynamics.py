@@ -35,6 +35,6 @@ def rk4_step(f: VectorField, z: Array, dt: Array, *args) -> Array:
 
 
 def planar_position(s: Array) -> Array:
-    """Planar position ``(x, x tan(theta))`` of state(s) ``s [..., 3]`` (theta read as polar angle)."""
+    """Planar position ``(x, x tan(theta))`` of states ``s [..., 3]`` (theta: a polar angle)."""
     x, theta = s[..., 0], s[..., 2]
     return jnp.stack([x, x * jnp.tan(theta)], axis=-1)

@@ -35,5 +35,6 @@ def formation_references(s: Array, master_ref: Array, radius: Array) -> Array:
     angle = theta0 + jnp.asarray(slot_angles(n_agents), s.dtype)
     xr = x0 + radius * jnp.cos(angle)
     yr = x0 * jnp.tan(theta0) + radius * jnp.sin(angle)
-    followers = jnp.stack([xr, jnp.zeros_like(xr), jnp.arctan(yr / xr)], axis=-1)
+    safe_xr = jnp.where(xr == 0.0, jnp.finfo(xr.dtype).tiny, xr)  # 0/0 would be NaN
+    followers = jnp.stack([xr, jnp.zeros_like(xr), jnp.arctan(yr / safe_xr)], axis=-1)
     return jnp.concatenate([master_ref[None], followers])

@@ -48,9 +48,11 @@ def min_distance(s: Array) -> Array:
 
 def pinned_at_saturation(u: Array, u_max: Array, tail: int) -> Array:
     """Whether a control component of each agent is saturated at every one of the last
-    ``tail`` samples, ``u [T, N, nu] -> [N]`` bool."""
+    ``tail`` samples, ``u [T, N, nu] -> [N]`` bool. Runs shorter than ``2 tail`` samples are
+    all transient and never count as pinned."""
     tail_u = jnp.abs(u[-tail:])
-    return jnp.any(jnp.all(tail_u >= u_max * (1.0 - 1e-9), axis=0), axis=-1)
+    pinned = jnp.any(jnp.all(tail_u >= u_max * (1.0 - 1e-9), axis=0), axis=-1)
+    return pinned & (u.shape[0] >= 2 * tail)
 
 
 def master_distance(s: Array) -> Array:
@@ -71,7 +73,9 @@ def close_samples(s: Array, safety_radius: Array) -> Array:
 
 
 def summarise(
-    traj: Trajectory, params: ScenarioParams, saturation_tail: int = 100,
+    traj: Trajectory,
+    params: ScenarioParams,
+    saturation_tail: int = 100,
     safety_radius: float = 0.5,
 ) -> dict[str, Array]:
     """Metrics ``{name: [N]}`` of one scenario's trajectory (vmap both arguments for a batch)."""

@@ -18,7 +18,7 @@ def _agent_label(i: int) -> str:
 
 
 def plot_trajectories(s: np.ndarray, title: str = "") -> Figure:
-    """Paths in the plane ``(x, x tan(theta))`` of states ``s [T, N, 3]`` (thesis fig. 3.10, 3.14)."""
+    """Paths in the plane ``(x, x tan(theta))`` of states ``s [T, N, 3]`` (fig. 3.10, 3.14)."""
     s = np.asarray(s)
     fig, ax = plt.subplots(figsize=(6, 5))
     for i in range(s.shape[1]):
@@ -84,9 +84,10 @@ def plot_disturbance(t: np.ndarray, w: dict[str, np.ndarray], title: str = "") -
     return fig
 
 
-def plot_series(x, ys: dict[str, np.ndarray], xlabel: str, ylabel: str, title: str = "",
-                logy: bool = False) -> Figure:
-    """Lines ``{label: y [len(x)]}`` with markers (consumption against gamma or agent, 3.33-3.34)."""
+def plot_series(
+    x, ys: dict[str, np.ndarray], xlabel: str, ylabel: str, title: str = "", logy: bool = False
+) -> Figure:
+    """Lines ``{label: y [len(x)]}`` with markers (consumption vs gamma or agent, 3.33-3.34)."""
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for label, y in ys.items():
         ax.plot(x, y, "o-", lw=1.3, label=label)
@@ -99,11 +100,13 @@ def plot_series(x, ys: dict[str, np.ndarray], xlabel: str, ylabel: str, title: s
     return fig
 
 
-def plot_trajectory_grid(grid: dict[tuple, np.ndarray], rows, cols, row_name: str, col_name: str,
-                         title: str = "") -> Figure:
+def plot_trajectory_grid(
+    grid: dict[tuple, np.ndarray], rows, cols, row_name: str, col_name: str, title: str = ""
+) -> Figure:
     """Trajectories ``{(row, col): s [T, N, 3]}`` as a grid of panels (APF study, 3.38-3.52)."""
-    fig, axes = plt.subplots(len(rows), len(cols), figsize=(3.2 * len(cols), 2.9 * len(rows)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(rows), len(cols), figsize=(3.2 * len(cols), 2.9 * len(rows)), squeeze=False
+    )
     for a, r in enumerate(rows):
         for b, c in enumerate(cols):
             ax, s = axes[a][b], grid[(r, c)]

@@ -30,8 +30,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv.apf import RepulsiveField, repulsive_potential
 from jaxugv.costs import running_cost, terminal_cost
-from jaxugv.apf import RepulsiveField, field_potential
 from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.robust import worst_case_disturbance
 
@@ -61,8 +61,15 @@ class ShootingSolution(NamedTuple):
 
 
 def hamiltonian(
-    s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
-    model: VectorField = ugv, field: RepulsiveField | None = None,
+    s: Array,
+    u: Array,
+    w: Array,
+    lam: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: VectorField = ugv,
+    field: RepulsiveField | None = None,
 ) -> Array:
     """``H = L(s, u) [+ U_apf(p(s))] + lam' f(s, u, w, d)``.
 
@@ -72,7 +79,7 @@ def hamiltonian(
     """
     L = running_cost(s, u, r, cp.Q, cp.R)
     if field is not None:
-        L = L + field_potential(planar_position(s), field)
+        L = L + repulsive_potential(planar_position(s), field.points, field.mask, field.apf)
     return L + jnp.sum(lam * model(s, u, w, d))
 
 
@@ -104,15 +111,26 @@ def optimal_control(
 
 
 def costate_rhs(
-    s: Array, u: Array, w: Array, lam: Array, r: Array, d: Array, cp: ControllerParams,
-    model: VectorField = ugv, field: RepulsiveField | None = None,
+    s: Array,
+    u: Array,
+    w: Array,
+    lam: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: VectorField = ugv,
+    field: RepulsiveField | None = None,
 ) -> Array:
     """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
     return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model, field)
 
 
 def augmented_field(
-    z: Array, r: Array, d: Array, cp: ControllerParams, model: VectorField = ugv,
+    z: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: VectorField = ugv,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage."""
@@ -124,8 +142,15 @@ def augmented_field(
 
 
 def predict(
-    lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
-    horizon_steps: int, model: VectorField = ugv, keep_path: bool = False,
+    lam0: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: VectorField = ugv,
+    keep_path: bool = False,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Integrate ``z = (s, lam)`` from ``(s0, lam0)`` over ``Tp`` with ``horizon_steps`` RK4 steps.
@@ -144,8 +169,15 @@ def predict(
 
 
 def shooting_residual(
-    lam0: Array, s0: Array, r: Array, d: Array, cp: ControllerParams, *,
-    horizon_steps: int, model: VectorField = ugv, field: RepulsiveField | None = None,
+    lam0: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: VectorField = ugv,
+    field: RepulsiveField | None = None,
 ) -> Array:
     """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
     nx = s0.shape[-1]
@@ -156,28 +188,39 @@ def shooting_residual(
 class _SolverState(NamedTuple):
     lam: Array  # [nx] current iterate
     F: Array  # [nx] residual at lam
-    M: Array  # [nx, nx] Jacobian (Newton) or inverse-Jacobian estimate (Broyden)
+    M: Array  # [nx, nx] inverse-Jacobian (estimate)
     iterations: Array  # [] steps taken
 
 
 def solve_shooting(
-    s0: Array, r: Array, lam_guess: Array, d: Array, cp: ControllerParams, *,
-    jac_inv_guess: Array | None = None, horizon_steps: int = 20, max_iter: int = 20,
-    tol: float = 1e-10, lam_max: float = 1e8, model: VectorField = ugv,
-    field: RepulsiveField | None = None, active: Array | bool = True,
+    s0: Array,
+    r: Array,
+    lam_guess: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    jac_inv_guess: Array | None = None,
+    horizon_steps: int = 20,
+    max_iter: int = 20,
+    tol: float = 1e-10,
+    lam_max: float = 1e8,
+    model: VectorField = ugv,
+    field: RepulsiveField | None = None,
+    active: Array | bool = True,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
-    Two iterations share the stopping rule (``max |F| <= tol`` or ``max_iter`` steps):
+    Stopping rule: ``max |F| <= tol`` (absolute, on the true residual) or ``max_iter`` steps.
 
     - **Newton** (``jac_inv_guess is None``): ``lam <- lam - J^-1 F`` with ``J = dF/dlam`` from
       forward-mode autodiff at every iterate (quadratic convergence; the reference method).
-    - **Broyden** (``jac_inv_guess`` given, e.g. the previous sample's): "good" Broyden update
-      of the inverse Jacobian by Sherman-Morrison, ``M <- M + (dl - M dF) dl' M / (dl' M dF)``,
-      so each step costs one residual and no derivative. The receding horizon moves the
-      solution little between samples, so the carried ``M`` is accurate and convergence is
-      superlinear; the residual checked is always the true one, so the solution is as exact
-      as Newton's.
+    - **Broyden, then Newton** (``jac_inv_guess`` given, e.g. the previous sample's): at most
+      ``max_iter // 2`` "good" Broyden steps update the inverse Jacobian by Sherman-Morrison,
+      ``M <- M + (dl - M dF) dl' M / (dl' M dF)``, one residual and no derivative each. The
+      receding horizon moves the solution little between samples, so the carried ``M`` is
+      accurate and convergence superlinear. A lane Broyden leaves unconverged continues with
+      exact Newton steps up to ``max_iter`` in all, so the status is Newton's verdict; when
+      every lane converges the Newton loop costs nothing.
 
     Status: ``CONVERGED`` when the tolerance is met; ``DIVERGED`` when a value is non-finite or
     ``|lam| > lam_max`` (a costate escaping, e.g. a min-max game below its critical gamma); else
@@ -194,16 +237,17 @@ def solve_shooting(
     def healthy(state):
         return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
 
-    def keep_going(state):
-        return (
-            active & (state.iterations < max_iter) & (jnp.max(jnp.abs(state.F)) > tol)
-            & healthy(state)
-        )
+    def keep_going(limit):
+        def cond(state):
+            unconverged = jnp.max(jnp.abs(state.F)) > tol
+            return active & (state.iterations < limit) & unconverged & healthy(state)
+
+        return cond
 
     def newton_step(state):
-        lam = state.lam - jnp.linalg.solve(state.M, state.F)
-        J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(lam)
-        return _SolverState(lam, F, J, state.iterations + 1)
+        J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
+        lam = state.lam - jnp.linalg.solve(J, F)
+        return _SolverState(lam, residual(lam), jnp.linalg.inv(J), state.iterations + 1)
 
     def broyden_step(state):
         dl = -state.M @ state.F
@@ -212,20 +256,20 @@ def solve_shooting(
         m_df = state.M @ (F - state.F)
         denom = dl @ m_df
         safe = jnp.abs(denom) > 1e-300
-        M = state.M + jnp.where(safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0)
+        M = state.M + jnp.where(
+            safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0
+        )
         return _SolverState(lam, F, M, state.iterations + 1)
 
-    if jac_inv_guess is None:
-        J0, F0 = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(lam_guess)
-        init, step = _SolverState(lam_guess, F0, J0, jnp.int32(0)), newton_step
-    else:
-        init = _SolverState(lam_guess, residual(lam_guess), jac_inv_guess, jnp.int32(0))
-        step = broyden_step
-    state = lax.while_loop(keep_going, step, init)
-    jac_inv = jnp.linalg.inv(state.M) if jac_inv_guess is None else state.M
+    nx = lam_guess.shape[-1]
+    M0 = jnp.eye(nx, dtype=lam_guess.dtype) if jac_inv_guess is None else jac_inv_guess
+    state = _SolverState(lam_guess, residual(lam_guess), M0, jnp.int32(0))
+    if jac_inv_guess is not None:
+        state = lax.while_loop(keep_going(max_iter // 2), broyden_step, state)
+    state = lax.while_loop(keep_going(max_iter), newton_step, state)
     res = jnp.max(jnp.abs(state.F))
     status = jnp.where(
         ~healthy(state), DIVERGED, jnp.where(res <= tol, CONVERGED, NOT_CONVERGED)
     ).astype(jnp.int32)
     u0, w0 = saddle_point(s0, state.lam, d, cp, model)
-    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, jac_inv)
+    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)

@@ -61,7 +61,7 @@ def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int
         yield Z[:n], Z[n:]
 
 
-def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> bool:
+def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 400) -> bool:
     """Whether the game Riccati equation escapes to infinity within ``horizon``."""
     flow = _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps)
     return any(np.linalg.det(X) <= 0.0 for X, _ in flow)
@@ -90,8 +90,16 @@ def channel_matrices(channel: str, theta_ref: float = 0.0):
 
 
 def critical_gamma(
-    channel: str, Q, R, P, horizon: float, theta_ref: float = 0.0, *, lo: float = 1e-3,
-    hi: float = 1e4, iterations: int = 50,
+    channel: str,
+    Q,
+    R,
+    P,
+    horizon: float,
+    theta_ref: float = 0.0,
+    *,
+    lo: float = 1e-3,
+    hi: float = 1e4,
+    iterations: int = 50,
 ) -> float:
     """Smallest gamma whose linearised ``channel`` game has a saddle point over ``horizon``.
 

@@ -31,7 +31,7 @@ from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
 from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
 from jaxugv.pmp import ControllerParams, solve_shooting
-from jaxugv.topology import radius_adjacency, star_adjacency
+from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
 
 
 class Problem(NamedTuple):
@@ -98,8 +98,12 @@ def controller_params(params: ScenarioParams) -> ControllerParams:
     n = params.Q.shape[0]
     per_agent = lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a)))
     return ControllerParams(
-        Q=params.Q, R=params.R, P=params.P, u_max=per_agent(params.u_max),
-        inv_gamma=per_agent(params.inv_gamma), w_bound=per_agent(params.w_bound),
+        Q=params.Q,
+        R=params.R,
+        P=params.P,
+        u_max=per_agent(params.u_max),
+        inv_gamma=per_agent(params.inv_gamma),
+        w_bound=per_agent(params.w_bound),
         tp=per_agent(params.tp),
     )
 
@@ -110,7 +114,7 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
         return radius_adjacency(p, params.topology_radius)
     if problem.topology == "star":
         return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
-    raise ValueError(f"topology = {problem.topology!r}: expected 'star' or 'radius'")
+    raise ValueError(f"topology = {problem.topology!r}: expected one of {TOPOLOGIES}")
 
 
 def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
@@ -121,8 +125,11 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
     cps = controller_params(params)
     apf = ApfParams(params.apf_radius, params.apf_intensity)
     options = dict(
-        horizon_steps=problem.horizon_steps, max_iter=problem.max_iter, tol=problem.tol,
-        lam_max=problem.lam_max, model=model,
+        horizon_steps=problem.horizon_steps,
+        max_iter=problem.max_iter,
+        tol=problem.tol,
+        lam_max=problem.lam_max,
+        model=model,
     )
 
     def solve(s, r, lam, d, fields, jac_inv, active=True):
@@ -150,8 +157,11 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
             return force, zeros, push, None
         n = s.shape[0]
         fields = RepulsiveField(
-            points=jnp.broadcast_to(p, (n, *p.shape)), mask=links,
-            apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
+            points=jnp.broadcast_to(p, (n, *p.shape)),
+            mask=links,
+            apf=ApfParams(
+                jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))
+            ),
         )
         return force, zeros, zeros, fields
 
@@ -173,9 +183,14 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
         alive_next = state.alive & ok
         status = jnp.where(state.alive, sol.status, DIVERGED)
         log = Trajectory(
-            s=state.s, u=u, ref=ref, lam=jnp.where(valid, sol.lam0, state.lam),
-            w_star=jnp.where(valid, sol.w0, 0.0), iterations=sol.iterations,
-            residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf), status=status,
+            s=state.s,
+            u=u,
+            ref=ref,
+            lam=jnp.where(valid, sol.lam0, state.lam),
+            w_star=jnp.where(valid, sol.w0, 0.0),
+            iterations=sol.iterations,
+            residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
+            status=status,
             apf_force=force,
         )
         next_state = _LoopState(
@@ -214,11 +229,17 @@ def restart_params(params: ScenarioParams, traj: Trajectory, master_ref: Array) 
     return params._replace(s0=traj.s[-1], master_ref=jnp.asarray(master_ref, traj.s.dtype))
 
 
-@partial(jax.jit, static_argnums=0)
+@partial(jax.jit, static_argnums=(0, 2))
+def _simulate_batch(problem: Problem, params: ScenarioParams, shared: tuple[bool, ...]):
+    axes = ScenarioParams(*(None if is_shared else 0 for is_shared in shared))
+    return jax.vmap(simulate, in_axes=(None, axes))(problem, params)
+
+
 def simulate_batch(problem: Problem, params: ScenarioParams) -> Trajectory:
     """``jit(vmap(simulate))`` over the leading axis ``B`` of the array fields of ``params``.
 
-    Fields left at their plain-number defaults (e.g. the APF ones) are shared by every lane.
+    Fields left at their plain-number defaults (e.g. the APF ones) are shared by every lane
+    (decided here, outside ``jit``, where they are still Python numbers).
     """
-    axes = ScenarioParams(*(None if isinstance(f, int | float) else 0 for f in params))
-    return jax.vmap(simulate, in_axes=(None, axes))(problem, params)
+    shared = tuple(isinstance(f, int | float) for f in params)
+    return _simulate_batch(problem, params, shared)

@@ -2,7 +2,7 @@
 
 - :func:`star_adjacency`: thesis eq. 3.1, the master (agent 0) linked to every follower;
 - :func:`radius_adjacency`: the time-varying graph of the thesis' ``adj__matrix``: agents closer
-  than ``radius`` (10) are linked, then every isolated agent is linked to its nearest neighbour.
+  than ``radius`` (10; SPEC §5 says "closer than", the thesis code ``<=``) are linked, then every isolated agent is linked to its nearest neighbour.
   The thesis code repairs only when exactly one node is isolated; SPEC §5 repairs any isolated
   agent, which we follow (the repair is symmetric, so it cannot isolate another node).
 
@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxugv._types import Array
+
+TOPOLOGIES = ("star", "radius")
 
 
 def star_adjacency(n_agents: int) -> np.ndarray:
@@ -29,7 +31,7 @@ def radius_adjacency(p: Array, radius: Array) -> Array:
     n = p.shape[0]
     eye = jnp.eye(n, dtype=bool)
     d = jnp.sqrt(jnp.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=-1))
-    linked = (d <= radius) & ~eye
+    linked = (d < radius) & ~eye
     isolated = ~jnp.any(linked, axis=1)
     nearest = jnp.argmin(jnp.where(eye, jnp.inf, d), axis=1)
     repair = isolated[:, None] & (jnp.arange(n)[None, :] == nearest[:, None])

@@ -40,8 +40,13 @@ def thesis_controller(**overrides) -> jaxugv.ControllerParams:
     Any field can be overridden by keyword, e.g. ``thesis_controller(inv_gamma=0.1)``.
     """
     fields = dict(
-        Q=THESIS_Q, R=THESIS_R, P=THESIS_P, u_max=U_MAX, inv_gamma=0.0,
-        w_bound=(np.inf, np.inf), tp=TP,
+        Q=THESIS_Q,
+        R=THESIS_R,
+        P=THESIS_P,
+        u_max=U_MAX,
+        inv_gamma=0.0,
+        w_bound=(np.inf, np.inf),
+        tp=TP,
     )
     unknown = set(overrides) - set(fields)
     if unknown:
@@ -64,6 +69,7 @@ def riccati_S0(A, B, Q, R, P, T, Dw=None, gamma=None) -> np.ndarray:
     A = np.atleast_2d(np.asarray(A, float))
     n = A.shape[0]
     B = np.asarray(B, float).reshape(n, -1)
+
     def as_mat(M):
         return np.diag(np.atleast_1d(M).astype(float)) if np.ndim(M) <= 1 else np.asarray(M, float)
 
@@ -87,34 +93,43 @@ def riccati_S0(A, B, Q, R, P, T, Dw=None, gamma=None) -> np.ndarray:
 _D0 = jnp.zeros(3)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def newton_fn(horizon_steps: int):
     """``jit((s0, r, lam_guess, cp) -> ShootingSolution)``, Newton path."""
-    return jax.jit(lambda s0, r, lam, cp: pmp.solve_shooting(
-        s0, r, lam, _D0, cp, horizon_steps=horizon_steps))
+    return jax.jit(
+        lambda s0, r, lam, cp: pmp.solve_shooting(s0, r, lam, _D0, cp, horizon_steps=horizon_steps)
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def broyden_fn(horizon_steps: int):
     """``jit((s0, r, lam_guess, jac_inv_guess, cp) -> ShootingSolution)``, Broyden path."""
-    return jax.jit(lambda s0, r, lam, M, cp: pmp.solve_shooting(
-        s0, r, lam, _D0, cp, jac_inv_guess=M, horizon_steps=horizon_steps))
+    return jax.jit(
+        lambda s0, r, lam, M, cp: pmp.solve_shooting(
+            s0, r, lam, _D0, cp, jac_inv_guess=M, horizon_steps=horizon_steps
+        )
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def residual_fn(horizon_steps: int):
     """``jit((lam0, s0, r, cp) -> F(lam0) [3])`` (:func:`jaxugv.pmp.shooting_residual`)."""
-    return jax.jit(lambda lam, s0, r, cp: pmp.shooting_residual(
-        lam, s0, r, _D0, cp, horizon_steps=horizon_steps))
+    return jax.jit(
+        lambda lam, s0, r, cp: pmp.shooting_residual(
+            lam, s0, r, _D0, cp, horizon_steps=horizon_steps
+        )
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def path_fn(horizon_steps: int):
     """``jit((lam0, s0, r, cp) -> (z [H+1, 6], u* [H+1, 2]))``: PMP path and u* along it."""
+
     def f(lam, s0, r, cp):
         z = pmp.predict(lam, s0, r, _D0, cp, horizon_steps=horizon_steps, keep_path=True)
         u = jax.vmap(lambda zi: pmp.optimal_control(zi[:3], zi[3:], _D0, cp))(z)
         return z, u
+
     return jax.jit(f)
 
 
@@ -127,8 +142,9 @@ def pmp_cost(z: np.ndarray, u: np.ndarray, r, cp) -> float:
     e = z[:, :3] - np.asarray(r)
     L = (Q * e * e).sum(1) + (R * u * u).sum(1)
     h = float(cp.tp) / H
-    return float(h / 3 * (L[0] + L[-1] + 4 * L[1:-1:2].sum() + 2 * L[2:-1:2].sum())
-                 + (P * e[-1] ** 2).sum())
+    return float(
+        h / 3 * (L[0] + L[-1] + 4 * L[1:-1:2].sum() + 2 * L[2:-1:2].sum()) + (P * e[-1] ** 2).sum()
+    )
 
 
 # ---------------------------------------------------------------- direct method
@@ -167,8 +183,11 @@ _direct_value_and_grad = jax.jit(jax.value_and_grad(direct_cost), static_argname
 
 def direct_J(U, s0, r, cp) -> float:
     """Value of :func:`direct_cost` (jitted; one compile per ``M``)."""
-    return float(_direct_value_and_grad(jnp.asarray(U), jnp.asarray(s0), jnp.asarray(r),
-                                        cp.Q, cp.R, cp.P, cp.tp)[0])
+    return float(
+        _direct_value_and_grad(
+            jnp.asarray(U), jnp.asarray(s0), jnp.asarray(r), cp.Q, cp.R, cp.P, cp.tp
+        )[0]
+    )
 
 
 def direct_solve(s0, r, cp, M: int):
@@ -186,13 +205,17 @@ def direct_solve(s0, r, cp, M: int):
     u_max = float(cp.u_max)
 
     def fun(x):
-        v, g = _direct_value_and_grad(jnp.asarray(x).reshape(M, 2), s0, r, cp.Q, cp.R, cp.P,
-                                      cp.tp)
+        v, g = _direct_value_and_grad(jnp.asarray(x).reshape(M, 2), s0, r, cp.Q, cp.R, cp.P, cp.tp)
         return float(v), np.asarray(g, dtype=float).ravel()
 
-    res = minimize(fun, np.zeros(2 * M), jac=True, method="L-BFGS-B",
-                   bounds=[(-u_max, u_max)] * (2 * M),
-                   options=dict(maxiter=20000, maxfun=40000, ftol=0.0, gtol=1e-9, maxcor=50))
+    res = minimize(
+        fun,
+        np.zeros(2 * M),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(-u_max, u_max)] * (2 * M),
+        options=dict(maxiter=20000, maxfun=40000, ftol=0.0, gtol=1e-9, maxcor=50),
+    )
     x, g = res.x, fun(res.x)[1]
     outward = ((x >= u_max) & (g < 0)) | ((x <= -u_max) & (g > 0))
     res.proj_grad = float(np.abs(np.where(outward, 0.0, g)).max())

@@ -13,16 +13,32 @@ ROBUST_REF = (10.0, 0.0, np.pi / 6)
 
 
 def scenario(
-    n_agents: int = 1, *, w=(0.0, 0.0), inv_gamma: float = 0.0, master_ref=THESIS_REF,
-    Q=(10000.0, 500.0, 200.0), R=(15.0, 15.0), P=(30.0, 50.0, 50.0), w_bound=(np.inf, np.inf),
+    n_agents: int = 1,
+    *,
+    w=(0.0, 0.0),
+    inv_gamma: float = 0.0,
+    master_ref=THESIS_REF,
+    Q=(10000.0, 500.0, 200.0),
+    R=(15.0, 15.0),
+    P=(30.0, 50.0, 50.0),
+    w_bound=(np.inf, np.inf),
 ) -> jaxugv.ScenarioParams:
     """:class:`jaxugv.ScenarioParams` of the thesis set-up (initial states 5, 5.1, ...)."""
     f = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))
     s0 = np.stack([[5.0 + 0.1 * i, 0.0, 0.0] for i in range(n_agents)])
     tile = lambda v: f(np.tile(np.asarray(v, dtype=np.float64), (n_agents, 1)))
     return jaxugv.ScenarioParams(
-        s0=f(s0), master_ref=f(master_ref), Q=tile(Q), R=tile(R), P=tile(P), w=f(w),
-        inv_gamma=f(inv_gamma), w_bound=f(w_bound), u_max=f(20.0), tp=f(0.1), ts=f(0.01),
+        s0=f(s0),
+        master_ref=f(master_ref),
+        Q=tile(Q),
+        R=tile(R),
+        P=tile(P),
+        w=f(w),
+        inv_gamma=f(inv_gamma),
+        w_bound=f(w_bound),
+        u_max=f(20.0),
+        tp=f(0.1),
+        ts=f(0.01),
         formation_radius=f(3.0),
     )
 

@@ -36,8 +36,9 @@ def test_apf_force_is_minus_gradient_of_potential():
     grad = jax.grad(repulsive_potential)(p_i, nb, jnp.array([1.0, 1.0]), APF)
     p = jnp.concatenate([p_i[None], nb])
     links = jnp.zeros((3, 3)).at[0, 1:].set(1.0)
-    np.testing.assert_allclose(-np.asarray(grad), np.asarray(repulsive_forces(p, links, APF))[0],
-                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(
+        -np.asarray(grad), np.asarray(repulsive_forces(p, links, APF))[0], rtol=1e-12, atol=1e-15
+    )
 
 
 def test_star_adjacency_is_thesis_eq_3_1():
@@ -99,7 +100,8 @@ def _approach(placement: str, m: float):
     params = params._replace(
         s0=jnp.array([[8.0, 0.0, 0.0], [6.5, 0.0, 0.0]]),
         formation_radius=jnp.array(1e-3),  # follower slot ~ on top of the master
-        apf_radius=jnp.array(2.0), apf_intensity=jnp.array(m),
+        apf_radius=jnp.array(2.0),
+        apf_intensity=jnp.array(m),
     )
     traj = simulate(problem, params)
     return jaxugv.summarise(traj, params)
@@ -110,3 +112,35 @@ def test_larger_intensity_keeps_agents_further_apart(placement):
     d = [float(_approach(placement, m)["min_distance"][1]) for m in (0.0, 20.0, 200.0)]
     assert d[0] < 0.05  # without APF the follower drives onto the master
     assert d[0] < d[1] < d[2], d
+
+
+def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
+    # thesis 3.3: the x component of the APF force at t_k enters the x equation of the model
+    # inside the BVP; check the first solve of the closed loop against a hand-made solve.
+    from jaxugv.dynamics import planar_position
+    from jaxugv.formation import formation_references
+    from jaxugv.rollout import controller_params
+
+    problem = jaxugv.Problem(n_agents=2, n_steps=1, apf_placement="prediction", method="newton")
+    params = scenario(2)._replace(
+        s0=jnp.array([[8.0, 0.0, 0.0], [7.2, 0.0, 0.1]]),
+        apf_radius=jnp.array(2.0), apf_intensity=jnp.array(10.0),
+    )
+    traj = simulate(problem, params)
+    p = planar_position(params.s0)
+    d = np.asarray(p[1] - p[0])
+    dist = np.linalg.norm(d)
+    force_on_1 = 10.0 * np.exp(-dist) * d / dist  # by hand: m exp(-d) (p_i - p_j) / d
+    np.testing.assert_allclose(np.asarray(traj.apf_force[0, 1]), force_on_1, rtol=1e-12)
+    ref = formation_references(params.s0, params.master_ref, params.formation_radius)
+    cp = jax.tree.map(lambda a: a[1], controller_params(params))
+    push = jnp.array([force_on_1[0], 0.0, 0.0])
+    sol = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), push, cp)
+    np.testing.assert_allclose(np.asarray(traj.u[0, 1]), np.asarray(sol.u0), rtol=1e-10)
+    bare = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), jnp.zeros(3), cp)
+    assert np.max(np.abs(np.asarray(sol.u0 - bare.u0))) > 1e-3  # the push changes the control
+
+
+def test_plant_placement_pushes_the_vehicle():
+    d = [float(_approach("plant", m)["min_distance"][1]) for m in (0.0, 20.0)]
+    assert d[0] < 0.05 and d[1] > 1.0, d  # the repelled follower never closes in

@@ -3,11 +3,11 @@
 import math
 
 import pytest
+from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from experiments.config import ConfigError, validate
-from conftest import ROOT
 
 
 def composed(*overrides: str) -> dict:
@@ -54,6 +54,12 @@ def test_list_values_become_axes():
         ("solver.tol=0", "solver.tol", "0"),
         ("solver.max_iter=0", "solver.max_iter", "0"),
         ("Ts=0", "Ts", "0"),
+        ("apf.radius=0", "apf.radius", "0"),
+        ("apf.radius=[1,-2]", "apf.radius", "-2"),
+        ("apf.intensity=-5", "apf.intensity", "-5"),
+        ("apf.placement=sideways", "apf.placement", "sideways"),
+        ("topology=ring", "topology", "ring"),
+        ("topology_radius=0", "topology_radius", "0"),
     ],
 )
 def test_bad_values_name_key_and_value(override, key, shown):
@@ -61,6 +67,13 @@ def test_bad_values_name_key_and_value(override, key, shown):
         validate(composed(override))
     message = str(info.value)
     assert f"'{key}'" in message and shown in message, message
+
+
+def test_apf_intensity_needs_a_radius():
+    with pytest.raises(ConfigError, match="'apf.radius'"):
+        validate(composed("apf.intensity=5"))
+    study = validate(composed("apf.intensity=[null,5]", "apf.radius=[1,3.5]"))
+    assert study.apf_intensity == (None, 5.0) and study.apf_radius == (1.0, 3.5)
 
 
 def test_unknown_key_is_rejected_at_compose_time():

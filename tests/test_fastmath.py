@@ -5,7 +5,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import jaxugv  # noqa: F401  (enables float64)
 from jaxugv import fastmath
@@ -21,15 +20,17 @@ def _grid_small():
     """Dense grid on [-10, 10] plus the quadrant boundaries n pi/4 (where the select switches)."""
     x = np.linspace(-10.0, 10.0, 200_001)
     k = np.arange(-12, 13)
-    edges = np.concatenate([k * np.pi / 4, np.nextafter(k * np.pi / 4, np.inf),
-                            np.nextafter(k * np.pi / 4, -np.inf)])
+    edges = np.concatenate(
+        [k * np.pi / 4, np.nextafter(k * np.pi / 4, np.inf), np.nextafter(k * np.pi / 4, -np.inf)]
+    )
     return np.concatenate([x, edges, [0.0, -0.0, 1e-300, 5e-324]])
 
 
 def _grid_large(seed=0):
     rng = np.random.default_rng(seed)
-    return np.concatenate([rng.uniform(-1e5, 1e5, 200_000),
-                           np.pi / 2 * np.arange(-63_000, 63_000, 997)])  # near n pi/2
+    return np.concatenate(
+        [rng.uniform(-1e5, 1e5, 200_000), np.pi / 2 * np.arange(-63_000, 63_000, 997)]
+    )  # near n pi/2
 
 
 def test_sin_cos_match_numpy_on_small_arguments():
@@ -65,8 +66,9 @@ def test_derivatives():
     t = np.linspace(-3.0, 3.0, 101)
     # Products of O(1..10) terms: a few ulp of 10.
     np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(g))(t)), dg(t), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(np.asarray(jax.vmap(lambda s: jax.jvp(g, (s,), (1.0,))[1])(t)),
-                               dg(t), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(lambda s: jax.jvp(g, (s,), (1.0,))[1])(t)), dg(t), rtol=0, atol=1e-14
+    )
 
 
 def test_finite_and_bounded_for_huge_arguments():

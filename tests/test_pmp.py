@@ -21,8 +21,21 @@ from jaxugv import pmp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import (  # noqa: E402
-    R_THESIS, S0_THESIS, THESIS_P, THESIS_Q, THESIS_R, U_MAX, broyden_fn, direct_J,
-    direct_solve, newton_fn, numpy_reference, path_fn, pmp_cost, residual_fn, riccati_S0,
+    R_THESIS,
+    S0_THESIS,
+    THESIS_P,
+    THESIS_Q,
+    THESIS_R,
+    U_MAX,
+    broyden_fn,
+    direct_J,
+    direct_solve,
+    newton_fn,
+    numpy_reference,
+    path_fn,
+    pmp_cost,
+    residual_fn,
+    riccati_S0,
     thesis_controller,
 )
 
@@ -59,11 +72,14 @@ def test_costate_rhs_matches_closed_form(with_w):
     got = np.asarray(_costate_batch(s, u, w, lam, r, d, cp))
     Q = np.asarray(THESIS_Q)
     x, v, th = s.T
-    expected = np.stack([
-        -2 * Q[0] * (x - r[:, 0]),
-        -2 * Q[1] * (v - r[:, 1]) - lam[:, 0],
-        -2 * Q[2] * (th - r[:, 2]) + lam[:, 1] * u[:, 0] * np.sin(th),
-    ], axis=1)
+    expected = np.stack(
+        [
+            -2 * Q[0] * (x - r[:, 0]),
+            -2 * Q[1] * (v - r[:, 1]) - lam[:, 0],
+            -2 * Q[2] * (th - r[:, 2]) + lam[:, 1] * u[:, 0] * np.sin(th),
+        ],
+        axis=1,
+    )
     # Roundoff only: terms up to ~1e6 (Q11 * 60), fastmath sin within 4e-16 of numpy's.
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
 
@@ -120,8 +136,9 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
         assert float(sol.residual) < 1e-9
         assert 0 < int(sol.iterations) < 20
         # The TPBVP solution is unique here: all agree to residual / Jacobian level, <1e-12 rel.
-        np.testing.assert_allclose(np.asarray(sol.lam0), np.asarray(newton.lam0),
-                                   rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(
+            np.asarray(sol.lam0), np.asarray(newton.lam0), rtol=0, atol=1e-12 * scale
+        )
         # The applied control is u*(s0, lam0) (first sample: u1 pinned at +u_max).
         u = np.asarray(pmp.optimal_control(S_FIRST, sol.lam0, ZERO3, cp))
         np.testing.assert_allclose(np.asarray(sol.u0), u, rtol=1e-14, atol=0)  # roundoff only
@@ -129,9 +146,17 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
     # Newton's returned jac_inv inverts the residual's Jacobian, here by central differences
     # (step 1e-2 on lam ~ 4e1..3e4: truncation ~ h^2 F''' and roundoff ~ 1e-12 / h, both < 1e-6).
     h = 1e-2
-    J = np.stack([(np.asarray(residual(newton.lam0 + h * e, S_FIRST, R_REF, cp))
-                   - np.asarray(residual(newton.lam0 - h * e, S_FIRST, R_REF, cp))) / (2 * h)
-                  for e in jnp.eye(3)], axis=1)
+    J = np.stack(
+        [
+            (
+                np.asarray(residual(newton.lam0 + h * e, S_FIRST, R_REF, cp))
+                - np.asarray(residual(newton.lam0 - h * e, S_FIRST, R_REF, cp))
+            )
+            / (2 * h)
+            for e in jnp.eye(3)
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(np.asarray(newton.jac_inv) @ J, np.eye(3), rtol=0, atol=1e-6)
 
 
@@ -180,8 +205,9 @@ def test_pmp_matches_direct_method_unsaturated():
             # Whole profile vs interval means of u*: they differ at O(Delta^2) (the direct
             # optimum's costate is O(Delta^2) off the PMP one): Delta^2 * max|u''| / 12 ~ 2.4e-4.
             # The mean vs sampled-at-t_k difference this excludes is ~6e-2.
-            np.testing.assert_allclose(U, _interval_means(u), rtol=0,
-                                       atol=delta**2 * uddot_max / 12)
+            np.testing.assert_allclose(
+                U, _interval_means(u), rtol=0, atol=delta**2 * uddot_max / 12
+            )
 
 
 def test_pmp_matches_direct_method_saturated():
@@ -227,8 +253,10 @@ def _smooth_perturbations(n, t, seed):
         a = rng.normal(size=(4, 2))
         b = rng.normal(size=(4, 2))
         k = np.arange(4)[:, None, None]
-        delta = (a[:, None] * np.cos(np.pi * k * t[None, :, None] / T)
-                 + b[:, None] * np.sin(np.pi * (k + 1) * t[None, :, None] / T)).sum(0)
+        delta = (
+            a[:, None] * np.cos(np.pi * k * t[None, :, None] / T)
+            + b[:, None] * np.sin(np.pi * (k + 1) * t[None, :, None] / T)
+        ).sum(0)
         out.append(delta / np.abs(delta).max())
     return out
 
@@ -245,8 +273,10 @@ def test_perturbing_optimal_control_raises_cost_quadratically():
     J0 = direct_J(U, S_SMALL, R_REF, cp)
     eps = 0.05
     for delta in _smooth_perturbations(5, t, seed=4):
-        dJ = {e: direct_J(U + e * delta, S_SMALL, R_REF, cp) - J0
-              for e in (eps, -eps, 2 * eps, -2 * eps)}
+        dJ = {
+            e: direct_J(U + e * delta, S_SMALL, R_REF, cp) - J0
+            for e in (eps, -eps, 2 * eps, -2 * eps)
+        }
         assert all(v > 0 for v in dJ.values())  # dJ ~ 1e-3..1e-2, roundoff of J ~ 1e-13
         # dJ(e) = g e + q e^2 + c e^3 + O(e^4), q ~ ∫ R delta^2 ~ 1. Stationarity: the odd part
         # (g e + c e^3) is below 0.5% of the even part (observed <= 5e-4; ~1 if not optimal).
@@ -294,8 +324,16 @@ def test_theta_channel_matches_scalar_riccati(gamma):
     cp = thesis_controller(inv_gamma=0.0 if gamma is None else 1.0 / gamma)
     thr, e0 = np.pi / 6, -0.3
     lam = _solve_lq([20.0, 0.0, thr + e0], [20.0, 0.0, thr], cp)
-    S0 = riccati_S0(0.0, 1.0, THESIS_Q[2], THESIS_R[1], THESIS_P[2], 0.1,
-                    Dw=None if gamma is None else 1.0, gamma=gamma)[0, 0]
+    S0 = riccati_S0(
+        0.0,
+        1.0,
+        THESIS_Q[2],
+        THESIS_R[1],
+        THESIS_P[2],
+        0.1,
+        Dw=None if gamma is None else 1.0,
+        gamma=gamma,
+    )[0, 0]
     np.testing.assert_allclose(lam[:2], 0.0, atol=1e-10)
     np.testing.assert_allclose(lam[2], 2 * S0 * e0, rtol=LQ_RTOL)
     if gamma is not None:  # the game's S grows backward (1/R22 < 1/gamma): clearly not plain LQ
@@ -309,8 +347,16 @@ def test_xv_channel_matches_double_integrator_riccati(gamma):
     cp = thesis_controller(inv_gamma=0.0 if gamma is None else 1.0 / gamma)
     e0 = np.array([-0.5, -0.3])  # lam2 = 2 (S21 ex + S22 ev) ~ -90: not a cancellation
     lam = _solve_lq([20.0 + e0[0], e0[1], 0.0], [20.0, 0.0, 0.0], cp)
-    S0 = riccati_S0([[0, 1], [0, 0]], [[0], [1]], THESIS_Q[:2], THESIS_R[0], THESIS_P[:2], 0.1,
-                    Dw=None if gamma is None else [[0], [1]], gamma=gamma)
+    S0 = riccati_S0(
+        [[0, 1], [0, 0]],
+        [[0], [1]],
+        THESIS_Q[:2],
+        THESIS_R[0],
+        THESIS_P[:2],
+        0.1,
+        Dw=None if gamma is None else [[0], [1]],
+        gamma=gamma,
+    )
     np.testing.assert_allclose(lam[2], 0.0, atol=1e-10)
     np.testing.assert_allclose(lam[:2], 2 * S0 @ e0, rtol=LQ_RTOL)
 
@@ -340,9 +386,18 @@ def _numpy_closed_loop():
     """Independent numpy closed loop (``benchmarks/numpy_reference.py``), nominal + robust lanes."""
     B = len(INV_GAMMAS)
     return numpy_reference().simulate_numpy(
-        np.tile(S0_THESIS, (B, 1)), np.tile(R_THESIS, (B, 1)), np.tile(THESIS_Q, (B, 1)),
-        np.tile(THESIS_R, (B, 1)), np.tile(THESIS_P, (B, 1)), np.tile(CL_W, (B, 1)), INV_GAMMAS,
-        u_max=U_MAX, Tp=0.1, Ts=CL_TS, t_stop=CL_STEPS * CL_TS, horizon_steps=20,
+        np.tile(S0_THESIS, (B, 1)),
+        np.tile(R_THESIS, (B, 1)),
+        np.tile(THESIS_Q, (B, 1)),
+        np.tile(THESIS_R, (B, 1)),
+        np.tile(THESIS_P, (B, 1)),
+        np.tile(CL_W, (B, 1)),
+        INV_GAMMAS,
+        u_max=U_MAX,
+        Tp=0.1,
+        Ts=CL_TS,
+        t_stop=CL_STEPS * CL_TS,
+        horizon_steps=20,
     )
 
 
@@ -353,9 +408,18 @@ def _scenario(inv_gamma: float) -> jaxugv.ScenarioParams:
     """One UGV, thesis weights and first sample, seed-42 plant disturbance (SPEC §4)."""
     f64 = lambda a: jnp.asarray(a, jnp.float64)
     return jaxugv.ScenarioParams(
-        s0=f64([S0_THESIS]), master_ref=f64(R_THESIS), Q=f64([THESIS_Q]), R=f64([THESIS_R]),
-        P=f64([THESIS_P]), w=f64(CL_W), inv_gamma=f64(inv_gamma), w_bound=f64([np.inf] * 2),
-        u_max=f64(U_MAX), tp=f64(0.1), ts=f64(CL_TS), formation_radius=f64(3.0),
+        s0=f64([S0_THESIS]),
+        master_ref=f64(R_THESIS),
+        Q=f64([THESIS_Q]),
+        R=f64([THESIS_R]),
+        P=f64([THESIS_P]),
+        w=f64(CL_W),
+        inv_gamma=f64(inv_gamma),
+        w_bound=f64([np.inf] * 2),
+        u_max=f64(U_MAX),
+        tp=f64(0.1),
+        ts=f64(CL_TS),
+        formation_radius=f64(3.0),
     )
 
 
@@ -377,8 +441,11 @@ def test_closed_loop_matches_numpy_reference(method):
         np.testing.assert_allclose(lam, out["lam"][:, lane], rtol=1e-12, atol=1e-9)
         # The game's predicted worst case is w* = inv_gamma (lam2, lam3) / 2 (SPEC §3)
         # (tolerance: inv_gamma / 2 x the lam one).
-        np.testing.assert_allclose(np.asarray(traj.w_star)[:, 0],
-                                   0.5 * inv_gamma * out["lam"][:, lane, 1:],
-                                   rtol=1e-12, atol=0.5 * inv_gamma * 1e-9 + 1e-300)
+        np.testing.assert_allclose(
+            np.asarray(traj.w_star)[:, 0],
+            0.5 * inv_gamma * out["lam"][:, lane, 1:],
+            rtol=1e-12,
+            atol=0.5 * inv_gamma * 1e-9 + 1e-300,
+        )
     # The robust lane really differs from the nominal one (the comparison is not vacuous).
     assert np.abs(out["u"][:, 1] - out["u"][:, 0]).max() > 1e-3

@@ -4,12 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
-from jaxugv.dynamics import planar_position
-from jaxugv.formation import formation_references
+from jaxugv import rollout
 
 W42 = jaxugv.thesis_disturbance(42)
 
@@ -36,18 +35,10 @@ def test_single_ugv_ideal_reaches_reference(single_ideal):
     assert np.max(np.abs(np.asarray(single_ideal.u[-100:]))) < 1e-6
 
 
-def _scalar_riccati_S0(q, r, p, T, inv_gamma=0.0):
-    """S(0) of -Sdot = q - S^2 (1/r - 1/gamma), S(T) = p (independent of the solver)."""
-    sol = solve_ivp(
-        lambda t, S: -(q - S**2 * (1.0 / r - inv_gamma)), (T, 0.0), [p], rtol=1e-12, atol=1e-12
-    )
-    return sol.y[0, -1]
-
-
 def test_single_ugv_nominal_steady_offsets(single_nominal):
     # SPEC §8: at rest u2 = -w2, so lam3(t_k) = 2 R22 w2; the linear theta channel gives
     # lam3 = 2 S(0) (theta - thr), hence err_theta = thr - theta = -R22 w2 / S(0) (~ -0.0516).
-    S0 = _scalar_riccati_S0(200.0, 15.0, 50.0, 0.1)
+    S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
     expected = -15.0 * W42[1] / S0
     m = jaxugv.summarise(single_nominal, scenario(1, w=W42))
     # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) with u1 ~ -w1/cos(theta)
@@ -70,26 +61,52 @@ def test_newton_and_broyden_closed_loops_agree():
     np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-8, rtol=0)
 
 
-def test_batch_equals_per_item_and_does_not_recompile():
-    problem = jaxugv.Problem(n_agents=2, n_steps=150)
+def test_batch_equals_per_item_and_does_not_recompile(monkeypatch):
+    traces = []
+    traced_simulate = rollout.simulate
+
+    def counting(*args):
+        traces.append(1)
+        return traced_simulate(*args)
+
+    monkeypatch.setattr(rollout, "simulate", counting)
+    problem = jaxugv.Problem(n_agents=2, n_steps=151)  # a structure no other test compiles
     items = [
         scenario(2),
         scenario(2, w=jaxugv.thesis_disturbance(1), master_ref=ROBUST_REF),
         scenario(2, w=jaxugv.thesis_disturbance(2), inv_gamma=1 / 25, Q=(5000.0, 400.0, 100.0)),
     ]
     batch = jaxugv.simulate_batch(problem, stack(items))
+    assert len(traces) == 1
+    new_values = stack(
+        [item._replace(w=item.w + 0.01, inv_gamma=item.inv_gamma + 0.01) for item in items]
+    )
+    jax.block_until_ready(jaxugv.simulate_batch(problem, new_values))
+    assert len(traces) == 1  # new values, same structure: no new trace, no compile
+    monkeypatch.setattr(rollout, "simulate", traced_simulate)
     for b, item in enumerate(items):
         solo = simulate(problem, item)
         for name in ("s", "u", "lam", "w_star"):
             np.testing.assert_allclose(
-                np.asarray(getattr(batch, name)[b]), np.asarray(getattr(solo, name)),
-                atol=1e-12, rtol=1e-12, err_msg=name,
+                np.asarray(getattr(batch, name)[b]),
+                np.asarray(getattr(solo, name)),
+                atol=1e-12,
+                rtol=1e-12,
+                err_msg=name,
             )
-    compiled_before = jaxugv.simulate_batch._cache_size()
-    new_values = stack([item._replace(w=item.w + 0.01, inv_gamma=item.inv_gamma + 0.01)
-                        for item in items])
-    jax.block_until_ready(jaxugv.simulate_batch(problem, new_values))
-    assert jaxugv.simulate_batch._cache_size() == compiled_before
+
+
+def test_plain_number_fields_are_shared_by_the_batch():
+    # the APF fields keep their plain-number defaults: they must broadcast, not break vmap
+    problem = jaxugv.Problem(n_agents=1, n_steps=20)
+    items = [scenario(1), scenario(1, w=W42)]
+    arrays = [i._replace(apf_radius=0.0, apf_intensity=0.0, topology_radius=0.0) for i in items]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *arrays)
+    params = stacked._replace(apf_radius=1.0, apf_intensity=0.0, topology_radius=10.0)
+    traj = jaxugv.simulate_batch(problem, params)
+    assert traj.s.shape == (2, 21, 1, 3)
+    solo = simulate(problem, items[1])
+    np.testing.assert_allclose(np.asarray(traj.s[1]), np.asarray(solo.s), atol=1e-12, rtol=0)
 
 
 def test_diverged_lane_is_flagged_and_isolated():
@@ -102,9 +119,14 @@ def test_diverged_lane_is_flagged_and_isolated():
     batch = jaxugv.simulate_batch(problem, params)
     m = jax.vmap(jaxugv.summarise)(batch, params)
     assert int(m["status"][0, 0]) == jaxugv.DIVERGED
-    first = int(np.argmax(np.asarray(batch.status[0, :, 0]) == jaxugv.DIVERGED))
-    assert first <= 2 * problem.patience  # flagged soon after the solves stop converging
-    assert np.all(np.asarray(batch.s[0, first:]) == np.asarray(batch.s[0, first]))  # frozen
+    status = np.asarray(batch.status[0, :, 0])
+    first = int(np.argmax(status == jaxugv.DIVERGED))
+    # the freeze follows `patience` consecutive failed solves (or one diverged solve) ...
+    before = status[max(first - problem.patience, 0) : first]
+    assert first > 0 and (np.all(before == jaxugv.NOT_CONVERGED) or before[-1] == jaxugv.DIVERGED)
+    # ... and holds the state from then on
+    assert np.all(np.asarray(batch.s[0, first:]) == np.asarray(batch.s[0, first]))
+    assert np.all(status[first:] == jaxugv.DIVERGED)
     assert int(m["status"][1, 0]) == jaxugv.CONVERGED
     for leaf in jax.tree.leaves(batch) + jax.tree.leaves(m):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
@@ -118,9 +140,12 @@ def test_formation_converges_to_the_pentagon():
     m = jaxugv.summarise(traj, scenario(6))
     for key in ("err_x", "err_v", "err_theta"):
         assert np.max(np.abs(np.asarray(m[key]))) < 1e-6, key
-    # followers sit on the circle of radius 3 around the master, at the slot angles
-    p = np.asarray(planar_position(traj.s[-1]))
-    dist = np.linalg.norm(p[1:] - p[0], axis=1)
-    np.testing.assert_allclose(dist, 3.0, atol=1e-5)
-    ref = np.asarray(formation_references(traj.s[-1], traj.ref[-1, 0], 3.0))
-    np.testing.assert_allclose(np.asarray(traj.s[-1]), ref, atol=1e-6)
+    # followers sit on the pentagon of radius 3 around the master: follower k at angle
+    # theta0 + 2 pi k / 5 in the plane (x, x tan(theta)) (SPEC §5, computed here by hand)
+    s_end = np.asarray(traj.s[-1])
+    p = np.stack([s_end[:, 0], s_end[:, 0] * np.tan(s_end[:, 2])], axis=1)
+    theta0 = s_end[0, 2]
+    for k in range(1, 6):
+        angle = theta0 + 2 * np.pi * k / 5
+        offset = 3.0 * np.array([np.cos(angle), np.sin(angle)])
+        np.testing.assert_allclose(p[k] - p[0], offset, atol=1e-5)

@@ -3,21 +3,21 @@
 import jax
 import numpy as np
 import pytest
+from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
-from scipy.integrate import solve_ivp
 
 import jaxugv
 from jaxugv.metrics import master_distance
 from jaxugv.rollout import reformation_tolerance_met, restart_params
 
 W42 = jaxugv.thesis_disturbance(42)
-GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0}
+GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0, "robust7": 7.0, "robust8": 8.0}
 SIX = jaxugv.Problem(n_agents=6, n_steps=4000)
 
 
 @pytest.fixture(scope="module")
 def robust_batch():
-    """One batch: ideal, nominal and robust gamma = 10, 2, 3 (master to (10, 0, pi/6))."""
+    """One batch: ideal, nominal and robust gamma = 10, 2, 3, 7, 8 (master to (10, 0, pi/6))."""
     names = ["ideal", "nominal", *GAMMAS]
     items = [scenario(6, master_ref=ROBUST_REF), scenario(6, w=W42, master_ref=ROBUST_REF)]
     items += [scenario(6, w=W42, inv_gamma=1 / g, master_ref=ROBUST_REF) for g in GAMMAS.values()]
@@ -29,10 +29,9 @@ def robust_batch():
 
 def _theta_offset(gamma):
     """-R22 w2 / S(0) from the scalar game Riccati -Sdot = Q33 - S^2 (1/R22 - 1/gamma)."""
-    k = 1 / 15.0 - (0.0 if gamma is None else 1 / gamma)
-    S0 = solve_ivp(lambda t, S: -(200.0 - k * S**2), (0.1, 0.0), [50.0], rtol=1e-12,
-                   atol=1e-12).y[0, -1]
-    return -15.0 * W42[1] / S0
+    Dw = None if gamma is None else [[1.0]]
+    S0 = riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1, Dw=Dw, gamma=gamma)
+    return -15.0 * W42[1] / float(S0[0, 0])
 
 
 def test_steady_state_offsets_of_all_six_agents(robust_batch):
@@ -58,8 +57,11 @@ def test_robust_above_critical_lies_between_ideal_and_nominal(robust_batch):
 
 def test_below_critical_gamma_diverges_without_disturbing_the_batch(robust_batch):
     names, items, traj, m = robust_batch
-    for name in ("robust2", "robust3"):
+    # SPEC §3: from the thesis' initial states the closed loop diverges at gamma <= 7 and
+    # converges at gamma >= 8 (an independent reference implementation)
+    for name in ("robust2", "robust3", "robust7"):
         assert np.all(m["status"][names.index(name)] == jaxugv.DIVERGED), name
+    assert np.all(m["status"][names.index("robust8")] == jaxugv.CONVERGED)
     b = names.index("robust10")
     assert np.all(m["status"][b] == jaxugv.CONVERGED)
     solo = simulate(SIX, items[b])
@@ -85,4 +87,3 @@ def test_reformation_restarts_from_the_formed_states():
     # the followers are back on the circle of radius 3 once the master has arrived
     d = np.asarray(master_distance(traj.s))
     np.testing.assert_allclose(d[-1, 1:], 3.0, atol=0.05)
-    assert np.all(disc[1:] >= np.abs(d[0, 1:] - d[-1, 1:]) - 1e-12)

@@ -1,9 +1,8 @@
 """Config helpers for tests: the repo's default config as a plain dict, with overrides."""
 
+from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
-
-from conftest import ROOT
 
 
 def base_config(**overrides) -> dict:
