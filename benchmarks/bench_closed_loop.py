@@ -76,7 +76,9 @@ def bench_jax(method, b, n_steps, repeats):
     w = disturbances(n_chunks * chunk)  # last chunk padded with extra seeds (timed, not counted)
     chunks = [scenario_params(w[i * chunk : (i + 1) * chunk]) for i in range(n_chunks)]
     t0 = time.perf_counter()
-    compiled = J.simulate_batch.lower(problem, chunks[0]).compile()
+    shared = (False,) * len(chunks[0])  # every field batched (see scenario_params)
+    lowered = J.rollout._simulate_batch.lower(problem, chunks[0], shared)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     best = np.inf
     for _ in range(repeats):

@@ -1,10 +1,11 @@
 """Communication topologies as adjacency matrices (thesis 3.1, SPEC §5), jittable.
 
 - :func:`star_adjacency`: thesis eq. 3.1, the master (agent 0) linked to every follower;
-- :func:`radius_adjacency`: the time-varying graph of the thesis' ``adj__matrix``: agents closer
-  than ``radius`` (10; SPEC §5 says "closer than", the thesis code ``<=``) are linked, then every isolated agent is linked to its nearest neighbour.
-  The thesis code repairs only when exactly one node is isolated; SPEC §5 repairs any isolated
-  agent, which we follow (the repair is symmetric, so it cannot isolate another node).
+- :func:`radius_adjacency`: the time-varying graph of the thesis' ``adj__matrix``: agents
+  closer than ``radius`` (10; SPEC §5 says "closer than", the thesis code ``<=``) are linked,
+  then every isolated agent is linked to its nearest neighbour. The thesis code repairs only
+  when exactly one node is isolated; SPEC §5 repairs any isolated agent, which we follow (the
+  repair is symmetric, so it cannot isolate another node).
 
 Masks and ``where``, no Python branches on values: the topology can be recomputed every sample.
 """
