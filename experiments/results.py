@@ -35,19 +35,18 @@ COLUMNS = (
     "newton_iters_mean",
     "residual_max",
 )
-_METRICS = (
-    "err_x",
-    "err_v",
-    "err_theta",
-    "consumption",
-    "min_distance",
-    "consumption_time",
-    "close_samples",
-    "discrepancy",
-    "newton_iters_max",
-    "newton_iters_mean",
-    "residual_max",
+_COORDINATES = (
+    "scenario",
+    "gamma",
+    "apf_radius",
+    "apf_intensity",
+    "seed",
+    "agent",
+    "study",
+    "point",
+    "status",
 )
+_METRICS = tuple(c for c in COLUMNS if c not in _COORDINATES)  # float columns from summarise
 
 
 def metrics_rows(points: list[StudyPoint], metrics: dict[str, np.ndarray]) -> list[dict]:

@@ -124,7 +124,8 @@ def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     problem = jaxugv.Problem(n_agents=2, n_steps=1, apf_placement="prediction", method="newton")
     params = scenario(2)._replace(
         s0=jnp.array([[8.0, 0.0, 0.0], [7.2, 0.0, 0.1]]),
-        apf_radius=jnp.array(2.0), apf_intensity=jnp.array(10.0),
+        apf_radius=jnp.array(2.0),
+        apf_intensity=jnp.array(10.0),
     )
     traj = simulate(problem, params)
     p = planar_position(params.s0)

@@ -12,9 +12,14 @@ def _trajectory(s, u):
     T, N = s.shape[:2]
     zeros = jnp.zeros((T, N))
     return jaxugv.Trajectory(
-        s=jnp.asarray(s), u=jnp.asarray(u), ref=jnp.zeros_like(jnp.asarray(s)),
-        lam=jnp.zeros((T, N, 3)), w_star=jnp.zeros((T, N, 2)),
-        iterations=zeros.astype(jnp.int32), residual=zeros, status=zeros.astype(jnp.int32),
+        s=jnp.asarray(s),
+        u=jnp.asarray(u),
+        ref=jnp.zeros_like(jnp.asarray(s)),
+        lam=jnp.zeros((T, N, 3)),
+        w_star=jnp.zeros((T, N, 2)),
+        iterations=zeros.astype(jnp.int32),
+        residual=zeros,
+        status=zeros.astype(jnp.int32),
         apf_force=jnp.zeros((T, N, 2)),
     )
 
@@ -46,8 +51,11 @@ def test_distances_discrepancy_and_close_samples():
     np.testing.assert_allclose(np.asarray(m["discrepancy"]), [0.0, np.ptp(d01), 0.0], atol=1e-12)
     expected_min = [min(d01.min(), d02), min(d01.min(), d12.min()), min(d02, d12.min())]
     np.testing.assert_allclose(np.asarray(m["min_distance"]), expected_min, rtol=1e-12)
-    close = [np.sum(np.minimum(d01, d02) < 0.5), np.sum(np.minimum(d01, d12) < 0.5),
-             np.sum(np.minimum(d02, d12) < 0.5)]
+    close = [
+        np.sum(np.minimum(d01, d02) < 0.5),
+        np.sum(np.minimum(d01, d12) < 0.5),
+        np.sum(np.minimum(d02, d12) < 0.5),
+    ]
     np.testing.assert_array_equal(np.asarray(m["close_samples"]), close)
 
 
