@@ -117,8 +117,13 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     raise ValueError(f"topology = {problem.topology!r}: expected one of {TOPOLOGIES}")
 
 
-def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
-    """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
+def closed_loop(problem: Problem, params: ScenarioParams, lam_init: Array | None = None):
+    """The closed loop of one scenario as ``(step, init)`` for ``lax.scan``.
+
+    ``step(state, _) -> (state, log)`` advances one sample and returns its :class:`Trajectory`
+    entry (fields without the time axis); :func:`simulate` stacks the logs,
+    :func:`jaxugv.online.simulate_metrics` folds them into running metrics instead.
+    """
     if problem.apf_placement not in (None, *PLACEMENTS):
         raise ValueError(f"apf_placement = {problem.apf_placement!r}: expected one of {PLACEMENTS}")
     model = problem.model
@@ -212,6 +217,12 @@ def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = 
     init = _LoopState(
         params.s0, lam0, jac_inv0, jnp.zeros(params.s0.shape[0], jnp.int32), jnp.array(True)
     )
+    return step, init
+
+
+def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
+    """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
+    step, init = closed_loop(problem, params, lam_init)
     _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
     return traj
 
