@@ -28,7 +28,8 @@ solver:
   method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
-plots: true            # write trajectory / control PNGs
+plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
+chunk_size: null       # lanes per compiled call (null = the whole batch); bounds peak memory
 max_plots: 12          # at most this many study points get figures
 
 hydra:

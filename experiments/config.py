@@ -144,6 +144,8 @@ def validate(cfg: dict) -> Study:
     if not isinstance(cfg.get("plots", True), bool):
         _fail("plots", cfg.get("plots"), "must be true or false")
     _integer("max_plots", cfg.get("max_plots", 12), minimum=0)
+    if cfg.get("chunk_size") is not None:
+        _integer("chunk_size", cfg["chunk_size"], minimum=1)
     topology = cfg.get("topology")
     if topology not in TOPOLOGIES:
         _fail("topology", topology, f"expected one of {', '.join(TOPOLOGIES)}")

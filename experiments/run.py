@@ -11,20 +11,18 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hydra  # noqa: E402
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-import jaxugv  # noqa: E402
 from experiments.build import make_problem, point_params, stack_params, study_points  # noqa: E402
 from experiments.config import ConfigError, validate  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
+from jaxugv.study import run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no TPU probe noise
@@ -38,9 +36,15 @@ def run(cfg: dict, out_dir: Path) -> dict:
     points = study_points(study)
     problem = make_problem(study)
     params = stack_params([point_params(study, p) for p in points])
+    plots = bool(cfg.get("plots", True))
     t0 = time.perf_counter()
-    traj = jax.block_until_ready(jaxugv.simulate_batch(problem, params))
-    metrics = jax.vmap(partial(jaxugv.summarise, safety_radius=study.safety_radius))(traj, params)
+    metrics, traj = run_chunked(
+        problem,
+        params,
+        chunk_size=cfg.get("chunk_size"),
+        metrics_only=not plots,  # no figures: nothing of size T is kept
+        safety_radius=study.safety_radius,
+    )
     wall = time.perf_counter() - t0
     rows = metrics_rows(points, metrics)
     write_csv(out_dir / "metrics.csv", rows)
@@ -64,7 +68,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
             row["consumption"],
             row["status"],
         )
-    if cfg.get("plots", True):
+    if plots:
         _write_figures(out_dir, points[: int(cfg.get("max_plots", 12))], traj, study.Ts)
     return {"study": study, "points": points, "rows": rows, "trajectory": traj, "wall_s": wall}
 

@@ -20,7 +20,6 @@ import logging
 import math
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -37,6 +36,7 @@ from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
 from jaxugv.robust import critical_gamma  # noqa: E402
 from jaxugv.rollout import reformation_tolerance_met, restart_params  # noqa: E402
+from jaxugv.study import run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
@@ -147,11 +147,9 @@ def formation_batch(base: Study, th: dict) -> Batch:
 
 
 def run_batch(problem: jaxugv.Problem, batch: Batch, safety_radius: float) -> Batch:
-    batch.traj = jax.block_until_ready(jaxugv.simulate_batch(problem, batch.params))
-    summarise = partial(jaxugv.summarise, safety_radius=safety_radius)
-    batch.metrics = {
-        k: np.asarray(v) for k, v in jax.vmap(summarise)(batch.traj, batch.params).items()
-    }
+    batch.metrics, batch.traj = run_chunked(
+        problem, batch.params, metrics_only=False, safety_radius=safety_radius
+    )
     return batch
 
 
