@@ -16,6 +16,7 @@ from jaxugv.disturbance import thesis_disturbance as thesis_disturbance  # noqa:
 from jaxugv.dynamics import rk4_step as rk4_step  # noqa: E402
 from jaxugv.dynamics import ugv as ugv  # noqa: E402
 from jaxugv.metrics import summarise as summarise  # noqa: E402
+from jaxugv.online import simulate_metrics as simulate_metrics  # noqa: E402
 from jaxugv.pmp import ControllerParams as ControllerParams  # noqa: E402
 from jaxugv.pmp import ShootingSolution as ShootingSolution  # noqa: E402
 from jaxugv.pmp import solve_shooting as solve_shooting  # noqa: E402
@@ -24,5 +25,6 @@ from jaxugv.rollout import ScenarioParams as ScenarioParams  # noqa: E402
 from jaxugv.rollout import Trajectory as Trajectory  # noqa: E402
 from jaxugv.rollout import simulate as simulate  # noqa: E402
 from jaxugv.rollout import simulate_batch as simulate_batch  # noqa: E402
+from jaxugv.study import run_chunked as run_chunked  # noqa: E402
 
 __version__ = "0.1.0"

@@ -12,13 +12,16 @@ box-constrained minimisation). ``w*`` is the disturbance player of :mod:`jaxugv.
 plain NMPC). The costate right-hand side is ``jax.grad`` of ``H`` with ``u, w`` held (envelope
 theorem), so any running cost added to ``H`` enters the costate equation automatically.
 
-Shooting: guess ``lam(t_k)``, integrate ``z = (s, lam)`` forward with ``H`` RK4 steps of
-``Tp / H``, and drive the boundary residual ``F = lam(T) - 2P(s(T) - r)`` to zero by Newton with
-the ``nx x nx`` Jacobian from forward-mode autodiff. The loop is a ``lax.while_loop`` capped at
-``max_iter``; it never raises: failure is reported in :class:`ShootingSolution.status`.
+Shooting: guess ``lam(t_k)``, integrate ``z = (s, lam)`` forward with ``horizon_steps`` RK4
+steps of ``Tp / horizon_steps``, and drive the boundary residual ``F = lam(T) - 2P(s(T) - r)``
+to zero: Newton with the ``nx x nx`` Jacobian from forward-mode autodiff, optionally preceded by
+Broyden steps on an inverse Jacobian carried from the previous sample (see
+:func:`solve_shooting`). The loops are ``lax.while_loop`` capped at ``max_iter``; they never
+raise: failure is reported in :class:`ShootingSolution.status`.
 
-Precision: float64 throughout (enabled on import of :mod:`jaxugv`); the costate reaches ~1e3, so
-float32 would floor the residual near 1e-4, far above the 1e-10 tolerance.
+Precision: float64 throughout (enabled on import of :mod:`jaxugv`); the costate reaches ~3e4 in
+the thesis transient, so float32 would floor the residual near 1e-3, far above the 1e-10
+tolerance.
 """
 
 from __future__ import annotations
