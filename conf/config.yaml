@@ -29,7 +29,10 @@ solver:
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
 plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
-chunk_size: null       # lanes per compiled call (null = the whole batch); bounds peak memory
+chunk_size: 256        # lanes per compiled call (null = the whole batch); bounds peak memory,
+                       # and each finished chunk is stored (a rerun in the same run dir resumes)
+progress: true         # chunks done, UGV-steps/s, ETA: hydra log, and a redrawn line on a TTY
+resume: true           # reuse finished chunks of the same study in the run dir (false: discard)
 max_plots: 12          # at most this many study points get figures
 
 hydra:

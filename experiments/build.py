@@ -63,6 +63,47 @@ def study_points(study: Study) -> list[StudyPoint]:
     return points
 
 
+def point_key(point: StudyPoint) -> tuple:
+    """The coordinates that fix a point's parameters (equal keys: identical lanes)."""
+    return (point.scenario, point.gamma, point.seed, point.apf_radius, point.apf_intensity)
+
+
+def unique_points(points: list[StudyPoint]) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, inverse)``: indices of the first point of each distinct key (in order), and
+    for every point the position of its key in ``first`` (``points[i]`` is lane ``inverse[i]``).
+
+    Plain-NMPC points repeat across ``gamma`` (it is ``inf`` for them), ideal points across
+    ``seed`` (``None``) and APF-off points across ``apf.radius``: only the distinct ones run.
+    """
+    lane_of: dict[tuple, int] = {}
+    first, inverse = [], []
+    for i, point in enumerate(points):
+        key = point_key(point)
+        if key not in lane_of:
+            lane_of[key] = len(first)
+            first.append(i)
+        inverse.append(lane_of[key])
+    return np.asarray(first, dtype=np.int64), np.asarray(inverse, dtype=np.int64)
+
+
+def point_coords(points: list[StudyPoint]) -> dict[str, np.ndarray]:
+    """Coordinate arrays ``[P]`` of the points (missing values: seed -1, APF values nan)."""
+    nan = float("nan")
+    return {
+        "scenario": np.asarray([p.scenario for p in points], dtype=str),
+        "gamma": np.asarray([p.gamma for p in points], dtype=np.float64),
+        "seed": np.asarray([-1 if p.seed is None else p.seed for p in points], dtype=np.int64),
+        "apf_radius": np.asarray(
+            [nan if p.apf_radius is None else p.apf_radius for p in points], dtype=np.float64
+        ),
+        "apf_intensity": np.asarray(
+            [nan if p.apf_intensity is None else p.apf_intensity for p in points], dtype=np.float64
+        ),
+        "study": np.asarray([p.study for p in points], dtype=str),
+        "point": np.asarray([p.index for p in points], dtype=np.int64),
+    }
+
+
 def initial_states(n_agents: int) -> np.ndarray:
     """Thesis initial states ``(5, 0, 0), (5.1, 0, 0), ...`` [N, 3]."""
     return np.stack([[5.0 + 0.1 * i, 0.0, 0.0] for i in range(n_agents)])

@@ -176,3 +176,70 @@ def validate(cfg: dict) -> Study:
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),
     )
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a study runs (not what it computes): chunking, figures, progress, resume."""
+
+    chunk_size: int | None
+    plots: bool
+    max_plots: int
+    progress: bool
+    resume: bool
+
+
+def _flag(cfg: dict, key: str, default: bool) -> bool:
+    value = cfg.get(key, default)
+    if not isinstance(value, bool):
+        _fail(key, value, "must be true or false")
+    return value
+
+
+def validate_options(cfg: dict) -> RunOptions:
+    """The run options of ``cfg`` (``progress``, ``resume``, ``chunk_size``, ``plots``, ...)."""
+    chunk = cfg.get("chunk_size")
+    return RunOptions(
+        chunk_size=None if chunk is None else _integer("chunk_size", chunk, minimum=1),
+        plots=_flag(cfg, "plots", True),
+        max_plots=_integer("max_plots", cfg.get("max_plots", 12), minimum=0),
+        progress=_flag(cfg, "progress", True),
+        resume=_flag(cfg, "resume", True),
+    )
+
+
+@dataclass(frozen=True)
+class MonteCarloOptions:
+    """Seeds and statistics of ``experiments/montecarlo.py``."""
+
+    seeds: tuple[int, ...]
+    n_boot: int
+    boot_seed: int
+    confidence: float
+    mc_plots: bool
+
+
+def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
+    """``seed_list`` (explicit seeds) or ``seeds`` (a count: seeds 0..n-1), bootstrap keys."""
+    seed_list = cfg.get("seed_list")
+    if seed_list is not None:
+        if not isinstance(seed_list, list | tuple) or not seed_list:
+            _fail("seed_list", seed_list, "must be a non-empty list of seeds (or null)")
+        seeds = tuple(_integer("seed_list", s, minimum=0) for s in seed_list)
+        if len(set(seeds)) != len(seeds):
+            _fail("seed_list", seed_list, "must not repeat a seed")
+    else:
+        seeds = tuple(range(_integer("seeds", cfg.get("seeds"), minimum=1)))
+    for s in seeds:
+        if s > MAX_SEED:
+            _fail("seed_list" if seed_list is not None else "seeds", s, f"must be <= {MAX_SEED}")
+    confidence = _number("confidence", cfg.get("confidence", 0.95), positive=True)
+    if confidence >= 1:
+        _fail("confidence", confidence, "must be in (0, 1)")
+    return MonteCarloOptions(
+        seeds=seeds,
+        n_boot=_integer("n_boot", cfg.get("n_boot", 2000), minimum=1),
+        boot_seed=_integer("boot_seed", cfg.get("boot_seed", 0), minimum=0),
+        confidence=confidence,
+        mc_plots=_flag(cfg, "mc_plots", True),
+    )

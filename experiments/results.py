@@ -3,38 +3,15 @@
 from __future__ import annotations
 
 import csv
-import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from experiments.build import StudyPoint
-from jaxugv import STATUS_NAMES
+from jaxugv import STATUS_NAMES, store
+from jaxugv.store import CSV_COLUMNS
 
-COLUMNS = (
-    "scenario",
-    "gamma",
-    "apf_radius",
-    "apf_intensity",
-    "seed",
-    "agent",
-    "err_x",
-    "err_v",
-    "err_theta",
-    "consumption",
-    "min_distance",
-    "status",
-    "study",
-    "point",
-    "consumption_time",
-    "close_samples",
-    "discrepancy",
-    "newton_iters_max",
-    "newton_iters_mean",
-    "residual_max",
-)
+COLUMNS = CSV_COLUMNS  # SPEC §9's columns first (defined with the results store)
 _COORDINATES = (
     "scenario",
     "gamma",
@@ -71,26 +48,9 @@ def metrics_rows(points: list[StudyPoint], metrics: dict[str, np.ndarray]) -> li
     return rows
 
 
-def _format(value) -> str:
-    if isinstance(value, float):
-        return "inf" if math.isinf(value) and value > 0 else repr(value)
-    return str(value)
-
-
 def write_csv(path: Path, rows: list[dict]) -> None:
     """Write ``rows`` to ``path`` atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-            writer.writeheader()
-            for row in rows:
-                writer.writerow({k: _format(row[k]) for k in COLUMNS})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    store.write_csv(path, rows, COLUMNS)
 
 
 def read_csv(path: Path) -> list[dict]:

@@ -25,6 +25,7 @@ from jaxugv.rollout import ScenarioParams as ScenarioParams  # noqa: E402
 from jaxugv.rollout import Trajectory as Trajectory  # noqa: E402
 from jaxugv.rollout import simulate as simulate  # noqa: E402
 from jaxugv.rollout import simulate_batch as simulate_batch  # noqa: E402
+from jaxugv.store import load as load  # noqa: E402
 from jaxugv.study import run_chunked as run_chunked  # noqa: E402
 
 __version__ = "0.1.0"

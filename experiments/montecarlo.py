@@ -1,0 +1,109 @@
+"""``python experiments/montecarlo.py [KEY=VALUE ...]``: the study grid over many disturbance seeds.
+
+``seeds=n`` (seeds ``0..n-1``) or ``seed_list=[...]`` becomes the ``seed`` axis of the study of
+:mod:`experiments.run` (metrics-only, chunked through the results store, so a rerun with
+``hydra.run.dir=DIR`` resumes). Writes, besides ``metrics.csv`` and ``results.npz``,
+``montecarlo.csv`` (statistics per point, agent and metric across seeds, diverged runs excluded
+and counted: :mod:`jaxugv.montecarlo`) and figures against gamma (:mod:`jaxugv.mc_plots`).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+from experiments import run as run_study  # noqa: E402
+from experiments.config import ConfigError, validate_montecarlo  # noqa: E402
+from jaxugv import DIVERGED, store  # noqa: E402
+from jaxugv.montecarlo import MC_COLUMNS, statistics_table  # noqa: E402
+from jaxugv.store import StudyResults  # noqa: E402
+
+log = logging.getLogger(__name__)
+FIGURE_METRICS = ("err_x", "err_v", "err_theta", "consumption")
+
+
+def run(cfg: dict, out_dir: Path) -> dict:
+    """Validate ``cfg``, run the grid over the seeds, write ``montecarlo.csv`` and figures."""
+    mc = validate_montecarlo(cfg)  # before anything is compiled (the study keys: in run)
+    study_cfg = dict(cfg, seed=list(mc.seeds), plots=False)
+    result = run_study.run(study_cfg, out_dir)
+    table = statistics_table(
+        result["results"], n_boot=mc.n_boot, confidence=mc.confidence, boot_seed=mc.boot_seed
+    )
+    store.write_csv(Path(out_dir) / "montecarlo.csv", table, MC_COLUMNS)
+    lanes = result["results"].take(result["lanes"])  # each distinct run once
+    diverged = np.any(lanes.metrics["status"] == DIVERGED, axis=1)
+    log.info(
+        "%d seeds: statistics of %d points x %d agents in montecarlo.csv; %d of %d runs diverged "
+        "(excluded from the statistics, counted in n_diverged)",
+        len(mc.seeds),
+        len({(r["scenario"], r["gamma"], r["apf_radius"], r["apf_intensity"]) for r in table}),
+        lanes.n_agents,
+        int(diverged.sum()),
+        lanes.n_points,
+    )
+    if mc.mc_plots:
+        write_figures(Path(out_dir), lanes)
+    return {**result, "table": table, "montecarlo": mc}
+
+
+def _abs_valid(results: StudyResults, metric: str) -> np.ndarray:
+    ok = results.metrics["status"] != DIVERGED
+    return (
+        np.abs(results.metrics[metric][ok])
+        if metric.startswith("err")
+        else results.metrics[metric][ok]
+    )
+
+
+def write_figures(out_dir: Path, lanes: StudyResults) -> None:
+    """Distributions (pooled over seeds, agents, APF settings) and failure rate against gamma."""
+    from jaxugv import mc_plots
+
+    robust = lanes.select(scenario="robust")
+    gammas = sorted(set(robust.coords["gamma"].tolist()))
+    per_gamma = [robust.select(gamma=g) for g in gammas]
+    plain = {s: lanes.select(scenario=s) for s in ("nominal", "ideal")}
+    plain = {s: r for s, r in plain.items() if r.n_points}
+    for metric in FIGURE_METRICS:
+        name = f"|{metric}|" if metric.startswith("err") else metric
+        fig = mc_plots.plot_distribution_vs_gamma(
+            gammas,
+            [_abs_valid(r, metric) for r in per_gamma],
+            name,
+            baselines={s: _abs_valid(r, metric) for s, r in plain.items()},
+            title=f"{name}: robust NMPC across seeds (diverged runs excluded)",
+        )
+        mc_plots.save(fig, out_dir / f"mc_{metric}_vs_gamma.png")
+    if gammas:
+        rates = {"robust": [np.mean(np.any(r.metrics["status"] == DIVERGED, 1)) for r in per_gamma]}
+        mc_plots.save(mc_plots.plot_failure_rate(gammas, rates), out_dir / "mc_failure_rate.png")
+
+
+@hydra.main(config_path="../conf", config_name="montecarlo", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    try:
+        run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    except ConfigError as err:
+        log.error("%s", err)
+        raise SystemExit(f"config error: {err}") from None
+    except store.StoreError as err:
+        log.error("%s", err)
+        raise SystemExit(f"results store: {err}") from None
+    except KeyboardInterrupt:
+        log.error(
+            "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
+        )
+        raise SystemExit(130) from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,398 @@
+"""Results store of a study run directory: chunk files, manifest, labeled results, reload, merge.
+
+A run directory holds::
+
+    study.json               manifest: fingerprint, the fingerprinted config, axes, points,
+                             number of agents and lanes, chunk size
+    chunks/chunk_00000.npz   metrics {name: [lanes, N]} of one finished chunk of the computed
+                             lanes (plus its lane indices), each written atomically
+    results.npz              every metric [point, agent], coordinates [point], solver health [point]
+    metrics.csv              the tidy table of SPEC §9 (one row per point and agent)
+
+Every file is written to a temporary name in its folder and renamed (``os.replace``), so an
+interrupted study leaves only whole files: rerun it in the same directory and the finished chunks
+are read back instead of recomputed (:class:`RunStore`). The fingerprint (sha256 of the canonical
+JSON of what determines the results) guards against resuming a different study. :func:`load`
+reads a run back as :class:`StudyResults`; :func:`merge` joins runs (hydra multirun jobs).
+Missing coordinates are stored as ``seed = -1`` and ``apf_radius = apf_intensity = nan``.
+Only numpy and json: no pickles (``allow_pickle=False`` everywhere).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jaxugv._types import STATUS_NAMES
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "study.json"
+RESULTS = "results.npz"
+CHUNKS = "chunks"
+CSV_NAME = "metrics.csv"
+FORMAT_VERSION = 1
+#: Columns of ``metrics.csv``: SPEC §9's first, then identification and solver health.
+CSV_COLUMNS = (
+    "scenario",
+    "gamma",
+    "apf_radius",
+    "apf_intensity",
+    "seed",
+    "agent",
+    "err_x",
+    "err_v",
+    "err_theta",
+    "consumption",
+    "min_distance",
+    "status",
+    "study",
+    "point",
+    "consumption_time",
+    "close_samples",
+    "discrepancy",
+    "newton_iters_max",
+    "newton_iters_mean",
+    "residual_max",
+)
+_AXES = ("scenario", "gamma", "seed", "apf_radius", "apf_intensity")
+
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+class StoreError(ValueError):
+    """A run directory cannot be used as asked (another study, unreadable or inconsistent files)."""
+
+
+# ------------------------------------------------------------------ atomic files, fingerprint
+def atomic_write(path: Path, write: Callable, *, binary: bool = True) -> None:
+    """Call ``write(file)`` on a temp file beside ``path``, then rename it onto ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as fh:
+            write(fh)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def canonical_json(obj) -> str:
+    """Key-sorted compact JSON (tuples as lists, ``inf`` as ``Infinity``)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True)
+
+
+def fingerprint(config: dict) -> str:
+    """sha256 of :func:`canonical_json` of ``config`` (what determines the results)."""
+    return hashlib.sha256(canonical_json(config).encode()).hexdigest()
+
+
+def chunk_lanes(n_lanes: int, chunk_size: int | None) -> int:
+    """Lanes per chunk: at most ``chunk_size``, balanced so the padded last chunk wastes little.
+
+    ``run_chunked`` pads the last chunk by repeating lanes (one compiled shape), so 72 lanes in
+    chunks of 64 would compute 128; balanced, they are two chunks of 36.
+    """
+    if chunk_size is None or chunk_size >= n_lanes:
+        return max(1, n_lanes)
+    n_chunks = math.ceil(n_lanes / chunk_size)
+    return math.ceil(n_lanes / n_chunks)
+
+
+def _diff(old, new, prefix="") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys = sorted(set(old) | set(new))
+        return sum((_diff(old.get(k), new.get(k), f"{prefix}{k}.") for k in keys), [])
+    return [] if canonical_json(old) == canonical_json(new) else [prefix.rstrip(".")]
+
+
+# ------------------------------------------------------------------ chunk store (resume)
+class RunStore:
+    """The chunk files and manifest of one run directory.
+
+    ``manifest`` must hold ``config`` (the fingerprinted dict), ``n_lanes`` and ``chunk_size``;
+    the fingerprint is added. An existing manifest with the same fingerprint is resumed (its
+    finished chunks are served by :meth:`skip`); another fingerprint raises :class:`StoreError`
+    naming the keys that differ, unless ``resume=False``, which discards the old run's files.
+    """
+
+    def __init__(self, run_dir, manifest: dict, *, resume: bool = True):
+        self.run_dir = Path(run_dir)
+        self.chunk_dir = self.run_dir / CHUNKS
+        self.manifest = dict(manifest, version=FORMAT_VERSION)
+        self.manifest["fingerprint"] = fingerprint(manifest["config"])
+        self.n_lanes = int(manifest["n_lanes"])
+        self.chunk_size = int(manifest["chunk_size"])
+        self.n_chunks = math.ceil(self.n_lanes / self.chunk_size)
+        self.resumed: list[int] = []
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        old = _read_manifest(self.run_dir)
+        if old is not None and resume and old.get("fingerprint") != self.manifest["fingerprint"]:
+            keys = _diff(old.get("config"), manifest["config"]) or ["(format)"]
+            was, now = str(old.get("fingerprint"))[:12], self.manifest["fingerprint"][:12]
+            raise StoreError(
+                f"{self.run_dir} holds another study (fingerprint {was} != {now}; differing: "
+                f"{', '.join(keys)}); "
+                "use a new run directory, or resume=false to discard it"
+            )
+        if old is None or not resume:
+            shutil.rmtree(self.chunk_dir, ignore_errors=True)
+            for name in (RESULTS, CSV_NAME):
+                (self.run_dir / name).unlink(missing_ok=True)
+            atomic_write(
+                self.run_dir / MANIFEST,
+                lambda fh: json.dump(self.manifest, fh, indent=1, allow_nan=True),
+                binary=False,
+            )
+        self.chunk_dir.mkdir(exist_ok=True)
+        for stale in self.chunk_dir.glob(".*.tmp"):  # left by a kill during a write
+            stale.unlink(missing_ok=True)
+
+    def lanes(self, index: int) -> np.ndarray:
+        """The lane indices of chunk ``index``."""
+        start = index * self.chunk_size
+        return np.arange(start, min(start + self.chunk_size, self.n_lanes))
+
+    def chunk_path(self, index: int) -> Path:
+        return self.chunk_dir / f"chunk_{index:05d}.npz"
+
+    def save(self, index: int, lanes: np.ndarray, metrics: dict) -> None:
+        """``on_chunk`` of ``run_chunked``: write the chunk's metrics atomically."""
+        arrays = {f"metric__{k}": np.asarray(v) for k, v in metrics.items()}
+        path = self.chunk_path(index)
+        atomic_write(path, lambda fh: np.savez(fh, lanes=np.asarray(lanes), **arrays))
+
+    def skip(self, index: int) -> dict | None:
+        """``skip`` of ``run_chunked``: the stored metrics of a finished chunk, else None."""
+        path = self.chunk_path(index)
+        if not path.exists():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                lanes = data["lanes"]
+                metrics = {k[8:]: data[k] for k in data.files if k.startswith("metric__")}
+        except Exception as err:  # an unreadable file is recomputed, not trusted
+            log.warning("chunk %d unreadable (%s): recomputing it", index, err)
+            return None
+        if not np.array_equal(lanes, self.lanes(index)):
+            log.warning("chunk %d holds other lanes: recomputing it", index)
+            return None
+        self.resumed.append(index)
+        return metrics
+
+    def finished(self) -> list[int]:
+        """Indices of the chunks on disk."""
+        return sorted(int(p.stem[6:]) for p in self.chunk_dir.glob("chunk_*.npz"))
+
+
+def _read_manifest(run_dir: Path) -> dict | None:
+    path = Path(run_dir) / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise StoreError(f"{path} is not a readable manifest: {err}") from None
+
+
+# ------------------------------------------------------------------ labeled results
+@dataclass(frozen=True)
+class StudyResults:
+    """Labeled results of a study: ``coords {name: [P]}``, ``metrics {name: [P, N]}``.
+
+    Coordinates: ``scenario, gamma, seed, apf_radius, apf_intensity, study, point`` (plus ``run``
+    after :func:`merge`); ``seed = -1`` and ``nan`` APF values mean "none". ``axes`` holds the
+    study's axis values when known (from the manifest).
+    """
+
+    coords: dict[str, np.ndarray]
+    metrics: dict[str, np.ndarray]
+    axes: dict[str, list] = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        return int(np.shape(self.metrics["status"])[0])
+
+    @property
+    def n_agents(self) -> int:
+        return int(np.shape(self.metrics["status"])[1])
+
+    @property
+    def health(self) -> dict[str, np.ndarray]:
+        """Per-point solver health ``[P]``: worst over the agents (mean for the mean)."""
+        m = self.metrics
+        return {
+            "newton_iters_max": np.max(m["newton_iters_max"], axis=1),
+            "newton_iters_mean": np.mean(m["newton_iters_mean"], axis=1),
+            "residual_max": np.max(m["residual_max"], axis=1),
+            "status": np.max(m["status"], axis=1),
+        }
+
+    @property
+    def points(self) -> list[dict]:
+        """The coordinates of every point as plain values (``None`` where missing)."""
+        return [{k: _plain(k, v[i]) for k, v in self.coords.items()} for i in range(self.n_points)]
+
+    def mask(self, **where) -> np.ndarray:
+        """Boolean ``[P]``: points whose coordinates equal ``where`` (``None``: missing)."""
+        keep = np.ones(self.n_points, dtype=bool)
+        for key, value in where.items():
+            if key not in self.coords:
+                raise KeyError(f"unknown coordinate {key!r}; have {', '.join(self.coords)}")
+            c = self.coords[key]
+            if value is None:
+                keep &= (c == -1) if c.dtype.kind in "iu" else np.isnan(c)
+            else:
+                keep &= c == value
+        return keep
+
+    def take(self, indices) -> StudyResults:
+        """The points ``indices`` (an index array or a boolean mask ``[P]``)."""
+        return StudyResults(
+            {k: v[indices] for k, v in self.coords.items()},
+            {k: v[indices] for k, v in self.metrics.items()},
+            self.axes,
+        )
+
+    def select(self, **where) -> StudyResults:
+        """The points whose coordinates equal ``where``, e.g. ``select(scenario="robust")``."""
+        return self.take(self.mask(**where))
+
+    def to_rows(self) -> list[dict]:
+        """Tidy rows (one per point and agent) with the values of ``metrics.csv``."""
+        rows = []
+        for p, point in enumerate(self.points):
+            for agent in range(self.n_agents):
+                row = {
+                    "scenario": point["scenario"],
+                    "gamma": point["gamma"],
+                    "apf_radius": "" if point["apf_radius"] is None else point["apf_radius"],
+                    "apf_intensity": ""
+                    if point["apf_intensity"] is None
+                    else point["apf_intensity"],
+                    "seed": "" if point["seed"] is None else point["seed"],
+                    "agent": agent,
+                    **{k: v for k, v in point.items() if k not in _AXES},
+                    "status": STATUS_NAMES[int(self.metrics["status"][p, agent])],
+                }
+                for k, v in self.metrics.items():
+                    if k != "status":
+                        row[k] = float(v[p, agent])
+                rows.append(row)
+        return rows
+
+
+def _plain(name: str, value):
+    if isinstance(value, np.str_ | str):
+        return str(value)
+    if np.issubdtype(type(value), np.integer):
+        return None if name == "seed" and value == -1 else int(value)
+    value = float(value)
+    return None if math.isnan(value) else value
+
+
+def write_results(run_dir, results: StudyResults) -> Path:
+    """Write ``results.npz`` atomically: ``coord__*``, ``metric__*``, ``health__*`` arrays."""
+    arrays = {f"coord__{k}": np.asarray(v) for k, v in results.coords.items()}
+    arrays.update({f"metric__{k}": np.asarray(v) for k, v in results.metrics.items()})
+    arrays.update({f"health__{k}": v for k, v in results.health.items()})
+    arrays["axes"] = np.asarray(canonical_json(results.axes))
+    path = Path(run_dir) / RESULTS
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    return path
+
+
+def load(run_dir) -> StudyResults:
+    """Read a run directory's ``results.npz`` back as :class:`StudyResults`."""
+    path = Path(run_dir) / RESULTS
+    if not path.exists():
+        raise StoreError(f"{path} not found: the study in {run_dir} has not finished")
+    with np.load(path, allow_pickle=False) as data:
+        coords = {k[7:]: data[k] for k in data.files if k.startswith("coord__")}
+        metrics = {k[8:]: data[k] for k in data.files if k.startswith("metric__")}
+        axes = json.loads(str(data["axes"])) if "axes" in data.files else {}
+    return StudyResults(coords, metrics, axes)
+
+
+def merge(run_dirs: Iterable) -> StudyResults:
+    """Join finished runs (e.g. the jobs of a hydra multirun) into one :class:`StudyResults`.
+
+    Points are concatenated in the given order and renumbered (``point``); the coordinate
+    ``run`` tells which directory each came from. The runs must share agents and metrics.
+    """
+    parts = [load(d) for d in run_dirs]
+    if not parts:
+        raise StoreError("merge: no run directories given")
+    for d, part in zip(run_dirs, parts):
+        if part.n_agents != parts[0].n_agents or set(part.metrics) != set(parts[0].metrics):
+            raise StoreError(
+                f"merge: {d} has {part.n_agents} agents / metrics {sorted(part.metrics)}, "
+                f"the first run {parts[0].n_agents} / {sorted(parts[0].metrics)}"
+            )
+    names = [k for k in parts[0].coords if k not in ("point", "run")]
+    coords = {k: np.concatenate([p.coords[k] for p in parts]) for k in names}
+    coords["point"] = np.arange(sum(p.n_points for p in parts), dtype=np.int64)
+    coords["run"] = np.concatenate([np.full(p.n_points, i, np.int64) for i, p in enumerate(parts)])
+    metrics = {k: np.concatenate([p.metrics[k] for p in parts]) for k in parts[0].metrics}
+    axes: dict[str, list] = {}
+    for part in parts:
+        for k, values in part.axes.items():
+            axes.setdefault(k, [])
+            axes[k] += [v for v in values if v not in axes[k]]
+    return StudyResults(coords, metrics, axes)
+
+
+# ------------------------------------------------------------------ csv
+def _format(value) -> str:
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) and value > 0 else repr(value)
+    return str(value)
+
+
+def write_csv(path, rows: list[dict], columns=CSV_COLUMNS) -> None:
+    """Write ``rows`` (their ``columns``) to ``path`` atomically."""
+
+    def write(fh):
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _format(row[k]) for k in columns})
+
+    atomic_write(Path(path), write, binary=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m jaxugv.store merge OUT_DIR RUN_DIR...``: merged results.npz and metrics.csv."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) < 3 or argv[0] != "merge":
+        print(main.__doc__, file=sys.stderr)
+        return 2
+    out = Path(argv[1])
+    out.mkdir(parents=True, exist_ok=True)
+    merged = merge(argv[2:])
+    write_results(out, merged)
+    write_csv(out / CSV_NAME, merged.to_rows())
+    print(
+        f"merged {len(argv) - 2} runs: {merged.n_points} points x {merged.n_agents} agents -> {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
