@@ -20,6 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hydra  # noqa: E402
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
@@ -86,7 +87,8 @@ def run(cfg: dict, out_dir: Path) -> dict:
     first, inverse = unique_points(points)
     problem = make_problem(study)
     params = stack_params([point_params(study, points[i]) for i in first])
-    chunk = store.chunk_lanes(len(first), opts.chunk_size)
+    # run_chunked shards each chunk over the local devices: a multiple of their count
+    chunk = store.chunk_lanes(len(first), opts.chunk_size, jax.local_device_count())
     run_store = store.RunStore(out_dir, _manifest(study, points, first, chunk), resume=opts.resume)
     progress = Progress(
         run_store.n_chunks,

@@ -103,16 +103,20 @@ def fingerprint(config: dict) -> str:
     return hashlib.sha256(canonical_json(config).encode()).hexdigest()
 
 
-def chunk_lanes(n_lanes: int, chunk_size: int | None) -> int:
-    """Lanes per chunk: at most ``chunk_size``, balanced so the padded last chunk wastes little.
+def chunk_lanes(n_lanes: int, chunk_size: int | None, multiple: int = 1) -> int:
+    """Lanes per chunk: about ``chunk_size`` at most, balanced so the padded last chunk wastes
+    little, rounded up to a multiple of ``multiple`` (the device count ``run_chunked`` shards
+    over; it rounds the same way, so chunk ``i`` holds lanes ``i*k .. (i+1)*k - 1`` here and there).
 
     ``run_chunked`` pads the last chunk by repeating lanes (one compiled shape), so 72 lanes in
     chunks of 64 would compute 128; balanced, they are two chunks of 36.
     """
+    n_lanes = max(1, int(n_lanes))
     if chunk_size is None or chunk_size >= n_lanes:
-        return max(1, n_lanes)
-    n_chunks = math.ceil(n_lanes / chunk_size)
-    return math.ceil(n_lanes / n_chunks)
+        k = n_lanes
+    else:
+        k = math.ceil(n_lanes / math.ceil(n_lanes / chunk_size))
+    return math.ceil(k / multiple) * multiple
 
 
 def _diff(old, new, prefix="") -> list[str]:
