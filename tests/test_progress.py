@@ -1,0 +1,81 @@
+"""Progress reporter: rate, ETA and formatting on a fake clock; TTY-only terminal line; logging."""
+
+import io
+import logging
+
+import pytest
+
+from jaxugv.progress import Progress, format_duration
+
+
+class FakeClock:
+    def __init__(self, t=100.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+class Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_format_duration():
+    assert format_duration(0.4) == "0s"
+    assert format_duration(59.4) == "59s"
+    assert format_duration(65) == "1m05s"
+    assert format_duration(3600 + 2 * 60 + 29) == "1h02m"
+    assert format_duration(float("nan")) == "?"
+    assert format_duration(float("inf")) == "?"
+
+
+def test_rate_and_eta_exclude_the_compile_of_the_first_chunk(caplog):
+    clock = FakeClock()
+    p = Progress(5, steps_per_lane=6 * 4000, clock=clock, log=logging.getLogger("t.progress"))
+    assert p.eta != p.eta  # unknown before the first chunk
+    with caplog.at_level(logging.INFO, logger="t.progress"):
+        clock.t += 30.0  # first chunk: 20 s of compile + 10 s of work
+        p(0, range(10))
+        assert p.eta == pytest.approx(4 * 30.0)  # only the first chunk to go by
+        clock.t += 10.0
+        p(1, range(10))
+        clock.t += 12.0
+        p(2, range(10))
+    # 30 lanes x 24000 UGV-steps in 52 s; ETA: 2 chunks left x mean(10, 12) s
+    assert p.rate == pytest.approx(30 * 24000 / 52.0)
+    assert p.eta == pytest.approx(2 * 11.0)
+    assert p.line() == "chunk 3/5 (60%) | 1.38e+04 UGV-steps/s | elapsed 52s | ETA 22s"
+    assert [r.getMessage() for r in caplog.records][-1] == p.line()
+    assert len(caplog.records) == 3
+
+
+def test_resumed_chunks_count_as_done_but_not_in_the_rate():
+    clock = FakeClock()
+    p = Progress(4, steps_per_lane=100, clock=clock, log=None)
+    p.skipped(0)
+    p.skipped(1)
+    clock.t += 8.0
+    p(2, range(3))
+    assert p.done == 3 and p.rate == pytest.approx(3 * 100 / 8.0)
+    assert p.eta == pytest.approx(8.0)
+    assert "chunk 3/4 (75%) (2 resumed)" in p.line()
+
+
+def test_terminal_line_only_on_a_tty_and_quiet_when_disabled(caplog):
+    clock = FakeClock()
+    tty, pipe = Terminal(), io.StringIO()
+    on_tty = Progress(2, 1, clock=clock, stream=tty, log=None)
+    on_pipe = Progress(2, 1, clock=clock, stream=pipe, log=None)
+    with caplog.at_level(logging.INFO):
+        off = Progress(2, 1, clock=clock, stream=Terminal(), enabled=False)
+        for p in (on_tty, on_pipe, off):
+            clock.t += 1.0
+            p(0, [0])
+            clock.t += 1.0
+            p(1, [1])
+    assert pipe.getvalue() == "" and off.stream is None
+    assert not [r for r in caplog.records if r.name == "jaxugv.progress"]
+    text = tty.getvalue()
+    assert text.count("\r") == 2 and text.endswith("\n") and text.count("\n") == 1  # redrawn
+    assert "chunk 2/2 (100%)" in text.split("\r")[-1]
