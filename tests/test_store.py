@@ -32,20 +32,16 @@ def _cfg(**kw):
 
 @pytest.fixture
 def count_calls(monkeypatch):
-    """Widths of the compiled chunk calls ``run_chunked`` makes (via ``study.compiled_batch``)."""
+    """Widths of the chunks ``run_chunked`` computes (it gathers each one with ``take_lanes``
+    right before its compiled call; a skipped chunk is never gathered)."""
     calls = []
-    original = study.compiled_batch
+    original = study.take_lanes
 
-    def counted(*args, **kwargs):
-        fn = original(*args, **kwargs)
+    def counted(params, lanes):
+        calls.append(len(lanes))
+        return original(params, lanes)
 
-        def call(params):
-            calls.append(study.batch_size(params))
-            return fn(params)
-
-        return call
-
-    monkeypatch.setattr(study, "compiled_batch", counted)
+    monkeypatch.setattr(study, "take_lanes", counted)
     return calls
 
 
