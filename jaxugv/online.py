@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -123,6 +124,19 @@ def summarise_online(
     return finalize(m, params, saturation_tail)
 
 
+def _fold_step(problem: Problem, params: ScenarioParams, safety_radius):
+    """One closed-loop sample folded into the metrics: ``((state, m), _) -> ((state, m), log)``."""
+    step, loop_init = closed_loop(problem, params)
+
+    def fold(carry, _):
+        state, m = carry
+        state, log = step(state, None)
+        return (state, update(m, log, params.u_max, safety_radius)), log
+
+    m0 = init(problem.n_agents, params.R.shape[-1], params.s0.dtype)
+    return fold, (loop_init, m0)
+
+
 def simulate_metrics(
     problem: Problem,
     params: ScenarioParams,
@@ -130,13 +144,42 @@ def simulate_metrics(
     safety_radius: float = 0.5,
 ) -> dict:
     """Closed loop of one scenario returning only its metrics ``{name: [N]}`` (no trajectory)."""
-    step, loop_init = closed_loop(problem, params)
-
-    def fold(carry, _):
-        state, m = carry
-        state, log = step(state, None)
-        return (state, update(m, log, params.u_max, safety_radius)), None
-
-    m0 = init(problem.n_agents, params.R.shape[-1], params.s0.dtype)
-    (_, m), _ = lax.scan(fold, (loop_init, m0), None, length=problem.n_steps + 1)
+    fold, carry = _fold_step(problem, params, safety_radius)
+    no_log = lambda carry, x: (fold(carry, x)[0], None)
+    (_, m), _ = lax.scan(no_log, carry, None, length=problem.n_steps + 1)
     return finalize(m, params, saturation_tail)
+
+
+def simulate_recorded(
+    problem: Problem,
+    params: ScenarioParams,
+    every: int = 1,
+    saturation_tail: int = 100,
+    safety_radius: float = 0.5,
+) -> tuple[dict, Trajectory]:
+    """Metrics of every sample and the trajectory recorded at samples ``0, every, 2 every, ...``.
+
+    Memory is ``O(T / every)``: the scan runs in groups of ``every`` samples and keeps only the
+    first log of each group (a remainder group when ``every`` does not divide ``T = n_steps +
+    1``). ``every = 1`` is :func:`jaxugv.simulate` plus :func:`jaxugv.summarise`, in one pass.
+    """
+    if every < 1:
+        raise ValueError(f"every = {every!r}: must be >= 1")
+    fold, carry = _fold_step(problem, params, safety_radius)
+    n_samples = problem.n_steps + 1
+
+    def group(length):
+        def run(carry, _):
+            carry, first = fold(carry, None)
+            no_log = lambda c, x: (fold(c, x)[0], None)
+            carry, _ = lax.scan(no_log, carry, None, length=length - 1)
+            return carry, first
+
+        return run
+
+    n_groups, rest = divmod(n_samples, every)
+    carry, logs = lax.scan(group(every), carry, None, length=n_groups)
+    if rest:
+        carry, last = group(rest)(carry, None)
+        logs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), logs, last)
+    return finalize(carry[1], params, saturation_tail), logs

@@ -1,46 +1,85 @@
-"""Memory-bounded execution of a batch of scenarios: chunks of one compiled shape.
+"""Memory-bounded, sharded execution of a batch of scenarios: chunks of one compiled shape.
 
 :func:`run_chunked` splits the leading batch axis ``B`` into chunks of ``chunk_size`` lanes (the
 last one padded by repeating its last lane, so every chunk has the same shape and the function
-compiles once), runs each chunk as one ``jit(vmap(...))`` call, and hands every finished chunk to
-``on_chunk`` (to store it, report progress) before the next one starts. In ``metrics_only`` mode
-the lanes run :func:`jaxugv.online.simulate_metrics`: nothing of size ``T`` is kept, so peak
-memory is bounded by the chunk, whatever the grid size. Lanes are independent, so results do not
-depend on the chunk size (tested).
+compiles once), runs each chunk as one compiled ``vmap`` over lanes, and hands every finished
+chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
+
+- **Metrics-only** (default): lanes run :func:`jaxugv.online.simulate_metrics`; nothing of size
+  ``T`` is kept, so peak memory is bounded by the chunk, whatever the grid size.
+- **Trajectories** (``metrics_only=False``): :func:`jaxugv.online.simulate_recorded` keeps every
+  ``record_every``-th sample (memory ``O(T / record_every)``); metrics still see every sample.
+- **Devices**: a chunk is split over ``devices`` local devices (default: all) with
+  ``jax.shard_map``; each device runs its lanes' loops independently (no collective inside the
+  loop). The chunk is padded to a multiple of the device count. On this 2-core CPU, run with
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
+  runs the vmapped loop on one thread); the same code shards over GPUs.
+
+Lanes are independent, so results do not depend on the chunk size or the device count (tested;
+Broyden iteration counts may differ by one where a residual sits at the tolerance, see
+:func:`jaxugv.pmp.solve_shooting`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
-from jaxugv.metrics import summarise
-from jaxugv.online import simulate_metrics
-from jaxugv.rollout import Problem, ScenarioParams, simulate
+from jaxugv.online import simulate_metrics, simulate_recorded
+from jaxugv.rollout import Problem, ScenarioParams
+
+LANES = "lanes"  # mesh axis the batch is sharded over
 
 
 def _axes(shared: tuple[bool, ...]) -> ScenarioParams:
     return ScenarioParams(*(None if is_shared else 0 for is_shared in shared))
 
 
-@partial(jax.jit, static_argnums=(0, 2, 3, 4))
-def _metrics_batch(problem, params, shared, saturation_tail, safety_radius):
-    one = partial(
-        simulate_metrics, problem, saturation_tail=saturation_tail, safety_radius=safety_radius
+@lru_cache(maxsize=64)
+def compiled_batch(
+    problem: Problem,
+    shared: tuple[bool, ...],
+    n_devices: int,
+    metrics_only: bool = True,
+    record_every: int = 1,
+    saturation_tail: int = 100,
+    safety_radius: float = 0.5,
+):
+    """The jitted chunk function ``params [C, ...] -> metrics`` (or ``(metrics, traj)``).
+
+    Cached per static configuration: every chunk of every call with the same structure reuses
+    one compiled executable (values never recompile).
+    """
+    if metrics_only:
+        one = partial(
+            simulate_metrics, problem, saturation_tail=saturation_tail, safety_radius=safety_radius
+        )
+    else:
+        one = partial(
+            simulate_recorded,
+            problem,
+            every=record_every,
+            saturation_tail=saturation_tail,
+            safety_radius=safety_radius,
+        )
+    batch = jax.vmap(one, in_axes=(_axes(shared),))
+    if n_devices == 1:
+        return jax.jit(batch)
+    mesh = jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
+    specs = ScenarioParams(*(P() if is_shared else P(LANES) for is_shared in shared))
+    # check_vma=False: the per-lane while loops carry solver state that starts replicated
+    # (identities, zeros) and becomes lane-varying; every lane is independent by construction.
+    sharded = jax.shard_map(
+        batch, mesh=mesh, in_specs=(specs,), out_specs=P(LANES), check_vma=False
     )
-    return jax.vmap(one, in_axes=(_axes(shared),))(params)
-
-
-@partial(jax.jit, static_argnums=(0, 2, 3, 4))
-def _full_batch(problem, params, shared, saturation_tail, safety_radius):
-    def one(p):
-        traj = simulate(problem, p)
-        return traj, summarise(traj, p, saturation_tail, safety_radius)
-
-    return jax.vmap(one, in_axes=(_axes(shared),))(params)
+    shardings = ScenarioParams(*(NamedSharding(mesh, s) for s in specs))
+    run = jax.jit(sharded)
+    return lambda params: run(jax.device_put(params, shardings))
 
 
 def batch_size(params: ScenarioParams) -> int:
@@ -55,14 +94,33 @@ def take_lanes(params: ScenarioParams, lanes: np.ndarray) -> ScenarioParams:
     )
 
 
+def device_count(devices: int | None = None) -> int:
+    """Local devices to shard over: ``devices`` (checked) or all of them."""
+    available = jax.local_device_count()
+    if devices is None:
+        return available
+    if isinstance(devices, bool) or not isinstance(devices, int) or not 1 <= devices <= available:
+        raise ValueError(f"devices = {devices!r}: expected an integer in 1..{available}")
+    return devices
+
+
+def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:
+    """Lanes per compiled call: ``chunk_size`` (or all lanes), at most ``n_lanes``, rounded up to
+    a multiple of the device count."""
+    chunk = n_lanes if chunk_size is None else max(1, min(int(chunk_size), n_lanes))
+    return -(-chunk // n_devices) * n_devices
+
+
 def run_chunked(
     problem: Problem,
     params: ScenarioParams,
     *,
     chunk_size: int | None = None,
     metrics_only: bool = True,
+    record_every: int = 1,
     saturation_tail: int = 100,
     safety_radius: float = 0.5,
+    devices: int | None = None,
     on_chunk: Callable[[int, np.ndarray, dict], None] | None = None,
     skip: Callable[[int], dict | None] | None = None,
 ):
@@ -70,11 +128,16 @@ def run_chunked(
 
     ``on_chunk(index, lanes, metrics)`` is called after each chunk with numpy metrics of its
     real lanes. ``skip(index)`` may return the metrics of a chunk finished earlier (resume):
-    that chunk is not recomputed. Trajectories (``metrics_only=False``) are gathered on the host.
+    that chunk is not recomputed. Trajectories (``metrics_only=False``, recorded every
+    ``record_every`` samples) are gathered on the host.
     """
     n = batch_size(params)
-    chunk = n if chunk_size is None else max(1, min(int(chunk_size), n))
+    n_devices = device_count(devices)
+    chunk = chunk_plan(n, chunk_size, n_devices)
     shared = tuple(isinstance(f, int | float) for f in params)
+    fn = compiled_batch(
+        problem, shared, n_devices, metrics_only, record_every, saturation_tail, safety_radius
+    )
     metrics, trajs = [], []
     for index, start in enumerate(range(0, n, chunk)):
         lanes = np.arange(start, min(start + chunk, n))
@@ -83,11 +146,9 @@ def run_chunked(
             metrics.append(done)
             continue
         padded = np.concatenate([lanes, np.full(chunk - len(lanes), lanes[-1])])
-        sub = take_lanes(params, padded)
-        if metrics_only:
-            out = _metrics_batch(problem, sub, shared, saturation_tail, safety_radius)
-        else:
-            traj, out = _full_batch(problem, sub, shared, saturation_tail, safety_radius)
+        out = fn(take_lanes(params, padded))
+        if not metrics_only:
+            out, traj = out
             trajs.append(jax.tree.map(lambda a: np.asarray(a)[: len(lanes)], traj))
         out = {k: np.asarray(v)[: len(lanes)] for k, v in jax.device_get(out).items()}
         if on_chunk is not None:

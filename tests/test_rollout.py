@@ -121,9 +121,11 @@ def test_diverged_lane_is_flagged_and_isolated():
     assert int(m["status"][0, 0]) == jaxugv.DIVERGED
     status = np.asarray(batch.status[0, :, 0])
     first = int(np.argmax(status == jaxugv.DIVERGED))
-    # the freeze follows `patience` consecutive failed solves (or one diverged solve) ...
+    # the freeze follows `patience` consecutive failed solves, or the solve at `first` diverged
+    # itself (then it iterated: a lane frozen before `first` takes no step) ...
     before = status[max(first - problem.patience, 0) : first]
-    assert first > 0 and (np.all(before == jaxugv.NOT_CONVERGED) or before[-1] == jaxugv.DIVERGED)
+    solved_at_first = int(batch.iterations[0, first, 0]) > 0
+    assert first > 0 and (np.all(before == jaxugv.NOT_CONVERGED) or solved_at_first)
     # ... and holds the state from then on
     assert np.all(np.asarray(batch.s[0, first:]) == np.asarray(batch.s[0, first]))
     assert np.all(status[first:] == jaxugv.DIVERGED)

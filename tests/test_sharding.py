@@ -1,0 +1,87 @@
+"""Results do not depend on the device count; decimated recording keeps the exact samples."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from conftest import ROOT
+from scenarios import ROBUST_REF, scenario, stack
+
+import jaxugv
+from jaxugv.study import chunk_plan, device_count, run_chunked
+
+W = jaxugv.thesis_disturbance(42)
+
+# Runs in a child process: XLA_FLAGS must be set before JAX starts.
+CHILD = r"""
+import json, sys
+sys.path[:0] = [{root!r}, {tests!r}]
+import jax, numpy as np
+import jaxugv
+from jaxugv.study import run_chunked
+from scenarios import ROBUST_REF, scenario, stack
+W = jaxugv.thesis_disturbance(42)
+lanes = [
+    scenario(2, w=W, master_ref=ROBUST_REF),
+    scenario(2, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF),
+    scenario(2, w=W, inv_gamma=1 / 0.01, master_ref=ROBUST_REF),  # diverges
+    scenario(2, w=jaxugv.thesis_disturbance(7), inv_gamma=1 / 25),
+    scenario(2),
+]
+params = stack(lanes)
+problem = jaxugv.Problem(n_agents=2, n_steps=150)
+out = {{"devices": jax.local_device_count()}}
+for name, devices, chunk in [("one", 1, None), ("two", 2, None), ("two_chunked", 2, 2)]:
+    m, _ = run_chunked(problem, params, devices=devices, chunk_size=chunk)
+    out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
+print(json.dumps(out))
+"""
+
+
+def test_results_are_identical_across_device_counts():
+    code = CHILD.format(root=str(ROOT), tests=str(ROOT / "tests"))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2
+    stable = [0, 1, 3, 4]  # lane 2 diverges: only its status is comparable
+    for name in ("two", "two_chunked"):
+        for key, ref in out["one"].items():
+            got, ref = np.asarray(out[name][key]), np.asarray(ref)
+            assert got.shape == ref.shape == (5, 2), key
+            if key == "status":
+                np.testing.assert_array_equal(got, ref)
+            elif not key.startswith("newton_iters"):  # counts may differ at the tolerance
+                np.testing.assert_allclose(got[stable], ref[stable], rtol=1e-10, atol=1e-10)
+    assert np.all(np.asarray(out["one"]["status"])[2] == jaxugv.DIVERGED)
+
+
+def test_chunk_plan_rounds_up_to_the_device_count():
+    assert chunk_plan(72, None, 2) == 72
+    assert chunk_plan(5, None, 2) == 6
+    assert chunk_plan(5, 3, 2) == 4
+    assert chunk_plan(3, 100, 1) == 3
+    with pytest.raises(ValueError, match="devices = 9"):
+        device_count(9)
+
+
+def test_recording_every_k_samples_keeps_exactly_those_samples():
+    problem = jaxugv.Problem(n_agents=2, n_steps=60)
+    params = stack([scenario(2, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF), scenario(2, w=W)])
+    full_m, full = run_chunked(problem, params, metrics_only=False)
+    assert full.s.shape == (2, 61, 2, 3)
+    for every in (7, 100):
+        m, traj = run_chunked(problem, params, metrics_only=False, record_every=every)
+        kept = np.arange(0, 61, every)
+        assert traj.s.shape == (2, len(kept), 2, 3)
+        for a, b in zip(jax.tree.leaves(traj), jax.tree.leaves(full)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:, kept])
+        for key in full_m:  # the metrics still see every sample
+            np.testing.assert_array_equal(m[key], full_m[key], err_msg=key)
