@@ -30,7 +30,7 @@ from jaxugv._types import DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
 from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
-from jaxugv.pmp import ControllerParams, solve_shooting
+from jaxugv.pmp import ControllerParams, saddle_point, solve_shooting
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
 
 
@@ -143,12 +143,22 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     raise ValueError(f"topology = {problem.topology!r}: expected one of {TOPOLOGIES}")
 
 
-def closed_loop(problem: Problem, params: ScenarioParams, lam_init: Array | None = None):
+def closed_loop(
+    problem: Problem,
+    params: ScenarioParams,
+    lam_init: Array | None = None,
+    differentiable: bool = False,
+):
     """The closed loop of one scenario as ``(step, init)`` for ``lax.scan``.
 
     ``step(state, _) -> (state, log)`` advances one sample and returns its :class:`Trajectory`
     entry (fields without the time axis); :func:`simulate` stacks the logs,
     :func:`jaxugv.online.simulate_metrics` folds them into running metrics instead.
+
+    ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
+    re-attached by the implicit function theorem at the solution (:func:`jaxugv.gradients.
+    implicit_costate`), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*``
+    without differentiating the Newton/Broyden iterations.
     """
     if problem.apf_placement not in (None, *PLACEMENTS):
         raise ValueError(f"apf_placement = {problem.apf_placement!r}: expected one of {PLACEMENTS}")
@@ -163,13 +173,15 @@ def closed_loop(problem: Problem, params: ScenarioParams, lam_init: Array | None
         model=model,
     )
 
-    def solve(s, r, lam, d, fields, jac_inv, active=True):
+    def solve(s, r, lam, d, fields, jac_inv, active=True, controller=None):
         def one(s, r, lam, d, cp, field, jac_inv):
             return solve_shooting(
                 s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active, **options
             )
 
-        return jax.vmap(one)(s, r, lam, d, cps, fields, jac_inv)
+        return jax.vmap(one)(
+            s, r, lam, d, cps if controller is None else controller, fields, jac_inv
+        )
 
     plant = jax.vmap(lambda s, u, d_i: rk4_step(model, s, params.ts, u, params.w, d_i))
 
@@ -201,7 +213,27 @@ def closed_loop(problem: Problem, params: ScenarioParams, lam_init: Array | None
         force, d_pred, d_plant, fields = exogenous(state.s)
         guess = state.jac_inv if problem.method == "broyden" else None
         lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
-        sol = solve(state.s, ref, lam_guess, d_pred, fields, guess, state.alive)
+        if differentiable:
+            from jaxugv.gradients import implicit_costate  # (imports rollout: no cycle at load)
+
+            sg = lax.stop_gradient
+            sol = solve(
+                sg(state.s),
+                sg(ref),
+                sg(lam_guess),
+                sg(d_pred),
+                sg(fields),
+                sg(guess),
+                state.alive,
+                sg(cps),
+            )
+            lam_star = implicit_costate(sol.lam0, state.s, ref, d_pred, cps, fields, options)
+            u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
+                state.s, lam_star, d_pred, cps
+            )
+            sol = sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+        else:
+            sol = solve(state.s, ref, lam_guess, d_pred, fields, guess, state.alive)
         valid = (state.alive & (sol.status != DIVERGED))[:, None]
         u = jnp.where(valid, sol.u0, 0.0)
         s_next = plant(state.s, u, d_plant)
