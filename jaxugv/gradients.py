@@ -124,7 +124,7 @@ class Objective(NamedTuple):
 def _sample_cost(objective: Objective, log, ts) -> Array:
     """Per-agent cost rate of one sample ``[N]``."""
     e = log.ref - log.s
-    tracking = jnp.sum(jnp.asarray(objective.state_weight) * e * e, axis=-1)
+    tracking = jnp.sum(jnp.asarray(objective.state_weight)[None] * e * e, axis=-1)
     consumption = jnp.sqrt(log.u[:, 0] ** 2 + objective.smooth_abs**2)
     n = log.s.shape[0]
     cost = tracking + objective.consumption_weight * consumption

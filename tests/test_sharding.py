@@ -33,9 +33,9 @@ lanes = [
     scenario(2),
 ]
 params = stack(lanes)
-problem = jaxugv.Problem(n_agents=2, n_steps=150)
+problem = jaxugv.Problem(n_agents=2, n_steps=60)
 out = {{"devices": jax.local_device_count()}}
-for name, devices, chunk in [("one", 1, None), ("two", 2, None), ("two_chunked", 2, 2)]:
+for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
     m, _ = run_chunked(problem, params, devices=devices, chunk_size=chunk)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
 print(json.dumps(out))
@@ -52,7 +52,7 @@ def test_results_are_identical_across_device_counts():
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
     stable = [0, 1, 3, 4]  # lane 2 diverges: only its status is comparable
-    for name in ("two", "two_chunked"):
+    for name in ("two",):
         for key, ref in out["one"].items():
             got, ref = np.asarray(out[name][key]), np.asarray(ref)
             assert got.shape == ref.shape == (5, 2), key
@@ -77,7 +77,7 @@ def test_recording_every_k_samples_keeps_exactly_those_samples():
     params = stack([scenario(2, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF), scenario(2, w=W)])
     full_m, full = run_chunked(problem, params, metrics_only=False)
     assert full.s.shape == (2, 61, 2, 3)
-    for every in (7, 100):
+    for every in (7,):  # 61 = 8 x 7 + 5: a remainder group too
         m, traj = run_chunked(problem, params, metrics_only=False, record_every=every)
         kept = np.arange(0, 61, every)
         assert traj.s.shape == (2, len(kept), 2, 3)

@@ -1,0 +1,109 @@
+"""Gradients through the closed loop: implicit shooting derivative, finite differences, failures."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scenarios import ROBUST_REF, scenario, stack
+
+import jaxugv
+from jaxugv import gradients as G
+from jaxugv.pmp import ControllerParams, shooting_residual, solve_shooting
+
+APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
+PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf_placement="prediction")
+OBJECTIVE = G.Objective(consumption_weight=1.0, safety_weight=100.0, safety_radius=0.5)
+
+
+def _lane(w):
+    return scenario(2, w=w, inv_gamma=1 / 10, master_ref=ROBUST_REF)._replace(**APF)
+
+
+# The weights (Q, R, P, 1/gamma, m) are set by the tuner; BAD diverges through its plant: a
+# disturbance of 1e7 drives |v| past the divergence bound 1e6 within a few samples.
+GOOD_1, GOOD_2 = _lane(jaxugv.thesis_disturbance(1)), _lane(jaxugv.thesis_disturbance(2))
+BAD = _lane(jnp.array([1e7, 0.0]))
+
+
+@pytest.fixture(scope="module")
+def start():
+    return G.weights_of(GOOD_1)
+
+
+@pytest.fixture(scope="module")
+def grad_fn():
+    return jax.jit(lambda w, p: G.batch_objective_and_grad(PROBLEM, w, p, OBJECTIVE))
+
+
+def _cp(log_q):
+    return ControllerParams(
+        Q=jnp.exp(log_q),
+        R=jnp.array([15.0, 15.0]),
+        P=jnp.array([30.0, 50.0, 50.0]),
+        u_max=jnp.array(20.0),
+        inv_gamma=jnp.array(0.1),
+        w_bound=jnp.array([jnp.inf, jnp.inf]),
+        tp=jnp.array(0.1),
+    )
+
+
+def test_implicit_shooting_derivative_equals_unrolled_newton():
+    r, d = jnp.array([10.0, 0.0, 0.5]), jnp.zeros(3)
+    x = (jnp.array([5.3, 0.7, 0.2]), jnp.log(jnp.array([1e4, 500.0, 200.0])))
+    options = dict(horizon_steps=20, model=jaxugv.ugv)
+
+    def implicit(s0, log_q):
+        cp = _cp(log_q)
+        sol = solve_shooting(
+            jax.lax.stop_gradient(s0), r, jnp.zeros(3), d, jax.lax.stop_gradient(cp), max_iter=40
+        )
+        batch = lambda a: a[None]
+        lam = G.implicit_costate(
+            batch(sol.lam0), batch(s0), batch(r), batch(d), jax.tree.map(batch, cp), None, options
+        )
+        return lam[0]
+
+    def unrolled(s0, log_q):  # plain Newton, every iteration differentiated
+        cp = _cp(log_q)
+        F = lambda lam: shooting_residual(lam, s0, r, d, cp, horizon_steps=20)
+        newton = lambda lam, _: (lam - jnp.linalg.solve(jax.jacfwd(F)(lam), F(lam)), None)
+        lam, _ = jax.lax.scan(newton, jnp.zeros(3), None, length=12)
+        return lam, F(lam)
+
+    lam_u, res = unrolled(*x)
+    assert float(jnp.max(jnp.abs(res))) < 1e-9  # fully converged
+    np.testing.assert_allclose(implicit(*x), lam_u, rtol=1e-10, atol=1e-8)
+    for argnum in (0, 1):
+        a = jax.jacrev(implicit, argnums=argnum)(*x)  # reverse mode, as in the closed loop
+        b = jax.jacfwd(lambda *y: unrolled(*y)[0], argnums=argnum)(*x)
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(b))))
+
+
+def test_closed_loop_gradient_matches_central_differences(start):
+    params = stack([GOOD_1, GOOD_2])
+    check = G.finite_difference_check(PROBLEM, start, params, OBJECTIVE, eps=1e-5, directions=3)
+    assert check["rel_err"] < 1e-4, check["pairs"]
+    assert all(abs(g) > 1e-3 for g, _ in check["pairs"])  # not a trivially zero gradient
+
+
+def test_every_weight_gets_a_gradient(grad_fn, start):
+    out = grad_fn(start, stack([GOOD_1, GOOD_2, GOOD_2]))
+    assert not np.any(np.asarray(out.excluded))
+    for name, g in out.grad._asdict().items():
+        assert np.all(np.isfinite(np.asarray(g))), name
+        assert np.all(np.abs(np.asarray(g)) > 0), name  # Q, R, P, 1/gamma and m all matter
+
+
+def test_diverged_lane_gives_zero_flagged_gradient(grad_fn, start):
+    with_bad = grad_fn(start, stack([GOOD_1, BAD, BAD]))
+    assert np.asarray(with_bad.excluded).tolist() == [False, True, True]
+    assert np.isnan(np.asarray(with_bad.lane_values)[1])  # reported, not averaged in
+    alone = grad_fn(start, stack([GOOD_1, GOOD_1, GOOD_1]))  # same shape: no recompile
+    np.testing.assert_allclose(float(with_bad.value), float(alone.value), rtol=1e-12)
+    for a, b in zip(jax.tree.leaves(with_bad.grad), jax.tree.leaves(alone.grad)):
+        assert np.all(np.isfinite(np.asarray(a)))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    only_bad = grad_fn(start, stack([BAD, BAD, BAD]))
+    assert np.isnan(float(only_bad.value))  # no lane left: flagged as such
+    for g in jax.tree.leaves(only_bad.grad):
+        np.testing.assert_array_equal(np.asarray(g), 0.0)
