@@ -13,6 +13,7 @@ train_seeds: 8         # seeds 0..train_seeds-1 (thesis_disturbance), the traini
 heldout_seeds: 8       # seeds 1000..1000+heldout_seeds-1, evaluated, never trained on
 heldout_every: 5       # held-out objective every this many iterations (and at start and end)
 learning_rate: 0.05    # Adam on the log-weights (log Q, log R, log P; 1/gamma and m linear)
+backtrack: true        # a step whose weights make a training lane diverge is rejected, lr halved
 tune: [Q, R, P]        # among Q, R, P, gamma, apf_intensity; the others stay fixed
 objective:             # J = tracking + consumption + safety (jaxugv.gradients.Objective)
   state_weight: [10000.0, 500.0, 200.0]   # W of the tracking cost, fixed (thesis Q)

@@ -14,9 +14,16 @@ per-iteration history and timings; and, unless ``plots=false``, ``objective_hist
 ``closed_loop.png`` (state errors of the master and one follower for the first held-out seed,
 thesis weights against the final weights).
 
-``weights_final`` are the weights after the last Adam step (``objective_final`` is evaluated at
-them); since Adam may overshoot, ``weights_best`` / ``objective_best`` are also reported: the
-evaluated weights with the lowest training objective.
+**Diverged lanes.** :func:`jaxugv.gradients.batch_objective_and_grad` excludes diverged lanes
+from the mean, so weights that make the hard seeds diverge can *lower* the reported mean. With
+``backtrack=true`` (default) a step whose weights exclude any training lane is rejected: the
+weights go back to the last ones that kept every lane and the learning rate is halved (the
+``rejected`` flag and ``learning_rate`` of each iteration are in the history).
+
+``weights_final`` are the weights of the last accepted evaluation (``objective_final`` is their
+training objective, ``heldout_final`` their held-out one); since Adam may overshoot,
+``weights_best`` / ``objective_best`` are also reported: among the evaluated, accepted weights,
+those with the fewest excluded lanes, then the lowest training objective.
 """
 
 from __future__ import annotations
@@ -179,7 +186,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
             timings["grad_check_s"],
         )
 
-    optimizer = optax.adam(opts.learning_rate)
+    optimizer = optax.inject_hyperparams(optax.adam)(learning_rate=opts.learning_rate)
     step = make_step(problem, opts.objective, optimizer, opts.mask)
     heldout_eval = jax.jit(lambda w, p: batch_objective(problem, w, p, opts.objective))
 
@@ -203,8 +210,9 @@ def run(cfg: dict, out_dir: Path) -> dict:
     history = {"train": [], "heldout": []}
     heldout_initial, timings["heldout_first_s"] = evaluate_heldout(w0, 0)
     weights, opt_state = w0, optimizer.init(w0)
-    best = (math.inf, 0, w0)
-    step_times = []
+    accepted = None  # (weights, optimizer state) of the last evaluation that kept every lane
+    final = best = None  # (weights, value, excluded, iteration) of evaluated, kept weights
+    rejected, step_times = [], []
     # iteration k evaluates J(w_k) and its gradient, then steps; the extra last call
     # (k = iterations) only evaluates J(w_final): its update is discarded
     for k in range(opts.iterations + 1):
@@ -215,49 +223,84 @@ def run(cfg: dict, out_dir: Path) -> dict:
         step_times.append(dt)
         gnorm = float(optax.global_norm(grad))
         n_excl = int(np.sum(excluded))
+        lr = float(opt_state.hyperparams["learning_rate"])
+        reject = (
+            opts.backtrack and (n_excl > 0 or not math.isfinite(value)) and accepted is not None
+        )
         history["train"].append(
-            {"iteration": k, "value": _finite(value), "excluded": n_excl, "grad_norm": gnorm}
+            {
+                "iteration": k,
+                "value": _finite(value),
+                "excluded": n_excl,
+                "grad_norm": gnorm,
+                "learning_rate": lr,
+                "rejected": bool(reject),
+            }
         )
         log.info(
-            "iteration %3d: training objective %.6g, %d of %d lanes excluded, |grad| %.3e"
-            " (%.2f s%s)",
+            "iteration %3d: training objective %.6g, %d of %d lanes excluded, |grad| %.3e,"
+            " learning rate %.3g (%.2f s%s)%s",
             k,
             value,
             n_excl,
             len(opts.train_seeds),
             gnorm,
+            lr,
             dt,
             ", compile included" if k == 0 else "",
+            ": step rejected, back to the last weights that kept every lane, learning rate halved"
+            if reject
+            else "",
         )
-        if math.isfinite(value) and value < best[0]:
-            best = (value, k, weights)
+        if reject:
+            rejected.append(k)
+            weights, state = accepted
+            hyper = dict(state.hyperparams, learning_rate=state.hyperparams["learning_rate"] / 2)
+            opt_state = accepted[1]._replace(hyperparams=hyper)
+            accepted = (weights, opt_state)
+            if k == opts.iterations:
+                break
+            continue
+        if n_excl == 0 and math.isfinite(value):
+            accepted = (weights, opt_state)
+        final = (weights, value, n_excl, k)
+        if math.isfinite(value) and (best is None or (n_excl, value) < (best[2], best[1])):
+            best = final  # fewest excluded lanes first, then the lowest objective
         if k == opts.iterations:
             break
         weights, opt_state = new, new_state
         if (k + 1) % opts.heldout_every == 0 and k + 1 < opts.iterations:
             evaluate_heldout(weights, k + 1)
+    weights = final[0]
     heldout_final, _ = evaluate_heldout(weights, opts.iterations)
-    if best[1] == opts.iterations:
+    if best is None:
+        best = final
+    if best[3] == final[3]:
         heldout_best = heldout_final
-    elif best[1] == 0:
+    elif best[3] == 0:
         heldout_best = heldout_initial
     else:
-        heldout_best = float(heldout_eval(best[2], heldout)[0])
+        heldout_best = float(heldout_eval(best[0], heldout)[0])
     train_values = [h["value"] for h in history["train"]]
     timings["step_first_s"] = step_times[0]  # compile included
     timings["step_mean_s"] = float(np.mean(step_times[1:])) if len(step_times) > 1 else None
     timings["total_s"] = time.perf_counter() - t_start
     result = {
         "objective_initial": train_values[0],
-        "objective_final": train_values[-1],
+        "objective_final": _finite(final[1]),
         "heldout_initial": _finite(heldout_initial),
         "heldout_final": _finite(heldout_final),
-        "objective_best": _finite(best[0]),
+        "objective_best": _finite(best[1]),
         "heldout_best": _finite(heldout_best),
-        "best_iteration": best[1],
+        "best_iteration": best[3],
+        "final_iteration": final[3],
+        "excluded_final": final[2],
+        "heldout_excluded_initial": history["heldout"][0]["excluded"],
+        "heldout_excluded_final": history["heldout"][-1]["excluded"],
+        "rejected_iterations": rejected,
         "weights_initial": natural(w0),
         "weights_final": natural(weights),
-        "weights_best": natural(best[2]),
+        "weights_best": natural(best[0]),
         "grad_check_rel_err": None if check is None else check["rel_err"],
         "grad_check_pairs": None if check is None else check["pairs"],
         "tuned": list(opts.tune),
@@ -279,9 +322,9 @@ def run(cfg: dict, out_dir: Path) -> dict:
         "training objective %.6g -> %.6g (best %.6g at iteration %d), held-out %.6g -> %.6g;"
         " %.1f s in all; tuning.json in %s",
         result["objective_initial"],
-        result["objective_final"],
-        best[0],
+        final[1],
         best[1],
+        best[3],
         heldout_initial,
         heldout_final,
         timings["total_s"],

@@ -40,6 +40,7 @@ class TuneOptions:
     objective: Objective
     heldout_every: int
     grad_check: bool
+    backtrack: bool
     grad_check_seeds: int
     grad_check_t_stop: float
     plots: bool
@@ -121,6 +122,7 @@ def validate_tune(cfg: dict) -> tuple[Study, TuneOptions]:
         objective=objective,
         heldout_every=_integer("heldout_every", cfg.get("heldout_every", 5), minimum=1),
         grad_check=grad_check,
+        backtrack=_flag(cfg, "backtrack", True),
         grad_check_seeds=gc_seeds,
         grad_check_t_stop=gc_t_stop,
         plots=_flag(cfg, "plots", True),

@@ -70,6 +70,7 @@ def test_default_tune_config():
         ("tune=[apf_intensity]", "tune", "apf_intensity"),
         ("objective.safety_weight=-1", "objective.safety_weight", "-1"),
         ("grad_check_t_stop=0.005", "grad_check_t_stop", "0.005"),
+        ("backtrack=maybe", "backtrack", "maybe"),
         ("t_stop=-1", "t_stop", "-1"),  # a base key, through experiments.config.validate
     ],
 )
@@ -124,6 +125,10 @@ def test_tune_writes_complete_results(tuned):
     assert [h["iteration"] for h in result["history"]["train"]] == [0, 1, 2, 3]
     assert [h["iteration"] for h in result["history"]["heldout"]] == [0, 3]
     assert result["excluded_train"] == [0, 0, 0, 0]
+    assert result["rejected_iterations"] == [] and result["final_iteration"] == 3
+    assert result["heldout_excluded_final"] == 0
+    lrs = [h["learning_rate"] for h in result["history"]["train"]]
+    assert lrs == pytest.approx([0.05] * 4)
     assert all(math.isfinite(h["grad_norm"]) for h in result["history"]["train"])
     assert (out / "objective_history.png").stat().st_size > 0
     assert (out / "closed_loop.png").stat().st_size > 0
