@@ -28,12 +28,17 @@ solver:
   method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
+  warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
 plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
 chunk_size: 256        # lanes per compiled call (null = the whole batch); bounds peak memory,
                        # and each finished chunk is stored (a rerun in the same run dir resumes)
 progress: true         # chunks done, UGV-steps/s, ETA: hydra log, and a redrawn line on a TTY
 resume: true           # reuse finished chunks of the same study in the run dir (false: discard)
 max_plots: 12          # at most this many study points get figures
+record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
+devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
+                       # see experiments/runtime.py; JAXUGV_CPU_DEVICES=1 turns that off)
+compilation_cache: ~/.cache/jaxugv/xla  # persistent XLA compile cache (null = off)
 
 hydra:
   job:

@@ -118,6 +118,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
         max_iter=study.max_iter,
         tol=study.tol,
         method=study.method,
+        warm_start=study.warm_start,
         apf_placement=study.apf_placement if study.apf_on else None,
         topology=study.topology,
     )

@@ -17,6 +17,7 @@ from jaxugv.topology import TOPOLOGIES
 
 SCENARIOS = ("ideal", "nominal", "robust")
 METHODS = ("broyden", "newton")
+WARM_STARTS = ("quadratic", "linear", "previous")  # jaxugv.rollout.WARM_STARTS
 MAX_SEED = 2**32 - 1  # numpy's RandomState (MATLAB-compatible draw) takes 32-bit seeds
 
 
@@ -53,6 +54,7 @@ class Study:
     method: str
     max_iter: int
     tol: float
+    warm_start: str = "quadratic"
 
     @property
     def n_steps(self) -> int:
@@ -123,6 +125,9 @@ def validate(cfg: dict) -> Study:
     method = solver.get("method")
     if method not in METHODS:
         _fail("solver.method", method, f"expected one of {', '.join(METHODS)}")
+    warm_start = solver.get("warm_start", "quadratic")
+    if warm_start not in WARM_STARTS:
+        _fail("solver.warm_start", warm_start, f"expected one of {', '.join(WARM_STARTS)}")
     w_bound = cfg.get("w_bound")
     apf = cfg.get("apf") or {}
     intensities = tuple(
@@ -175,6 +180,7 @@ def validate(cfg: dict) -> Study:
         method=method,
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),
+        warm_start=warm_start,
     )
 
 
@@ -187,6 +193,9 @@ class RunOptions:
     max_plots: int
     progress: bool
     resume: bool
+    record_every: int = 1  # trajectory samples kept for the figures (every k-th)
+    devices: int | None = None  # local devices a chunk is sharded over (None: all)
+    compilation_cache: str | None = None  # persistent XLA cache directory (None: off)
 
 
 def _flag(cfg: dict, key: str, default: bool) -> bool:
@@ -199,12 +208,19 @@ def _flag(cfg: dict, key: str, default: bool) -> bool:
 def validate_options(cfg: dict) -> RunOptions:
     """The run options of ``cfg`` (``progress``, ``resume``, ``chunk_size``, ``plots``, ...)."""
     chunk = cfg.get("chunk_size")
+    devices = cfg.get("devices")
+    cache = cfg.get("compilation_cache")
+    if cache is not None and (not isinstance(cache, str) or not cache.strip()):
+        _fail("compilation_cache", cache, "must be a directory path or null")
     return RunOptions(
         chunk_size=None if chunk is None else _integer("chunk_size", chunk, minimum=1),
         plots=_flag(cfg, "plots", True),
         max_plots=_integer("max_plots", cfg.get("max_plots", 12), minimum=0),
         progress=_flag(cfg, "progress", True),
         resume=_flag(cfg, "resume", True),
+        record_every=_integer("record_every", cfg.get("record_every", 1), minimum=1),
+        devices=None if devices is None else _integer("devices", devices, minimum=1),
+        compilation_cache=cache,
     )
 
 

@@ -15,6 +15,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from experiments.runtime import use_host_cores  # noqa: E402
+
+if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
+    use_host_cores()
+
 import hydra  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402

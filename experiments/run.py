@@ -19,6 +19,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from experiments.runtime import use_host_cores  # noqa: E402
+
+if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
+    use_host_cores()
+
 import hydra  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -35,6 +40,7 @@ from experiments.build import (  # noqa: E402
 )
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
+from experiments.runtime import enable_compilation_cache  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
@@ -82,13 +88,20 @@ def run(cfg: dict, out_dir: Path) -> dict:
     ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
     study = validate(cfg)  # before anything is compiled
     opts = validate_options(cfg)
+    n_devices = jax.local_device_count() if opts.devices is None else opts.devices
+    if n_devices > jax.local_device_count():
+        raise ConfigError(
+            f"config key 'devices' = {opts.devices!r}: only {jax.local_device_count()} local"
+            " devices (on a CPU set JAXUGV_CPU_DEVICES or XLA_FLAGS before the run)"
+        )
+    enable_compilation_cache(opts.compilation_cache)
     out_dir = Path(out_dir)
     points = study_points(study)
     first, inverse = unique_points(points)
     problem = make_problem(study)
     params = stack_params([point_params(study, points[i]) for i in first])
     # run_chunked shards each chunk over the local devices: a multiple of their count
-    chunk = store.chunk_lanes(len(first), opts.chunk_size, jax.local_device_count())
+    chunk = store.chunk_lanes(len(first), opts.chunk_size, n_devices)
     run_store = store.RunStore(out_dir, _manifest(study, points, first, chunk), resume=opts.resume)
     progress = Progress(
         run_store.n_chunks,
@@ -114,6 +127,8 @@ def run(cfg: dict, out_dir: Path) -> dict:
         params,
         chunk_size=chunk,
         metrics_only=not opts.plots,  # no figures: nothing of size T is kept
+        record_every=opts.record_every,
+        devices=n_devices,
         saturation_tail=SATURATION_TAIL,
         safety_radius=study.safety_radius,
         on_chunk=on_chunk,
@@ -161,7 +176,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
         log.info("... %d more rows in metrics.csv", len(rows) - MAX_LOGGED_ROWS)
     if opts.plots:
         shown = points[: opts.max_plots]
-        _write_figures(out_dir, shown, inverse, traj, study.Ts)
+        _write_figures(out_dir, shown, inverse, traj, study.Ts * opts.record_every)
     return {
         "study": study,
         "points": points,

@@ -24,6 +24,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from experiments.runtime import use_host_cores  # noqa: E402
+
+if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
+    use_host_cores()
+
 import hydra  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -31,9 +36,10 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import StudyPoint, make_problem, point_params, stack_params  # noqa: E402
-from experiments.config import ConfigError, Study, validate  # noqa: E402
+from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
+from experiments.runtime import enable_compilation_cache  # noqa: E402
 from jaxugv.robust import critical_gamma  # noqa: E402
 from jaxugv.rollout import reformation_tolerance_met, restart_params  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
@@ -183,6 +189,7 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     base = validate(cfg)
     th = cfg["thesis"]
     _validate_thesis(cfg, th)
+    enable_compilation_cache(validate_options(cfg).compilation_cache)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

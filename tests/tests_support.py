@@ -10,5 +10,6 @@ def base_config(**overrides) -> dict:
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = OmegaConf.to_container(compose(config_name="config"), resolve=True)
     cfg.pop("hydra", None)
+    cfg["compilation_cache"] = None  # tests stay hermetic: no persistent cache writes
     cfg.update(overrides)
     return cfg

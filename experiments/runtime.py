@@ -1,0 +1,46 @@
+"""Process-level JAX set-up of the experiment entry points (call before JAX starts).
+
+- :func:`use_host_cores`: on a CPU, XLA runs one vmapped loop on one thread, so the entry points
+  expose every core as a JAX device (``--xla_force_host_platform_device_count``) and
+  :func:`jaxugv.run_chunked` shards each chunk over them. ``JAXUGV_CPU_DEVICES=n`` sets the
+  count (1 turns it off); an ``XLA_FLAGS`` that already sets it wins. On a GPU machine the flag
+  only concerns the (unused) host platform.
+- :func:`enable_compilation_cache`: JAX's persistent compilation cache, so a repeated run with
+  the same structure skips the XLA compile (tracing still runs). Config key
+  ``compilation_cache`` (a directory; null = off).
+
+This module must not import JAX at module level.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+HOST_FLAG = "--xla_force_host_platform_device_count"
+
+
+def use_host_cores() -> int:
+    """Expose the CPU cores as JAX host devices (before JAX is imported); return the count."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if HOST_FLAG in flags:
+        return int(flags.split(HOST_FLAG + "=", 1)[1].split()[0])
+    wanted = os.environ.get("JAXUGV_CPU_DEVICES")
+    count = int(wanted) if wanted else (os.cpu_count() or 1)
+    if count < 1:
+        raise ValueError(f"JAXUGV_CPU_DEVICES = {wanted!r}: must be >= 1")
+    if count > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} {HOST_FLAG}={count}".strip()
+    return count
+
+
+def enable_compilation_cache(path: str | None) -> None:
+    """Turn on JAX's persistent compilation cache in ``path`` (``None``: leave it off)."""
+    if path is None:
+        return
+    import jax
+
+    directory = Path(os.path.expanduser(str(path)))
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
