@@ -29,6 +29,7 @@ solver:
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
   warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
+  line_search: 0       # > 0: safeguarded Broyden + Newton damped by up to this many halvings
 plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
 chunk_size: 256        # lanes per compiled call (null = the whole batch); bounds peak memory,
                        # and each finished chunk is stored (a rerun in the same run dir resumes)

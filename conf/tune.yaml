@@ -24,6 +24,8 @@ grad_check: true       # finite-difference check of the gradient once at the sta
 grad_check_seeds: 2    # ... on seeds 0..grad_check_seeds-1
 grad_check_t_stop: 0.5 # ... over this simulated time
 plots: true            # objective_history.png, closed_loop.png
+solver:                # tuned weights saturate often: the safeguarded, damped solver (pmp.py)
+  line_search: 4
 
 hydra:
   run:

@@ -119,6 +119,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
         tol=study.tol,
         method=study.method,
         warm_start=study.warm_start,
+        line_search=study.line_search,
         apf_placement=study.apf_placement if study.apf_on else None,
         topology=study.topology,
     )

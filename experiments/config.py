@@ -55,6 +55,7 @@ class Study:
     max_iter: int
     tol: float
     warm_start: str = "quadratic"
+    line_search: int = 0
 
     @property
     def n_steps(self) -> int:
@@ -181,6 +182,7 @@ def validate(cfg: dict) -> Study:
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),
         warm_start=warm_start,
+        line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
     )
 
 

@@ -40,9 +40,9 @@ from jax.flatten_util import ravel_pytree
 from jaxugv._types import DIVERGED, Array
 from jaxugv.metrics import pairwise_distances
 from jaxugv.pmp import ControllerParams, shooting_residual
-from jaxugv.rollout import Problem, ScenarioParams, closed_loop
+from jaxugv.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
 
-SOLVED = "shooting_solution"  # checkpoint name of the solved costates (saved, not recomputed)
+SOLVED = SOLVER_OUTPUT  # checkpoint name of the solver's results (saved, not recomputed)
 
 
 def implicit_costate(

@@ -193,6 +193,7 @@ class _SolverState(NamedTuple):
     F: Array  # [nx] residual at lam
     M: Array  # [nx, nx] inverse-Jacobian (estimate)
     iterations: Array  # [] steps taken
+    broyden_ok: Array  # [] False once a Broyden step was rejected (hand over to Newton)
 
 
 def solve_shooting(
@@ -210,6 +211,7 @@ def solve_shooting(
     model: VectorField = ugv,
     field: RepulsiveField | None = None,
     active: Array | bool = True,
+    line_search: int = 0,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
@@ -224,6 +226,15 @@ def solve_shooting(
       accurate and convergence superlinear. A lane Broyden leaves unconverged continues with
       exact Newton steps up to ``max_iter`` in all, so the status is Newton's verdict; when
       every lane converges the Newton loop costs nothing.
+    - **Safeguards** (``line_search > 0``; off by default, the thesis/SPEC behaviour): a Broyden
+      step that does not reduce ``|F|_2`` is rejected (iterate and ``M`` kept) and hands over to
+      Newton, and a Newton step that does not reduce it is halved up to ``line_search`` times
+      (backtracking; the last trial is taken regardless; trials are not counted in
+      ``iterations``). Under saturation ``F`` is only piecewise smooth (``u*`` is clipped) and a
+      full step across a kink can throw the costate far off: tuned, often-saturated formations
+      that the plain iteration flags ``DIVERGED`` are solved with ``line_search = 4``. It also
+      moves the closed-loop stability edge of the game: from the thesis' initial states gamma =
+      7 then survives, where SPEC §3's reference (and the default) diverge.
 
     Status: ``CONVERGED`` when the tolerance is met; ``DIVERGED`` when a value is non-finite or
     ``|lam| > lam_max`` (a costate escaping, e.g. a min-max game below its critical gamma); else
@@ -240,17 +251,36 @@ def solve_shooting(
     def healthy(state):
         return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
 
-    def keep_going(limit):
+    def keep_going(limit, broyden=False):
         def cond(state):
             unconverged = jnp.max(jnp.abs(state.F)) > tol
-            return active & (state.iterations < limit) & unconverged & healthy(state)
+            go = active & (state.iterations < limit) & unconverged & healthy(state)
+            return go & state.broyden_ok if broyden else go
 
         return cond
 
+    norm = lambda F: jnp.sqrt(jnp.sum(F * F))
+    decreased = lambda F, F0: jnp.all(jnp.isfinite(F)) & (norm(F) < norm(F0))
+
     def newton_step(state):
         J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
-        lam = state.lam - jnp.linalg.solve(J, F)
-        return _SolverState(lam, residual(lam), jnp.linalg.inv(J), state.iterations + 1)
+        dl = -jnp.linalg.solve(J, F)
+
+        def halve(c):  # backtracking: lam + t dl, t = 1, 1/2, ..., 1/2^line_search
+            t, _, _, k = c
+            lam = state.lam + 0.5 * t * dl
+            return 0.5 * t, lam, residual(lam), k + 1
+
+        def no_decrease(c):
+            return (c[3] < line_search) & ~decreased(c[2], F)
+
+        lam = state.lam + dl
+        F_new = residual(lam)
+        if line_search:
+            _, lam, F_new, _ = lax.while_loop(
+                no_decrease, halve, (jnp.ones((), F.dtype), lam, F_new, 0)
+            )
+        return _SolverState(lam, F_new, jnp.linalg.inv(J), state.iterations + 1, state.broyden_ok)
 
     def broyden_step(state):
         dl = -state.M @ state.F
@@ -262,13 +292,18 @@ def solve_shooting(
         M = state.M + jnp.where(
             safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0
         )
-        return _SolverState(lam, F, M, state.iterations + 1)
+        # safeguarded: a step that does not reduce the residual is rejected, Newton takes over
+        ok = decreased(F, state.F) if line_search else jnp.array(True)
+        keep = lambda new, old: jnp.where(ok, new, old)
+        return _SolverState(
+            keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok
+        )
 
     nx = lam_guess.shape[-1]
     M0 = jnp.eye(nx, dtype=lam_guess.dtype) if jac_inv_guess is None else jac_inv_guess
-    state = _SolverState(lam_guess, residual(lam_guess), M0, jnp.int32(0))
+    state = _SolverState(lam_guess, residual(lam_guess), M0, jnp.int32(0), jnp.array(True))
     if jac_inv_guess is not None:
-        state = lax.while_loop(keep_going(max_iter // 2), broyden_step, state)
+        state = lax.while_loop(keep_going(max_iter // 2, broyden=True), broyden_step, state)
     state = lax.while_loop(keep_going(max_iter), newton_step, state)
     res = jnp.max(jnp.abs(state.F))
     status = jnp.where(

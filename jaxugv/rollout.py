@@ -25,6 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxugv._types import DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
@@ -32,6 +33,8 @@ from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
 from jaxugv.pmp import ControllerParams, saddle_point, solve_shooting
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
+
+SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
 
 
 class Problem(NamedTuple):
@@ -49,6 +52,7 @@ class Problem(NamedTuple):
     topology: str = "star"  # APF links: "star" (thesis eq. 3.1) | "radius" (time-varying)
     method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
     warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
+    line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
     model: VectorField = ugv
 
 
@@ -170,6 +174,7 @@ def closed_loop(
         max_iter=problem.max_iter,
         tol=problem.tol,
         lam_max=problem.lam_max,
+        line_search=problem.line_search,
         model=model,
     )
 
@@ -227,6 +232,8 @@ def closed_loop(
                 state.alive,
                 sg(cps),
             )
+            # saved for the backward pass, so its rematerialisation never re-runs the solver
+            sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
             lam_star = implicit_costate(sol.lam0, state.s, ref, d_pred, cps, fields, options)
             u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
                 state.s, lam_star, d_pred, cps
