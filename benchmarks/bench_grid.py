@@ -86,7 +86,7 @@ def worker(t_stop: float, chunk_size: int | None) -> dict:
 
 
 def numpy_baseline(b: int = 512, t_stop: float = 4.0) -> dict:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+    sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
     import numpy as np
     from numpy_reference import simulate_numpy
 
@@ -114,7 +114,7 @@ def numpy_baseline(b: int = 512, t_stop: float = 4.0) -> dict:
 
 
 def casadi_baseline(n_steps: int = 400) -> dict | None:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+    sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
     try:
         from casadi_reference import simulate_casadi
     except ImportError as err:  # optional dependency
