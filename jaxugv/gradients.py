@@ -8,7 +8,9 @@
 
 which ``jax.lax.custom_root`` applies in forward and reverse mode with the 3x3 Jacobian from
 forward-mode autodiff; the Newton/Broyden iterations themselves are never differentiated (their
-inputs are stopped, see :func:`jaxugv.rollout.closed_loop` with ``differentiable=True``).
+inputs are stopped, see :func:`jaxugv.rollout.closed_loop` with ``differentiable=True``). A
+sample whose solve did not converge is not a root, so its costate passes no derivative (held
+constant there) rather than an invalid one.
 
 **Objective** (per scenario, i.e. per disturbance seed; :class:`Objective`):
 

@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
@@ -63,6 +64,7 @@ def plot_failure_rate(
         ax.plot(gammas, 100.0 * np.asarray(r, float), "o-", lw=1.5, label=label)
     ax.set_xscale("log")
     ax.set_xticks(gammas, [f"{g:g}" for g in gammas])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # only the study gammas
     ax.set(xlabel="gamma", ylabel="diverged runs (%)", title=title or "failure rate")
     ax.set_ylim(-3, 103)
     ax.grid(True)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
-from jaxugv._types import DIVERGED, NOT_CONVERGED, Array
+from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
 from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
@@ -162,7 +162,8 @@ def closed_loop(
     ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
     re-attached by the implicit function theorem at the solution (:func:`jaxugv.gradients.
     implicit_costate`), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*``
-    without differentiating the Newton/Broyden iterations.
+    without differentiating the Newton/Broyden iterations. At a sample whose solve did not
+    converge the theorem does not apply: its costate is held constant for the derivative.
     """
     if problem.apf_placement not in (None, *PLACEMENTS):
         raise ValueError(f"apf_placement = {problem.apf_placement!r}: expected one of {PLACEMENTS}")
@@ -235,6 +236,9 @@ def closed_loop(
             # saved for the backward pass, so its rematerialisation never re-runs the solver
             sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
             lam_star = implicit_costate(sol.lam0, state.s, ref, d_pred, cps, fields, options)
+            # the implicit derivative holds at a root only: an unconverged sample passes none
+            converged = (sol.status == CONVERGED)[:, None]
+            lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
             u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
                 state.s, lam_star, d_pred, cps
             )
