@@ -25,7 +25,8 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from experiments import run as run_study  # noqa: E402
-from experiments.config import ConfigError, validate_montecarlo  # noqa: E402
+from experiments.config import validate_montecarlo  # noqa: E402
+from experiments.runtime import reported_errors  # noqa: E402
 from jaxugv import DIVERGED, store  # noqa: E402
 from jaxugv.montecarlo import MC_COLUMNS, statistics_table  # noqa: E402
 from jaxugv.store import StudyResults  # noqa: E402
@@ -95,19 +96,8 @@ def write_figures(out_dir: Path, lanes: StudyResults) -> None:
 @hydra.main(config_path="../conf", config_name="montecarlo", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    try:
+    with reported_errors(log, out_dir):
         run(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    except ConfigError as err:
-        log.error("%s", err)
-        raise SystemExit(f"config error: {err}") from None
-    except store.StoreError as err:
-        log.error("%s", err)
-        raise SystemExit(f"results store: {err}") from None
-    except KeyboardInterrupt:
-        log.error(
-            "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
-        )
-        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ from experiments.build import (  # noqa: E402
 )
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
-from experiments.runtime import enable_compilation_cache  # noqa: E402
+from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
@@ -211,19 +211,8 @@ def _write_figures(out_dir: Path, points, inverse, traj, ts: float) -> None:
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    try:
+    with reported_errors(log, out_dir):
         result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    except ConfigError as err:
-        log.error("%s", err)
-        raise SystemExit(f"config error: {err}") from None
-    except store.StoreError as err:
-        log.error("%s", err)
-        raise SystemExit(f"results store: {err}") from None
-    except KeyboardInterrupt:
-        log.error(
-            "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
-        )
-        raise SystemExit(130) from None
     errors = [abs(r["err_x"]) + abs(r["err_v"]) + abs(r["err_theta"]) for r in result["rows"]]
     return float(max(errors))  # a scalar for hydra sweepers
 

@@ -14,6 +14,8 @@ This module must not import JAX at module level.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 from pathlib import Path
 
@@ -44,3 +46,26 @@ def enable_compilation_cache(path: str | None) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+@contextlib.contextmanager
+def reported_errors(log: logging.Logger, out_dir: Path):
+    """Run an entry point's body; turn its expected failures into one log line and an exit:
+    a bad config or a mismatched results store (``SystemExit`` with the message), an interrupt
+    (exit 130, saying where the finished chunks are and how to resume)."""
+    from experiments.config import ConfigError
+    from jaxugv.store import StoreError
+
+    try:
+        yield
+    except ConfigError as err:
+        log.error("%s", err)
+        raise SystemExit(f"config error: {err}") from None
+    except StoreError as err:
+        log.error("%s", err)
+        raise SystemExit(f"results store: {err}") from None
+    except KeyboardInterrupt:
+        log.error(
+            "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
+        )
+        raise SystemExit(130) from None

@@ -39,7 +39,7 @@ from experiments.build import StudyPoint, make_problem, point_params, stack_para
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import metrics_rows, write_csv  # noqa: E402
-from experiments.runtime import enable_compilation_cache  # noqa: E402
+from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
 from jaxugv.robust import critical_gamma  # noqa: E402
 from jaxugv.rollout import reformation_tolerance_met, restart_params  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
@@ -285,11 +285,8 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
 @hydra.main(config_path="../conf", config_name="thesis", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    try:
+    with reported_errors(log, out_dir):
         run_thesis(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    except ConfigError as err:
-        log.error("%s", err)
-        raise SystemExit(f"config error: {err}") from None
 
 
 if __name__ == "__main__":

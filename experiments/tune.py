@@ -50,7 +50,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import make_problem, point_params, stack_params, study_points  # noqa: E402
-from experiments.config import ConfigError  # noqa: E402
+from experiments.runtime import reported_errors  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
 from jaxugv.gradients import (  # noqa: E402
     Objective,
@@ -380,11 +380,8 @@ def _write_figures(out_dir, problem, heldout, w0, w1, history, study, seed: int)
 @hydra.main(config_path="../conf", config_name="tune", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    try:
+    with reported_errors(log, out_dir):
         result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    except ConfigError as err:
-        log.error("%s", err)
-        raise SystemExit(f"config error: {err}") from None
     return float(result["objective_final"] or math.nan)
 
 
