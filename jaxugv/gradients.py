@@ -40,7 +40,7 @@ from jax.ad_checkpoint import checkpoint_name
 from jax.flatten_util import ravel_pytree
 
 from jaxugv._types import DIVERGED, Array
-from jaxugv.metrics import pairwise_distances
+from jaxugv.dynamics import planar_position
 from jaxugv.pmp import ControllerParams, shooting_residual
 from jaxugv.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
 
@@ -131,17 +131,15 @@ def _sample_cost(objective: Objective, log, ts) -> Array:
     n = log.s.shape[0]
     cost = tracking + objective.consumption_weight * consumption
     if n > 1 and objective.safety_weight:
-        # distances with the diagonal moved away first: sqrt has no derivative at 0
+        # pairwise distances (as jaxugv.metrics) with the diagonal moved off 0 first: sqrt has
+        # no derivative at 0, and a NaN there would poison the gradient even where masked
         eye = jnp.eye(n, dtype=bool)
-        p = log.s[:, :2].at[:, 1].set(log.s[:, 0] * jnp.tan(log.s[:, 2]))
+        p = planar_position(log.s)
         diff = p[:, None, :] - p[None, :, :] + jnp.where(eye[..., None], 1.0, 0.0)
         dist = jnp.where(eye, jnp.inf, jnp.sqrt(jnp.sum(diff**2, axis=-1)))
         short = jax.nn.relu(objective.safety_radius - dist)
         cost = cost + objective.safety_weight * jnp.sum(short**2, axis=-1)
     return ts * cost
-
-
-assert pairwise_distances  # the metrics' definition; the objective uses a smooth-safe copy
 
 
 def scenario_objective(
