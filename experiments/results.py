@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -33,11 +34,7 @@ def metrics_rows(points: list[StudyPoint], metrics: dict[str, np.ndarray]) -> li
     for b, point in enumerate(points):
         for agent in range(metrics["status"].shape[1]):
             row = {
-                "scenario": point.scenario,
-                "gamma": point.gamma,
-                "apf_radius": "" if point.apf_radius is None else point.apf_radius,
-                "apf_intensity": "" if point.apf_intensity is None else point.apf_intensity,
-                "seed": "" if point.seed is None else point.seed,
+                **store.csv_coordinates(dataclasses.asdict(point)),
                 "agent": agent,
                 "point": point.index,
                 "study": point.study,

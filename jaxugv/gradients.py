@@ -6,7 +6,7 @@
 
     dlam*/dtheta = -(dF/dlam)^-1 dF/dtheta,
 
-which ``jax.lax.custom_root`` applies in forward and reverse mode with the 3x3 Jacobian from
+which :func:`jaxugv.pmp.implicit_root` applies (``jax.lax.custom_root``) with the 3x3 Jacobian from
 forward-mode autodiff; the Newton/Broyden iterations themselves are never differentiated (their
 inputs are stopped, see :func:`jaxugv.rollout.closed_loop` with ``differentiable=True``). A
 sample whose solve did not converge is not a root, so its costate passes no derivative (held
@@ -36,45 +36,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax.ad_checkpoint import checkpoint_name
 from jax.flatten_util import ravel_pytree
 
 from jaxugv._types import DIVERGED, Array
 from jaxugv.dynamics import planar_position
-from jaxugv.pmp import ControllerParams, shooting_residual
 from jaxugv.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
-
-SOLVED = SOLVER_OUTPUT  # checkpoint name of the solver's results (saved, not recomputed)
-
-
-def implicit_costate(
-    lam_solved: Array,
-    s: Array,
-    r: Array,
-    d: Array,
-    cps: ControllerParams,
-    fields,
-    options: dict,
-) -> Array:
-    """``lam*`` of every agent ``[N, 3]`` as a differentiable function of its inputs.
-
-    ``lam_solved`` is the (stopped) output of the iterative solver; its value is returned
-    unchanged, its derivatives are those of the root of ``F(., s, r, d, cp) = 0``.
-    """
-    horizon_steps, model = options["horizon_steps"], options["model"]
-
-    def one(lam0, s, r, d, cp, field):
-        residual = lambda lam: shooting_residual(
-            lam, s, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
-        )
-
-        def tangent_solve(g, y):
-            return jnp.linalg.solve(jax.jacfwd(g)(y), y)
-
-        return lax.custom_root(residual, lam0, lambda f, x0: x0, tangent_solve)
-
-    lam = jax.vmap(one)(lax.stop_gradient(lam_solved), s, r, d, cps, fields)
-    return checkpoint_name(lam, SOLVED)
 
 
 class Weights(NamedTuple):
@@ -147,7 +113,7 @@ def scenario_objective(
 ) -> tuple[Array, Array]:
     """``(J, diverged)`` of one scenario: the objective and whether any sample diverged."""
     step, init = closed_loop(problem, params, differentiable=True)
-    policy = jax.checkpoint_policies.save_only_these_names(SOLVED)
+    policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
 
     @partial(jax.checkpoint, policy=policy)
     def fold(carry, _):

@@ -18,7 +18,7 @@ import warnings
 import numpy as np
 
 from jaxugv._types import DIVERGED
-from jaxugv.store import StudyResults
+from jaxugv.store import StudyResults, csv_coordinates
 
 #: Metrics summarised by default.
 STAT_METRICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
@@ -143,13 +143,10 @@ def statistics_table(
                 rng=rng,
             )
             for agent in range(status.shape[1]):
+                coords = csv_coordinates(first)
+                del coords["seed"]  # the statistics run across the seeds
                 row = {
-                    "scenario": first["scenario"],
-                    "gamma": first["gamma"],
-                    "apf_radius": "" if first["apf_radius"] is None else first["apf_radius"],
-                    "apf_intensity": ""
-                    if first["apf_intensity"] is None
-                    else first["apf_intensity"],
+                    **coords,
                     "study": first.get("study", ""),
                     "agent": agent,
                     "metric": metric,

@@ -188,6 +188,37 @@ def shooting_residual(
     return zT[nx:] - jax.grad(terminal_cost)(zT[:nx], r, cp.P)
 
 
+def implicit_root(
+    lam_solved: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: VectorField = ugv,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """``lam*`` as a differentiable function of ``(s0, r, d, cp, field)``.
+
+    ``lam_solved`` is the iterative solver's root of ``F(., s0, r, d, cp) = 0``
+    (:func:`solve_shooting` on stopped inputs); its value is returned unchanged, its derivatives
+    are those of the implicit function theorem, ``dlam*/dtheta = -(dF/dlam)^-1 dF/dtheta``
+    (``jax.lax.custom_root``, 3x3 Jacobian by forward mode): the iterations are never
+    differentiated.
+    """
+
+    def residual(lam):
+        return shooting_residual(
+            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
+        )
+
+    def tangent_solve(g, y):
+        return jnp.linalg.solve(jax.jacfwd(g)(y), y)
+
+    return lax.custom_root(residual, lax.stop_gradient(lam_solved), lambda f, x0: x0, tangent_solve)
+
+
 class _SolverState(NamedTuple):
     lam: Array  # [nx] current iterate
     F: Array  # [nx] residual at lam

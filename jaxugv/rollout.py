@@ -31,7 +31,7 @@ from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
 from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
 from jaxugv.formation import formation_references
-from jaxugv.pmp import ControllerParams, saddle_point, solve_shooting
+from jaxugv.pmp import ControllerParams, implicit_root, saddle_point, solve_shooting
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
 
 SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
@@ -160,8 +160,8 @@ def closed_loop(
     :func:`jaxugv.online.simulate_metrics` folds them into running metrics instead.
 
     ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
-    re-attached by the implicit function theorem at the solution (:func:`jaxugv.gradients.
-    implicit_costate`), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*``
+    re-attached by the implicit function theorem at the solution (:func:`jaxugv.pmp.
+    implicit_root`), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*``
     without differentiating the Newton/Broyden iterations. At a sample whose solve did not
     converge the theorem does not apply: its costate is held constant for the derivative.
     """
@@ -220,8 +220,6 @@ def closed_loop(
         guess = state.jac_inv if problem.method == "broyden" else None
         lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
         if differentiable:
-            from jaxugv.gradients import implicit_costate  # (imports rollout: no cycle at load)
-
             sg = lax.stop_gradient
             sol = solve(
                 sg(state.s),
@@ -235,7 +233,11 @@ def closed_loop(
             )
             # saved for the backward pass, so its rematerialisation never re-runs the solver
             sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
-            lam_star = implicit_costate(sol.lam0, state.s, ref, d_pred, cps, fields, options)
+            root = partial(implicit_root, horizon_steps=problem.horizon_steps, model=model)
+            lam_star = jax.vmap(lambda lam, s, r, d, cp, f: root(lam, s, r, d, cp, field=f))(
+                sol.lam0, state.s, ref, d_pred, cps, fields
+            )
+            lam_star = checkpoint_name(lam_star, SOLVER_OUTPUT)
             # the implicit derivative holds at a root only: an unconverged sample passes none
             converged = (sol.status == CONVERGED)[:, None]
             lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))

@@ -79,6 +79,12 @@ class StoreError(ValueError):
 
 
 # ------------------------------------------------------------------ atomic files, fingerprint
+def csv_coordinates(point: dict) -> dict:
+    """A point's axis coordinates as ``metrics.csv`` writes them (no seed / APF off: blank)."""
+    blank = lambda v: "" if v is None else v
+    return {axis: blank(point[axis]) for axis in _AXES}
+
+
 def atomic_write(path: Path, write: Callable, *, binary: bool = True) -> None:
     """Call ``write(file)`` on a temp file beside ``path``, then rename it onto ``path``."""
     path = Path(path)
@@ -284,13 +290,7 @@ class StudyResults:
         for p, point in enumerate(self.points):
             for agent in range(self.n_agents):
                 row = {
-                    "scenario": point["scenario"],
-                    "gamma": point["gamma"],
-                    "apf_radius": "" if point["apf_radius"] is None else point["apf_radius"],
-                    "apf_intensity": ""
-                    if point["apf_intensity"] is None
-                    else point["apf_intensity"],
-                    "seed": "" if point["seed"] is None else point["seed"],
+                    **csv_coordinates(point),
                     "agent": agent,
                     **{k: v for k, v in point.items() if k not in _AXES},
                     "status": STATUS_NAMES[int(self.metrics["status"][p, agent])],

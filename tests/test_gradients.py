@@ -8,7 +8,7 @@ from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
 from jaxugv import gradients as G
-from jaxugv.pmp import ControllerParams, shooting_residual, solve_shooting
+from jaxugv.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
 
 APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
 PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf_placement="prediction")
@@ -50,18 +50,13 @@ def _cp(log_q):
 def test_implicit_shooting_derivative_equals_unrolled_newton():
     r, d = jnp.array([10.0, 0.0, 0.5]), jnp.zeros(3)
     x = (jnp.array([5.3, 0.7, 0.2]), jnp.log(jnp.array([1e4, 500.0, 200.0])))
-    options = dict(horizon_steps=20, model=jaxugv.ugv)
 
     def implicit(s0, log_q):
         cp = _cp(log_q)
         sol = solve_shooting(
             jax.lax.stop_gradient(s0), r, jnp.zeros(3), d, jax.lax.stop_gradient(cp), max_iter=40
         )
-        batch = lambda a: a[None]
-        lam = G.implicit_costate(
-            batch(sol.lam0), batch(s0), batch(r), batch(d), jax.tree.map(batch, cp), None, options
-        )
-        return lam[0]
+        return implicit_root(sol.lam0, s0, r, d, cp, horizon_steps=20)
 
     def unrolled(s0, log_q):  # plain Newton, every iteration differentiated
         cp = _cp(log_q)
