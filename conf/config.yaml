@@ -1,22 +1,36 @@
-# One jaxugv study (SPEC §9). Any of scenario, gamma, seed, apf.radius, apf.intensity given as a
-# list is a vectorised axis of ONE compiled run (the study is their cross product);
-# `-m key=a,b` runs separate hydra jobs instead.
+# One jaxugv study (SPEC §9). Any axis (scenario, gamma, seed, apf.radius, apf.intensity, Tp,
+# u_max, formation_radius, topology_radius, w_scale, disturbance.period, disturbance.tau; see
+# jaxugv/axes.py) given as a list is a vectorised axis of ONE compiled run (the study is their
+# cross product); `-m key=a,b` runs separate hydra jobs instead.
+defaults:
+  - _self_
+  - model: thesis      # the vehicle: thesis (SPEC §1) | unicycle (SPEC §10); conf/model/<name>.yaml
+
 scenario: ideal        # ideal | nominal | robust
 gamma: 10.0            # min-max game parameter (robust only), > 0
 seed: 42               # disturbance draw (nominal, robust), SPEC §4
 n_agents: 6            # 1 = the single UGV of thesis 3.2.1; 6 = master + pentagon
-master_ref: [10.0, 0.0, 0.5235987755982988]   # master (x, v, theta); thesis 3.2.1 uses [20, 0, pi/6]
+master_ref: null       # master reference, one entry per state; null = the model's default
+                       # (thesis: [10, 0, pi/6]; 3.2.1 uses [20, 0, pi/6]; unicycle: [10, 5, 0, 0])
 t_stop: 40.0           # simulated time (s), a multiple of Ts
 Ts: 0.01               # sample time (s)
 Tp: 0.1                # prediction horizon (s)
 horizon_steps: 20      # RK4 steps over Tp in the prediction
 u_max: 20.0            # control saturation |u_i| <= u_max
 w_bar: [0.2, 0.2]      # plant disturbance w_i ~ U(-w_bar_i, w_bar_i)
+w_scale: 1.0           # multiplies both components of w_bar (an axis: w_scale=[0.5,1,2])
+disturbance:           # plant disturbance model (SPEC §12)
+  kind: constant       # constant (thesis) | per_agent | piecewise | gauss_markov
+  period: 1.0          # piecewise: seconds between draws
+  tau: 1.0             # gauss_markov: time constant (s)
+  shared: true         # piecewise / gauss_markov: one draw for every agent (false: per agent)
 w_bound: null          # box on the predicted (worst-case) disturbance; null = unbounded
-Q: [10000.0, 500.0, 200.0]
-R: [15.0, 15.0]
-P: [30.0, 50.0, 50.0]
-formation_radius: 3.0  # pentagon radius around the master
+Q: null               # diagonal weights in state / control order; null = the model's defaults
+R: null               # (thesis: Q = [10000, 500, 200], R = [15, 15], P = [30, 50, 50])
+P: null
+formation_radius: 3.0  # the formation's scale: polygon radius, spacing of the other shapes
+formation:
+  shape: polygon       # polygon (thesis pentagon) | line | column | wedge | grid (jaxugv/formation.py)
 apf:                   # artificial potential field (thesis 3.3, SPEC §6)
   radius: null         # influence radius r > 0
   intensity: null      # intensity m >= 0; null = APF off
@@ -36,6 +50,8 @@ chunk_size: 256        # lanes per compiled call (null = the whole batch); bound
 progress: true         # chunks done, UGV-steps/s, ETA: hydra log, and a redrawn line on a TTY
 resume: true           # reuse finished chunks of the same study in the run dir (false: discard)
 max_plots: 12          # at most this many study points get figures
+animate: false         # GIF of the formation in the plane for the first study points
+max_animations: 4      # at most this many points get a GIF
 record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
 devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
                        # see experiments/runtime.py; JAXUGV_CPU_DEVICES=1 turns that off)

@@ -1,37 +1,57 @@
 """The one place that knows both the config and the library: :class:`Study` -> pytrees.
 
-The study points are the cross product ``scenario x gamma x seed x apf.radius x apf.intensity``
-(in that order). Every axis only changes values, so all points are one batch of one compiled
-call. A point with ``apf.intensity = null`` has the APF off (intensity 0 in the batch).
-Scenario semantics
-(SPEC §3): *ideal* has no plant disturbance and plain NMPC; *nominal* has the seed's disturbance
-in the plant and plain NMPC; *robust* adds the min-max game with ``1/gamma`` in the prediction.
-``gamma`` is only meaningful for robust points; plain points report it as ``inf``.
+The study points are the cross product of the axes of :data:`jaxugv.axes.AXES` (in registry
+order: ``scenario x gamma x seed x apf.radius x apf.intensity x Tp x ...``; an axis the config
+gives as a scalar has one value). Every axis only changes values, so all points are one batch
+of one compiled call. A point with ``apf.intensity = null`` has the APF off (intensity 0 in the
+batch). Scenario semantics (SPEC §3): *ideal* has no plant disturbance and plain NMPC;
+*nominal* has the seed's disturbance in the plant and plain NMPC; *robust* adds the min-max game
+with ``1/gamma`` in the prediction. ``gamma`` is only meaningful for robust points; plain points
+report it as ``inf`` (:func:`jaxugv.axes.normalise`).
+
+Every entry point (run, thesis, montecarlo, tune, the benchmarks) goes through
+:func:`study_batch` (or its pieces :func:`study_points`, :func:`point_params`,
+:func:`stack_params`, :func:`make_problem`).
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
 
 import jaxugv
 from experiments.config import Study
+from jaxugv import axes as ax
+from jaxugv.disturbance import constant_draw
+from jaxugv.model import get_model
 
 
 @dataclass(frozen=True)
 class StudyPoint:
-    """Coordinates of one study point (one row block of ``metrics.csv``)."""
+    """Coordinates of one study point (one row block of ``metrics.csv``).
+
+    ``coords`` holds every axis by config key (normalised: missing values where an axis does not
+    apply). Attribute access by column name: ``point.gamma``, ``point.apf_radius``, ``point.Tp``.
+    """
 
     index: int
-    scenario: str
-    gamma: float  # inf for plain NMPC
-    seed: int | None  # None in the ideal scenario (no disturbance)
-    apf_radius: float | None = None
-    apf_intensity: float | None = None  # None: APF off
+    coords: dict = field(default_factory=dict)
     study: str = ""  # name of the study the point belongs to (thesis job)
+
+    def __getattr__(self, name):
+        axis = ax.BY_COLUMN.get(name)
+        if axis is None or name.startswith("_"):
+            raise AttributeError(name)
+        return self.coords.get(axis.key, axis.missing)
+
+    @property
+    def columns(self) -> dict:
+        """``{column: value}`` of every axis, plus ``study`` and ``point``."""
+        values = {axis.column: self.coords.get(axis.key, axis.missing) for axis in ax.AXES}
+        return {**values, "study": self.study, "point": self.index}
 
     @property
     def label(self) -> str:
@@ -45,27 +65,33 @@ class StudyPoint:
         return "_".join(parts) + f"_p{self.index}"
 
 
+def make_point(index: int, study: Study, name: str = "", **coords) -> StudyPoint:
+    """A point of ``study`` from coordinates by column name (``scenario="robust", gamma=4.0,
+    seed=42, apf_radius=1.0``), named ``name`` (the ``study`` column); every axis not given
+    takes the study's value (APF off when ``apf_intensity`` is not given), then the point is
+    normalised."""
+    raw = {axis.key: study.scalar(axis.key) for axis in ax.AXES}
+    raw.update({"apf.radius": None, "apf.intensity": None})
+    for column, value in coords.items():
+        if column not in ax.BY_COLUMN:
+            raise KeyError(f"unknown axis {column!r}; axes: {', '.join(ax.BY_COLUMN)}")
+        raw[ax.BY_COLUMN[column].key] = value
+    return StudyPoint(index, ax.normalise(raw, study.settings), name)
+
+
 def study_points(study: Study) -> list[StudyPoint]:
     """The cross product of the study axes, in row order."""
-    points = []
-    axes = (study.scenario, study.gamma, study.seed, study.apf_radius, study.apf_intensity)
-    for i, (scenario, gamma, seed, radius, intensity) in enumerate(itertools.product(*axes)):
-        points.append(
-            StudyPoint(
-                index=i,
-                scenario=scenario,
-                gamma=gamma if scenario == "robust" else float("inf"),
-                seed=None if scenario == "ideal" else seed,
-                apf_radius=None if intensity is None else radius,
-                apf_intensity=intensity,
-            )
-        )
-    return points
+    keys = [axis.key for axis in ax.AXES]
+    product = itertools.product(*(study.values(k) for k in keys))
+    return [
+        StudyPoint(i, ax.normalise(dict(zip(keys, values)), study.settings))
+        for i, values in enumerate(product)
+    ]
 
 
 def point_key(point: StudyPoint) -> tuple:
     """The coordinates that fix a point's parameters (equal keys: identical lanes)."""
-    return (point.scenario, point.gamma, point.seed, point.apf_radius, point.apf_intensity)
+    return tuple(point.coords.get(axis.key, axis.missing) for axis in ax.AXES)
 
 
 def unique_points(points: list[StudyPoint]) -> tuple[np.ndarray, np.ndarray]:
@@ -86,27 +112,20 @@ def unique_points(points: list[StudyPoint]) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(first, dtype=np.int64), np.asarray(inverse, dtype=np.int64)
 
 
-def point_coords(points: list[StudyPoint]) -> dict[str, np.ndarray]:
-    """Coordinate arrays ``[P]`` of the points (missing values: seed -1, APF values nan)."""
-    nan = float("nan")
-    return {
-        "scenario": np.asarray([p.scenario for p in points], dtype=str),
-        "gamma": np.asarray([p.gamma for p in points], dtype=np.float64),
-        "seed": np.asarray([-1 if p.seed is None else p.seed for p in points], dtype=np.int64),
-        "apf_radius": np.asarray(
-            [nan if p.apf_radius is None else p.apf_radius for p in points], dtype=np.float64
-        ),
-        "apf_intensity": np.asarray(
-            [nan if p.apf_intensity is None else p.apf_intensity for p in points], dtype=np.float64
-        ),
-        "study": np.asarray([p.study for p in points], dtype=str),
-        "point": np.asarray([p.index for p in points], dtype=np.int64),
-    }
+def coordinate_columns(study: Study) -> tuple[str, ...]:
+    """The axis columns of a study's tables: SPEC §9's, then its swept others."""
+    return ax.columns(study.swept)
 
 
-def initial_states(n_agents: int) -> np.ndarray:
-    """Thesis initial states ``(5, 0, 0), (5.1, 0, 0), ...`` [N, 3]."""
-    return np.stack([[5.0 + 0.1 * i, 0.0, 0.0] for i in range(n_agents)])
+def point_coords(points: list[StudyPoint], columns=ax.SPEC_COLUMNS) -> dict[str, np.ndarray]:
+    """Coordinate arrays ``[P]`` of the points (missing values: -1, nan, "")."""
+    coords = {}
+    for name in columns:
+        axis = ax.BY_COLUMN[name]
+        coords[name] = axis.to_array([getattr(p, name) for p in points])
+    coords["study"] = np.asarray([p.study for p in points], dtype=str)
+    coords["point"] = np.asarray([p.index for p in points], dtype=np.int64)
+    return coords
 
 
 def make_problem(study: Study) -> jaxugv.Problem:
@@ -122,36 +141,83 @@ def make_problem(study: Study) -> jaxugv.Problem:
         line_search=study.line_search,
         apf_placement=study.apf_placement if study.apf_on else None,
         topology=study.topology,
+        model=get_model(study.model),
+        formation_shape=study.formation_shape,
+        disturbance=study.disturbance_kind,
+        disturbance_shared=study.disturbance_shared,
     )
 
 
-def point_params(study: Study, point: StudyPoint) -> jaxugv.ScenarioParams:
-    """:class:`jaxugv.ScenarioParams` of one study point."""
+def _value(point: StudyPoint, name: str, default):
+    value = getattr(point, name)
+    return default if value is None else value
+
+
+def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioParams:
+    """:class:`jaxugv.ScenarioParams` of one study point: the study's settings with the point's
+    axis values (``s0``: initial states, default the model's)."""
+    model = get_model(study.model)
     n = study.n_agents
     per_agent = lambda v: np.tile(np.asarray(v, dtype=np.float64), (n, 1))
-    w = np.zeros(2) if point.seed is None else jaxugv.thesis_disturbance(point.seed, study.w_bar)
-    w_bound = np.full(2, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
+    disturbed = point.seed is not None
+    w_bar = np.asarray(study.w_bar, dtype=np.float64) * _value(point, "w_scale", 1.0)
+    if disturbed:
+        w = constant_draw(study.disturbance_kind, point.seed, n, w_bar)
+    else:
+        w, w_bar = np.zeros((n, model.nw)), np.zeros(model.nw)
+    w_bound = np.full(model.nw, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
     return jaxugv.ScenarioParams(
-        s0=initial_states(n),
-        master_ref=np.asarray(study.master_ref),
+        s0=model.initial_states(n) if s0 is None else np.asarray(s0, dtype=np.float64),
+        master_ref=np.asarray(study.master_ref, dtype=np.float64),
         Q=per_agent(study.Q),
         R=per_agent(study.R),
         P=per_agent(study.P),
         w=w,
         inv_gamma=np.float64(0.0 if point.scenario != "robust" else 1.0 / point.gamma),
         w_bound=w_bound,
-        u_max=np.float64(study.u_max),
-        tp=np.float64(study.Tp),
+        u_max=np.float64(point.u_max),
+        tp=np.float64(point.Tp),
         ts=np.float64(study.Ts),
-        formation_radius=np.float64(study.formation_radius),
-        apf_radius=np.float64(1.0 if point.apf_radius is None else point.apf_radius),
-        apf_intensity=np.float64(0.0 if point.apf_intensity is None else point.apf_intensity),
-        topology_radius=np.float64(study.topology_radius),
+        formation_radius=np.float64(point.formation_radius),
+        apf_radius=np.float64(_value(point, "apf_radius", 1.0)),
+        apf_intensity=np.float64(_value(point, "apf_intensity", 0.0)),
+        topology_radius=np.float64(point.topology_radius),
+        w_bar=w_bar,
+        dist_seed=np.int64(0 if point.seed is None else point.seed),
+        dist_period=np.float64(_value(point, "disturbance_period", 1.0)),
+        dist_tau=np.float64(_value(point, "disturbance_tau", 1.0)),
+        w_sequence=np.float64(0.0),
     )
 
 
 def stack_params(params: list[jaxugv.ScenarioParams]) -> jaxugv.ScenarioParams:
-    """Stack per-point params on a leading batch axis ``B`` (float64 ``jnp`` arrays)."""
-    return jaxugv.ScenarioParams(
-        *(jnp.asarray(np.stack(field), dtype=jnp.float64) for field in zip(*params))
-    )
+    """Stack per-point params on a leading batch axis ``B`` (``jnp`` arrays, float64 but for
+    the integer seed)."""
+
+    def stack(*values):
+        integral = np.asarray(values[0]).dtype.kind in "iu"
+        return jnp.asarray(np.stack(values), dtype=jnp.int64 if integral else jnp.float64)
+
+    return jaxugv.ScenarioParams(*(stack(*field) for field in zip(*params)))
+
+
+@dataclass(frozen=True)
+class StudyBatch:
+    """Everything a study run needs: its points, the distinct lanes and their batched params."""
+
+    study: Study
+    problem: jaxugv.Problem
+    points: list[StudyPoint]
+    first: np.ndarray  # [L] the first point of each distinct lane
+    inverse: np.ndarray  # [P] the lane of every point
+    params: jaxugv.ScenarioParams  # [L, ...]
+    columns: tuple[str, ...]  # coordinate columns of the tables
+
+
+def study_batch(study: Study) -> StudyBatch:
+    """The config-to-batch builder: points, de-duplicated lanes, problem and stacked params."""
+    points = study_points(study)
+    first, inverse = unique_points(points)
+    params = stack_params([point_params(study, points[i]) for i in first])
+    columns = coordinate_columns(study)
+    return StudyBatch(study, make_problem(study), points, first, inverse, params, columns)

@@ -1,61 +1,86 @@
 """Validation of a study config (SPEC §9) before anything is compiled.
 
 :func:`validate` takes the plain dict of a composed hydra config and returns a :class:`Study`, or
-raises :class:`ConfigError` whose message names the offending key and value. ``scenario``,
-``gamma``, ``seed``, ``apf.radius`` and ``apf.intensity`` may be lists: they are the vectorised
-axes of the study.
+raises :class:`ConfigError` whose message names the offending key and value. Every axis of the
+registry :data:`jaxugv.axes.AXES` (``scenario``, ``gamma``, ``seed``, ``apf.radius``,
+``apf.intensity``, ``Tp``, ``u_max``, ``formation_radius``, ``topology_radius``, ``w_scale``,
+``disturbance.period``, ``disturbance.tau``) may be a list: the lists are the vectorised axes of
+the study. The model (``model=<name>``, :mod:`jaxugv.model`) fixes the lengths of ``Q, R, P,
+master_ref`` and supplies their defaults where the config leaves them ``null``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
+from jaxugv import axes as ax
 from jaxugv.apf import PLACEMENTS
+from jaxugv.axes import MAX_SEED, SCENARIOS, ConfigError
+from jaxugv.disturbance import KINDS as DISTURBANCE_KINDS
+from jaxugv.formation import SHAPES
+from jaxugv.model import get_model, model_names
+from jaxugv.rollout import WARM_STARTS
 from jaxugv.topology import TOPOLOGIES
 
-SCENARIOS = ("ideal", "nominal", "robust")
 METHODS = ("broyden", "newton")
-WARM_STARTS = ("quadratic", "linear", "previous")  # jaxugv.rollout.WARM_STARTS
-MAX_SEED = 2**32 - 1  # numpy's RandomState (MATLAB-compatible draw) takes 32-bit seeds
-
-
-class ConfigError(ValueError):
-    """A config value is invalid; the message names the key and the value."""
+__all__ = ["ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate"]
 
 
 @dataclass(frozen=True)
 class Study:
-    """A validated study: axes (tuples) plus the scalar settings shared by every point."""
+    """A validated study: the values of every axis, and the settings shared by every point."""
 
-    scenario: tuple[str, ...]
-    gamma: tuple[float, ...]
-    seed: tuple[int, ...]
-    apf_radius: tuple[float | None, ...]  # None: APF off
-    apf_intensity: tuple[float | None, ...]  # None: APF off
+    model: str
+    axes: dict[str, tuple]  # every registered axis (jaxugv.axes.AXES): its values
+    swept: tuple[str, ...]  # the axes given as lists (coordinate columns of their own)
     n_agents: int
-    master_ref: tuple[float, float, float]
+    master_ref: tuple[float, ...]
     t_stop: float
     Ts: float
-    Tp: float
     horizon_steps: int
-    u_max: float
-    w_bar: tuple[float, float]
-    w_bound: tuple[float, float] | None
-    Q: tuple[float, float, float]
-    R: tuple[float, float]
-    P: tuple[float, float, float]
-    formation_radius: float
+    w_bar: tuple[float, ...]
+    w_bound: tuple[float, ...] | None
+    Q: tuple[float, ...]
+    R: tuple[float, ...]
+    P: tuple[float, ...]
     apf_placement: str
     topology: str
-    topology_radius: float
     safety_radius: float
     method: str
     max_iter: int
     tol: float
     warm_start: str = "quadratic"
     line_search: int = 0
+    formation_shape: str = "polygon"
+    disturbance_kind: str = "constant"
+    disturbance_shared: bool = True
+
+    def values(self, key: str) -> tuple:
+        """The values of axis ``key``."""
+        return self.axes[key]
+
+    def scalar(self, key: str):
+        """The value of an axis that is not swept over several values."""
+        values = self.axes[key]
+        if len(values) != 1:
+            ax.fail(key, list(values), "this use takes one value, not a list")
+        return values[0]
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The study-level settings the axes' applicability depends on."""
+        return {"disturbance.kind": self.disturbance_kind}
+
+    scenario = property(lambda self: self.axes["scenario"])
+    gamma = property(lambda self: self.axes["gamma"])
+    seed = property(lambda self: self.axes["seed"])
+    apf_radius = property(lambda self: self.axes["apf.radius"])
+    apf_intensity = property(lambda self: self.axes["apf.intensity"])
+    Tp = property(lambda self: self.scalar("Tp"))
+    u_max = property(lambda self: self.scalar("u_max"))
+    formation_radius = property(lambda self: self.scalar("formation_radius"))
+    topology_radius = property(lambda self: self.scalar("topology_radius"))
 
     @property
     def n_steps(self) -> int:
@@ -66,35 +91,13 @@ class Study:
         return any(m is not None for m in self.apf_intensity)
 
 
-def _fail(key: str, value: Any, why: str):
-    raise ConfigError(f"config key '{key}' = {value!r}: {why}")
+_fail = ax.fail
+_number = ax.number
+_integer = ax.integer
 
 
 def _as_list(value) -> list:
     return list(value) if isinstance(value, list | tuple) else [value]
-
-
-def _number(key: str, value, *, positive=False, nonneg=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        _fail(key, value, "must be a number")
-    value = float(value)
-    if not math.isfinite(value):
-        _fail(key, value, "must be finite")
-    if positive and value <= 0:
-        _fail(key, value, "must be > 0")
-    if nonneg and value < 0:
-        _fail(key, value, "must be >= 0")
-    return value
-
-
-def _integer(key: str, value, *, minimum: int) -> int:
-    if isinstance(value, bool) or not (
-        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
-    ):
-        _fail(key, value, "must be an integer")
-    if int(value) < minimum:
-        _fail(key, value, f"must be >= {minimum}")
-    return int(value)
 
 
 def _vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
@@ -103,86 +106,76 @@ def _vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
     return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
 
 
+def _choice(key: str, value, allowed) -> str:
+    if value not in allowed:
+        _fail(key, value, f"expected one of {', '.join(map(str, allowed))}")
+    return value
+
+
+def _model_vector(cfg: dict, key: str, default: tuple, model: str, **checks) -> tuple:
+    """``cfg[key]`` checked against the model's length; ``null``: the model's default."""
+    value = cfg.get(key)
+    if value is None:
+        return tuple(float(v) for v in default)
+    if not isinstance(value, list | tuple) or len(value) != len(default):
+        _fail(key, value, f"model {model!r} takes a list of {len(default)} numbers")
+    return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
+
+
 def validate(cfg: dict) -> Study:
     """Check a study config; return a :class:`Study` or raise :class:`ConfigError`."""
-    scenarios = tuple(_as_list(cfg.get("scenario")))
-    for s in scenarios:
-        if s not in SCENARIOS:
-            _fail("scenario", s, f"unknown scenario; expected one of {', '.join(SCENARIOS)}")
-    if not scenarios:
-        _fail("scenario", cfg.get("scenario"), "must not be empty")
-    gammas = tuple(_number("gamma", g, positive=True) for g in _as_list(cfg.get("gamma")))
-    seeds = tuple(_integer("seed", s, minimum=0) for s in _as_list(cfg.get("seed")))
-    for s in seeds:
-        if s > MAX_SEED:
-            _fail("seed", s, f"must be <= {MAX_SEED}")
-    if not gammas or not seeds:
-        _fail("gamma" if not gammas else "seed", [], "a list axis must not be empty")
+    name = cfg.get("model", "thesis")
+    if name not in model_names():
+        _fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
+    model = get_model(name)
+    axes, swept = ax.parse_axes(cfg)
+    apf = cfg.get("apf") or {}
+    if any(m is not None for m in axes["apf.intensity"]) and None in axes["apf.radius"]:
+        _fail("apf.radius", apf.get("radius"), "must be > 0 when apf.intensity is set")
     Ts = _number("Ts", cfg.get("Ts"), positive=True)
     t_stop = _number("t_stop", cfg.get("t_stop"), positive=True)
     if abs(t_stop / Ts - round(t_stop / Ts)) > 1e-9 * max(1.0, t_stop / Ts):
         _fail("t_stop", t_stop, f"must be a multiple of Ts = {Ts}")
     solver = cfg.get("solver") or {}
-    method = solver.get("method")
-    if method not in METHODS:
-        _fail("solver.method", method, f"expected one of {', '.join(METHODS)}")
-    warm_start = solver.get("warm_start", "quadratic")
-    if warm_start not in WARM_STARTS:
-        _fail("solver.warm_start", warm_start, f"expected one of {', '.join(WARM_STARTS)}")
+    disturbance = cfg.get("disturbance") or {}
+    kind = _choice("disturbance.kind", disturbance.get("kind", "constant"), DISTURBANCE_KINDS)
+    if kind == "sequence":
+        _fail("disturbance.kind", kind, "a sequence is an array given in Python (see README)")
+    shared = disturbance.get("shared", True)
+    if not isinstance(shared, bool):
+        _fail("disturbance.shared", shared, "must be true or false")
+    formation = cfg.get("formation") or {}
     w_bound = cfg.get("w_bound")
-    apf = cfg.get("apf") or {}
-    intensities = tuple(
-        None if m is None else _number("apf.intensity", m, nonneg=True)
-        for m in _as_list(apf.get("intensity"))
-    )
-    radii = tuple(
-        None if r is None else _number("apf.radius", r, positive=True)
-        for r in _as_list(apf.get("radius"))
-    )
-    for key, axis in (("apf.radius", radii), ("apf.intensity", intensities)):
-        if not axis:
-            _fail(key, apf.get(key.split(".")[1]), "a list axis must not be empty")
-    if any(m is not None for m in intensities) and any(r is None for r in radii):
-        _fail("apf.radius", apf.get("radius"), "must be > 0 when apf.intensity is set")
-    placement = apf.get("placement")
-    if placement not in PLACEMENTS:
-        _fail("apf.placement", placement, f"expected one of {', '.join(PLACEMENTS)}")
     if not isinstance(cfg.get("plots", True), bool):
         _fail("plots", cfg.get("plots"), "must be true or false")
     _integer("max_plots", cfg.get("max_plots", 12), minimum=0)
     if cfg.get("chunk_size") is not None:
         _integer("chunk_size", cfg["chunk_size"], minimum=1)
-    topology = cfg.get("topology")
-    if topology not in TOPOLOGIES:
-        _fail("topology", topology, f"expected one of {', '.join(TOPOLOGIES)}")
     return Study(
-        scenario=scenarios,
-        gamma=gammas,
-        seed=seeds,
-        apf_radius=radii,
-        apf_intensity=intensities,
+        model=name,
+        axes=axes,
+        swept=swept,
         n_agents=_integer("n_agents", cfg.get("n_agents"), minimum=1),
-        master_ref=_vector("master_ref", cfg.get("master_ref"), 3),
+        master_ref=_model_vector(cfg, "master_ref", model.master_ref, name),
         t_stop=t_stop,
         Ts=Ts,
-        Tp=_number("Tp", cfg.get("Tp"), positive=True),
         horizon_steps=_integer("horizon_steps", cfg.get("horizon_steps"), minimum=1),
-        u_max=_number("u_max", cfg.get("u_max"), positive=True),
-        w_bar=_vector("w_bar", cfg.get("w_bar"), 2, nonneg=True),
-        w_bound=None if w_bound is None else _vector("w_bound", w_bound, 2, nonneg=True),
-        Q=_vector("Q", cfg.get("Q"), 3, positive=True),
-        R=_vector("R", cfg.get("R"), 2, positive=True),
-        P=_vector("P", cfg.get("P"), 3, positive=True),
-        formation_radius=_number("formation_radius", cfg.get("formation_radius"), positive=True),
-        apf_placement=placement,
-        topology=topology,
-        topology_radius=_number("topology_radius", cfg.get("topology_radius"), positive=True),
+        w_bar=_vector("w_bar", cfg.get("w_bar"), model.nw, nonneg=True),
+        w_bound=None if w_bound is None else _vector("w_bound", w_bound, model.nw, nonneg=True),
+        Q=_model_vector(cfg, "Q", model.Q, name, positive=True),
+        R=_model_vector(cfg, "R", model.R, name, positive=True),
+        P=_model_vector(cfg, "P", model.P, name, positive=True),
+        apf_placement=_choice("apf.placement", apf.get("placement"), PLACEMENTS),
+        topology=_choice("topology", cfg.get("topology"), TOPOLOGIES),
         safety_radius=_number("safety_radius", cfg.get("safety_radius"), positive=True),
-        method=method,
+        method=_choice("solver.method", solver.get("method"), METHODS),
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),
-        warm_start=warm_start,
+        warm_start=_choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
         line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
+        formation_shape=_choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
+        disturbance_kind=kind,
+        disturbance_shared=shared,
     )
 
 
@@ -198,6 +191,8 @@ class RunOptions:
     record_every: int = 1  # trajectory samples kept for the figures (every k-th)
     devices: int | None = None  # local devices a chunk is sharded over (None: all)
     compilation_cache: str | None = None  # persistent XLA cache directory (None: off)
+    animate: bool = False  # GIF of the formation for the first points (jaxugv.animation)
+    max_animations: int = 4  # at most this many points get a GIF
 
 
 def _flag(cfg: dict, key: str, default: bool) -> bool:
@@ -223,6 +218,8 @@ def validate_options(cfg: dict) -> RunOptions:
         record_every=_integer("record_every", cfg.get("record_every", 1), minimum=1),
         devices=None if devices is None else _integer("devices", devices, minimum=1),
         compilation_cache=cache,
+        animate=_flag(cfg, "animate", False),
+        max_animations=_integer("max_animations", cfg.get("max_animations", 4), minimum=1),
     )
 
 

@@ -10,12 +10,9 @@ and counted: :mod:`jaxugv.montecarlo`) and figures against gamma (:mod:`jaxugv.m
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from experiments.runtime import use_host_cores  # noqa: E402
+from experiments.runtime import use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -28,11 +25,11 @@ from experiments import run as run_study  # noqa: E402
 from experiments.config import validate_montecarlo  # noqa: E402
 from experiments.runtime import reported_errors  # noqa: E402
 from jaxugv import DIVERGED, store  # noqa: E402
-from jaxugv.montecarlo import MC_COLUMNS, statistics_table  # noqa: E402
+from jaxugv import axes as ax  # noqa: E402
+from jaxugv.montecarlo import mc_columns, statistics_table  # noqa: E402
 from jaxugv.store import StudyResults  # noqa: E402
 
 log = logging.getLogger(__name__)
-FIGURE_METRICS = ("err_x", "err_v", "err_theta", "consumption")
 
 
 def run(cfg: dict, out_dir: Path) -> dict:
@@ -43,14 +40,15 @@ def run(cfg: dict, out_dir: Path) -> dict:
     table = statistics_table(
         result["results"], n_boot=mc.n_boot, confidence=mc.confidence, boot_seed=mc.boot_seed
     )
-    store.write_csv(Path(out_dir) / "montecarlo.csv", table, MC_COLUMNS)
+    columns = [c for c in result["results"].coords if c in ax.BY_COLUMN]
+    store.write_csv(Path(out_dir) / "montecarlo.csv", table, mc_columns(columns))
     lanes = result["results"].take(result["lanes"])  # each distinct run once
     diverged = np.any(lanes.metrics["status"] == DIVERGED, axis=1)
     log.info(
         "%d seeds: statistics of %d points x %d agents in montecarlo.csv; %d of %d runs diverged "
         "(excluded from the statistics, counted in n_diverged)",
         len(mc.seeds),
-        len({(r["scenario"], r["gamma"], r["apf_radius"], r["apf_intensity"]) for r in table}),
+        len({tuple(r[c] for c in columns if c != "seed") + (r["study"],) for r in table}),
         lanes.n_agents,
         int(diverged.sum()),
         lanes.n_points,
@@ -78,7 +76,8 @@ def write_figures(out_dir: Path, lanes: StudyResults) -> None:
     per_gamma = [robust.select(gamma=g) for g in gammas]
     plain = {s: lanes.select(scenario=s) for s in ("nominal", "ideal")}
     plain = {s: r for s, r in plain.items() if r.n_points}
-    for metric in FIGURE_METRICS:
+    errors = [m for m in lanes.metrics if m.startswith("err_")]
+    for metric in (*errors, "consumption"):
         name = f"|{metric}|" if metric.startswith("err") else metric
         fig = mc_plots.plot_distribution_vs_gamma(
             gammas,

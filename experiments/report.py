@@ -71,7 +71,7 @@ def write_report(path: Path, res: dict) -> None:
     """Write ``report.md`` for the results ``res`` of the main job."""
     main, reform = res["main"], res["reform"]
     study, th = res["study"], res["thesis"]
-    w42 = main.params.w[main.lane("robust", scenario="nominal")]
+    w42 = np.asarray(main.params.w[main.lane("robust", scenario="nominal")]).reshape(-1, 2)[0]
     lanes = {
         "ideal": main.lane("robust", scenario="ideal"),
         "nominal": main.lane("robust", scenario="nominal"),

@@ -1,25 +1,26 @@
 """``python experiments/run.py KEY=VALUE ...``: one study from config (SPEC §9).
 
-List values of ``scenario``, ``gamma``, ``seed``, ``apf.radius`` and ``apf.intensity`` are
-vectorised axes of one compiled ``jit(vmap(simulate))`` shape. Only the distinct points run
-(plain NMPC repeats across ``gamma``, ideal across ``seed``); their metrics are expanded back to
-every point. The lanes run in chunks through the results store (:mod:`jaxugv.store`) of the
-hydra run directory, so a rerun there (``hydra.run.dir=DIR``) resumes after the last finished
-chunk. Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (reload with
-``jaxugv.load(DIR)``) and, unless ``plots=false``, trajectory and control figures.
+List values of any axis (:data:`jaxugv.axes.AXES`: ``scenario``, ``gamma``, ``seed``,
+``apf.radius``, ``apf.intensity``, ``Tp``, ``u_max``, ``formation_radius``, ...) are vectorised
+axes of one compiled ``jit(vmap(simulate))`` shape. Only the distinct points run (plain NMPC
+repeats across ``gamma``, ideal across ``seed``); their metrics are expanded back to every
+point. The lanes run in chunks through the results store (:mod:`jaxugv.store`) of the hydra run
+directory, so a rerun there (``hydra.run.dir=DIR``) resumes after the last finished chunk.
+Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (reload with
+``jaxugv.load(DIR)``), unless ``plots=false`` trajectory and control figures, and with
+``animate=true`` a GIF of the formation for the first points.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from experiments.runtime import use_host_cores  # noqa: E402
+from experiments.runtime import use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -30,47 +31,52 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
-from experiments.build import (  # noqa: E402
-    make_problem,
-    point_coords,
-    point_params,
-    stack_params,
-    study_points,
-    unique_points,
-)
+from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
-from experiments.results import metrics_rows, write_csv  # noqa: E402
+from experiments.results import table_columns, write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
 from jaxugv import store  # noqa: E402
+from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no TPU probe noise
-SATURATION_TAIL = 100  # run_chunked's default: samples of the "pinned at saturation" test
 MAX_LOGGED_ROWS = 60
 
 
-def _manifest(study, points, first, chunk: int) -> dict:
+def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
     """What :class:`jaxugv.store.RunStore` records; ``config`` is fingerprinted."""
-    axes = ("scenario", "gamma", "seed", "apf_radius", "apf_intensity")
-    lane = {int(i): k for k, i in enumerate(first)}
+    study = batch.study
+    lane = {int(i): k for k, i in enumerate(batch.first)}
     return {
         "config": {
             "study": dataclasses.asdict(study),
             "chunk_size": chunk,
-            "saturation_tail": SATURATION_TAIL,
+            "metrics": options._asdict(),
+            "params": params_digest(batch.params),  # hand-built batches (thesis) differ here
             "jaxugv": jaxugv.__version__,
         },
-        "n_lanes": len(first),
+        "n_lanes": len(batch.first),
         "chunk_size": chunk,
         "n_agents": study.n_agents,
         "n_steps": study.n_steps,
-        "axes": {name: list(getattr(study, name)) for name in axes},
+        "model": study.model,
+        "axes": {k.replace(".", "_"): list(v) for k, v in study.axes.items()},
         "points": [
-            {**dataclasses.asdict(p), "lane": lane.get(p.index)} for p in points
+            {**p.columns, "lane": lane.get(p.index)} for p in batch.points
         ],  # lane: null for a duplicate (its values are those of the first equal point)
     }
+
+
+def params_digest(params) -> str:
+    """sha256 of the batched parameter arrays (what the lanes compute from)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{a.dtype}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
 
 
 def _progress_log() -> logging.Logger:
@@ -83,26 +89,18 @@ def _progress_log() -> logging.Logger:
     return logger
 
 
-def run(cfg: dict, out_dir: Path) -> dict:
-    """Validate ``cfg``, run its distinct points in chunks through the results store of
-    ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
-    study = validate(cfg)  # before anything is compiled
-    opts = validate_options(cfg)
+def run_study(
+    batch: StudyBatch, out_dir: Path, opts, *, metrics_only: bool, name: str = ""
+) -> tuple[store.StudyResults, object, store.RunStore, float]:
+    """Run a :class:`StudyBatch` through the results store of ``out_dir`` (finished chunks,
+    with their trajectories unless ``metrics_only``, are resumed); write ``results.npz``.
+
+    Returns ``(results [points], trajectory [lanes] or None, the store, wall seconds)``."""
+    study = batch.study
     n_devices = jax.local_device_count() if opts.devices is None else opts.devices
-    if n_devices > jax.local_device_count():
-        raise ConfigError(
-            f"config key 'devices' = {opts.devices!r}: only {jax.local_device_count()} local"
-            " devices (on a CPU set JAXUGV_CPU_DEVICES or XLA_FLAGS before the run)"
-        )
-    enable_compilation_cache(opts.compilation_cache)
-    out_dir = Path(out_dir)
-    points = study_points(study)
-    first, inverse = unique_points(points)
-    problem = make_problem(study)
-    params = stack_params([point_params(study, points[i]) for i in first])
-    # run_chunked shards each chunk over the local devices: a multiple of their count
-    chunk = store.chunk_lanes(len(first), opts.chunk_size, n_devices)
-    run_store = store.RunStore(out_dir, _manifest(study, points, first, chunk), resume=opts.resume)
+    options = MetricOptions(safety_radius=study.safety_radius)
+    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, n_devices)
+    run_store = store.RunStore(out_dir, _manifest(batch, options, chunk), resume=opts.resume)
     progress = Progress(
         run_store.n_chunks,
         study.n_agents * study.n_steps,
@@ -111,78 +109,93 @@ def run(cfg: dict, out_dir: Path) -> dict:
         enabled=opts.progress,
     )
 
+    recorded = -(-(study.n_steps + 1) // opts.record_every)  # samples a stored chunk holds
+
     def skip(index: int):
-        done = run_store.skip(index)
+        done = run_store.skip(index, None if metrics_only else jaxugv.Trajectory)
+        if done is not None and not metrics_only and done[1].s.shape[1] != recorded:
+            run_store.resumed.remove(index)  # recorded with another record_every: recompute
+            done = None
         if done is not None:
             progress.skipped(index)
         return done
 
-    def on_chunk(index, lanes, metrics):
-        run_store.save(index, lanes, metrics)
+    def on_chunk(index, lanes, metrics, traj=None):
+        run_store.save(index, lanes, metrics, traj)
         progress(index, lanes, metrics)
 
     t0 = time.perf_counter()
     lane_metrics, traj = run_chunked(
-        problem,
-        params,
+        batch.problem,
+        batch.params,
         chunk_size=chunk,
-        metrics_only=not opts.plots,  # no figures: nothing of size T is kept
+        metrics_only=metrics_only,
         record_every=opts.record_every,
         devices=n_devices,
-        saturation_tail=SATURATION_TAIL,
-        safety_radius=study.safety_radius,
+        metric_options=options,
         on_chunk=on_chunk,
-        skip=None if opts.plots else skip,  # figures need the trajectories: recompute
+        skip=skip,
     )
     wall = time.perf_counter() - t0
-    metrics = {k: np.asarray(v)[inverse] for k, v in lane_metrics.items()}
-    results = store.StudyResults(point_coords(points), metrics, run_store.manifest["axes"])
+    points = batch.points
+    if name:
+        points = [dataclasses.replace(p, study=name) for p in points]
+    names = metric_names(batch.problem.model)  # the model's order (jax sorts dict keys)
+    metrics = {k: np.asarray(lane_metrics[k])[batch.inverse] for k in names}
+    results = store.StudyResults(
+        point_coords(points, batch.columns), metrics, run_store.manifest["axes"]
+    )
     store.write_results(out_dir, results)
-    rows = metrics_rows(points, metrics)
-    write_csv(out_dir / "metrics.csv", rows)
+    return results, traj, run_store, wall
+
+
+def check_devices(opts) -> None:
+    if opts.devices is not None and opts.devices > jax.local_device_count():
+        raise ConfigError(
+            f"config key 'devices' = {opts.devices!r}: only {jax.local_device_count()} local"
+            " devices (on a CPU set JAXUGV_CPU_DEVICES or XLA_FLAGS before the run)"
+        )
+
+
+def run(cfg: dict, out_dir: Path) -> dict:
+    """Validate ``cfg``, run its distinct points in chunks through the results store of
+    ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
+    study = validate(cfg)  # before anything is compiled
+    opts = validate_options(cfg)
+    check_devices(opts)
+    enable_compilation_cache(opts.compilation_cache)
+    out_dir = Path(out_dir)
+    batch = study_batch(study)
+    figures = opts.plots or opts.animate
+    results, traj, run_store, wall = run_study(batch, out_dir, opts, metrics_only=not figures)
+    rows = results.to_rows()
+    columns = table_columns(results.metrics, batch.columns)
+    write_csv(out_dir / "metrics.csv", rows, columns)
     log.info(
         "%d study points (%d distinct lanes computed in %d chunks of %d, %d resumed) x %d agents"
         " x %d steps in %.2f s (compile included)",
-        len(points),
-        len(first),
+        len(batch.points),
+        len(batch.first),
         run_store.n_chunks,
-        chunk,
+        run_store.chunk_size,
         len(run_store.resumed),
         study.n_agents,
         study.n_steps,
         wall,
     )
-    diverged = np.any(lane_metrics["status"] == jaxugv.DIVERGED, axis=1)
-    if diverged.any():
-        log.warning(
-            "%d of %d lanes diverged: flagged (status) in metrics.csv, excluded from statistics",
-            int(diverged.sum()),
-            len(first),
-        )
-    for row in rows[:MAX_LOGGED_ROWS]:
-        log.info(
-            "%-8s gamma=%-5s seed=%-4s agent %d: e=(%+.4f, %+.4f, %+.4f) consumption %.2f %s",
-            row["scenario"],
-            row["gamma"],
-            row["seed"],
-            row["agent"],
-            row["err_x"],
-            row["err_v"],
-            row["err_theta"],
-            row["consumption"],
-            row["status"],
-        )
-    if len(rows) > MAX_LOGGED_ROWS:
-        log.info("... %d more rows in metrics.csv", len(rows) - MAX_LOGGED_ROWS)
+    _log_rows(results, rows, batch)
+    shown = batch.points[: opts.max_plots]
     if opts.plots:
-        shown = points[: opts.max_plots]
-        _write_figures(out_dir, shown, inverse, traj, study.Ts * opts.record_every)
+        _write_figures(out_dir, shown, batch, traj, study.Ts * opts.record_every)
+    if opts.animate:
+        _write_animations(out_dir, shown[: opts.max_animations], batch, traj, opts.record_every)
     return {
         "study": study,
-        "points": points,
-        "lanes": first,
-        "inverse": inverse,
+        "points": batch.points,
+        "lanes": batch.first,
+        "inverse": batch.inverse,
         "rows": rows,
+        "columns": columns,
         "results": results,
         "trajectory": traj,
         "wall_s": wall,
@@ -191,21 +204,65 @@ def run(cfg: dict, out_dir: Path) -> dict:
     }
 
 
-def _write_figures(out_dir: Path, points, inverse, traj, ts: float) -> None:
+def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) -> None:
+    lanes = results.take(batch.first)
+    diverged = np.any(lanes.metrics["status"] == jaxugv.DIVERGED, axis=1)
+    if diverged.any():
+        log.warning(
+            "%d of %d lanes diverged: flagged (status, failed_agent, failed_at) in metrics.csv",
+            int(diverged.sum()),
+            len(batch.first),
+        )
+    errors = [k for k in results.metrics if k.startswith("err_")]
+    for row in rows[:MAX_LOGGED_ROWS]:
+        e = ", ".join(f"{row[k]:+.4f}" for k in errors)
+        log.info(
+            "%-8s gamma=%-5s seed=%-4s agent %d: e=(%s) consumption %.2f %s",
+            row["scenario"],
+            row["gamma"],
+            row["seed"],
+            row["agent"],
+            e,
+            row["consumption"],
+            row["status"],
+        )
+    if len(rows) > MAX_LOGGED_ROWS:
+        log.info("... %d more rows in metrics.csv", len(rows) - MAX_LOGGED_ROWS)
+
+
+def _write_figures(out_dir: Path, points, batch: StudyBatch, traj, ts: float) -> None:
     from jaxugv import plotting
 
+    model = batch.problem.model
     s, u = np.asarray(traj.s), np.asarray(traj.u)
     t = ts * np.arange(s.shape[1])
     for point in points:
         title = point.label.rsplit("_p", 1)[0].replace("_", " ")
+        lane = batch.inverse[point.index]
         plotting.save(
-            plotting.plot_trajectories(s[inverse[point.index]], title),
+            plotting.plot_trajectories(s[lane], title, model=model),
             out_dir / f"trajectory_{point.label}.png",
         )
         plotting.save(
-            plotting.plot_controls(t, u[inverse[point.index]], title),
+            plotting.plot_controls(t, u[lane], title, names=model.controls),
             out_dir / f"controls_{point.label}.png",
         )
+
+
+def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int) -> None:
+    from jaxugv.animation import animate_formation
+
+    model = batch.problem.model
+    p = np.asarray(model.position(traj.s))  # [L, T, N, 2]
+    refs = np.asarray(model.position(traj.ref))
+    for point in points:
+        lane = batch.inverse[point.index]
+        path = out_dir / f"formation_{point.label}.gif"
+        title = point.label.rsplit("_p", 1)[0].replace("_", " ")
+        animate_formation(
+            p[lane], path, dt=batch.study.Ts * every, references=refs[lane], title=title
+        )
+        log.info("animation: %s", path)
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -213,8 +270,8 @@ def main(cfg: DictConfig) -> float:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     with reported_errors(log, out_dir):
         result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    errors = [abs(r["err_x"]) + abs(r["err_v"]) + abs(r["err_theta"]) for r in result["rows"]]
-    return float(max(errors))  # a scalar for hydra sweepers
+    errors = [k for k in result["columns"] if k.startswith("err_")]
+    return float(max(sum(abs(r[k]) for k in errors) for r in result["rows"]))  # for sweepers
 
 
 if __name__ == "__main__":

@@ -9,8 +9,13 @@ Compiled calls, as few as the shapes allow:
    the gammas refining the critical-gamma bracket (both depend on call 1 only);
 3. the single UGV of 3.2.1 (one agent: another shape).
 
-Writes ``metrics.csv`` (every study row, with a ``study`` column), ``report.md`` (Tables
-3.1-3.12, thesis beside jaxugv, and the discussion) and the figures into the hydra run dir.
+Each call runs through a results store of its own (``studies/main``, ``studies/second``,
+``studies/single`` in the run dir; finished chunks, trajectories included, are read back when
+the job is rerun with ``hydra.run.dir=`` the same directory after an interruption). Writes
+``metrics.csv`` (every study row, with a ``study`` column), ``results.npz`` (all calls merged,
+``jaxugv.load``), ``report.md`` (Tables 3.1-3.12, thesis beside jaxugv, and the discussion) and
+the figures into the hydra run dir. The points are selected with
+:meth:`jaxugv.store.StudyResults.mask`.
 """
 
 from __future__ import annotations
@@ -18,13 +23,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from experiments.runtime import use_host_cores  # noqa: E402
+from experiments.runtime import use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -35,38 +37,48 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
-from experiments.build import StudyPoint, make_problem, point_params, stack_params  # noqa: E402
+from experiments.build import (  # noqa: E402
+    StudyBatch,
+    StudyPoint,
+    make_point,
+    make_problem,
+    point_params,
+    stack_params,
+)
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
-from experiments.results import metrics_rows, write_csv  # noqa: E402
+from experiments.results import write_csv  # noqa: E402
+from experiments.run import check_devices, run_study  # noqa: E402
 from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
-from jaxugv.robust import critical_gamma  # noqa: E402
+from jaxugv import store  # noqa: E402
+from jaxugv.axes import SPEC_COLUMNS  # noqa: E402
+from jaxugv.robust import closed_loop_bracket, model_critical_gammas, refinement_gammas  # noqa: E402
 from jaxugv.rollout import reformation_tolerance_met, restart_params  # noqa: E402
-from jaxugv.study import run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+STUDIES = "studies"  # subdirectory of the run dir: one results store per compiled call
 
 
 @dataclasses.dataclass
 class Batch:
-    """Study points of one compiled call, their results and metrics."""
+    """One compiled call of the job: its points, params, trajectories and labeled results."""
 
     points: list[StudyPoint]
     params: jaxugv.ScenarioParams
-    traj: jaxugv.Trajectory | None = None
-    metrics: dict | None = None
+    traj: jaxugv.Trajectory
+    results: store.StudyResults
+
+    @property
+    def metrics(self) -> dict:
+        return self.results.metrics
 
     def lane(self, study: str, **coords) -> int:
-        """Index of the single point of ``study`` whose fields equal ``coords``."""
-        hits = [
-            i
-            for i, p in enumerate(self.points)
-            if p.study == study and all(getattr(p, k) == v for k, v in coords.items())
-        ]
+        """Index of the single point of ``study`` whose coordinates equal ``coords``."""
+        hits = np.flatnonzero(self.results.mask(study=study, **coords))
         if len(hits) != 1:
             raise KeyError(f"{study} {coords}: {len(hits)} matches")
-        return hits[0]
+        return int(hits[0])
 
 
 THESIS_GRID = {  # values the report's Tables 3.2-3.12 set beside the thesis
@@ -86,6 +98,8 @@ def _validate_thesis(cfg: dict, th: dict) -> None:
     for key in ("scenario", "gamma", "seed"):
         if isinstance(cfg.get(key), list):
             fail(key, cfg[key], "the thesis job takes one value (its studies set their own axes)")
+    if cfg.get("model", "thesis") != "thesis":
+        fail("model", cfg.get("model"), "the thesis tables are for the thesis model")
     if cfg.get("n_agents") != 6:
         fail("n_agents", cfg.get("n_agents"), "the thesis tables are for 6 agents")
     for key in ("gammas", "apf_gammas", "apf_radii", "critical_scan", "apf_intensities"):
@@ -113,24 +127,34 @@ def _validate_thesis(cfg: dict, th: dict) -> None:
         fail("thesis.reform_tol", tol, "must be a number > 0")
 
 
-def _point(study_name, index, scenario, gamma=float("inf"), seed=None, r=None, m=None):
-    return StudyPoint(
-        index=index,
-        scenario=scenario,
-        gamma=gamma,
-        seed=seed,
-        apf_radius=r,
-        apf_intensity=m,
-        study=study_name,
+def _point(
+    base: Study, name: str, index: int, scenario: str, gamma=math.inf, seed=None, r=None, m=None
+):
+    return make_point(
+        index, base, name, scenario=scenario, gamma=gamma, seed=seed, apf_radius=r, apf_intensity=m
     )
 
 
-def formation_batch(base: Study, th: dict) -> Batch:
+def run_batch(name: str, problem, study: Study, points, params, out_dir: Path, opts) -> Batch:
+    """Run one call through its results store ``out_dir/studies/name`` (resumed when
+    interrupted: its finished chunks, trajectories included, are read back)."""
+    stacked = stack_params(params)
+    lanes = np.arange(len(points))
+    batch = StudyBatch(study, problem, points, lanes, lanes, stacked, SPEC_COLUMNS)
+    results, traj, run_store, _ = run_study(
+        batch, out_dir / STUDIES / name, opts, metrics_only=False
+    )
+    if run_store.resumed:
+        log.info("%s: %d of %d chunks resumed", name, len(run_store.resumed), run_store.n_chunks)
+    return Batch(points, stacked, traj, results)
+
+
+def formation_points(base: Study, th: dict) -> tuple[list, list]:
     """Call 1: formation, robust comparison, APF grid and the critical-gamma scan (6 agents)."""
     seed, points, refs = base.seed[0], [], []
 
     def add(ref, *args, **kw):
-        points.append(_point(args[0], len(points), *args[1:], **kw))
+        points.append(_point(base, args[0], len(points), *args[1:], **kw))
         refs.append(ref)
 
     single, robust = tuple(th["single_ref"]), tuple(th["robust_ref"])
@@ -149,55 +173,42 @@ def formation_batch(base: Study, th: dict) -> Batch:
     params = [
         point_params(dataclasses.replace(base, master_ref=ref), p) for p, ref in zip(points, refs)
     ]
-    return Batch(points, stack_params(params))
-
-
-def run_batch(problem: jaxugv.Problem, batch: Batch, safety_radius: float) -> Batch:
-    batch.metrics, batch.traj = run_chunked(
-        problem, batch.params, metrics_only=False, safety_radius=safety_radius
-    )
-    return batch
-
-
-def _diverged(batch: Batch, lane: int) -> bool:
-    return bool(np.any(batch.metrics["status"][lane] == jaxugv.DIVERGED))
+    return points, params
 
 
 def critical_bracket(batch: Batch, study_names=("robust", "critical")) -> tuple[float, float]:
-    """(largest diverged gamma below the smallest surviving one, smallest surviving gamma)."""
-    lanes = [
-        (p.gamma, i)
-        for i, p in enumerate(batch.points)
-        if p.study in study_names and p.scenario == "robust"
-    ]
-    survived = [g for g, i in lanes if not _diverged(batch, i)]
-    hi = min(survived, default=float("nan"))
-    diverged = [g for g, i in lanes if _diverged(batch, i) and not g > hi]
-    return max(diverged, default=float("nan")), hi
+    """The closed-loop critical-gamma bracket of the robust points of ``study_names``
+    (:func:`jaxugv.robust.closed_loop_bracket`)."""
+    res = batch.results
+    robust = np.isin(res.coords["study"], study_names) & (res.coords["scenario"] == "robust")
+    diverged = np.any(res.metrics["status"] == jaxugv.DIVERGED, axis=1)
+    return closed_loop_bracket(res.coords["gamma"][robust], diverged[robust])
 
 
-def _select(batch: Batch, lanes: list[int]) -> Batch:
+def _sub(batch: Batch, lanes: list[int]) -> Batch:
     """The sub-batch of ``lanes`` (points re-indexed from 0)."""
     take = lambda tree: jax.tree.map(lambda a: a[np.asarray(lanes)], tree)
     points = [dataclasses.replace(batch.points[i], index=k) for k, i in enumerate(lanes)]
-    metrics = {k: v[np.asarray(lanes)] for k, v in batch.metrics.items()}
-    return Batch(points, take(batch.params), take(batch.traj), metrics)
+    results = batch.results.take(np.asarray(lanes))
+    return Batch(points, take(batch.params), take(batch.traj), results)
 
 
 def run_thesis(cfg: dict, out_dir: Path) -> dict:
-    """Run every study of chapter 3; write metrics.csv, report.md and the figures."""
+    """Run every study of chapter 3; write metrics.csv, results.npz, report.md and figures."""
     base = validate(cfg)
     th = cfg["thesis"]
     _validate_thesis(cfg, th)
-    enable_compilation_cache(validate_options(cfg).compilation_cache)
+    opts = dataclasses.replace(validate_options(cfg), progress=False)
+    check_devices(opts)
+    enable_compilation_cache(opts.compilation_cache)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     timings = {}
-    six = make_problem(base)._replace(apf_placement=base.apf_placement)
+    six = make_problem(base)._replace(apf_placement=base.apf_placement)  # the APF grid's
 
     t0 = time.perf_counter()
-    main = run_batch(six, formation_batch(base, th), base.safety_radius)
+    main = run_batch("main", six, base, *formation_points(base, th), out_dir, opts)
     timings["call 1: formation, robust, APF, critical scan"] = time.perf_counter() - t0
     log.info("call 1: %d study points x %d agents", len(main.points), base.n_agents)
 
@@ -213,16 +224,17 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
         )
     params_f = jax.tree.map(lambda a: a[f_lane], main.params)
     restart = restart_params(params_f, traj_f, np.asarray(th["robust_ref"], dtype=np.float64))
-    points, params = [_point("reformation", 0, "ideal")], [restart]
+    points, params = [_point(base, "reformation", 0, "ideal")], [restart]
     lo, hi = critical_bracket(main)
-    if np.isfinite(lo) and np.isfinite(hi):
-        robust = dataclasses.replace(base, master_ref=tuple(th["robust_ref"]))
-        for g in np.linspace(lo, hi, int(th["critical_refine"]) + 2)[1:-1]:
-            points.append(_point("critical_refine", len(points), "robust", float(g), base.seed[0]))
-            params.append(point_params(robust, points[-1]))
-    second = run_batch(six, Batch(points, stack_params(params)), base.safety_radius)
-    reform = _select(second, [0])
-    refine = _select(second, list(range(1, len(points)))) if len(points) > 1 else None
+    robust = dataclasses.replace(base, master_ref=tuple(th["robust_ref"]))
+    for g in refinement_gammas(lo, hi, int(th["critical_refine"])):
+        points.append(
+            _point(base, "critical_refine", len(points), "robust", float(g), base.seed[0])
+        )
+        params.append(point_params(robust, points[-1]))
+    second = run_batch("second", six, base, points, params, out_dir, opts)
+    reform = _sub(second, [0])
+    refine = _sub(second, list(range(1, len(points)))) if len(points) > 1 else None
     if refine is not None:
         lo_r, hi_r = critical_bracket(refine, ("critical_refine",))
         lo = lo_r if np.isfinite(lo_r) else lo
@@ -232,33 +244,36 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     # Call 3: the single UGV of 3.2.1.
     t0 = time.perf_counter()
     single_study = dataclasses.replace(base, n_agents=1, master_ref=tuple(th["single_ref"]))
-    single_point = _point("single", 0, "ideal")
+    single_point = _point(single_study, "single", 0, "ideal")
     single = run_batch(
+        "single",
         make_problem(single_study),
-        Batch([single_point], stack_params([point_params(single_study, single_point)])),
-        base.safety_radius,
+        single_study,
+        [single_point],
+        [point_params(single_study, single_point)],
+        out_dir,
+        opts,
     )
     timings["call 3: single UGV"] = time.perf_counter() - t0
 
     # Analytic (linearised) critical gammas per agent and channel.
     t0 = time.perf_counter()
+    model = six.model
     theta_ref = np.asarray(main.traj.ref[main.lane("robust", scenario="ideal"), -1, :, 2])
+    per_agent = [
+        model_critical_gammas(model, base.Q, base.R, base.P, base.Tp, h) for h in theta_ref
+    ]
     analytic = {
-        "theta": critical_gamma("theta", [base.Q[2]], [base.R[1]], [base.P[2]], base.Tp),
-        "xv": [
-            critical_gamma(
-                "xv", list(base.Q[:2]), [base.R[0]], list(base.P[:2]), base.Tp, float(th_i)
-            )
-            for th_i in theta_ref
-        ],
+        "theta": per_agent[0]["theta"],
+        "xv": [g["xv"] for g in per_agent],
         "theta_ref": theta_ref,
     }
     timings["analytic critical gamma"] = time.perf_counter() - t0
 
-    rows = []
-    for b in [main, second, single]:
-        rows += metrics_rows(b.points, b.metrics)
-    write_csv(out_dir / "metrics.csv", rows)
+    merged = store.merge([out_dir / STUDIES / name for name in ("main", "second", "single")])
+    store.write_results(out_dir, merged)
+    rows = merged.to_rows()
+    write_csv(out_dir / "metrics.csv", rows, merged.columns)
     results = dict(
         main=main,
         reform=reform,

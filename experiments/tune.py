@@ -28,18 +28,12 @@ those with the fewest excluded lanes, then the lowest training objective.
 
 from __future__ import annotations
 
+import dataclasses  # noqa: E402
 import json
 import logging
 import math
-import os
-import sys
-import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import dataclasses  # noqa: E402
 
 import hydra  # noqa: E402
 import jax  # noqa: E402
@@ -52,6 +46,7 @@ import jaxugv  # noqa: E402
 from experiments.build import make_problem, point_params, stack_params, study_points  # noqa: E402
 from experiments.runtime import reported_errors  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
+from jaxugv import store  # noqa: E402
 from jaxugv.gradients import (  # noqa: E402
     Objective,
     Weights,
@@ -115,17 +110,13 @@ def _json_safe(obj):
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Write ``data`` as JSON through a temporary file and ``os.replace`` (atomic)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_json_safe(data), f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` as JSON with the store's atomic writer (temp file, then rename)."""
+
+    def write(fh):
+        json.dump(_json_safe(data), fh, indent=2)
+        fh.write("\n")
+
+    store.atomic_write(Path(path), write, binary=False)
 
 
 def build_batches(study, opts: TuneOptions):

@@ -92,10 +92,19 @@ def validate_tune(cfg: dict) -> tuple[Study, TuneOptions]:
         _fail("tune", list(tune), "tuning gamma needs scenario=robust (nominal has no game)")
     if "apf_intensity" in tune and intensity is None:
         _fail("tune", list(tune), "tuning apf_intensity needs apf.intensity (the APF is off)")
+    train = tuple(range(n_train))
+    heldout = tuple(range(HELDOUT_START, HELDOUT_START + n_heldout))
+    study = validate(dict(cfg, seed=list(train + heldout)))  # the base keys
     obj = cfg.get("objective") or {}
     if not isinstance(obj, dict):
         _fail("objective", obj, "must be a mapping")
-    state_weight = _vector("objective.state_weight", obj.get("state_weight"), 3, positive=True)
+    weight = obj.get("state_weight")  # null: the study's (the model's default) Q
+    n_states = len(study.Q)
+    state_weight = (
+        study.Q
+        if weight is None
+        else _vector("objective.state_weight", weight, n_states, positive=True)
+    )
     objective = Objective(
         state_weight=state_weight,
         consumption_weight=_number(
@@ -107,9 +116,6 @@ def validate_tune(cfg: dict) -> tuple[Study, TuneOptions]:
     grad_check = _flag(cfg, "grad_check", True)
     gc_seeds = _integer("grad_check_seeds", cfg.get("grad_check_seeds", 2), minimum=1)
     gc_t_stop = _number("grad_check_t_stop", cfg.get("grad_check_t_stop", 0.5), positive=True)
-    train = tuple(range(n_train))
-    heldout = tuple(range(HELDOUT_START, HELDOUT_START + n_heldout))
-    study = validate(dict(cfg, seed=list(train + heldout)))  # the base keys
     steps = gc_t_stop / study.Ts
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         _fail("grad_check_t_stop", gc_t_stop, f"must be a multiple of Ts = {study.Ts}")

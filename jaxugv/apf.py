@@ -8,8 +8,9 @@ zero otherwise (and zero for ``m = 0``: APF off). It is the negative gradient of
 potential ``U(d) = m (exp(-d) - exp(-r))`` for ``d < r`` (0 beyond; continuous at ``r``), which is
 what the ``cost`` placement adds to the running cost. Where the field acts is a static choice:
 
-- ``prediction`` (the thesis' choice, default): the x component of the total force at ``t_k`` is
-  added to the x equation of the model inside the BVP, held over the horizon; the plant is bare;
+- ``prediction`` (the thesis' choice, default): the total force at ``t_k`` is added to the
+  model inside the BVP where the model says (:meth:`jaxugv.model.Model.apf_push`: the thesis
+  adds its x component to the x equation), held over the horizon; the plant is bare;
 - ``plant``: the same term pushes the real vehicle; the prediction does not know it;
 - ``cost``: ``U`` of the predicted position against the neighbours' positions at ``t_k`` enters
   the running cost, so its gradient enters the costate equation through autodiff of ``H``
@@ -23,6 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxugv._types import Array
+from jaxugv.geometry import pairwise, safe_norm
 
 PLACEMENTS = ("prediction", "plant", "cost")
 
@@ -34,17 +36,9 @@ class ApfParams(NamedTuple):
     intensity: Array  # [] intensity m >= 0 (0 = off)
 
 
-def _safe_norm(diff: Array) -> Array:
-    """``|diff|`` along the last axis, with a zero-safe gradient (coincident agents)."""
-    sq = jnp.sum(diff * diff, axis=-1)
-    positive = sq > 0.0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
-
-
 def repulsive_forces(p: Array, links: Array, apf: ApfParams) -> Array:
     """Total APF force on every agent, ``p [N, 2]``, ``links [N, N]`` (0/1) -> ``[N, 2]``."""
-    diff = p[:, None, :] - p[None, :, :]
-    d = _safe_norm(diff)
+    diff, d = pairwise(p)
     active = (links > 0) & (d < apf.radius) & (d > 0.0)
     scale = jnp.where(active, apf.intensity * jnp.exp(-d) / jnp.where(active, d, 1.0), 0.0)
     return jnp.sum(scale[..., None] * diff, axis=1)
@@ -60,6 +54,6 @@ class RepulsiveField(NamedTuple):
 
 def repulsive_potential(p_i: Array, neighbours: Array, mask: Array, apf: ApfParams) -> Array:
     """``sum_j U(|p_i - p_j|)`` of one agent at ``p_i [2]`` against ``neighbours [K, 2]``."""
-    d = _safe_norm(p_i[None, :] - neighbours)
+    d = safe_norm(p_i[None, :] - neighbours)
     active = (mask > 0) & (d < apf.radius)
     return jnp.sum(jnp.where(active, apf.intensity * (jnp.exp(-d) - jnp.exp(-apf.radius)), 0.0))

@@ -39,12 +39,14 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from jaxugv._types import DIVERGED, Array
-from jaxugv.dynamics import planar_position
+from jaxugv.dynamics import THESIS
+from jaxugv.geometry import distances_to_others
+from jaxugv.model import Model
 from jaxugv.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
 
 
 class Weights(NamedTuple):
-    """Tunable parameters: log-diagonals ``[3]``/``[2]`` (shared) or ``[N, 3]``/``[N, 2]``
+    """Tunable parameters: log-diagonals ``[nx]``/``[nu]`` (shared) or ``[N, nx]``/``[N, nu]``
     (per agent), ``1/gamma`` and the APF intensity ``m``."""
 
     log_Q: Array
@@ -82,27 +84,25 @@ def with_weights(params: ScenarioParams, weights: Weights) -> ScenarioParams:
 class Objective(NamedTuple):
     """Closed-loop objective of :mod:`jaxugv.gradients` (see the module docstring)."""
 
-    state_weight: tuple = (10000.0, 500.0, 200.0)  # W, fixed (thesis Q)
+    state_weight: tuple = THESIS.Q  # W, fixed (the thesis Q; one entry per state of the model)
     consumption_weight: float = 0.0  # c
     safety_weight: float = 0.0  # b
     safety_radius: float = 0.5  # d_safe
     smooth_abs: float = 1e-3  # eps of the smooth |u1|
 
 
-def _sample_cost(objective: Objective, log, ts) -> Array:
+def _sample_cost(objective: Objective, log, ts, model: Model) -> Array:
     """Per-agent cost rate of one sample ``[N]``."""
     e = log.ref - log.s
     tracking = jnp.sum(jnp.asarray(objective.state_weight)[None] * e * e, axis=-1)
-    consumption = jnp.sqrt(log.u[:, 0] ** 2 + objective.smooth_abs**2)
+    u_c = log.u[:, model.consumption_control]
+    consumption = jnp.sqrt(u_c**2 + objective.smooth_abs**2)
     n = log.s.shape[0]
     cost = tracking + objective.consumption_weight * consumption
     if n > 1 and objective.safety_weight:
-        # pairwise distances (as jaxugv.metrics) with the diagonal moved off 0 first: sqrt has
-        # no derivative at 0, and a NaN there would poison the gradient even where masked
-        eye = jnp.eye(n, dtype=bool)
-        p = planar_position(log.s)
-        diff = p[:, None, :] - p[None, :, :] + jnp.where(eye[..., None], 1.0, 0.0)
-        dist = jnp.where(eye, jnp.inf, jnp.sqrt(jnp.sum(diff**2, axis=-1)))
+        # zero-safe distances (jaxugv.geometry): a NaN derivative at the diagonal would poison
+        # the gradient even where masked
+        dist = distances_to_others(model.position(log.s))
         short = jax.nn.relu(objective.safety_radius - dist)
         cost = cost + objective.safety_weight * jnp.sum(short**2, axis=-1)
     return ts * cost
@@ -119,7 +119,7 @@ def scenario_objective(
     def fold(carry, _):
         state, total, diverged = carry
         state, log = step(state, None)
-        total = total + _sample_cost(objective, log, params.ts)
+        total = total + _sample_cost(objective, log, params.ts, problem.model)
         return (state, total, diverged | jnp.any(log.status == DIVERGED)), None
 
     zero = jnp.zeros(problem.n_agents, params.s0.dtype)

@@ -1,25 +1,90 @@
-"""Per-agent metrics of thesis chapter 3 (SPEC §7), pure ``jnp`` and vmappable.
+"""Per-agent metrics of thesis chapter 3 (SPEC §7), defined once as a fold over samples.
 
-- final error ``e = r - s`` at ``t_stop`` (the thesis' sign: x positive, theta negative in the
-  nominal scenario);
-- consumption: ``trapz(0:T-1, |u1|)`` over the ``T`` logged samples with unit spacing, as the
-  thesis' MATLAB; ``consumption_time = Ts * consumption`` is the time integral;
-- minimum distance to any other agent over the run (``inf`` for a single agent) and the number
-  of samples at which an agent is closer than ``safety_radius`` to another one;
-- discrepancy (thesis Table 3.1): max minus min over time of the master-follower distance
-  (0 for the master);
-- solver health: maximum and mean Newton iterations, largest residual, worst status. A lane
-  whose control sits at saturation over the last ``saturation_tail`` samples is also reported
-  ``DIVERGED`` (SPEC §3: pinned at saturation for the rest of the run); ``pinned`` says which.
+The fold (:func:`init`, :func:`update`, :func:`finalize`) is the definition: the closed loop
+folds every sample into a :class:`RunningMetrics` carry inside its scan (the metrics-only mode
+of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fold over a stored
+:class:`jaxugv.Trajectory`. Metrics ``{name: [N]}``:
+
+- ``err_<state>``: final error ``e = r - s`` at ``t_stop`` per state of the model (the thesis'
+  sign: x positive, theta negative in the nominal scenario);
+- ``consumption``: ``trapz(0:T-1, |u_c|)`` over the ``T`` logged samples with unit spacing, as
+  the thesis' MATLAB (``u_c`` the model's consumption control, ``F`` / ``a``);
+  ``consumption_time = Ts * consumption`` is the time integral;
+- ``min_distance`` to any other agent over the run (``inf`` for a single agent) and
+  ``close_samples``, the samples at which an agent is closer than ``safety_radius``;
+- ``discrepancy`` (thesis Table 3.1): max minus min over time of the master-follower distance;
+- solver health: ``newton_iters_max / _mean``, ``residual_max``, worst ``status``;
+- ``saturated``: a control component sat at its bound at every one of the last
+  ``saturation_tail`` samples (runs shorter than two tails are all transient and never count).
+  A saturated agent whose error norm ``|r - s|`` did not shrink over that tail is reported
+  ``DIVERGED`` (SPEC §3: pinned at saturation); one whose error still shrinks keeps its
+  solver status: it is saturating on its way in, not failing;
+- ``failed_agent`` / ``failed_at``: for a diverged scenario the agent that made it diverge
+  first and the time (s) it did (lowest index on ties; ``-1`` for both when none), the same
+  for every agent of the scenario.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
+from jax import lax
 
 from jaxugv._types import DIVERGED, Array
-from jaxugv.dynamics import planar_position
-from jaxugv.rollout import ScenarioParams, Trajectory
+from jaxugv.dynamics import THESIS
+from jaxugv.geometry import distance_to, distances_to_others
+from jaxugv.model import Model
+
+
+class MetricOptions(NamedTuple):
+    """Options of the metrics (static; the defaults of every entry point)."""
+
+    saturation_tail: int = 100  # samples of the "sat at saturation" test
+    safety_radius: float = 0.5  # distance counted as a near collision in close_samples
+
+
+#: Metric names after the model's ``err_<state>`` ones, in ``metrics.csv`` order.
+OTHER_METRICS = (
+    "consumption",
+    "min_distance",
+    "consumption_time",
+    "close_samples",
+    "discrepancy",
+    "newton_iters_max",
+    "newton_iters_mean",
+    "residual_max",
+    "saturated",
+    "failed_agent",
+    "failed_at",
+)
+
+
+def metric_names(model: Model = THESIS) -> tuple[str, ...]:
+    """Every metric :func:`finalize` returns (``status`` included), for ``model``."""
+    return (*model.error_names, *OTHER_METRICS, "status")
+
+
+class RunningMetrics(NamedTuple):
+    """Carry of the metrics fold of one scenario (arrays ``[N]`` unless noted)."""
+
+    count: Array  # [] samples seen (the index of the next one)
+    abs_u_sum: Array
+    abs_u_first: Array
+    abs_u_last: Array
+    min_distance: Array
+    close_samples: Array
+    master_max: Array
+    master_min: Array
+    iters_max: Array
+    iters_sum: Array
+    residual_max: Array
+    status_max: Array
+    sat_streak: Array  # [N, nu] consecutive samples at saturation, per control component
+    err_last: Array  # [N, nx] r - s at the latest sample
+    err_tail: Array  # [N] |r - s| at the first sample of the saturation tail
+    failed_k: Array  # [] sample at which the scenario diverged (-1: never)
+    failed_agent: Array  # [] the agent that made it diverge (-1: none)
 
 
 def trapezoid_unit(y: Array, axis: int = 0) -> Array:
@@ -28,73 +93,129 @@ def trapezoid_unit(y: Array, axis: int = 0) -> Array:
     return jnp.sum(y, axis=0) - 0.5 * (y[0] + y[-1])
 
 
-def pairwise_distances(s: Array) -> Array:
-    """Planar distances ``[..., N, N]`` between agents with states ``s [..., N, 3]``."""
-    p = planar_position(s)
-    diff = p[..., :, None, :] - p[..., None, :, :]
-    return jnp.sqrt(jnp.sum(diff**2, axis=-1))
+def master_distance(s: Array, model: Model = THESIS) -> Array:
+    """Planar distance of every agent to the master, ``s [..., N, nx] -> [..., N]``."""
+    return distance_to(model.position(s), 0)
 
 
-def _distances_to_others(s: Array) -> Array:
-    """:func:`pairwise_distances` of ``s [T, N, 3]`` with ``inf`` on the diagonal."""
-    n = s.shape[-2]
-    return pairwise_distances(s) + jnp.where(jnp.eye(n, dtype=bool), jnp.inf, 0.0)[None]
+def init(n_agents: int, nu: int = 2, nx: int = 3, dtype=jnp.float64) -> RunningMetrics:
+    """Empty carry for ``n_agents`` agents."""
+    z = jnp.zeros(n_agents, dtype)
+    zi = jnp.zeros(n_agents, jnp.int32)
+    inf = jnp.full(n_agents, jnp.inf, dtype)
+    return RunningMetrics(
+        count=jnp.int32(0),
+        abs_u_sum=z,
+        abs_u_first=z,
+        abs_u_last=z,
+        min_distance=inf,
+        close_samples=zi,
+        master_max=-inf,
+        master_min=inf,
+        iters_max=zi,
+        iters_sum=zi,
+        residual_max=-inf,
+        status_max=zi,
+        sat_streak=jnp.zeros((n_agents, nu), jnp.int32),
+        err_last=jnp.zeros((n_agents, nx), dtype),
+        err_tail=inf,
+        failed_k=jnp.int32(-1),
+        failed_agent=jnp.int32(-1),
+    )
 
 
-def min_distance(s: Array) -> Array:
-    """Smallest distance of each agent to any other agent over time, ``s [T, N, 3] -> [N]``."""
-    return jnp.min(_distances_to_others(s), axis=(0, -1))
+def init_for(model: Model, n_agents: int, dtype=jnp.float64) -> RunningMetrics:
+    """:func:`init` with the dimensions of ``model``."""
+    return init(n_agents, model.nu, model.nx, dtype)
 
 
-def pinned_at_saturation(u: Array, u_max: Array, tail: int) -> Array:
-    """Whether a control component of each agent is saturated at every one of the last
-    ``tail`` samples, ``u [T, N, nu] -> [N]`` bool. Runs shorter than ``2 tail`` samples are
-    all transient and never count as pinned."""
-    tail_u = jnp.abs(u[-tail:])
-    pinned = jnp.any(jnp.all(tail_u >= u_max * (1.0 - 1e-9), axis=0), axis=-1)
-    return pinned & (u.shape[0] >= 2 * tail)
+def update(
+    m: RunningMetrics,
+    log,
+    u_max: Array,
+    options: MetricOptions = MetricOptions(),
+    *,
+    n_samples: int,
+    model: Model = THESIS,
+) -> RunningMetrics:
+    """Fold one sample's log (:class:`jaxugv.Trajectory` fields ``[N, ...]``, no time axis) of a
+    run of ``n_samples`` samples into the carry."""
+    p = model.position(log.s)
+    others = distances_to_others(p)  # [N, N]
+    d_master = distance_to(p, 0)  # [N]
+    abs_u = jnp.abs(log.u[:, model.consumption_control])
+    saturated = jnp.abs(log.u) >= u_max * (1.0 - 1e-9)
+    err = log.ref - log.s
+    failed = jnp.zeros(log.s.shape[0], bool) if log.failed is None else log.failed
+    first_failure = (m.failed_k < 0) & jnp.any(failed)
+    tail_start = n_samples - options.saturation_tail
+    return RunningMetrics(
+        count=m.count + 1,
+        abs_u_sum=m.abs_u_sum + abs_u,
+        abs_u_first=jnp.where(m.count == 0, abs_u, m.abs_u_first),
+        abs_u_last=abs_u,
+        min_distance=jnp.minimum(m.min_distance, jnp.min(others, axis=-1)),
+        close_samples=m.close_samples + jnp.any(others < options.safety_radius, axis=-1),
+        master_max=jnp.maximum(m.master_max, d_master),
+        master_min=jnp.minimum(m.master_min, d_master),
+        iters_max=jnp.maximum(m.iters_max, log.iterations),
+        iters_sum=m.iters_sum + log.iterations,
+        residual_max=jnp.maximum(m.residual_max, log.residual),
+        status_max=jnp.maximum(m.status_max, log.status),
+        sat_streak=jnp.where(saturated, m.sat_streak + 1, 0),
+        err_last=err,
+        err_tail=jnp.where(m.count == tail_start, _norm(err), m.err_tail),
+        failed_k=jnp.where(first_failure, m.count, m.failed_k),
+        failed_agent=jnp.where(first_failure, jnp.argmax(failed), m.failed_agent).astype(jnp.int32),
+    )
 
 
-def master_distance(s: Array) -> Array:
-    """Planar distance of every agent to the master over time, ``s [T, N, 3] -> [T, N]``."""
-    p = planar_position(s)
-    return jnp.sqrt(jnp.sum((p - p[:, :1]) ** 2, axis=-1))
+def _norm(e: Array) -> Array:
+    return jnp.sqrt(jnp.sum(e * e, axis=-1))
 
 
-def discrepancy(s: Array) -> Array:
-    """``max_t d_i(t) - min_t d_i(t)`` of the master-follower distance ``d_i`` [N]."""
-    d = master_distance(s)
-    return jnp.max(d, axis=0) - jnp.min(d, axis=0)
-
-
-def close_samples(s: Array, safety_radius: Array) -> Array:
-    """Samples at which each agent is closer than ``safety_radius`` to another agent [N]."""
-    return jnp.sum(jnp.any(_distances_to_others(s) < safety_radius, axis=-1), axis=0)
-
-
-def summarise(
-    traj: Trajectory,
-    params: ScenarioParams,
-    saturation_tail: int = 100,
-    safety_radius: float = 0.5,
+def finalize(
+    m: RunningMetrics,
+    params,
+    options: MetricOptions = MetricOptions(),
+    *,
+    model: Model = THESIS,
 ) -> dict[str, Array]:
-    """Metrics ``{name: [N]}`` of one scenario's trajectory (vmap both arguments for a batch)."""
-    ts = params.ts
-    err = traj.ref[-1] - traj.s[-1]
-    pinned = pinned_at_saturation(traj.u, params.u_max, saturation_tail)
-    consumption = trapezoid_unit(jnp.abs(traj.u[..., 0]))
+    """The metrics ``{name: [N]}`` of a finished carry (``params``: the scenario's
+    :class:`jaxugv.ScenarioParams`, for ``Ts``)."""
+    n = m.err_last.shape[0]
+    tail = options.saturation_tail
+    consumption = m.abs_u_sum - 0.5 * (m.abs_u_first + m.abs_u_last)
+    saturated = jnp.any(m.sat_streak >= tail, axis=-1) & (m.count >= 2 * tail)
+    shrinking = _norm(m.err_last) < m.err_tail
+    per_lane = lambda a: jnp.broadcast_to(a, (n,))
+    errors = {name: m.err_last[:, i] for i, name in enumerate(model.error_names)}
     return {
-        "err_x": err[:, 0],
-        "err_v": err[:, 1],
-        "err_theta": err[:, 2],
+        **errors,
         "consumption": consumption,
-        "consumption_time": ts * consumption,
-        "min_distance": min_distance(traj.s),
-        "close_samples": close_samples(traj.s, safety_radius),
-        "discrepancy": discrepancy(traj.s),
-        "newton_iters_max": jnp.max(traj.iterations, axis=0),
-        "newton_iters_mean": jnp.mean(traj.iterations.astype(traj.residual.dtype), axis=0),
-        "residual_max": jnp.max(traj.residual, axis=0),
-        "pinned": pinned,
-        "status": jnp.where(pinned, DIVERGED, jnp.max(traj.status, axis=0)),
+        "min_distance": m.min_distance,
+        "consumption_time": params.ts * consumption,
+        "close_samples": m.close_samples,
+        "discrepancy": m.master_max - m.master_min,
+        "newton_iters_max": m.iters_max,
+        "newton_iters_mean": m.iters_sum.astype(m.abs_u_sum.dtype) / m.count,
+        "residual_max": m.residual_max,
+        "saturated": saturated,
+        "failed_agent": per_lane(m.failed_agent),
+        "failed_at": per_lane(jnp.where(m.failed_k >= 0, m.failed_k * params.ts, -1.0)),
+        "status": jnp.where(saturated & ~shrinking, DIVERGED, m.status_max),
     }
+
+
+def summarise(traj, params, *, model: Model = THESIS, **options) -> dict[str, Array]:
+    """Metrics ``{name: [N]}`` of one scenario's stored trajectory: the fold over its samples
+    (vmap both arguments for a batch). ``options``: fields of :class:`MetricOptions`."""
+    opts = MetricOptions(**options)
+    n_samples = traj.s.shape[0]
+
+    def fold(m, log):
+        return update(m, log, params.u_max, opts, n_samples=n_samples, model=model), None
+
+    m0 = init(traj.s.shape[1], traj.u.shape[-1], traj.s.shape[-1], traj.s.dtype)
+    m, _ = lax.scan(fold, m0, traj)
+    return finalize(m, params, opts, model=model)

@@ -18,20 +18,14 @@ import warnings
 import numpy as np
 
 from jaxugv._types import DIVERGED
-from jaxugv.store import StudyResults, csv_coordinates
+from jaxugv.axes import SPEC_COLUMNS, csv_coordinates
+from jaxugv.dynamics import THESIS
+from jaxugv.store import StudyResults
 
-#: Metrics summarised by default.
-STAT_METRICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
+#: Metrics summarised by default (besides every ``err_*`` the results hold).
+STAT_METRICS = (*THESIS.error_names, "consumption", "min_distance", "discrepancy")
 QUANTILES = (0.05, 0.5, 0.95)
-#: Columns of ``montecarlo.csv``.
-MC_COLUMNS = (
-    "scenario",
-    "gamma",
-    "apf_radius",
-    "apf_intensity",
-    "study",
-    "agent",
-    "metric",
+_STAT_COLUMNS = (
     "n_total",
     "n_diverged",
     "n_used",
@@ -45,6 +39,25 @@ MC_COLUMNS = (
     "ci_low",
     "ci_high",
 )
+
+
+def mc_columns(coordinate_columns=SPEC_COLUMNS) -> tuple[str, ...]:
+    """Columns of ``montecarlo.csv``: the coordinate columns but ``seed``, then the statistics."""
+    coords = [c for c in coordinate_columns if c != "seed"]
+    return (*coords, "study", "agent", "metric", *_STAT_COLUMNS)
+
+
+#: Columns of ``montecarlo.csv`` for the SPEC §9 axes.
+MC_COLUMNS = mc_columns()
+
+
+def stat_metrics(results: StudyResults) -> tuple[str, ...]:
+    """The metrics summarised by default: the results' ``err_*`` and the others of
+    :data:`STAT_METRICS`."""
+    errors = tuple(m for m in results.metrics if m.startswith("err_"))
+    return (*errors, *(m for m in STAT_METRICS if not m.startswith("err_")))
+
+
 _NOT_GROUPED = ("seed", "point", "run")
 
 
@@ -119,13 +132,15 @@ def seed_statistics(
 
 def statistics_table(
     results: StudyResults,
-    metrics=STAT_METRICS,
+    metrics=None,
     *,
     n_boot: int = 2000,
     confidence: float = 0.95,
     boot_seed: int = 0,
 ) -> list[dict]:
-    """Tidy rows (:data:`MC_COLUMNS`): one per group, agent and metric."""
+    """Tidy rows (:func:`mc_columns`): one per group, agent and metric (``metrics``: default
+    :func:`stat_metrics`)."""
+    metrics = stat_metrics(results) if metrics is None else metrics
     status = np.asarray(results.metrics["status"])
     rows = []
     for g, points in enumerate(group_points(results.coords)):

@@ -17,16 +17,21 @@ def _agent_label(i: int) -> str:
     return "master" if i == 0 else f"follower {i}"
 
 
-def plot_trajectories(s: np.ndarray, title: str = "") -> Figure:
-    """Paths in the plane ``(x, x tan(theta))`` of states ``s [T, N, 3]`` (fig. 3.10, 3.14)."""
+def plot_trajectories(s: np.ndarray, title: str = "", model=None) -> Figure:
+    """Paths in the plane of states ``s [T, N, nx]`` (fig. 3.10, 3.14): the position of
+    ``model`` (a :class:`jaxugv.model.Model`; default the thesis' ``(x, x tan(theta))``)."""
     s = np.asarray(s)
+    p = s[..., [0, 0]] * np.stack([np.ones_like(s[..., 0]), np.tan(s[..., 2])], -1)
+    if model is not None:
+        p = np.asarray(model.position(s))
     fig, ax = plt.subplots(figsize=(6, 5))
     for i in range(s.shape[1]):
-        x, y = s[:, i, 0], s[:, i, 0] * np.tan(s[:, i, 2])
+        x, y = p[:, i, 0], p[:, i, 1]
         (line,) = ax.plot(x, y, lw=1.8, label=_agent_label(i))
         ax.plot(x[0], y[0], "o", color=line.get_color(), ms=4)
         ax.plot(x[-1], y[-1], "s", color=line.get_color(), ms=5)
-    ax.set(xlabel="x", ylabel="y = x tan(theta)", title=title or "trajectories")
+    ylabel = "y = x tan(theta)" if model is None or model.name == "thesis" else "y"
+    ax.set(xlabel="x", ylabel=ylabel, title=title or "trajectories")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True)
     ax.legend(fontsize=8)
@@ -34,11 +39,12 @@ def plot_trajectories(s: np.ndarray, title: str = "") -> Figure:
     return fig
 
 
-def plot_controls(t: np.ndarray, u: np.ndarray, title: str = "") -> Figure:
-    """Controls ``u [T, N, 2]`` over time ``t [T]`` (thesis fig. 3.11-3.12, 3.15-3.16)."""
+def plot_controls(t: np.ndarray, u: np.ndarray, title: str = "", names=("F", "omega")) -> Figure:
+    """Controls ``u [T, N, nu]`` over time ``t [T]`` (thesis fig. 3.11-3.12, 3.15-3.16)."""
     u = np.asarray(u)
-    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
-    for k, (ax, name) in enumerate(zip(axes, ("u1 = F", "u2 = omega"))):
+    fig, axes = plt.subplots(len(names), 1, sharex=True, figsize=(7, 5))
+    labels = [f"u{k + 1} = {name}" for k, name in enumerate(names)]
+    for k, (ax, name) in enumerate(zip(axes, labels)):
         for i in range(u.shape[1]):
             ax.plot(t, u[:, i, k], lw=1.2, label=_agent_label(i))
         ax.set(ylabel=name)

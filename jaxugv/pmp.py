@@ -35,7 +35,8 @@ from jax import lax
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import RepulsiveField, repulsive_potential
 from jaxugv.costs import running_cost, terminal_cost
-from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
+from jaxugv.dynamics import THESIS, rk4_step
+from jaxugv.model import Model
 from jaxugv.robust import worst_case_disturbance
 
 
@@ -71,7 +72,7 @@ def hamiltonian(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``H = L(s, u) [+ U_apf(p(s))] + lam' f(s, u, w, d)``.
@@ -82,17 +83,17 @@ def hamiltonian(
     """
     L = running_cost(s, u, r, cp.Q, cp.R)
     if field is not None:
-        L = L + repulsive_potential(planar_position(s), field.points, field.mask, field.apf)
+        L = L + repulsive_potential(model.position(s), field.points, field.mask, field.apf)
     return L + jnp.sum(lam * model(s, u, w, d))
 
 
-def _costate_projections(model: VectorField, s, u, w, lam, d):
+def _costate_projections(model: Model, s, u, w, lam, d):
     """``(f_s' lam, f_u' lam, f_w' lam)`` by one reverse pass through ``lam' f`` (elementwise)."""
     return jax.grad(lambda s, u, w: jnp.sum(lam * model(s, u, w, d)), argnums=(0, 1, 2))(s, u, w)
 
 
 def saddle_point(
-    s: Array, lam: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
 ) -> tuple[Array, Array]:
     """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
 
@@ -107,7 +108,7 @@ def saddle_point(
 
 
 def optimal_control(
-    s: Array, lam: Array, d: Array, cp: ControllerParams, model: VectorField = ugv
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
 ) -> Array:
     """``u* = argmin_{|u_i| <= u_max} H`` (see :func:`saddle_point`)."""
     return saddle_point(s, lam, d, cp, model)[0]
@@ -121,7 +122,7 @@ def costate_rhs(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
@@ -133,7 +134,7 @@ def augmented_field(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage."""
@@ -152,7 +153,7 @@ def predict(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     keep_path: bool = False,
     field: RepulsiveField | None = None,
 ) -> Array:
@@ -179,7 +180,7 @@ def shooting_residual(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
@@ -196,7 +197,7 @@ def implicit_root(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``lam*`` as a differentiable function of ``(s0, r, d, cp, field)``.
@@ -239,7 +240,7 @@ def solve_shooting(
     max_iter: int = 20,
     tol: float = 1e-10,
     lam_max: float = 1e8,
-    model: VectorField = ugv,
+    model: Model = THESIS,
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 0,

@@ -81,34 +81,21 @@ def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2
 
 
 def channel_matrices(channel: str, theta_ref: float = 0.0):
-    """``(A, B, D)`` of the linearised ``"theta"`` or ``"xv"`` channel of the UGV."""
-    if channel == "theta":
-        return [[0.0]], [[1.0]], [[1.0]]
-    if channel == "xv":
-        return [[0.0, 1.0], [0.0, 0.0]], [[0.0], [np.cos(theta_ref)]], [[0.0], [1.0]]
-    raise ValueError(f"channel = {channel!r}: expected 'theta' or 'xv'")
+    """``(A, B, D)`` of the linearised ``"theta"`` or ``"xv"`` channel of the thesis UGV."""
+    from jaxugv.dynamics import thesis_channels
+
+    channels = thesis_channels((0.0,) * 3, (0.0,) * 2, (0.0,) * 3, theta_ref)
+    if channel not in channels:
+        raise ValueError(f"channel = {channel!r}: expected one of {', '.join(channels)}")
+    return channels[channel][:3]
 
 
-def critical_gamma(
-    channel: str,
-    Q,
-    R,
-    P,
-    horizon: float,
-    theta_ref: float = 0.0,
-    *,
-    lo: float = 1e-3,
-    hi: float = 1e4,
-    iterations: int = 50,
+def critical_gamma_of(
+    A, B, D, Q, R, P, horizon: float, *, lo: float = 1e-3, hi: float = 1e4, iterations: int = 50
 ) -> float:
-    """Smallest gamma whose linearised ``channel`` game has a saddle point over ``horizon``.
-
-    ``Q, P`` are the channel's diagonal state weights (theta: ``[Q33]``; x-v: ``[Q11, Q22]``) and
-    ``R`` the channel's control weight. Bisection in log gamma on :func:`riccati_escapes`
-    (escaping is monotone in gamma). Defaults give about 4.12 for theta, 4.69 for x-v at
-    ``theta_ref = 0`` (SPEC §3).
-    """
-    A, B, D = channel_matrices(channel, theta_ref)
+    """Smallest gamma whose linear channel game ``(A, B, D)`` with diagonal weights ``Q, R, P``
+    has a saddle point over ``horizon``: bisection in log gamma on :func:`riccati_escapes`
+    (escaping is monotone in gamma). ``inf`` if even ``hi`` escapes."""
     escapes = lambda g: riccati_escapes(A, B, D, Q, R, P, g, horizon)
     if not escapes(lo):
         return lo
@@ -118,3 +105,53 @@ def critical_gamma(
         mid = np.sqrt(lo * hi)
         lo, hi = (mid, hi) if escapes(mid) else (lo, mid)
     return float(hi)
+
+
+def critical_gamma(
+    channel: str,
+    Q,
+    R,
+    P,
+    horizon: float,
+    theta_ref: float = 0.0,
+    **bisection,
+) -> float:
+    """Critical gamma of the thesis UGV's linearised ``channel`` (``"theta"`` or ``"xv"``).
+
+    ``Q, P`` are the channel's diagonal state weights (theta: ``[Q33]``; x-v: ``[Q11, Q22]``) and
+    ``R`` the channel's control weight. Defaults give about 4.12 for theta, 4.69 for x-v at
+    ``theta_ref = 0`` (SPEC §3). Any model: :func:`model_critical_gammas`.
+    """
+    A, B, D = channel_matrices(channel, theta_ref)
+    return critical_gamma_of(A, B, D, Q, R, P, horizon, **bisection)
+
+
+def model_critical_gammas(model, Q, R, P, horizon: float, heading_ref: float = 0.0) -> dict:
+    """``{channel: critical gamma}`` of every linearised channel of ``model`` (a
+    :class:`jaxugv.model.Model` with ``channels``), full diagonal weights ``Q [nx], R [nu],
+    P [nx]``, about a reference at rest with heading ``heading_ref``."""
+    if model.channels is None:
+        raise ValueError(f"model {model.name!r} defines no linearised channels")
+    return {
+        name: critical_gamma_of(A, B, D, Qc, Rc, Pc, horizon)
+        for name, (A, B, D, Qc, Rc, Pc) in model.channels(Q, R, P, heading_ref).items()
+    }
+
+
+def closed_loop_bracket(gammas, diverged) -> tuple[float, float]:
+    """The closed-loop critical-gamma bracket of a batch of robust runs: ``(largest diverged
+    gamma not above the smallest surviving one, smallest surviving gamma)``, ``nan`` where a
+    side is missing. ``gammas [B]``, ``diverged [B]`` bool (any agent of the run diverged)."""
+    gammas, diverged = np.asarray(gammas, float), np.asarray(diverged, bool)
+    survived = gammas[~diverged]
+    hi = float(np.min(survived)) if survived.size else float("nan")
+    below = gammas[diverged & ~(gammas > hi)]
+    return (float(np.max(below)) if below.size else float("nan")), hi
+
+
+def refinement_gammas(lo: float, hi: float, n: int) -> np.ndarray:
+    """``n`` gammas evenly inside the bracket ``(lo, hi)`` (none if a side is not finite): the
+    next step of the closed-loop bisection."""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return np.zeros(0)
+    return np.linspace(lo, hi, n + 2)[1:-1]

@@ -27,10 +27,12 @@ import jax.numpy as jnp
 from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
+from jaxugv import disturbance as dist
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
-from jaxugv.dynamics import VectorField, planar_position, rk4_step, ugv
-from jaxugv.formation import formation_references
+from jaxugv.dynamics import THESIS, rk4_step
+from jaxugv.formation import SHAPES, formation_references
+from jaxugv.model import Model
 from jaxugv.pmp import ControllerParams, implicit_root, saddle_point, solve_shooting
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
 
@@ -53,20 +55,23 @@ class Problem(NamedTuple):
     method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
     warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
     line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
-    model: VectorField = ugv
+    model: Model = THESIS  # the vehicle (jaxugv.model): dynamics, position, references, APF
+    formation_shape: str = "polygon"  # jaxugv.formation.SHAPES
+    disturbance: str = "constant"  # plant disturbance model, jaxugv.disturbance.KINDS
+    disturbance_shared: bool = True  # piecewise / gauss_markov: one draw for all agents
 
 
 class ScenarioParams(NamedTuple):
     """Dynamic values of one scenario (stack a leading axis to batch)."""
 
-    s0: Array  # [N, 3] initial states
-    master_ref: Array  # [3] master reference (x, v, theta)
-    Q: Array  # [N, 3]
-    R: Array  # [N, 2]
-    P: Array  # [N, 3]
-    w: Array  # [2] true plant disturbance (zeros in the ideal scenario)
+    s0: Array  # [N, nx] initial states
+    master_ref: Array  # [nx] master reference
+    Q: Array  # [N, nx]
+    R: Array  # [N, nu]
+    P: Array  # [N, nx]
+    w: Array  # [nw] or [N, nw] constant plant disturbance draw (zeros in the ideal scenario)
     inv_gamma: Array  # [] 1/gamma of the prediction game (0 = plain NMPC)
-    w_bound: Array  # [2] box on the predicted disturbance (inf = none)
+    w_bound: Array  # [nw] box on the predicted disturbance (inf = none)
     u_max: Array  # [] control saturation
     tp: Array  # [] prediction horizon
     ts: Array  # [] sample time
@@ -74,30 +79,40 @@ class ScenarioParams(NamedTuple):
     apf_radius: Array = 1.0  # [] APF influence radius r
     apf_intensity: Array = 0.0  # [] APF intensity m (0 = no force)
     topology_radius: Array = 10.0  # [] link radius of the time-varying topology
+    # time-varying plant disturbances (Problem.disturbance, jaxugv.disturbance; SPEC §12)
+    w_bar: Array = 0.0  # [nw] bound of the drawn disturbance (0 in the ideal scenario)
+    dist_seed: Array = 0  # [] seed of the in-loop draws (piecewise, gauss_markov)
+    dist_period: Array = 1.0  # [] piecewise: seconds between draws
+    dist_tau: Array = 1.0  # [] gauss_markov: time constant (s)
+    w_sequence: Array = 0.0  # [K, N, nw] sequence: values over K equal intervals of the run
 
 
 class Trajectory(NamedTuple):
     """Logged closed loop, ``T = n_steps + 1`` samples (the last one solved, not applied)."""
 
-    s: Array  # [T, N, 3] state at t_k
-    u: Array  # [T, N, 2] control u*(t_k)
-    ref: Array  # [T, N, 3] reference held over the horizon at t_k
-    lam: Array  # [T, N, 3] costate lam(t_k)
-    w_star: Array  # [T, N, 2] worst-case disturbance w*(t_k) predicted by the game
+    s: Array  # [T, N, nx] state at t_k
+    u: Array  # [T, N, nu] control u*(t_k)
+    ref: Array  # [T, N, nx] reference held over the horizon at t_k
+    lam: Array  # [T, N, nx] costate lam(t_k)
+    w_star: Array  # [T, N, nw] worst-case disturbance w*(t_k) predicted by the game
     iterations: Array  # [T, N] Newton steps
     residual: Array  # [T, N] final boundary residual max |F|
     status: Array  # [T, N] solve status (DIVERGED once the scenario froze)
     apf_force: Array  # [T, N, 2] APF force on each agent at t_k (zeros when off)
+    failed: Array | None = None  # [T, N] bool: agent i made the scenario diverge at t_k
+    w: Array | None = None  # [T, N, nw] true plant disturbance held over [t_k, t_k+1)
 
 
 class _LoopState(NamedTuple):
-    s: Array  # [N, 3]
-    lam: Array  # [N, 3]
-    lam_history: Array  # [2, N, 3] costates at t_{k-2}, t_{k-3} (extrapolated warm start)
+    s: Array  # [N, nx]
+    lam: Array  # [N, nx]
+    lam_history: Array  # [2, N, nx] costates at t_{k-2}, t_{k-3} (extrapolated warm start)
     history: Array  # [] how many of lam, lam_history are solutions (0..3)
-    jac_inv: Array  # [N, 3, 3] inverse shooting Jacobian carried for Broyden
+    jac_inv: Array  # [N, nx, nx] inverse shooting Jacobian carried for Broyden
     fail_streak: Array  # [N] consecutive non-converged samples
     alive: Array  # [] bool
+    k: Array  # [] sample index
+    w_state: Array  # [N, nw] state of the disturbance process (gauss_markov)
 
 
 def controller_params(params: ScenarioParams) -> ControllerParams:
@@ -129,8 +144,6 @@ def warm_start_guess(lam: Array, lam_history: Array, history: Array, problem: Pr
     the carried Broyden Jacobian (linear convergence, ~1e-2 per step) this saves one to two
     residual evaluations per sample over the plain previous-costate guess.
     """
-    if problem.warm_start not in WARM_STARTS:
-        raise ValueError(f"warm_start = {problem.warm_start!r}: expected one of {WARM_STARTS}")
     l1, l2 = lam_history[0], lam_history[1]
     order = jnp.minimum(_ORDER[problem.warm_start], jnp.maximum(history - 1, 0))
     return jnp.select(
@@ -142,9 +155,79 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     """APF adjacency ``[N, N]`` at the current positions ``p [N, 2]``."""
     if problem.topology == "radius":
         return radius_adjacency(p, params.topology_radius)
-    if problem.topology == "star":
-        return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
-    raise ValueError(f"topology = {problem.topology!r}: expected one of {TOPOLOGIES}")
+    return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
+
+
+def validate_problem(problem: Problem) -> None:
+    """Check the enumerated options of ``problem`` (ValueError naming the bad value)."""
+    for key, value, allowed in (
+        ("apf_placement", problem.apf_placement, (None, *PLACEMENTS)),
+        ("topology", problem.topology, TOPOLOGIES),
+        ("method", problem.method, ("broyden", "newton")),
+        ("warm_start", problem.warm_start, WARM_STARTS),
+        ("formation_shape", problem.formation_shape, SHAPES),
+        ("disturbance", problem.disturbance, dist.KINDS),
+    ):
+        if value not in allowed:
+            raise ValueError(f"{key} = {value!r}: expected one of {allowed}")
+    if not isinstance(problem.model, Model):
+        raise ValueError(f"model = {problem.model!r}: expected a jaxugv.model.Model")
+
+
+def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
+    """APF force at ``t_k`` and where it enters: ``(force [N, 2], d_prediction [N, nx],
+    d_plant [N, nx], fields)`` (``fields``: the neighbours of the ``cost`` placement)."""
+    model = problem.model
+    zeros = jnp.zeros_like(s)
+    if problem.apf_placement is None:
+        return jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None
+    apf = ApfParams(params.apf_radius, params.apf_intensity)
+    p = model.position(s)
+    links = _links(problem, params, p)
+    force = repulsive_forces(p, links, apf)
+    if problem.apf_placement == "prediction":
+        return force, model.apf_push(force), zeros, None
+    if problem.apf_placement == "plant":
+        return force, zeros, model.apf_push(force), None
+    n = s.shape[0]
+    fields = RepulsiveField(
+        points=jnp.broadcast_to(p, (n, *p.shape)),
+        mask=links,
+        apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
+    )
+    return force, zeros, zeros, fields
+
+
+def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_state: Array):
+    """``(w [N, nw], next disturbance state)`` held over sample ``k`` (SPEC §4, §12)."""
+    n, nw = problem.n_agents, problem.model.nw
+    w_const = jnp.broadcast_to(jnp.asarray(params.w), (n, nw))
+    if problem.disturbance in ("constant", "per_agent"):
+        return w_const, w_state
+    return dist.sample(
+        problem.disturbance,
+        k,
+        w_state,
+        w_const=w_const,
+        seed=params.dist_seed,
+        w_bar=jnp.broadcast_to(jnp.asarray(params.w_bar, w_const.dtype), (nw,)),
+        period=params.dist_period,
+        tau=params.dist_tau,
+        sequence=params.w_sequence,
+        ts=params.ts,
+        n_steps=problem.n_steps,
+        shared=problem.disturbance_shared,
+    )
+
+
+def _initial_disturbance_state(problem: Problem, params: ScenarioParams, dtype) -> Array:
+    n, nw = problem.n_agents, problem.model.nw
+    if problem.disturbance != "gauss_markov":
+        return jnp.zeros((n, nw), dtype)
+    w_bar = jnp.broadcast_to(jnp.asarray(params.w_bar, dtype), (nw,))
+    return dist.initial_state(
+        problem.disturbance, params.dist_seed, w_bar, n, shared=problem.disturbance_shared
+    )
 
 
 def closed_loop(
@@ -165,11 +248,9 @@ def closed_loop(
     without differentiating the Newton/Broyden iterations. At a sample whose solve did not
     converge the theorem does not apply: its costate is held constant for the derivative.
     """
-    if problem.apf_placement not in (None, *PLACEMENTS):
-        raise ValueError(f"apf_placement = {problem.apf_placement!r}: expected one of {PLACEMENTS}")
+    validate_problem(problem)
     model = problem.model
     cps = controller_params(params)
-    apf = ApfParams(params.apf_radius, params.apf_intensity)
     options = dict(
         horizon_steps=problem.horizon_steps,
         max_iter=problem.max_iter,
@@ -189,76 +270,56 @@ def closed_loop(
             s, r, lam, d, cps if controller is None else controller, fields, jac_inv
         )
 
-    plant = jax.vmap(lambda s, u, d_i: rk4_step(model, s, params.ts, u, params.w, d_i))
-
-    def exogenous(s):
-        """APF force at t_k and where it enters: (force, d_prediction, d_plant, fields)."""
-        zeros = jnp.zeros_like(s)
-        if problem.apf_placement is None:
-            return jnp.zeros_like(s[:, :2]), zeros, zeros, None
-        p = planar_position(s)
-        links = _links(problem, params, p)
-        force = repulsive_forces(p, links, apf)
-        push = zeros.at[:, 0].set(force[:, 0])  # x component on the x equation (thesis 3.3)
-        if problem.apf_placement == "prediction":
-            return force, push, zeros, None
-        if problem.apf_placement == "plant":
-            return force, zeros, push, None
-        n = s.shape[0]
-        fields = RepulsiveField(
-            points=jnp.broadcast_to(p, (n, *p.shape)),
-            mask=links,
-            apf=ApfParams(
-                jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))
-            ),
+    def differentiable_solve(state, ref, lam_guess, d_pred, fields, guess):
+        """Solve on stopped inputs, then re-attach lam* by the implicit function theorem."""
+        sg = lax.stop_gradient
+        sol = solve(
+            *map(sg, (state.s, ref, lam_guess, d_pred, fields, guess)), state.alive, sg(cps)
         )
-        return force, zeros, zeros, fields
+        # saved for the backward pass, so its rematerialisation never re-runs the solver
+        sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
+        root = partial(implicit_root, horizon_steps=problem.horizon_steps, model=model)
+        lam_star = jax.vmap(lambda lam, s, r, d, cp, f: root(lam, s, r, d, cp, field=f))(
+            sol.lam0, state.s, ref, d_pred, cps, fields
+        )
+        lam_star = checkpoint_name(lam_star, SOLVER_OUTPUT)
+        # the implicit derivative holds at a root only: an unconverged sample passes none
+        converged = (sol.status == CONVERGED)[:, None]
+        lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
+        u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
+            state.s, lam_star, d_pred, cps
+        )
+        return sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+
+    def plant(s, u, w, d):
+        return jax.vmap(lambda s, u, w, d: rk4_step(model, s, params.ts, u, w, d))(s, u, w, d)
+
+    def references(s):
+        return formation_references(
+            s, params.master_ref, params.formation_radius, model, problem.formation_shape
+        )
 
     def step(state: _LoopState, _):
-        ref = formation_references(state.s, params.master_ref, params.formation_radius)
-        force, d_pred, d_plant, fields = exogenous(state.s)
+        ref = references(state.s)
+        force, d_pred, d_plant, fields = _exogenous(problem, params, state.s)
         guess = state.jac_inv if problem.method == "broyden" else None
         lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
         if differentiable:
-            sg = lax.stop_gradient
-            sol = solve(
-                sg(state.s),
-                sg(ref),
-                sg(lam_guess),
-                sg(d_pred),
-                sg(fields),
-                sg(guess),
-                state.alive,
-                sg(cps),
-            )
-            # saved for the backward pass, so its rematerialisation never re-runs the solver
-            sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
-            root = partial(implicit_root, horizon_steps=problem.horizon_steps, model=model)
-            lam_star = jax.vmap(lambda lam, s, r, d, cp, f: root(lam, s, r, d, cp, field=f))(
-                sol.lam0, state.s, ref, d_pred, cps, fields
-            )
-            lam_star = checkpoint_name(lam_star, SOLVER_OUTPUT)
-            # the implicit derivative holds at a root only: an unconverged sample passes none
-            converged = (sol.status == CONVERGED)[:, None]
-            lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
-            u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
-                state.s, lam_star, d_pred, cps
-            )
-            sol = sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+            sol = differentiable_solve(state, ref, lam_guess, d_pred, fields, guess)
         else:
             sol = solve(state.s, ref, lam_guess, d_pred, fields, guess, state.alive)
         valid = (state.alive & (sol.status != DIVERGED))[:, None]
         u = jnp.where(valid, sol.u0, 0.0)
-        s_next = plant(state.s, u, d_plant)
+        w, w_state = _plant_disturbance(problem, params, state.k, state.w_state)
+        s_next = plant(state.s, u, w, d_plant)
         fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
-        ok = (
-            jnp.all(sol.status != DIVERGED)
-            & jnp.all(fail_streak < problem.patience)
-            & jnp.all(jnp.isfinite(s_next))
-            & (jnp.max(jnp.abs(s_next)) <= problem.state_max)
+        bad = (  # [N] what makes the scenario diverge, per agent (SPEC §3)
+            (sol.status == DIVERGED)
+            | (fail_streak >= problem.patience)
+            | ~jnp.all(jnp.isfinite(s_next), axis=-1)
+            | (jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max)
         )
-        alive_next = state.alive & ok
-        status = jnp.where(state.alive, sol.status, DIVERGED)
+        alive_next = state.alive & ~jnp.any(bad)
         log = Trajectory(
             s=state.s,
             u=u,
@@ -267,8 +328,10 @@ def closed_loop(
             w_star=jnp.where(valid, sol.w0, 0.0),
             iterations=sol.iterations,
             residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
-            status=status,
+            status=jnp.where(state.alive, sol.status, DIVERGED),
             apf_force=force,
+            failed=state.alive & bad,
+            w=w,
         )
         next_state = _LoopState(
             s=jnp.where(alive_next, s_next, state.s),
@@ -278,14 +341,15 @@ def closed_loop(
             jac_inv=jnp.where(alive_next, sol.jac_inv, state.jac_inv),
             fail_streak=fail_streak,
             alive=alive_next,
+            k=state.k + 1,
+            w_state=w_state,
         )
         return next_state, log
 
     lam0 = jnp.zeros_like(params.s0) if lam_init is None else lam_init
     if problem.method == "broyden":  # one exact Jacobian seeds the quasi-Newton chain
-        ref0 = formation_references(params.s0, params.master_ref, params.formation_radius)
-        _, d_pred, _, fields = exogenous(params.s0)
-        jac_inv0 = solve(params.s0, ref0, lam0, d_pred, fields, None).jac_inv
+        _, d_pred, _, fields = _exogenous(problem, params, params.s0)
+        jac_inv0 = solve(params.s0, references(params.s0), lam0, d_pred, fields, None).jac_inv
     else:
         jac_inv0 = jnp.zeros((*params.s0.shape, params.s0.shape[-1]), params.s0.dtype)
     init = _LoopState(
@@ -296,6 +360,8 @@ def closed_loop(
         jac_inv=jac_inv0,
         fail_streak=jnp.zeros(params.s0.shape[0], jnp.int32),
         alive=jnp.array(True),
+        k=jnp.int32(0),
+        w_state=_initial_disturbance_state(problem, params, params.s0.dtype),
     )
     return step, init
 

@@ -14,7 +14,8 @@ interrupted study leaves only whole files: rerun it in the same directory and th
 are read back instead of recomputed (:class:`RunStore`). The fingerprint (sha256 of the canonical
 JSON of what determines the results) guards against resuming a different study. :func:`load`
 reads a run back as :class:`StudyResults`; :func:`merge` joins runs (hydra multirun jobs).
-Missing coordinates are stored as ``seed = -1`` and ``apf_radius = apf_intensity = nan``.
+Coordinates are the axes of :data:`jaxugv.axes.AXES` by column name; missing values are stored
+as ``-1`` (integers, e.g. no seed), ``nan`` (floats, e.g. APF off) or ``""``.
 Only numpy and json: no pickles (``allow_pickle=False`` everywhere).
 """
 
@@ -35,7 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxugv import axes
 from jaxugv._types import STATUS_NAMES
+from jaxugv.axes import csv_coordinates
+from jaxugv.dynamics import THESIS
+from jaxugv.metrics import metric_names
 
 log = logging.getLogger(__name__)
 
@@ -44,30 +49,20 @@ RESULTS = "results.npz"
 CHUNKS = "chunks"
 CSV_NAME = "metrics.csv"
 FORMAT_VERSION = 1
-#: Columns of ``metrics.csv``: SPEC §9's first, then identification and solver health.
-CSV_COLUMNS = (
-    "scenario",
-    "gamma",
-    "apf_radius",
-    "apf_intensity",
-    "seed",
-    "agent",
-    "err_x",
-    "err_v",
-    "err_theta",
-    "consumption",
-    "min_distance",
-    "status",
-    "study",
-    "point",
-    "consumption_time",
-    "close_samples",
-    "discrepancy",
-    "newton_iters_max",
-    "newton_iters_mean",
-    "residual_max",
-)
-_AXES = ("scenario", "gamma", "seed", "apf_radius", "apf_intensity")
+
+
+def csv_columns(metric_names, coordinate_columns=axes.SPEC_COLUMNS) -> tuple[str, ...]:
+    """Columns of ``metrics.csv``: SPEC §9's first (the model's ``err_*`` in state order), then
+    the study's other coordinate columns (swept axes), identification, the other metrics."""
+    errors = [m for m in metric_names if m.startswith("err_")]
+    spec = ("consumption", "min_distance", "status")
+    extra = [c for c in coordinate_columns if c not in axes.SPEC_COLUMNS]
+    rest = [m for m in metric_names if m not in errors and m not in spec]
+    return (*axes.SPEC_COLUMNS, "agent", *errors, *spec, *extra, "study", "point", *rest)
+
+
+#: Columns of the thesis model's ``metrics.csv`` with the SPEC §9 axes only.
+CSV_COLUMNS = csv_columns(metric_names(THESIS))
 
 
 _UMASK = os.umask(0)
@@ -79,12 +74,6 @@ class StoreError(ValueError):
 
 
 # ------------------------------------------------------------------ atomic files, fingerprint
-def csv_coordinates(point: dict) -> dict:
-    """A point's axis coordinates as ``metrics.csv`` writes them (no seed / APF off: blank)."""
-    blank = lambda v: "" if v is None else v
-    return {axis: blank(point[axis]) for axis in _AXES}
-
-
 def atomic_write(path: Path, write: Callable, *, binary: bool = True) -> None:
     """Call ``write(file)`` on a temp file beside ``path``, then rename it onto ``path``."""
     path = Path(path)
@@ -182,14 +171,22 @@ class RunStore:
     def chunk_path(self, index: int) -> Path:
         return self.chunk_dir / f"chunk_{index:05d}.npz"
 
-    def save(self, index: int, lanes: np.ndarray, metrics: dict) -> None:
-        """``on_chunk`` of ``run_chunked``: write the chunk's metrics atomically."""
+    def save(self, index: int, lanes: np.ndarray, metrics: dict, traj=None) -> None:
+        """``on_chunk`` of ``run_chunked``: write the chunk's metrics (and trajectory, a
+        NamedTuple of arrays, when given) atomically."""
         arrays = {f"metric__{k}": np.asarray(v) for k, v in metrics.items()}
+        if traj is not None:
+            fields = traj._asdict().items()
+            arrays.update({f"traj__{k}": np.asarray(v) for k, v in fields if v is not None})
         path = self.chunk_path(index)
         atomic_write(path, lambda fh: np.savez(fh, lanes=np.asarray(lanes), **arrays))
 
-    def skip(self, index: int) -> dict | None:
-        """``skip`` of ``run_chunked``: the stored metrics of a finished chunk, else None."""
+    def skip(self, index: int, trajectory: type | None = None):
+        """``skip`` of ``run_chunked``: the stored metrics of a finished chunk, else None.
+
+        ``trajectory`` (the Trajectory class): return ``(metrics, trajectory)`` instead, and
+        None for a chunk stored without one (it is recomputed).
+        """
         path = self.chunk_path(index)
         if not path.exists():
             return None
@@ -197,12 +194,18 @@ class RunStore:
             with np.load(path, allow_pickle=False) as data:
                 lanes = data["lanes"]
                 metrics = {k[8:]: data[k] for k in data.files if k.startswith("metric__")}
+                fields = {k[6:]: data[k] for k in data.files if k.startswith("traj__")}
         except Exception as err:  # an unreadable file is recomputed, not trusted
             log.warning("chunk %d unreadable (%s): recomputing it", index, err)
             return None
         if not np.array_equal(lanes, self.lanes(index)):
             log.warning("chunk %d holds other lanes: recomputing it", index)
             return None
+        if trajectory is not None:
+            if not fields:
+                return None
+            self.resumed.append(index)
+            return metrics, trajectory(**fields)
         self.resumed.append(index)
         return metrics
 
@@ -226,9 +229,10 @@ def _read_manifest(run_dir: Path) -> dict | None:
 class StudyResults:
     """Labeled results of a study: ``coords {name: [P]}``, ``metrics {name: [P, N]}``.
 
-    Coordinates: ``scenario, gamma, seed, apf_radius, apf_intensity, study, point`` (plus ``run``
-    after :func:`merge`); ``seed = -1`` and ``nan`` APF values mean "none". ``axes`` holds the
-    study's axis values when known (from the manifest).
+    Coordinates: the study's axis columns (``scenario, gamma, seed, apf_radius, apf_intensity``
+    and any swept axis, :mod:`jaxugv.axes`), ``study, point`` (plus ``run`` after
+    :func:`merge`); ``-1`` / ``nan`` mean "none". ``axes`` holds the study's axis values when
+    known (from the manifest).
     """
 
     coords: dict[str, np.ndarray]
@@ -244,13 +248,21 @@ class StudyResults:
         return int(np.shape(self.metrics["status"])[1])
 
     @property
+    def agent_counts(self) -> np.ndarray:
+        """Agents of every point ``[P]`` (fewer than :attr:`n_agents` where merged runs were
+        padded, see :func:`merge`)."""
+        if "n_agents" in self.coords:
+            return np.asarray(self.coords["n_agents"], dtype=np.int64)
+        return np.full(self.n_points, self.n_agents, dtype=np.int64)
+
+    @property
     def health(self) -> dict[str, np.ndarray]:
         """Per-point solver health ``[P]``: worst over the agents (mean for the mean)."""
         m = self.metrics
         return {
             "newton_iters_max": np.max(m["newton_iters_max"], axis=1),
-            "newton_iters_mean": np.mean(m["newton_iters_mean"], axis=1),
-            "residual_max": np.max(m["residual_max"], axis=1),
+            "newton_iters_mean": np.nanmean(m["newton_iters_mean"], axis=1),
+            "residual_max": np.nanmax(m["residual_max"], axis=1),
             "status": np.max(m["status"], axis=1),
         }
 
@@ -258,6 +270,11 @@ class StudyResults:
     def points(self) -> list[dict]:
         """The coordinates of every point as plain values (``None`` where missing)."""
         return [{k: _plain(k, v[i]) for k, v in self.coords.items()} for i in range(self.n_points)]
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The ``metrics.csv`` columns of these results (axes and metrics they hold)."""
+        return csv_columns(list(self.metrics), [c for c in self.coords if c in axes.BY_COLUMN])
 
     def mask(self, **where) -> np.ndarray:
         """Boolean ``[P]``: points whose coordinates equal ``where`` (``None``: missing)."""
@@ -287,12 +304,13 @@ class StudyResults:
     def to_rows(self) -> list[dict]:
         """Tidy rows (one per point and agent) with the values of ``metrics.csv``."""
         rows = []
+        counts = self.agent_counts
         for p, point in enumerate(self.points):
-            for agent in range(self.n_agents):
+            for agent in range(counts[p]):
                 row = {
                     **csv_coordinates(point),
                     "agent": agent,
-                    **{k: v for k, v in point.items() if k not in _AXES},
+                    **{k: v for k, v in point.items() if k not in (*axes.BY_COLUMN, "n_agents")},
                     "status": STATUS_NAMES[int(self.metrics["status"][p, agent])],
                 }
                 for k, v in self.metrics.items():
@@ -303,10 +321,12 @@ class StudyResults:
 
 
 def _plain(name: str, value):
+    if name in axes.BY_COLUMN:
+        return axes.BY_COLUMN[name].from_array(value)
     if isinstance(value, np.str_ | str):
         return str(value)
     if np.issubdtype(type(value), np.integer):
-        return None if name == "seed" and value == -1 else int(value)
+        return int(value)
     value = float(value)
     return None if math.isnan(value) else value
 
@@ -334,26 +354,45 @@ def load(run_dir) -> StudyResults:
     return StudyResults(coords, metrics, axes)
 
 
+def _pad_agents(a: np.ndarray, n: int) -> np.ndarray:
+    """``a [P, N']`` padded to ``[P, n]`` agents: ``nan`` (floats), ``-1`` (integers), False."""
+    fill = False if a.dtype == bool else (-1 if a.dtype.kind in "iu" else np.nan)
+    pad = np.full((a.shape[0], n - a.shape[1], *a.shape[2:]), fill, dtype=a.dtype)
+    return np.concatenate([a, pad], axis=1)
+
+
 def merge(run_dirs: Iterable) -> StudyResults:
     """Join finished runs (e.g. the jobs of a hydra multirun) into one :class:`StudyResults`.
 
     Points are concatenated in the given order and renumbered (``point``); the coordinate
-    ``run`` tells which directory each came from. The runs must share agents and metrics.
+    ``run`` tells which directory each came from. The runs must share their metrics. Runs with
+    fewer agents are padded to the largest count (``nan`` / ``-1``), and the coordinate
+    ``n_agents`` records each point's own count (:meth:`StudyResults.to_rows` stops there).
     """
+    run_dirs = list(run_dirs)
     parts = [load(d) for d in run_dirs]
     if not parts:
         raise StoreError("merge: no run directories given")
     for d, part in zip(run_dirs, parts):
-        if part.n_agents != parts[0].n_agents or set(part.metrics) != set(parts[0].metrics):
+        if set(part.metrics) != set(parts[0].metrics):
             raise StoreError(
-                f"merge: {d} has {part.n_agents} agents / metrics {sorted(part.metrics)}, "
-                f"the first run {parts[0].n_agents} / {sorted(parts[0].metrics)}"
+                f"merge: {d} has metrics {sorted(part.metrics)}, "
+                f"the first run {sorted(parts[0].metrics)}"
             )
-    names = [k for k in parts[0].coords if k not in ("point", "run")]
+    names = [k for k in parts[0].coords if k not in ("point", "run", "n_agents")]
+    missing = [(d, k) for d, p in zip(run_dirs, parts) for k in names if k not in p.coords]
+    if missing:
+        raise StoreError(f"merge: {missing[0][0]} has no coordinate {missing[0][1]!r}")
     coords = {k: np.concatenate([p.coords[k] for p in parts]) for k in names}
     coords["point"] = np.arange(sum(p.n_points for p in parts), dtype=np.int64)
     coords["run"] = np.concatenate([np.full(p.n_points, i, np.int64) for i, p in enumerate(parts)])
-    metrics = {k: np.concatenate([p.metrics[k] for p in parts]) for k in parts[0].metrics}
+    n_max = max(p.n_agents for p in parts)
+    if any(p.n_agents != n_max for p in parts):
+        coords["n_agents"] = np.concatenate([p.agent_counts for p in parts])
+    metrics = {
+        k: np.concatenate([_pad_agents(p.metrics[k], n_max) for p in parts])
+        for k in parts[0].metrics
+    }
     axes: dict[str, list] = {}
     for part in parts:
         for k, values in part.axes.items():
@@ -391,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     merged = merge(argv[2:])
     write_results(out, merged)
-    write_csv(out / CSV_NAME, merged.to_rows())
+    write_csv(out / CSV_NAME, merged.to_rows(), merged.columns)
     print(
         f"merged {len(argv) - 2} runs: {merged.n_points} points x {merged.n_agents} agents -> {out}"
     )

@@ -30,6 +30,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxugv.metrics import MetricOptions
 from jaxugv.online import simulate_metrics, simulate_recorded
 from jaxugv.rollout import Problem, ScenarioParams
 
@@ -47,8 +48,7 @@ def compiled_batch(
     n_devices: int,
     metrics_only: bool = True,
     record_every: int = 1,
-    saturation_tail: int = 100,
-    safety_radius: float = 0.5,
+    options: MetricOptions = MetricOptions(),
 ):
     """The jitted chunk function ``params [C, ...] -> metrics`` (or ``(metrics, traj)``).
 
@@ -56,17 +56,9 @@ def compiled_batch(
     one compiled executable (values never recompile).
     """
     if metrics_only:
-        one = partial(
-            simulate_metrics, problem, saturation_tail=saturation_tail, safety_radius=safety_radius
-        )
+        one = partial(simulate_metrics, problem, options=options)
     else:
-        one = partial(
-            simulate_recorded,
-            problem,
-            every=record_every,
-            saturation_tail=saturation_tail,
-            safety_radius=safety_radius,
-        )
+        one = partial(simulate_recorded, problem, every=record_every, options=options)
     batch = jax.vmap(one, in_axes=(_axes(shared),))
     if n_devices == 1:
         return jax.jit(batch)
@@ -118,8 +110,7 @@ def run_chunked(
     chunk_size: int | None = None,
     metrics_only: bool = True,
     record_every: int = 1,
-    saturation_tail: int = 100,
-    safety_radius: float = 0.5,
+    metric_options: MetricOptions = MetricOptions(),
     devices: int | None = None,
     on_chunk: Callable[[int, np.ndarray, dict], None] | None = None,
     skip: Callable[[int], dict | None] | None = None,
@@ -127,32 +118,36 @@ def run_chunked(
     """Run a batch in chunks; return ``(metrics {name: [B, N]}, trajectory or None)``.
 
     ``on_chunk(index, lanes, metrics)`` is called after each chunk with numpy metrics of its
-    real lanes. ``skip(index)`` may return the metrics of a chunk finished earlier (resume):
-    that chunk is not recomputed. Trajectories (``metrics_only=False``, recorded every
+    real lanes (and ``traj=`` its numpy trajectory when ``metrics_only=False``). ``skip(index)``
+    may return what a chunk finished earlier gave (resume): its metrics, or ``(metrics, traj)``
+    when trajectories are recorded; that chunk is not recomputed. Trajectories (recorded every
     ``record_every`` samples) are gathered on the host.
     """
     n = batch_size(params)
     n_devices = device_count(devices)
     chunk = chunk_plan(n, chunk_size, n_devices)
     shared = tuple(isinstance(f, int | float) for f in params)
-    fn = compiled_batch(
-        problem, shared, n_devices, metrics_only, record_every, saturation_tail, safety_radius
-    )
+    fn = compiled_batch(problem, shared, n_devices, metrics_only, record_every, metric_options)
     metrics, trajs = [], []
     for index, start in enumerate(range(0, n, chunk)):
         lanes = np.arange(start, min(start + chunk, n))
         done = skip(index) if skip is not None else None
-        if done is not None and metrics_only:
+        if done is not None:
+            if not metrics_only:
+                done, traj = done
+                trajs.append(traj)
             metrics.append(done)
             continue
         padded = np.concatenate([lanes, np.full(chunk - len(lanes), lanes[-1])])
         out = fn(take_lanes(params, padded))
+        extra = {}
         if not metrics_only:
             out, traj = out
-            trajs.append(jax.tree.map(lambda a: np.asarray(a)[: len(lanes)], traj))
+            extra["traj"] = jax.tree.map(lambda a: np.asarray(a)[: len(lanes)], traj)
+            trajs.append(extra["traj"])
         out = {k: np.asarray(v)[: len(lanes)] for k, v in jax.device_get(out).items()}
         if on_chunk is not None:
-            on_chunk(index, lanes, out)
+            on_chunk(index, lanes, out, **extra)
         metrics.append(out)
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
     traj = None if metrics_only else jax.tree.map(lambda *a: np.concatenate(a), *trajs)

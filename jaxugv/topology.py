@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxugv._types import Array
+from jaxugv.geometry import pairwise
 
 TOPOLOGIES = ("star", "radius")
 
@@ -31,7 +32,7 @@ def radius_adjacency(p: Array, radius: Array) -> Array:
     """Radius graph of planar positions ``p [N, 2]`` with isolated agents repaired, ``[N, N]``."""
     n = p.shape[0]
     eye = jnp.eye(n, dtype=bool)
-    d = jnp.sqrt(jnp.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=-1))
+    d = pairwise(p)[1]
     linked = (d < radius) & ~eye
     isolated = ~jnp.any(linked, axis=1)
     nearest = jnp.argmin(jnp.where(eye, jnp.inf, d), axis=1)

@@ -60,11 +60,31 @@ def test_list_values_become_axes():
         ("apf.placement=sideways", "apf.placement", "sideways"),
         ("topology=ring", "topology", "ring"),
         ("topology_radius=0", "topology_radius", "0"),
+        # the keys of issue 9: models, shapes, disturbances, axes
+        ("+model=bogus", "model", "bogus"),
+        ("Q=[100,100,10]", "Q", "[100, 100, 10]"),  # with model=unicycle: 4 states
+        ("formation.shape=ring", "formation.shape", "ring"),
+        ("disturbance.kind=wind", "disturbance.kind", "wind"),
+        ("disturbance.kind=sequence", "disturbance.kind", "sequence"),
+        ("disturbance.period=0", "disturbance.period", "0"),
+        ("disturbance.period=[1,-2]", "disturbance.period", "-2"),
+        ("disturbance.tau=-1", "disturbance.tau", "-1"),
+        ("disturbance.shared=3", "disturbance.shared", "3"),
+        ("w_scale=-1", "w_scale", "-1"),
+        ("Tp=[0.1,0]", "Tp", "0"),
+        ("u_max=[20,nan]", "u_max", "nan"),
+        ("formation_radius=[3,-1]", "formation_radius", "-1"),
+        ("w_bar=[0.2]", "w_bar", "[0.2]"),
     ],
 )
 def test_bad_values_name_key_and_value(override, key, shown):
+    if override.startswith("+model="):  # an unknown group option fails at compose time
+        cfg = composed()
+        cfg["model"] = override.split("=")[1]
+    else:
+        cfg = composed(*(["model=unicycle"] if override == "Q=[100,100,10]" else []), override)
     with pytest.raises(ConfigError) as info:
-        validate(composed(override))
+        validate(cfg)
     message = str(info.value)
     assert f"'{key}'" in message and shown in message, message
 
@@ -81,3 +101,29 @@ def test_unknown_key_is_rejected_at_compose_time():
 
     with pytest.raises(ConfigCompositionException):
         composed("gama=4")
+
+
+def test_models_supply_their_defaults_and_lengths():
+    thesis, unicycle = validate(composed()), validate(composed("model=unicycle"))
+    assert thesis.Q == (10000.0, 500.0, 200.0) and len(thesis.master_ref) == 3
+    assert unicycle.Q == (100.0, 100.0, 10.0, 10.0) and unicycle.R == (1.0, 1.0)
+    assert unicycle.master_ref == (10.0, 5.0, 0.0, 0.0)  # SPEC §10
+    assert validate(composed("model=unicycle", "Q=[1,2,3,4]")).Q == (1.0, 2.0, 3.0, 4.0)
+
+
+def test_every_axis_of_the_registry_can_be_swept():
+    from jaxugv.axes import AXES
+
+    overrides = {
+        "scenario": "[ideal,robust]",
+        "gamma": "[4,10]",
+        "seed": "[1,2]",
+        "apf.radius": "[1,2]",
+        "apf.intensity": "[5,10]",
+        "disturbance.period": "[0.5,1]",
+        "disturbance.tau": "[0.5,1]",
+    }
+    args = [f"{a.key}={overrides.get(a.key, '[0.5,2]')}" for a in AXES]
+    study = validate(composed(*args))
+    assert set(study.swept) == {a.key for a in AXES}
+    assert all(len(study.values(a.key)) == 2 for a in AXES)

@@ -1,0 +1,216 @@
+"""Study axes as data: one :class:`Axis` per sweepable parameter (SPEC §9, §14).
+
+Each axis is defined once, here: its config key, how one value is parsed and checked, when it
+applies to a study point and what it reads when it does not (its "missing" value), and its
+coordinate column (the key with dots as underscores). Everything else derives from
+:data:`AXES`: config validation, the cross product of a study, de-duplication of equal points,
+the manifest and fingerprint, the columns of ``metrics.csv`` / ``results.npz`` /
+``montecarlo.csv``, and :func:`jaxugv.load`. Every axis only changes values of
+:class:`jaxugv.ScenarioParams` (``experiments/build.py`` maps a point's settings to them), so
+new values of any axis never recompile.
+
+The SPEC §9 axes (``scenario, gamma, apf.radius, apf.intensity, seed``) are always columns;
+the others become columns when a study sweeps them (a list value in the config).
+
+Missing values: ``gamma`` is ``inf`` for plain NMPC (ideal, nominal), ``seed`` is ``None`` in
+the ideal scenario (no disturbance), the APF radius is ``None`` when the APF is off, and the
+disturbance axes are ``None`` where the scenario or the disturbance kind does not use them. In
+arrays ``None`` is ``-1`` (integers), ``nan`` (floats) or ``""`` (strings); in csv a blank.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+SCENARIOS = ("ideal", "nominal", "robust")
+MAX_SEED = 2**32 - 1  # numpy's RandomState (MATLAB-compatible draw) takes 32-bit seeds
+
+
+class ConfigError(ValueError):
+    """A config value is invalid; the message names the key and the value."""
+
+
+def fail(key: str, value: Any, why: str):
+    """Raise :class:`ConfigError` ``config key 'key' = value: why``."""
+    raise ConfigError(f"config key '{key}' = {value!r}: {why}")
+
+
+def number(key: str, value, *, positive=False, nonneg=False) -> float:
+    """A finite float (optionally ``> 0`` / ``>= 0``) or :class:`ConfigError`."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        fail(key, value, "must be a number")
+    value = float(value)
+    if not math.isfinite(value):
+        fail(key, value, "must be finite")
+    if positive and value <= 0:
+        fail(key, value, "must be > 0")
+    if nonneg and value < 0:
+        fail(key, value, "must be >= 0")
+    return value
+
+
+def integer(key: str, value, *, minimum: int, maximum: int | None = None) -> int:
+    """An integer in ``[minimum, maximum]`` (a float with an integral value is accepted)."""
+    if isinstance(value, bool) or not (
+        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+    ):
+        fail(key, value, "must be an integer")
+    if int(value) < minimum:
+        fail(key, value, f"must be >= {minimum}")
+    if maximum is not None and int(value) > maximum:
+        fail(key, value, f"must be <= {maximum}")
+    return int(value)
+
+
+def _scenario(key, value):
+    if value not in SCENARIOS:
+        fail(key, value, f"unknown scenario; expected one of {', '.join(SCENARIOS)}")
+    return value
+
+
+def _positive(key, value):
+    return number(key, value, positive=True)
+
+
+def _nonneg(key, value):
+    return number(key, value, nonneg=True)
+
+
+def _seed(key, value):
+    return integer(key, value, minimum=0, maximum=MAX_SEED)
+
+
+def _intensity(key, value):
+    return None if value is None else number(key, value, nonneg=True)
+
+
+def _radius(key, value):
+    return None if value is None else number(key, value, positive=True)
+
+
+def _always(point: dict, settings: dict) -> bool:
+    return True
+
+
+def _robust(point, settings):
+    return point["scenario"] == "robust"
+
+
+def _disturbed(point, settings):
+    return point["scenario"] != "ideal"
+
+
+def _apf_on(point, settings):
+    return point["apf.intensity"] is not None
+
+
+def _kind_is(kind: str):
+    return lambda point, settings: (
+        _disturbed(point, settings) and (settings.get("disturbance.kind") == kind)
+    )
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One sweepable parameter (see the module docstring)."""
+
+    key: str  # config key, e.g. "apf.radius"
+    dtype: str  # "str" | "float" | "int": the coordinate array's type
+    parse: Callable[[str, Any], Any]  # (key, one value) -> canonical value or ConfigError
+    applies: Callable[[dict, dict], bool] = _always  # (point, study settings) -> bool
+    missing: Any = None  # the point's value where the axis does not apply
+    always_column: bool = False  # a column even when not swept (SPEC §9)
+
+    @property
+    def column(self) -> str:
+        """Coordinate / csv column name: the key with dots as underscores."""
+        return self.key.replace(".", "_")
+
+    def to_array(self, values) -> np.ndarray:
+        """Coordinates ``[P]`` of values (``None``: -1, nan or "")."""
+        if self.dtype == "str":
+            return np.asarray(["" if v is None else v for v in values], dtype=str)
+        if self.dtype == "int":
+            return np.asarray([-1 if v is None else v for v in values], dtype=np.int64)
+        return np.asarray([np.nan if v is None else v for v in values], dtype=np.float64)
+
+    def from_array(self, value):
+        """The plain value of one coordinate (inverse of :meth:`to_array`)."""
+        if self.dtype == "str":
+            return str(value) or None
+        if self.dtype == "int":
+            return None if int(value) == -1 else int(value)
+        value = float(value)
+        return None if math.isnan(value) else value
+
+
+#: The registry, in cross-product (row) order.
+AXES: tuple[Axis, ...] = (
+    Axis("scenario", "str", _scenario, always_column=True),
+    Axis("gamma", "float", _positive, _robust, math.inf, always_column=True),
+    Axis("seed", "int", _seed, _disturbed, None, always_column=True),
+    Axis("apf.radius", "float", _radius, _apf_on, None, always_column=True),
+    Axis("apf.intensity", "float", _intensity, always_column=True),
+    Axis("Tp", "float", _positive),
+    Axis("u_max", "float", _positive),
+    Axis("formation_radius", "float", _positive),
+    Axis("topology_radius", "float", _positive),
+    Axis("w_scale", "float", _nonneg, _disturbed, None),
+    Axis("disturbance.period", "float", _positive, _kind_is("piecewise"), None),
+    Axis("disturbance.tau", "float", _positive, _kind_is("gauss_markov"), None),
+)
+BY_KEY = {axis.key: axis for axis in AXES}
+BY_COLUMN = {axis.column: axis for axis in AXES}
+#: Columns of the SPEC §9 axes, in ``metrics.csv`` order.
+SPEC_COLUMNS = ("scenario", "gamma", "apf_radius", "apf_intensity", "seed")
+
+
+def lookup(cfg: dict, key: str):
+    """``cfg[key]`` for a dotted key (``"apf.radius"`` -> ``cfg["apf"]["radius"]``)."""
+    node = cfg
+    for part in key.split("."):
+        node = (node or {}).get(part) if isinstance(node, dict) else None
+    return node
+
+
+def parse_axes(cfg: dict) -> tuple[dict[str, tuple], tuple[str, ...]]:
+    """``({key: values}, swept keys)`` of every axis in ``cfg``: a list value is swept (one
+    compiled run over its values), a scalar is a one-value axis. Values are checked by the
+    axis' parser (:class:`ConfigError` naming key and value)."""
+    values, swept = {}, []
+    for axis in AXES:
+        raw = lookup(cfg, axis.key)
+        if isinstance(raw, list | tuple):
+            if not raw:
+                fail(axis.key, raw, "a list axis must not be empty")
+            swept.append(axis.key)
+            values[axis.key] = tuple(axis.parse(axis.key, v) for v in raw)
+        else:
+            values[axis.key] = (axis.parse(axis.key, raw),)
+    return values, tuple(swept)
+
+
+def normalise(point: dict, settings: dict) -> dict:
+    """The point with every axis that does not apply set to its missing value."""
+    return {
+        axis.key: point[axis.key] if axis.applies(point, settings) else axis.missing
+        for axis in AXES
+    }
+
+
+def columns(swept: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Coordinate columns of a study: the SPEC §9 ones, then its swept others (registry order)."""
+    extra = [a.column for a in AXES if a.key in swept and a.column not in SPEC_COLUMNS]
+    return (*SPEC_COLUMNS, *extra)
+
+
+def csv_coordinates(point: dict, names=None) -> dict:
+    """A point's coordinates (``{column: plain value}``) as ``metrics.csv`` writes them
+    (missing: blank). ``names``: the columns to write (default: those in ``point``)."""
+    names = [c for c in BY_COLUMN if c in point] if names is None else names
+    return {c: "" if point.get(c) is None else point[c] for c in names}
