@@ -120,8 +120,8 @@ def run_study(
             progress.skipped(index)
         return done
 
-    def on_chunk(index, lanes, metrics, traj=None):
-        run_store.save(index, lanes, metrics, traj)
+    def on_chunk(index, lanes, metrics, **traj):  # traj=: with trajectories
+        run_store.save(index, lanes, metrics, **traj)
         progress(index, lanes, metrics)
 
     t0 = time.perf_counter()

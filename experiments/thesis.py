@@ -68,6 +68,7 @@ class Batch:
     params: jaxugv.ScenarioParams
     traj: jaxugv.Trajectory
     results: store.StudyResults
+    resumed_chunks: int = 0  # chunks read back from the store instead of computed
 
     @property
     def metrics(self) -> dict:
@@ -146,7 +147,7 @@ def run_batch(name: str, problem, study: Study, points, params, out_dir: Path, o
     )
     if run_store.resumed:
         log.info("%s: %d of %d chunks resumed", name, len(run_store.resumed), run_store.n_chunks)
-    return Batch(points, stacked, traj, results)
+    return Batch(points, stacked, traj, results, len(run_store.resumed))
 
 
 def formation_points(base: Study, th: dict) -> tuple[list, list]:
@@ -286,6 +287,11 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
         study=base,
         thesis=th,
         rows=rows,
+        resumed={
+            "main": main.resumed_chunks,
+            "second": second.resumed_chunks,
+            "single": single.resumed_chunks,
+        },  # fmt: skip
     )
     t0 = time.perf_counter()
     if cfg.get("plots", True):

@@ -59,14 +59,14 @@ def test_distances_discrepancy_and_close_samples():
     np.testing.assert_array_equal(np.asarray(m["close_samples"]), close)
 
 
-def test_pinned_at_saturation_flags_divergence_only_for_a_saturated_tail():
+def test_saturated_tail_with_a_stuck_error_flags_divergence():
     T = 400
     u = np.zeros((T, 2, 2))
     u[-150:, 0, 0] = 20.0  # agent 0: F pinned at u_max over the last 150 samples
     u[-150:-1, 1, 1] = -20.0  # agent 1: saturated, but released at the very last sample
     m = metrics.summarise(_trajectory(np.zeros((T, 2, 3)), u), scenario(2))
-    assert np.asarray(m["pinned"]).tolist() == [True, False]
+    assert np.asarray(m["saturated"]).tolist() == [True, False]  # error 0 throughout: stuck
     assert np.asarray(m["status"]).tolist() == [jaxugv.DIVERGED, jaxugv.CONVERGED]
     # a run shorter than two tails is all transient: never pinned
     short = metrics.summarise(_trajectory(np.zeros((150, 2, 3)), u[-150:]), scenario(2))
-    assert not np.any(np.asarray(short["pinned"]))
+    assert not np.any(np.asarray(short["saturated"]))

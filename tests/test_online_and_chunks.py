@@ -5,10 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scenarios import ROBUST_REF, scenario, stack
-from test_metrics import _trajectory
 
 import jaxugv
-from jaxugv import online
 from jaxugv.study import run_chunked
 
 W = jaxugv.thesis_disturbance(42)
@@ -99,13 +97,3 @@ def test_resume_skips_finished_chunks(reference):
     )
     assert computed == [2]  # only the unfinished chunk ran
     _assert_same(metrics, first)
-
-
-def test_folding_a_stored_trajectory_equals_summarise():
-    rng = np.random.default_rng(3)
-    T = 260
-    u = rng.normal(size=(T, 3, 2)) * 5
-    u[-130:, 1, 0] = 20.0  # agent 1 pinned at saturation for the last 130 samples
-    traj = _trajectory(rng.normal(size=(T, 3, 3)), u)
-    params = scenario(3)
-    _assert_same(online.summarise_online(traj, params), jaxugv.summarise(traj, params))

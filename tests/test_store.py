@@ -20,6 +20,7 @@ from experiments.config import validate
 from experiments.results import COLUMNS, read_csv
 from experiments.run import run
 from jaxugv import store, study
+from jaxugv.metrics import MetricOptions
 from jaxugv.study import run_chunked
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
@@ -96,7 +97,7 @@ def test_another_study_in_the_run_dir_is_refused_unless_resume_false(
     cfg = _cfg(gamma=SIX_GAMMAS)
     run(cfg, tmp_path)
     other = [*SIX_GAMMAS[:-1], 200.0]
-    with pytest.raises(store.StoreError, match=r"study\.gamma"):
+    with pytest.raises(store.StoreError, match=r"study\.axes\.gamma"):
         run(_cfg(gamma=other), tmp_path)
     count_calls.clear()
     fresh = run(_cfg(gamma=other, resume=False), tmp_path)
@@ -155,11 +156,17 @@ def test_merge_joins_runs(reference, tmp_path):
     assert jaxugv.load(tmp_path / "m").n_points == 8
 
 
-def test_merge_refuses_mismatched_agents(reference, tmp_path):
-    ref_dir, _ = reference
-    run(_cfg(gamma=[10.0, 25.0], n_agents=2), tmp_path / "two")
-    with pytest.raises(store.StoreError, match="agents"):
-        store.merge([ref_dir, tmp_path / "two"])
+def test_merge_pads_runs_with_fewer_agents(reference, tmp_path):
+    ref_dir, ref = reference  # one agent
+    two = run(_cfg(gamma=[10.0, 25.0], n_agents=2), tmp_path / "two")
+    merged = store.merge([ref_dir, tmp_path / "two"])
+    n_ref = ref["results"].n_points
+    assert (ref["results"].n_agents, merged.n_agents) == (1, 2)
+    assert merged.agent_counts.tolist() == [1] * n_ref + [2] * two["results"].n_points
+    assert np.all(np.isnan(merged.metrics["err_x"][:n_ref, 1]))  # padding, never a row
+    rows = merged.to_rows()
+    assert len(rows) == len(ref["rows"]) + len(two["rows"])
+    assert [r["err_x"] for r in rows] == [r["err_x"] for r in ref["rows"] + two["rows"]]
 
 
 def test_unique_points_of_the_thesis_grid():
@@ -198,7 +205,8 @@ def test_dedup_gives_the_rows_of_the_full_computation(tmp_path, count_calls):
     s = validate(cfg)
     points = study_points(s)
     params = stack_params([point_params(s, p) for p in points])
-    full, _ = run_chunked(make_problem(s), params, chunk_size=2, safety_radius=s.safety_radius)
+    options = MetricOptions(safety_radius=s.safety_radius)
+    full, _ = run_chunked(make_problem(s), params, chunk_size=2, metric_options=options)
     assert len(result["rows"]) == 12 * 2
     for row in result["rows"]:
         b, a = row["point"], row["agent"]

@@ -4,6 +4,7 @@ from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+import jaxugv
 from experiments.results import read_csv
 from experiments.thesis import run_thesis
 
@@ -41,3 +42,15 @@ def test_thesis_job_writes_report_tables_figures_and_metrics(tmp_path):
     )
     assert sum(r["study"] == "apf" for r in rows) == 6 * n_apf
     assert abs(res["analytic"]["theta"] - 4.12) < 0.01  # SPEC §3, theta channel
+    assert res["resumed"] == {"main": 0, "second": 0, "single": 0}
+    loaded = jaxugv.load(tmp_path)  # every call merged into the run dir's results.npz
+    assert loaded.n_points == len({(r["study"], r["point"]) for r in rows})
+    assert loaded.select(study="single").agent_counts.tolist() == [1]
+
+    # rerun in the same directory (as after an interruption): every chunk is read back, with
+    # its trajectories, and the tables are the same
+    (tmp_path / "report.md").unlink()
+    again = run_thesis(cfg, tmp_path)
+    assert again["resumed"] == {"main": 1, "second": 1, "single": 1}
+    assert read_csv(tmp_path / "metrics.csv") == rows
+    assert "Table 3.12:" in (tmp_path / "report.md").read_text()

@@ -1,0 +1,124 @@
+"""Study axes as data: every axis of the registry is a vectorised axis of one compiled call, a
+point inside a sweep equals its solo run, new values never recompile, columns follow the sweep."""
+
+import numpy as np
+import pytest
+from tests_support import base_config
+
+from experiments.build import study_batch
+from experiments.config import validate
+from experiments.results import read_csv
+from experiments.run import run
+from jaxugv import axes as ax
+from jaxugv import study as study_module
+
+PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
+SWEEP = {  # every axis but the SPEC §9 ones and disturbance.tau, two values each
+    "Tp": [0.08, 0.12],
+    "u_max": [15.0, 20.0],
+    "formation_radius": [2.0, 3.0],
+    "topology_radius": [2.0, 10.0],
+    "w_scale": [0.5, 2.0],
+    "disturbance.period": [0.05, 0.1],
+}
+
+
+def _cfg(**overrides):
+    cfg = base_config(
+        scenario="nominal",
+        seed=7,
+        n_agents=3,
+        t_stop=0.3,
+        plots=False,
+        progress=False,
+        topology="radius",
+        master_ref=[10.0, 0.0, 0.5],
+        chunk_size=1,  # solo runs (one lane) share the sweep's compiled shape
+    )
+    cfg["apf"] = {"radius": 3.5, "intensity": 10.0, "placement": "prediction"}
+    cfg["disturbance"] = {"kind": "piecewise", "period": 0.1, "tau": 1.0, "shared": False}
+    for key, value in overrides.items():
+        *parents, leaf = key.split(".")
+        node = cfg
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    misses = study_module.compiled_batch.cache_info().misses
+    result = run(_cfg(**SWEEP), out)
+    assert study_module.compiled_batch.cache_info().misses == misses + 1  # one compiled call
+    return out, result
+
+
+def test_every_swept_axis_is_a_column_after_the_spec_columns(sweep):
+    out, result = sweep
+    rows = read_csv(out / "metrics.csv")
+    assert len(rows) == 2**6 * 3 and result["computed_chunks"] == 64
+    header = list(rows[0])
+    spec = header.index("status")
+    swept = [ax.BY_KEY[k].column for k in SWEEP]
+    assert header[spec + 1 : spec + 1 + len(swept)] == swept  # SPEC §14: after §9's columns
+    assert {float(r["Tp"]) for r in rows} == {0.08, 0.12}
+    assert {float(r["disturbance_period"]) for r in rows} == {0.05, 0.1}
+    loaded = result["results"]
+    assert set(swept) <= set(loaded.coords)
+    assert loaded.select(Tp=0.12, formation_radius=2.0).n_points == 2**4
+
+
+@pytest.mark.parametrize("index", [0, 37, 63])
+def test_a_point_inside_the_sweep_equals_its_solo_run(sweep, tmp_path, index):
+    _, result = sweep
+    point = result["points"][index]
+    solo = run(_cfg(**{k: point.coords[k] for k in SWEEP}), tmp_path)
+    for k in PHYSICS:
+        # the same compiled shape: the axis values alone decide (rounding-level tolerance)
+        np.testing.assert_allclose(
+            solo["results"].metrics[k][0],
+            result["results"].metrics[k][index],
+            rtol=1e-10,
+            atol=1e-10,
+            err_msg=k,
+        )
+
+
+def test_new_values_of_every_axis_never_recompile(sweep, tmp_path):
+    shifted = {k: [v * 1.1 for v in values] for k, values in SWEEP.items()}
+    misses = study_module.compiled_batch.cache_info().misses
+    run(_cfg(**shifted), tmp_path)
+    assert study_module.compiled_batch.cache_info().misses == misses
+
+
+def test_gauss_markov_tau_axis_and_its_solo_run(tmp_path):
+    cfg = _cfg(**{"disturbance.kind": "gauss_markov", "disturbance.tau": [0.05, 0.5]})
+    sweep = run(cfg, tmp_path / "sweep")
+    assert [p.coords["disturbance.tau"] for p in sweep["points"]] == [0.05, 0.5]
+    solo = run(_cfg(**{"disturbance.kind": "gauss_markov", "disturbance.tau": 0.5}), tmp_path)
+    for k in PHYSICS:
+        np.testing.assert_allclose(
+            solo["results"].metrics[k][0], sweep["results"].metrics[k][1], rtol=1e-10, atol=1e-10
+        )
+    # tau changes the plant disturbance, so it changes the run
+    assert not np.allclose(
+        sweep["results"].metrics["err_theta"][0], solo["results"].metrics["err_theta"][0]
+    )
+
+
+def test_axes_that_do_not_apply_collapse_to_one_lane():
+    # ideal has no disturbance: w_scale and disturbance.period repeat it; plain NMPC ignores gamma
+    study = validate(
+        _cfg(
+            scenario=["ideal", "nominal"],
+            gamma=[4.0, 10.0],
+            w_scale=[0.5, 1.0],
+            **{"disturbance.period": [0.1, 0.2]},
+        )  # fmt: skip
+    )
+    batch = study_batch(study)
+    assert len(batch.points) == 16 and len(batch.first) == 1 + 4
+    ideal = [p for p in batch.points if p.scenario == "ideal"]
+    assert {p.w_scale for p in ideal} == {None} and {p.disturbance_period for p in ideal} == {None}

@@ -1,0 +1,97 @@
+"""Closed-loop properties of the issue-9 extensions: per-agent disturbances against the analytic
+offsets, which agent failed first and when, saturation as its own flag, the unicycle's lateral
+residual (Brockett)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import riccati_S0
+from scenarios import ROBUST_REF, scenario, simulate, stack
+from test_metrics import _trajectory
+
+import jaxugv
+from jaxugv import metrics
+from jaxugv.disturbance import constant_draw
+from jaxugv.unicycle import UNICYCLE
+
+
+def test_per_agent_disturbance_gives_each_agent_its_own_analytic_offset():
+    # SPEC §8 per agent: at rest u2 = -w2_i, so err_theta_i = -R22 w2_i / S(0), S(0) from the
+    # theta channel's Riccati equation; three single UGVs (no formation coupling) in one batch.
+    w = constant_draw("per_agent", 11, 3, (0.2, 0.2))
+    assert len({tuple(row) for row in w}) == 3
+    problem = jaxugv.Problem(n_agents=1, n_steps=4000, disturbance="per_agent")
+    params = stack([scenario(1, w=row) for row in w])
+    traj = jaxugv.simulate_batch(problem, params)
+    m = jax.vmap(jaxugv.summarise)(traj, params)
+    S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
+    expected = -15.0 * w[:, 1] / S0
+    # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) (as in test_rollout)
+    np.testing.assert_allclose(np.asarray(m["err_theta"][:, 0]), expected, atol=5e-4)
+
+
+def test_failed_agent_and_time_of_a_diverged_lane():
+    problem = jaxugv.Problem(n_agents=2, n_steps=200)
+    bad = scenario(2, w=jaxugv.thesis_disturbance(42), inv_gamma=1 / 0.01, master_ref=ROBUST_REF)
+    good = scenario(2, w=jaxugv.thesis_disturbance(42), inv_gamma=1 / 25, master_ref=ROBUST_REF)
+    params = stack([bad, good])
+    traj = jaxugv.simulate_batch(problem, params)
+    m = {k: np.asarray(v) for k, v in jax.vmap(jaxugv.summarise)(traj, params).items()}
+    assert np.all(m["status"][0] == jaxugv.DIVERGED)
+    status = np.asarray(traj.status[0])  # [T, N]
+    frozen = int(np.argmax(np.all(status == jaxugv.DIVERGED, axis=1)))  # first frozen sample
+    # the lane froze after the failing sample: failed_at is that sample's time, the same for
+    # every agent of the lane, and the failing agent is one whose solve went bad there
+    assert np.all(m["failed_at"][0] == pytest.approx(0.01 * (frozen - 1)))
+    agent = int(m["failed_agent"][0, 0])
+    assert agent in (0, 1) and np.all(m["failed_agent"][0] == agent)
+    assert status[frozen - 1, agent] != jaxugv.CONVERGED
+    assert np.all(m["failed_agent"][1] == -1) and np.all(m["failed_at"][1] == -1.0)
+
+
+def test_saturation_is_its_own_flag_unless_the_error_is_stuck():
+    T, tail = 400, 100
+    s = np.zeros((T, 2, 3))
+    s[:, 0, 0] = np.linspace(-4.0, -1.0, T)  # agent 0 still closing in on r = 0
+    s[:, 1, 0] = -2.0  # agent 1 stuck at a constant error
+    u = np.zeros((T, 2, 2))
+    u[-150:, :, 0] = 20.0  # both pinned at u_max over the last 150 samples
+    m = metrics.summarise(_trajectory(s, u), scenario(2), saturation_tail=tail)
+    assert np.asarray(m["saturated"]).tolist() == [True, True]
+    assert np.asarray(m["status"]).tolist() == [jaxugv.CONVERGED, jaxugv.DIVERGED]
+
+
+@pytest.fixture(scope="module")
+def unicycle_pose():
+    problem = jaxugv.Problem(n_agents=1, n_steps=2000, model=UNICYCLE)
+    f = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))
+    params = jaxugv.ScenarioParams(
+        s0=f(UNICYCLE.initial_states(1)),
+        master_ref=f(UNICYCLE.master_ref),
+        Q=f([UNICYCLE.Q]),
+        R=f([UNICYCLE.R]),
+        P=f([UNICYCLE.P]),
+        w=f([0.0, 0.0]),
+        inv_gamma=f(0.0),
+        w_bound=f([np.inf, np.inf]),
+        u_max=f(20.0),
+        tp=f(0.1),
+        ts=f(0.01),
+        formation_radius=f(3.0),
+    )
+    return simulate(problem, params), params
+
+
+def test_unicycle_pose_stabilisation_leaves_a_lateral_residual(unicycle_pose):
+    # SPEC §10 (Brockett): from (0, 0, 0, 0) to (10, 5, 0, 0) with Tp = 0.1 the unicycle drives
+    # towards the goal but cannot remove the lateral offset; x and theta settle, y does not.
+    traj, params = unicycle_pose
+    m = jaxugv.summarise(traj, params, model=UNICYCLE)
+    assert int(m["status"][0]) == jaxugv.CONVERGED
+    assert abs(float(m["err_theta"][0])) < 0.05 and abs(float(m["err_v"][0])) < 0.05
+    residual = abs(float(m["err_y"][0]))
+    assert 0.05 < residual < 5.0, residual  # a residual, smaller than the initial 5
+    # the vehicle moved: the error norm is far below its initial |(10, 5)|
+    e = np.asarray(traj.ref[-1, 0] - traj.s[-1, 0])
+    assert np.linalg.norm(e[:2]) < 0.5 * np.hypot(10.0, 5.0)
