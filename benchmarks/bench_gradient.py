@@ -34,17 +34,15 @@ def worker(mode: str, t_stop: float, seeds: int, agents: int, repeats: int) -> d
     import numpy as np
     from tests_support import base_config
 
-    from experiments.build import make_problem, point_params, stack_params, study_points
+    from experiments.build import study_batch
     from experiments.config import validate
     from jaxugv import gradients as G
 
     cfg = base_config(
         scenario="robust", gamma=10.0, seed=list(range(seeds)), n_agents=agents, t_stop=t_stop
     )
-    study = validate(cfg)
-    points = study_points(study)
-    problem = make_problem(study)
-    params = stack_params([point_params(study, p) for p in points])
+    batch = study_batch(validate(cfg))
+    problem, params = batch.problem, batch.params
     weights = G.weights_of(jax.tree.map(lambda a: a[0], params))
     objective = G.Objective(consumption_weight=1.0, safety_weight=100.0)
     if mode == "forward":
@@ -79,7 +77,7 @@ def worker(mode: str, t_stop: float, seeds: int, agents: int, repeats: int) -> d
         run_s=best,
         peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         value=float(value),
-        ugv_steps=seeds * agents * (study.n_steps + 1),
+        ugv_steps=seeds * agents * (batch.study.n_steps + 1),
         excluded=int(np.sum(np.asarray(out[1] if mode == "forward" else out.excluded)))
         if mode != "metrics"
         else 0,

@@ -47,27 +47,21 @@ def worker(t_stop: float, chunk_size: int | None) -> dict:
     from tests_support import base_config
 
     import jaxugv
-    from experiments.build import (
-        make_problem,
-        point_params,
-        stack_params,
-        study_points,
-        unique_points,
-    )
+    from experiments.build import study_batch
     from experiments.config import validate
 
     cfg = base_config(plots=False, t_stop=t_stop, **GRID)
     cfg["apf"]["placement"] = "prediction"
     t0 = time.perf_counter()
     study = validate(cfg)
-    points = study_points(study)
-    first, inverse = unique_points(points)
-    params = stack_params([point_params(study, points[i]) for i in first])
+    batch = study_batch(study)  # the entry points' config-to-batch builder
+    points, first = batch.points, batch.first
+    options = jaxugv.MetricOptions(safety_radius=study.safety_radius)
     metrics, _ = jaxugv.run_chunked(
-        make_problem(study), params, chunk_size=chunk_size, safety_radius=study.safety_radius
+        batch.problem, batch.params, chunk_size=chunk_size, metric_options=options
     )
     wall = time.perf_counter() - t0
-    status = metrics["status"][inverse]
+    status = metrics["status"][batch.inverse]
     samples = study.n_steps + 1
     return dict(
         devices=jax.local_device_count(),

@@ -11,6 +11,7 @@ master_ref`` and supplies their defaults where the config leaves them ``null``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +67,13 @@ class Study:
         if len(values) != 1:
             ax.fail(key, list(values), "this use takes one value, not a list")
         return values[0]
+
+    def with_axis(self, key: str, values) -> Study:
+        """This study with axis ``key`` set to ``values`` (a tuple; checked by the axis)."""
+        parse = ax.BY_KEY[key].parse
+        return dataclasses.replace(
+            self, axes={**self.axes, key: tuple(parse(key, v) for v in values)}
+        )
 
     @property
     def settings(self) -> dict[str, Any]:

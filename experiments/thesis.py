@@ -299,8 +299,22 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     timings["figures"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     write_report(out_dir / "report.md", results)
+    if opts.animate:
+        _animate(
+            out_dir, six.model, base.Ts, {"formation": (main, f_lane), "reformation": (reform, 0)}
+        )
     log.info("thesis reproduction written to %s in %.1f s", out_dir, timings["total"])
     return results
+
+
+def _animate(out_dir: Path, model, ts: float, lanes: dict) -> None:
+    """GIFs of the formation and the re-formation in the plane (``animate=true``)."""
+    from jaxugv.animation import animate_formation
+
+    for name, (batch, lane) in lanes.items():
+        p = np.asarray(model.position(batch.traj.s[lane]))
+        refs = np.asarray(model.position(batch.traj.ref[lane]))
+        animate_formation(p, out_dir / f"formation_{name}.gif", dt=ts, references=refs, title=name)
 
 
 @hydra.main(config_path="../conf", config_name="thesis", version_base="1.3")

@@ -43,7 +43,7 @@ import optax  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import jaxugv  # noqa: E402
-from experiments.build import make_problem, point_params, stack_params, study_points  # noqa: E402
+from experiments.build import point_params, stack_params, study_batch  # noqa: E402
 from experiments.runtime import reported_errors  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
 from jaxugv import store  # noqa: E402
@@ -122,22 +122,20 @@ def write_json(path: Path, data: dict) -> None:
 def build_batches(study, opts: TuneOptions):
     """``(problem, train_params, heldout_params)``: the seeds of ``study`` (training then
     held-out, in order) as one stacked batch split with ``take_lanes``."""
-    points = study_points(study)
-    params = stack_params([point_params(study, p) for p in points])
+    batch = study_batch(study)  # distinct seeds: one lane per point
     n_train = len(opts.train_seeds)
-    train = take_lanes(params, np.arange(n_train))
-    heldout = take_lanes(params, np.arange(n_train, len(points)))
-    return make_problem(study), train, heldout, point_params(study, points[0])
+    train = take_lanes(batch.params, np.arange(n_train))
+    heldout = take_lanes(batch.params, np.arange(n_train, len(batch.points)))
+    return batch.problem, train, heldout, point_params(study, batch.points[0])
 
 
 def grad_check(study, opts: TuneOptions, weights: Weights) -> dict:
     """:func:`jaxugv.gradients.finite_difference_check` on a short run of the same formation."""
-    short = dataclasses.replace(
-        study, t_stop=opts.grad_check_t_stop, seed=tuple(range(opts.grad_check_seeds))
+    short = dataclasses.replace(study, t_stop=opts.grad_check_t_stop).with_axis(
+        "seed", range(opts.grad_check_seeds)
     )
-    points = study_points(short)
-    params = stack_params([point_params(short, p) for p in points])
-    return finite_difference_check(make_problem(short), weights, params, opts.objective)
+    batch = study_batch(short)
+    return finite_difference_check(batch.problem, weights, batch.params, opts.objective)
 
 
 def run(cfg: dict, out_dir: Path) -> dict:

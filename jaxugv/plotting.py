@@ -13,6 +13,13 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 
+def positions(s: np.ndarray, model=None) -> np.ndarray:
+    """Planar positions ``[..., 2]`` of states ``s [..., nx]`` by ``model`` (default thesis)."""
+    from jaxugv.dynamics import THESIS
+
+    return np.asarray((model or THESIS).position(np.asarray(s)))
+
+
 def _agent_label(i: int) -> str:
     return "master" if i == 0 else f"follower {i}"
 
@@ -21,16 +28,14 @@ def plot_trajectories(s: np.ndarray, title: str = "", model=None) -> Figure:
     """Paths in the plane of states ``s [T, N, nx]`` (fig. 3.10, 3.14): the position of
     ``model`` (a :class:`jaxugv.model.Model`; default the thesis' ``(x, x tan(theta))``)."""
     s = np.asarray(s)
-    p = s[..., [0, 0]] * np.stack([np.ones_like(s[..., 0]), np.tan(s[..., 2])], -1)
-    if model is not None:
-        p = np.asarray(model.position(s))
+    p = positions(s, model)
     fig, ax = plt.subplots(figsize=(6, 5))
     for i in range(s.shape[1]):
         x, y = p[:, i, 0], p[:, i, 1]
         (line,) = ax.plot(x, y, lw=1.8, label=_agent_label(i))
         ax.plot(x[0], y[0], "o", color=line.get_color(), ms=4)
         ax.plot(x[-1], y[-1], "s", color=line.get_color(), ms=5)
-    ylabel = "y = x tan(theta)" if model is None or model.name == "thesis" else "y"
+    ylabel = "y = x tan(theta)" if model is None or model.name == "thesis" else "y"  # polar
     ax.set(xlabel="x", ylabel=ylabel, title=title or "trajectories")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True)
@@ -107,17 +112,23 @@ def plot_series(
 
 
 def plot_trajectory_grid(
-    grid: dict[tuple, np.ndarray], rows, cols, row_name: str, col_name: str, title: str = ""
+    grid: dict[tuple, np.ndarray],
+    rows,
+    cols,
+    row_name: str,
+    col_name: str,
+    title: str = "",
+    model=None,
 ) -> Figure:
-    """Trajectories ``{(row, col): s [T, N, 3]}`` as a grid of panels (APF study, 3.38-3.52)."""
+    """Trajectories ``{(row, col): s [T, N, nx]}`` as a grid of panels (APF study, 3.38-3.52)."""
     fig, axes = plt.subplots(
         len(rows), len(cols), figsize=(3.2 * len(cols), 2.9 * len(rows)), squeeze=False
     )
     for a, r in enumerate(rows):
         for b, c in enumerate(cols):
-            ax, s = axes[a][b], grid[(r, c)]
-            for i in range(s.shape[1]):
-                ax.plot(s[:, i, 0], s[:, i, 0] * np.tan(s[:, i, 2]), lw=1.0)
+            ax, p = axes[a][b], positions(grid[(r, c)], model)
+            for i in range(p.shape[1]):
+                ax.plot(p[:, i, 0], p[:, i, 1], lw=1.0)
             ax.set_title(f"{row_name}={r:g}, {col_name}={c:g}", fontsize=9)
             ax.grid(True)
             ax.tick_params(labelsize=7)

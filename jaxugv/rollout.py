@@ -204,6 +204,11 @@ def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_sta
     w_const = jnp.broadcast_to(jnp.asarray(params.w), (n, nw))
     if problem.disturbance in ("constant", "per_agent"):
         return w_const, w_state
+    if problem.disturbance == "sequence" and jnp.ndim(params.w_sequence) != 3:
+        raise ValueError(
+            f"w_sequence of shape {jnp.shape(params.w_sequence)}: disturbance='sequence' needs "
+            f"values [K, N, nw] = [K, {n}, {nw}] over K equal intervals of the run"
+        )
     return dist.sample(
         problem.disturbance,
         k,

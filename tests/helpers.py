@@ -148,21 +148,27 @@ def pmp_cost(z: np.ndarray, u: np.ndarray, r, cp) -> float:
 
 
 # ---------------------------------------------------------------- direct method
-def direct_cost(U, s0, r, Q, R, P, tp, n_sub: int = 2):
-    """Discretised ``J`` for piecewise-constant controls ``U [M, 2]`` on ``M`` equal intervals.
+def thesis_sdot(s, u):
+    """SPEC §1 written out with plain ``jnp.cos`` (no disturbance): ``(v, u1 cos theta, u2)``."""
+    return jnp.stack([s[1], u[0] * jnp.cos(s[2]), u[1]])
 
-    Independent of jaxugv: the model of SPEC §1 (plain ``jnp.cos``), RK4 with ``n_sub`` substeps
-    per interval on the state augmented by the running cost ``cdot = L`` (so the quadrature is
-    the RK4 one, 4th order), plus the terminal cost.
+
+def direct_cost(U, s0, r, Q, R, P, tp, n_sub: int = 2, sdot=thesis_sdot):
+    """Discretised ``J`` for piecewise-constant controls ``U [M, nu]`` on ``M`` equal intervals.
+
+    Independent of jaxugv: the model ``sdot(s, u)`` (default SPEC §1, :func:`thesis_sdot`), RK4
+    with ``n_sub`` substeps per interval on the state augmented by the running cost
+    ``cdot = L`` (so the quadrature is the RK4 one, 4th order), plus the terminal cost.
     """
     M = U.shape[0]
     h = tp / (M * n_sub)
+    nx = s0.shape[0]
 
     def f(z, u):
-        s = z[:3]
+        s = z[:nx]
         e = s - r
-        sdot = jnp.stack([s[1], u[0] * jnp.cos(s[2]), u[1]])
-        return jnp.concatenate([sdot, (jnp.sum(Q * e * e) + jnp.sum(R * u * u))[None]])
+        L = jnp.sum(Q * e * e) + jnp.sum(R * u * u)
+        return jnp.concatenate([sdot(s, u), L[None]])
 
     def interval(z, u):
         for _ in range(n_sub):
@@ -174,11 +180,11 @@ def direct_cost(U, s0, r, Q, R, P, tp, n_sub: int = 2):
         return z, None
 
     zT, _ = jax.lax.scan(interval, jnp.concatenate([s0, jnp.zeros(1)]), U)
-    e = zT[:3] - r
-    return zT[3] + jnp.sum(P * e * e)
+    e = zT[:nx] - r
+    return zT[nx] + jnp.sum(P * e * e)
 
 
-_direct_value_and_grad = jax.jit(jax.value_and_grad(direct_cost), static_argnames="n_sub")
+_direct_value_and_grad = jax.jit(jax.value_and_grad(direct_cost), static_argnames=("n_sub", "sdot"))
 
 
 def direct_J(U, s0, r, cp) -> float:

@@ -95,3 +95,18 @@ def test_unicycle_pose_stabilisation_leaves_a_lateral_residual(unicycle_pose):
     # the vehicle moved: the error norm is far below its initial |(10, 5)|
     e = np.asarray(traj.ref[-1, 0] - traj.s[-1, 0])
     assert np.linalg.norm(e[:2]) < 0.5 * np.hypot(10.0, 5.0)
+
+
+def test_a_constant_sequence_is_the_constant_disturbance():
+    # disturbance="sequence" (the worst-case search's input, SPEC §12): K intervals of the same
+    # value must reproduce the constant draw exactly; a bad shape names itself
+    w = jaxugv.thesis_disturbance(42)
+    base = scenario(1, w=w)
+    constant = simulate(jaxugv.Problem(n_agents=1, n_steps=60), base)
+    seq = base._replace(w=jnp.zeros(2), w_sequence=jnp.tile(jnp.asarray(w), (4, 1, 1)))
+    problem = jaxugv.Problem(n_agents=1, n_steps=60, disturbance="sequence")
+    traj = simulate(problem, seq)
+    np.testing.assert_array_equal(np.asarray(traj.s), np.asarray(constant.s))
+    np.testing.assert_array_equal(np.asarray(traj.w[:, 0]), np.tile(w, (61, 1)))
+    with pytest.raises(ValueError, match="w_sequence"):
+        simulate(problem, base)

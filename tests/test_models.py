@@ -2,11 +2,13 @@
 this file runs through simulation, metrics and the results store without touching the library.
 """
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import riccati_S0
+from helpers import direct_cost, riccati_S0
 from scipy.optimize import minimize
 from tests_support import base_config
 
@@ -70,29 +72,9 @@ def test_unicycle_costates_and_saddle_point_equal_the_closed_forms():
         np.testing.assert_allclose(np.asarray(w_star), [l4 / 14.0, l3 / 14.0], rtol=1e-12)
 
 
-def _unicycle_direct_cost(U, s0, r, Q, R, P, tp, n_sub=2):
-    """Discretised J for piecewise-constant controls ``U [M, 2]``, written from SPEC §10 alone
-    (plain jnp trigonometry, RK4 on the state augmented by the running cost)."""
-    h = tp / (U.shape[0] * n_sub)
-
-    def f(z, u):
-        s = z[:4]
-        e = s - r
-        sdot = jnp.stack([s[3] * jnp.cos(s[2]), s[3] * jnp.sin(s[2]), u[1], u[0]])
-        return jnp.concatenate([sdot, (jnp.sum(Q * e * e) + jnp.sum(R * u * u))[None]])
-
-    def interval(z, u):
-        for _ in range(n_sub):
-            k1 = f(z, u)
-            k2 = f(z + 0.5 * h * k1, u)
-            k3 = f(z + 0.5 * h * k2, u)
-            k4 = f(z + h * k3, u)
-            z = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return z, None
-
-    zT, _ = jax.lax.scan(interval, jnp.concatenate([s0, jnp.zeros(1)]), U)
-    e = zT[:4] - r
-    return zT[4] + jnp.sum(P * e * e)
+def _unicycle_sdot(s, u):
+    """SPEC §10 written out with plain ``jnp`` trigonometry (no disturbance)."""
+    return jnp.stack([s[3] * jnp.cos(s[2]), s[3] * jnp.sin(s[2]), u[1], u[0]])
 
 
 def test_unicycle_pmp_matches_a_direct_optimisation():
@@ -120,7 +102,7 @@ def test_unicycle_pmp_matches_a_direct_optimisation():
         h / 3 * (L[0] + L[-1] + 4 * L[1:-1:2].sum() + 2 * L[2:-1:2].sum()) + (P * e[-1] ** 2).sum()
     )
 
-    value_and_grad = jax.jit(jax.value_and_grad(_unicycle_direct_cost))
+    value_and_grad = jax.jit(jax.value_and_grad(partial(direct_cost, sdot=_unicycle_sdot)))
 
     def fun(x):
         v, g = value_and_grad(jnp.asarray(x).reshape(M, 2), s0, r, cp.Q, cp.R, cp.P, cp.tp)

@@ -79,7 +79,7 @@ def test_bad_keys_fail_before_compiling(monkeypatch, tmp_path, override, key, sh
         raise AssertionError("compiled / built before the config was validated")
 
     monkeypatch.setattr(tune.jax, "jit", boom)
-    monkeypatch.setattr(tune, "make_problem", boom)
+    monkeypatch.setattr(tune, "study_batch", boom)
     overrides = [override] + (["tune=[Q,gamma]"] if override == "scenario=nominal" else [])
     with pytest.raises(ConfigError) as info:
         tune.run(composed(*overrides), tmp_path)
