@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
-from experiments.results import table_columns, write_csv  # noqa: E402
+from experiments.results import write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
@@ -169,7 +169,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     figures = opts.plots or opts.animate
     results, traj, run_store, wall = run_study(batch, out_dir, opts, metrics_only=not figures)
     rows = results.to_rows()
-    columns = table_columns(results.metrics, batch.columns)
+    columns = results.columns
     write_csv(out_dir / "metrics.csv", rows, columns)
     log.info(
         "%d study points (%d distinct lanes computed in %d chunks of %d, %d resumed) x %d agents"

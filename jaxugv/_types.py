@@ -1,9 +1,10 @@
 """Shape letters, aliases and solver status codes used across jaxugv.
 
 Shape letters (in docstrings): ``B`` study points (batch), ``N`` agents, ``T`` logged samples
-(``n_steps + 1``), ``H`` horizon steps; ``nx = 3`` state ``(x, v, theta)``, ``nu = 2`` control
-``(F, omega)``, ``nw = 2`` disturbance. Symbols: ``s`` state, ``u`` control, ``w`` disturbance,
-``lam`` costate, ``r`` reference, ``d`` exogenous additive model term (e.g. the APF push).
+(``n_steps + 1``), ``H`` horizon steps; ``nx``, ``nu``, ``nw`` the state, control and
+disturbance dimensions of the model (:class:`jaxugv.model.Model`; the thesis UGV: ``nx = 3``
+``(x, v, theta)``, ``nu = 2`` ``(F, omega)``, ``nw = 2``). Symbols: ``s`` state, ``u``
+control, ``w`` disturbance, ``lam`` costate, ``r`` reference, ``d`` exogenous additive model term (e.g. the APF push).
 """
 
 from __future__ import annotations
