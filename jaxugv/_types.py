@@ -4,7 +4,8 @@ Shape letters (in docstrings): ``B`` study points (batch), ``N`` agents, ``T`` l
 (``n_steps + 1``), ``H`` horizon steps; ``nx``, ``nu``, ``nw`` the state, control and
 disturbance dimensions of the model (:class:`jaxugv.model.Model`; the thesis UGV: ``nx = 3``
 ``(x, v, theta)``, ``nu = 2`` ``(F, omega)``, ``nw = 2``). Symbols: ``s`` state, ``u``
-control, ``w`` disturbance, ``lam`` costate, ``r`` reference, ``d`` exogenous additive model term (e.g. the APF push).
+control, ``w`` disturbance, ``lam`` costate, ``r`` reference, ``d`` exogenous additive model
+term (e.g. the APF push).
 """
 
 from __future__ import annotations
