@@ -16,6 +16,8 @@ from experiments.run import run
         ("chunk_size", 0, "'chunk_size' = 0: must be >= 1"),
         ("chunk_size", 2.5, "'chunk_size' = 2.5: must be an integer"),
         ("plots", "no", "'plots' = 'no'"),
+        ("animate", "maybe", "'animate' = 'maybe': must be true or false"),
+        ("max_animations", 0, "'max_animations' = 0: must be >= 1"),
     ],
 )
 def test_run_options_are_checked(key, value, message):
