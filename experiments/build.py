@@ -75,7 +75,9 @@ def make_point(index: int, study: Study, name: str = "", **coords) -> StudyPoint
     for column, value in coords.items():
         if column not in ax.BY_COLUMN:
             raise KeyError(f"unknown axis {column!r}; axes: {', '.join(ax.BY_COLUMN)}")
-        raw[ax.BY_COLUMN[column].key] = value
+        axis = ax.BY_COLUMN[column]
+        missing = value is None or (column == "gamma" and value == axis.missing)
+        raw[axis.key] = value if missing else axis.parse(axis.key, value)
     return StudyPoint(index, ax.normalise(raw, study.settings), name)
 
 
@@ -159,6 +161,11 @@ def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioPar
     model = get_model(study.model)
     n = study.n_agents
     per_agent = lambda v: np.tile(np.asarray(v, dtype=np.float64), (n, 1))
+    unused = lambda key: study.values(key)[0]  # a value the point does not depend on
+    if point.scenario != "ideal" and point.seed is None:
+        raise ValueError(f"point {point.index}: scenario {point.scenario!r} needs a seed")
+    if point.apf_intensity is not None and point.apf_radius is None:
+        raise ValueError(f"point {point.index}: apf_intensity set without apf_radius")
     disturbed = point.seed is not None
     w_bar = np.asarray(study.w_bar, dtype=np.float64) * _value(point, "w_scale", 1.0)
     if disturbed:
@@ -178,10 +185,10 @@ def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioPar
         u_max=np.float64(point.u_max),
         tp=np.float64(point.Tp),
         ts=np.float64(study.Ts),
-        formation_radius=np.float64(point.formation_radius),
+        formation_radius=np.float64(_value(point, "formation_radius", unused("formation_radius"))),
         apf_radius=np.float64(_value(point, "apf_radius", 1.0)),
         apf_intensity=np.float64(_value(point, "apf_intensity", 0.0)),
-        topology_radius=np.float64(point.topology_radius),
+        topology_radius=np.float64(_value(point, "topology_radius", unused("topology_radius"))),
         w_bar=w_bar,
         dist_seed=np.int64(0 if point.seed is None else point.seed),
         dist_period=np.float64(_value(point, "disturbance_period", 1.0)),

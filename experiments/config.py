@@ -12,6 +12,7 @@ master_ref`` and supplies their defaults where the config leaves them ``null``.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,7 +79,11 @@ class Study:
     @property
     def settings(self) -> dict[str, Any]:
         """The study-level settings the axes' applicability depends on."""
-        return {"disturbance.kind": self.disturbance_kind}
+        return {
+            "disturbance.kind": self.disturbance_kind,
+            "topology": self.topology,
+            "n_agents": self.n_agents,
+        }
 
     scenario = property(lambda self: self.axes["scenario"])
     gamma = property(lambda self: self.axes["gamma"])
@@ -133,6 +138,12 @@ def _model_vector(cfg: dict, key: str, default: tuple, model: str, **checks) -> 
 def validate(cfg: dict) -> Study:
     """Check a study config; return a :class:`Study` or raise :class:`ConfigError`."""
     name = cfg.get("model", "thesis")
+    module = cfg.get("model_module")  # a user's model: the module that registers it
+    if module is not None:
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            _fail("model_module", module, f"cannot be imported ({err})")
     if name not in model_names():
         _fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
     model = get_model(name)
@@ -154,11 +165,6 @@ def validate(cfg: dict) -> Study:
         _fail("disturbance.shared", shared, "must be true or false")
     formation = cfg.get("formation") or {}
     w_bound = cfg.get("w_bound")
-    if not isinstance(cfg.get("plots", True), bool):
-        _fail("plots", cfg.get("plots"), "must be true or false")
-    _integer("max_plots", cfg.get("max_plots", 12), minimum=0)
-    if cfg.get("chunk_size") is not None:
-        _integer("chunk_size", cfg["chunk_size"], minimum=1)
     return Study(
         model=name,
         axes=axes,

@@ -35,6 +35,7 @@ from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E40
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from jaxugv import axes as ax  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
@@ -54,6 +55,10 @@ def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
             "study": dataclasses.asdict(study),
             "chunk_size": chunk,
             "metrics": options._asdict(),
+            "problem": {  # the static structure (a hand-built one, as the thesis job's, too)
+                k: (v.name if isinstance(v, jaxugv.Model) else v)
+                for k, v in batch.problem._asdict().items()
+            },
             "params": params_digest(batch.params),  # hand-built batches (thesis) differ here
             "jaxugv": jaxugv.__version__,
         },
@@ -62,7 +67,7 @@ def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
         "n_agents": study.n_agents,
         "n_steps": study.n_steps,
         "model": study.model,
-        "axes": {k.replace(".", "_"): list(v) for k, v in study.axes.items()},
+        "axes": {ax.BY_KEY[k].column: list(v) for k, v in study.axes.items()},
         "points": [
             {**p.columns, "lane": lane.get(p.index)} for p in batch.points
         ],  # lane: null for a duplicate (its values are those of the first equal point)
@@ -100,7 +105,12 @@ def run_study(
     n_devices = jax.local_device_count() if opts.devices is None else opts.devices
     options = MetricOptions(safety_radius=study.safety_radius)
     chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, n_devices)
-    run_store = store.RunStore(out_dir, _manifest(batch, options, chunk), resume=opts.resume)
+    run_store = store.RunStore(
+        out_dir,
+        _manifest(batch, options, chunk),
+        resume=opts.resume,
+        record_every=opts.record_every,
+    )
     progress = Progress(
         run_store.n_chunks,
         study.n_agents * study.n_steps,
@@ -109,13 +119,8 @@ def run_study(
         enabled=opts.progress,
     )
 
-    recorded = -(-(study.n_steps + 1) // opts.record_every)  # samples a stored chunk holds
-
     def skip(index: int):
         done = run_store.skip(index, None if metrics_only else jaxugv.Trajectory)
-        if done is not None and not metrics_only and done[1].s.shape[1] != recorded:
-            run_store.resumed.remove(index)  # recorded with another record_every: recompute
-            done = None
         if done is not None:
             progress.skipped(index)
         return done

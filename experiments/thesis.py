@@ -101,6 +101,14 @@ def _validate_thesis(cfg: dict, th: dict) -> None:
             fail(key, cfg[key], "the thesis job takes one value (its studies set their own axes)")
     if cfg.get("model", "thesis") != "thesis":
         fail("model", cfg.get("model"), "the thesis tables are for the thesis model")
+    thesis_settings = {  # extensions that would change what the tables compare
+        "formation.shape": ("polygon", (cfg.get("formation") or {}).get("shape", "polygon")),
+        "disturbance.kind": ("constant", (cfg.get("disturbance") or {}).get("kind", "constant")),
+        "w_scale": (1.0, cfg.get("w_scale", 1.0)),
+    }
+    for key, (want, got) in thesis_settings.items():
+        if got != want:
+            fail(key, got, f"the thesis tables need {want!r}")
     if cfg.get("n_agents") != 6:
         fail("n_agents", cfg.get("n_agents"), "the thesis tables are for 6 agents")
     for key in ("gammas", "apf_gammas", "apf_radii", "critical_scan", "apf_intensities"):
@@ -199,7 +207,8 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     base = validate(cfg)
     th = cfg["thesis"]
     _validate_thesis(cfg, th)
-    opts = dataclasses.replace(validate_options(cfg), progress=False)
+    # every sample recorded: the report reads final states and times off the trajectories
+    opts = dataclasses.replace(validate_options(cfg), progress=False, record_every=1)
     check_devices(opts)
     enable_compilation_cache(opts.compilation_cache)
     out_dir = Path(out_dir)

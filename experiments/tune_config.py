@@ -95,6 +95,9 @@ def validate_tune(cfg: dict) -> tuple[Study, TuneOptions]:
     train = tuple(range(n_train))
     heldout = tuple(range(HELDOUT_START, HELDOUT_START + n_heldout))
     study = validate(dict(cfg, seed=list(train + heldout)))  # the base keys
+    for key in study.swept:  # the lanes are the seeds, in order: no other axis may vary
+        if key != "seed":
+            _fail(key, list(study.values(key)), "tuning takes one value (the seeds are its batch)")
     obj = cfg.get("objective") or {}
     if not isinstance(obj, dict):
         _fail("objective", obj, "must be a mapping")

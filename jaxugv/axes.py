@@ -109,6 +109,15 @@ def _apf_on(point, settings):
     return point["apf.intensity"] is not None
 
 
+def _formation(point, settings):
+    return settings.get("n_agents", 2) > 1  # a single vehicle has no formation
+
+
+def _radius_links(point, settings):
+    # the link radius decides which pairs the APF acts between (radius topology only)
+    return settings.get("topology") == "radius" and _apf_on(point, settings)
+
+
 def _kind_is(kind: str):
     return lambda point, settings: (
         _disturbed(point, settings) and (settings.get("disturbance.kind") == kind)
@@ -124,7 +133,6 @@ class Axis:
     parse: Callable[[str, Any], Any]  # (key, one value) -> canonical value or ConfigError
     applies: Callable[[dict, dict], bool] = _always  # (point, study settings) -> bool
     missing: Any = None  # the point's value where the axis does not apply
-    always_column: bool = False  # a column even when not swept (SPEC §9)
 
     @property
     def column(self) -> str:
@@ -151,22 +159,22 @@ class Axis:
 
 #: The registry, in cross-product (row) order.
 AXES: tuple[Axis, ...] = (
-    Axis("scenario", "str", _scenario, always_column=True),
-    Axis("gamma", "float", _positive, _robust, math.inf, always_column=True),
-    Axis("seed", "int", _seed, _disturbed, None, always_column=True),
-    Axis("apf.radius", "float", _radius, _apf_on, None, always_column=True),
-    Axis("apf.intensity", "float", _intensity, always_column=True),
+    Axis("scenario", "str", _scenario),
+    Axis("gamma", "float", _positive, _robust, math.inf),
+    Axis("seed", "int", _seed, _disturbed, None),
+    Axis("apf.radius", "float", _radius, _apf_on, None),
+    Axis("apf.intensity", "float", _intensity),
     Axis("Tp", "float", _positive),
     Axis("u_max", "float", _positive),
-    Axis("formation_radius", "float", _positive),
-    Axis("topology_radius", "float", _positive),
+    Axis("formation_radius", "float", _positive, _formation, None),
+    Axis("topology_radius", "float", _positive, _radius_links, None),
     Axis("w_scale", "float", _nonneg, _disturbed, None),
     Axis("disturbance.period", "float", _positive, _kind_is("piecewise"), None),
     Axis("disturbance.tau", "float", _positive, _kind_is("gauss_markov"), None),
 )
 BY_KEY = {axis.key: axis for axis in AXES}
 BY_COLUMN = {axis.column: axis for axis in AXES}
-#: Columns of the SPEC §9 axes, in ``metrics.csv`` order.
+#: Columns of the SPEC §9 axes, in ``metrics.csv`` order: always columns, swept or not.
 SPEC_COLUMNS = ("scenario", "gamma", "apf_radius", "apf_intensity", "seed")
 
 

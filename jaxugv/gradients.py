@@ -39,7 +39,6 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from jaxugv._types import DIVERGED, Array
-from jaxugv.dynamics import THESIS
 from jaxugv.geometry import distances_to_others
 from jaxugv.model import Model
 from jaxugv.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
@@ -84,7 +83,7 @@ def with_weights(params: ScenarioParams, weights: Weights) -> ScenarioParams:
 class Objective(NamedTuple):
     """Closed-loop objective of :mod:`jaxugv.gradients` (see the module docstring)."""
 
-    state_weight: tuple = THESIS.Q  # W, fixed (the thesis Q; one entry per state of the model)
+    state_weight: tuple | None = None  # W, fixed; None: the model's default Q (thesis: its Q)
     consumption_weight: float = 0.0  # c
     safety_weight: float = 0.0  # b
     safety_radius: float = 0.5  # d_safe
@@ -94,7 +93,8 @@ class Objective(NamedTuple):
 def _sample_cost(objective: Objective, log, ts, model: Model) -> Array:
     """Per-agent cost rate of one sample ``[N]``."""
     e = log.ref - log.s
-    tracking = jnp.sum(jnp.asarray(objective.state_weight)[None] * e * e, axis=-1)
+    W = model.Q if objective.state_weight is None else objective.state_weight
+    tracking = jnp.sum(jnp.asarray(W)[None] * e * e, axis=-1)
     u_c = log.u[:, model.consumption_control]
     consumption = jnp.sqrt(u_c**2 + objective.smooth_abs**2)
     n = log.s.shape[0]

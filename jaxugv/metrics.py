@@ -21,7 +21,12 @@ of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fol
   solver status: it is saturating on its way in, not failing;
 - ``failed_agent`` / ``failed_at``: for a diverged scenario the agent that made it diverge
   first and the time (s) it did (lowest index on ties; ``-1`` for both when none), the same
-  for every agent of the scenario.
+  for every agent of the scenario; a scenario diverged by saturation alone reports its first
+  stuck agent and the start of its saturated tail.
+
+The fold sees the samples it is given: :func:`summarise` of a trajectory recorded every ``k``
+samples counts tails and times in recorded samples (use ``k = 1`` for the metrics, as the
+closed loop's own fold does).
 """
 
 from __future__ import annotations
@@ -188,6 +193,14 @@ def finalize(
     consumption = m.abs_u_sum - 0.5 * (m.abs_u_first + m.abs_u_last)
     saturated = jnp.any(m.sat_streak >= tail, axis=-1) & (m.count >= 2 * tail)
     shrinking = _norm(m.err_last) < m.err_tail
+    stuck = saturated & ~shrinking  # pinned at saturation for good: diverged (SPEC §3)
+    # a lane the loop never froze but that diverged by saturation: its first stuck agent, from
+    # the start of its saturated tail
+    by_saturation = (m.failed_k < 0) & jnp.any(stuck)
+    agent = jnp.argmax(stuck)
+    tail_start = m.count - jnp.max(m.sat_streak[agent])
+    failed_k = jnp.where(by_saturation, tail_start, m.failed_k)
+    failed_agent = jnp.where(by_saturation, agent, m.failed_agent)
     per_lane = lambda a: jnp.broadcast_to(a, (n,))
     errors = {name: m.err_last[:, i] for i, name in enumerate(model.error_names)}
     return {
@@ -201,9 +214,9 @@ def finalize(
         "newton_iters_mean": m.iters_sum.astype(m.abs_u_sum.dtype) / m.count,
         "residual_max": m.residual_max,
         "saturated": saturated,
-        "failed_agent": per_lane(m.failed_agent),
-        "failed_at": per_lane(jnp.where(m.failed_k >= 0, m.failed_k * params.ts, -1.0)),
-        "status": jnp.where(saturated & ~shrinking, DIVERGED, m.status_max),
+        "failed_agent": per_lane(failed_agent),
+        "failed_at": per_lane(jnp.where(failed_k >= 0, failed_k * params.ts, -1.0)),
+        "status": jnp.where(stuck, DIVERGED, m.status_max),
     }
 
 

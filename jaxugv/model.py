@@ -76,6 +76,25 @@ class Model:
                 raise ValueError(f"model {self.name!r}: {key} = {value!r} must have {n} entries")
         if len(self.master_ref) != nx:
             raise ValueError(f"model {self.name!r}: master_ref = {self.master_ref!r}: {nx} entries")
+        indices = {
+            "heading": (self.heading, nx),
+            "consumption_control": (self.consumption_control, nu),
+        }
+        for key, (index, n) in indices.items():
+            if index is not None and not 0 <= index < n:
+                raise ValueError(f"model {self.name!r}: {key} = {index!r}: must be in 0..{n - 1}")
+        if len(self.apf_states) != 2 or any(
+            i is not None and not 0 <= i < nx for i in self.apf_states
+        ):
+            raise ValueError(
+                f"model {self.name!r}: apf_states = {self.apf_states!r}: two state indices "
+                f"(or None) in 0..{nx - 1}"
+            )
+        shape = np.shape(self.initial_states(2))
+        if shape != (2, nx):
+            raise ValueError(
+                f"model {self.name!r}: initial_states(2) has shape {shape}, expected (2, {nx})"
+            )
 
     def __call__(self, s: Array, u: Array, w: Array, d: Array) -> Array:
         """The vector field ``f(s, u, w, d)``."""

@@ -58,7 +58,7 @@ def stat_metrics(results: StudyResults) -> tuple[str, ...]:
     return (*errors, *(m for m in STAT_METRICS if not m.startswith("err_")))
 
 
-_NOT_GROUPED = ("seed", "point", "run")
+_NOT_GROUPED = ("seed", "point", "run", "n_agents")
 
 
 def group_points(coords: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -142,6 +142,7 @@ def statistics_table(
     :func:`stat_metrics`)."""
     metrics = stat_metrics(results) if metrics is None else metrics
     status = np.asarray(results.metrics["status"])
+    present = np.arange(status.shape[1])[None, :] < results.agent_counts[:, None]  # not padding
     rows = []
     for g, points in enumerate(group_points(results.coords)):
         diverged = status[points] == DIVERGED  # [S, N]
@@ -152,7 +153,7 @@ def statistics_table(
         for metric in metrics:
             stats = seed_statistics(
                 results.metrics[metric][points],
-                ~diverged,
+                ~diverged & present[points],
                 n_boot=n_boot,
                 confidence=confidence,
                 rng=rng,

@@ -75,7 +75,7 @@ class ScenarioParams(NamedTuple):
     u_max: Array  # [] control saturation
     tp: Array  # [] prediction horizon
     ts: Array  # [] sample time
-    formation_radius: Array  # [] polygon radius of the formation
+    formation_radius: Array  # [] scale of the formation shape (polygon radius, spacing)
     apf_radius: Array = 1.0  # [] APF influence radius r
     apf_intensity: Array = 0.0  # [] APF intensity m (0 = no force)
     topology_radius: Array = 10.0  # [] link radius of the time-varying topology

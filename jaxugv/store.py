@@ -5,7 +5,8 @@ A run directory holds::
     study.json               manifest: fingerprint, the fingerprinted config, axes, points,
                              number of agents and lanes, chunk size
     chunks/chunk_00000.npz   metrics {name: [lanes, N]} of one finished chunk of the computed
-                             lanes (plus its lane indices), each written atomically
+                             lanes (plus its lane indices, and its trajectories when they
+                             are recorded), each written atomically
     results.npz              every metric [point, agent], coordinates [point], solver health [point]
     metrics.csv              the tidy table of SPEC §9 (one row per point and agent)
 
@@ -16,7 +17,7 @@ JSON of what determines the results) guards against resuming a different study. 
 reads a run back as :class:`StudyResults`; :func:`merge` joins runs (hydra multirun jobs).
 Coordinates are the axes of :data:`jaxugv.axes.AXES` by column name; missing values are stored
 as ``-1`` (integers, e.g. no seed), ``nan`` (floats, e.g. APF off) or ``""``.
-Only numpy and json: no pickles (``allow_pickle=False`` everywhere).
+numpy and json files, no pickles (``allow_pickle=False`` everywhere).
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ def csv_columns(metric_names, coordinate_columns=axes.SPEC_COLUMNS) -> tuple[str
     spec = ("consumption", "min_distance", "status")
     extra = [c for c in coordinate_columns if c not in axes.SPEC_COLUMNS]
     rest = [m for m in metric_names if m not in errors and m not in spec]
-    return (*axes.SPEC_COLUMNS, "agent", *errors, *spec, *extra, "study", "point", *rest)
+    ids = ("study", "point", *(["run"] if "run" in coordinate_columns else []))
+    return (*axes.SPEC_COLUMNS, "agent", *errors, *spec, *extra, *ids, *rest)
 
 
 #: Columns of the thesis model's ``metrics.csv`` with the SPEC §9 axes only.
@@ -131,7 +133,7 @@ class RunStore:
     naming the keys that differ, unless ``resume=False``, which discards the old run's files.
     """
 
-    def __init__(self, run_dir, manifest: dict, *, resume: bool = True):
+    def __init__(self, run_dir, manifest: dict, *, resume: bool = True, record_every: int = 1):
         self.run_dir = Path(run_dir)
         self.chunk_dir = self.run_dir / CHUNKS
         self.manifest = dict(manifest, version=FORMAT_VERSION)
@@ -140,6 +142,7 @@ class RunStore:
         self.chunk_size = int(manifest["chunk_size"])
         self.n_chunks = math.ceil(self.n_lanes / self.chunk_size)
         self.resumed: list[int] = []
+        self.record_every = int(record_every)  # of the trajectories saved with the chunks
         self.run_dir.mkdir(parents=True, exist_ok=True)
         old = _read_manifest(self.run_dir)
         if old is not None and resume and old.get("fingerprint") != self.manifest["fingerprint"]:
@@ -178,6 +181,7 @@ class RunStore:
         if traj is not None:
             fields = traj._asdict().items()
             arrays.update({f"traj__{k}": np.asarray(v) for k, v in fields if v is not None})
+            arrays["record_every"] = np.asarray(self.record_every)
         path = self.chunk_path(index)
         atomic_write(path, lambda fh: np.savez(fh, lanes=np.asarray(lanes), **arrays))
 
@@ -185,7 +189,8 @@ class RunStore:
         """``skip`` of ``run_chunked``: the stored metrics of a finished chunk, else None.
 
         ``trajectory`` (the Trajectory class): return ``(metrics, trajectory)`` instead, and
-        None for a chunk stored without one (it is recomputed).
+        None for a chunk stored without one, or recorded every other number of samples than
+        this store's ``record_every`` (it is recomputed).
         """
         path = self.chunk_path(index)
         if not path.exists():
@@ -195,6 +200,7 @@ class RunStore:
                 lanes = data["lanes"]
                 metrics = {k[8:]: data[k] for k in data.files if k.startswith("metric__")}
                 fields = {k[6:]: data[k] for k in data.files if k.startswith("traj__")}
+                every = int(data["record_every"]) if "record_every" in data.files else None
         except Exception as err:  # an unreadable file is recomputed, not trusted
             log.warning("chunk %d unreadable (%s): recomputing it", index, err)
             return None
@@ -202,7 +208,7 @@ class RunStore:
             log.warning("chunk %d holds other lanes: recomputing it", index)
             return None
         if trajectory is not None:
-            if not fields:
+            if not fields or every != self.record_every:
                 return None
             self.resumed.append(index)
             return metrics, trajectory(**fields)
@@ -274,7 +280,8 @@ class StudyResults:
     @property
     def columns(self) -> tuple[str, ...]:
         """The ``metrics.csv`` columns of these results (axes and metrics they hold)."""
-        return csv_columns(list(self.metrics), [c for c in self.coords if c in axes.BY_COLUMN])
+        names = [c for c in self.coords if c in axes.BY_COLUMN or c == "run"]
+        return csv_columns(list(self.metrics), names)
 
     def mask(self, **where) -> np.ndarray:
         """Boolean ``[P]``: points whose coordinates equal ``where`` (``None``: missing)."""
@@ -283,8 +290,11 @@ class StudyResults:
             if key not in self.coords:
                 raise KeyError(f"unknown coordinate {key!r}; have {', '.join(self.coords)}")
             c = self.coords[key]
-            if value is None:
-                keep &= (c == -1) if c.dtype.kind in "iu" else np.isnan(c)
+            if key in axes.BY_COLUMN:  # the axis' own array value (None: its missing value)
+                axis = axes.BY_COLUMN[key]
+                value = axis.to_array([axis.missing if value is None else value])[0]
+            if c.dtype.kind == "f" and np.isnan(value):
+                keep &= np.isnan(c)
             else:
                 keep &= c == value
         return keep
@@ -361,6 +371,16 @@ def _pad_agents(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, pad], axis=1)
 
 
+def _coordinate(run_dir, part: StudyResults, name: str) -> np.ndarray:
+    """Coordinate ``name [P]`` of a run: stored, or its study's single value of that axis."""
+    if name in part.coords:
+        return part.coords[name]
+    values = part.axes.get(name, ())
+    if name in axes.BY_COLUMN and len(values) == 1:
+        return axes.BY_COLUMN[name].to_array(list(values) * part.n_points)
+    raise StoreError(f"merge: {run_dir} has no coordinate {name!r}")
+
+
 def merge(run_dirs: Iterable) -> StudyResults:
     """Join finished runs (e.g. the jobs of a hydra multirun) into one :class:`StudyResults`.
 
@@ -380,10 +400,21 @@ def merge(run_dirs: Iterable) -> StudyResults:
                 f"the first run {sorted(parts[0].metrics)}"
             )
     names = [k for k in parts[0].coords if k not in ("point", "run", "n_agents")]
-    missing = [(d, k) for d, p in zip(run_dirs, parts) for k in names if k not in p.coords]
-    if missing:
-        raise StoreError(f"merge: {missing[0][0]} has no coordinate {missing[0][1]!r}")
-    coords = {k: np.concatenate([p.coords[k] for p in parts]) for k in names}
+    for part in parts[1:]:  # axes swept in another run, or set differently in each (-m jobs)
+        names += [
+            k for k in part.coords if k not in names and k not in ("point", "run", "n_agents")
+        ]
+    single = lambda p, k: tuple(p.axes.get(k, ()))
+    names += [
+        c
+        for c in axes.BY_COLUMN
+        if c not in names
+        and len({single(p, c) for p in parts}) > 1
+        and all(len(single(p, c)) == 1 for p in parts)
+    ]
+    coords = {
+        k: np.concatenate([_coordinate(d, p, k) for d, p in zip(run_dirs, parts)]) for k in names
+    }
     coords["point"] = np.arange(sum(p.n_points for p in parts), dtype=np.int64)
     coords["run"] = np.concatenate([np.full(p.n_points, i, np.int64) for i, p in enumerate(parts)])
     n_max = max(p.n_agents for p in parts)
@@ -393,12 +424,12 @@ def merge(run_dirs: Iterable) -> StudyResults:
         k: np.concatenate([_pad_agents(p.metrics[k], n_max) for p in parts])
         for k in parts[0].metrics
     }
-    axes: dict[str, list] = {}
+    merged_axes: dict[str, list] = {}
     for part in parts:
         for k, values in part.axes.items():
-            axes.setdefault(k, [])
-            axes[k] += [v for v in values if v not in axes[k]]
-    return StudyResults(coords, metrics, axes)
+            merged_axes.setdefault(k, [])
+            merged_axes[k] += [v for v in values if v not in merged_axes[k]]
+    return StudyResults(coords, metrics, merged_axes)
 
 
 # ------------------------------------------------------------------ csv

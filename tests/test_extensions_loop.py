@@ -60,6 +60,9 @@ def test_saturation_is_its_own_flag_unless_the_error_is_stuck():
     m = metrics.summarise(_trajectory(s, u), scenario(2), saturation_tail=tail)
     assert np.asarray(m["saturated"]).tolist() == [True, True]
     assert np.asarray(m["status"]).tolist() == [jaxugv.CONVERGED, jaxugv.DIVERGED]
+    # diverged by saturation alone: the stuck agent, from the start of its pinned tail
+    assert np.asarray(m["failed_agent"]).tolist() == [1, 1]
+    np.testing.assert_allclose(np.asarray(m["failed_at"]), 0.01 * (T - 150))
 
 
 @pytest.fixture(scope="module")
@@ -97,16 +100,14 @@ def test_unicycle_pose_stabilisation_leaves_a_lateral_residual(unicycle_pose):
     assert np.linalg.norm(e[:2]) < 0.5 * np.hypot(10.0, 5.0)
 
 
-def test_a_constant_sequence_is_the_constant_disturbance():
-    # disturbance="sequence" (the worst-case search's input, SPEC §12): K intervals of the same
-    # value must reproduce the constant draw exactly; a bad shape names itself
-    w = jaxugv.thesis_disturbance(42)
-    base = scenario(1, w=w)
-    constant = simulate(jaxugv.Problem(n_agents=1, n_steps=60), base)
-    seq = base._replace(w=jnp.zeros(2), w_sequence=jnp.tile(jnp.asarray(w), (4, 1, 1)))
-    problem = jaxugv.Problem(n_agents=1, n_steps=60, disturbance="sequence")
-    traj = simulate(problem, seq)
-    np.testing.assert_array_equal(np.asarray(traj.s), np.asarray(constant.s))
-    np.testing.assert_array_equal(np.asarray(traj.w[:, 0]), np.tile(w, (61, 1)))
+def test_a_sequence_disturbance_is_applied_interval_by_interval():
+    # disturbance="sequence" (the worst-case search's input, SPEC §12): K = 3 equal intervals of
+    # the 31 samples; the plant sees sequence[floor(3 k / 31)] at sample k; a bad shape names
+    # itself before anything runs
+    values = jnp.asarray([[[0.1, -0.05]], [[-0.2, 0.15]], [[0.0, 0.2]]])
+    problem = jaxugv.Problem(n_agents=1, n_steps=30, disturbance="sequence")
+    traj = simulate(problem, scenario(1)._replace(w_sequence=values))
+    k = np.arange(31)
+    np.testing.assert_array_equal(np.asarray(traj.w[:, 0]), np.asarray(values)[3 * k // 31, 0])
     with pytest.raises(ValueError, match="w_sequence"):
-        simulate(problem, base)
+        simulate(problem, scenario(1))

@@ -152,7 +152,8 @@ def test_merge_joins_runs(reference, tmp_path):
     assert store.main(["merge", str(tmp_path / "m"), str(ref_dir), str(tmp_path / "b")]) == 0
     rows = read_csv(tmp_path / "m" / "metrics.csv")
     b_rows = read_csv(tmp_path / "b" / "metrics.csv")
-    assert len(rows) == 8 and rows[6:] == [{**r, "point": str(6 + i)} for i, r in enumerate(b_rows)]
+    expected = [{**r, "point": str(6 + i), "run": "1"} for i, r in enumerate(b_rows)]
+    assert len(rows) == 8 and rows[6:] == expected  # `run` tells the merged runs apart
     assert jaxugv.load(tmp_path / "m").n_points == 8
 
 
@@ -238,3 +239,15 @@ def test_chunk_lanes_balances_the_padding():
             chunks = -(-n // k)
             assert k <= c and chunks == -(-n // c)  # no more chunks than asked for
             assert chunks * k - n < chunks  # padding below one lane per chunk
+
+
+def test_merge_of_jobs_that_set_an_axis_differently_records_it(tmp_path):
+    # hydra -m Tp=0.1,0.12: each job has one Tp (no column of its own); the merged results tell
+    # the points apart by a Tp coordinate taken from each job's manifest axes, and by `run`
+    for tp in (0.1, 0.12):
+        run(_cfg(gamma=[10.0, 25.0], Tp=tp), tmp_path / f"tp{tp}")
+    merged = store.merge([tmp_path / "tp0.1", tmp_path / "tp0.12"])
+    assert merged.coords["Tp"].tolist() == [0.1, 0.1, 0.12, 0.12]
+    assert merged.select(Tp=0.12, gamma=25.0).n_points == 1
+    assert {"Tp", "run"} <= set(merged.columns)
+    assert merged.select(gamma=None).n_points == 0  # None is gamma's missing value: inf
