@@ -6,7 +6,7 @@ import pytest
 from tests_support import base_config
 
 from experiments.build import study_batch
-from experiments.config import validate
+from experiments.config import ConfigError, validate
 from experiments.results import read_csv
 from experiments.run import run
 from jaxugv import axes as ax
@@ -122,3 +122,17 @@ def test_axes_that_do_not_apply_collapse_to_one_lane():
     assert len(batch.points) == 16 and len(batch.first) == 1 + 4
     ideal = [p for p in batch.points if p.scenario == "ideal"]
     assert {p.w_scale for p in ideal} == {None} and {p.disturbance_period for p in ideal} == {None}
+
+
+def test_link_radius_applies_only_to_the_radius_topology_and_points_are_checked():
+    star = validate(_cfg(topology="star", topology_radius=[2.0, 5.0, 10.0]))
+    assert len(study_batch(star).first) == 1  # star links: the radius changes nothing
+    radius = validate(_cfg(topology_radius=[2.0, 5.0, 10.0]))
+    assert len(study_batch(radius).first) == 3
+    from experiments.build import make_point, point_params
+
+    single = validate(_cfg(topology="star"))  # make_point fills the study's single values
+    with pytest.raises(ConfigError, match="'gamma' = -2"):
+        make_point(0, single, scenario="robust", gamma=-2.0, seed=1)
+    with pytest.raises(ValueError, match="needs a seed"):
+        point_params(single, make_point(0, single, scenario="nominal", seed=None))

@@ -204,3 +204,21 @@ def test_a_model_defined_in_a_test_file_runs_through_the_whole_pipeline(tmp_path
     assert loaded.select(scenario="nominal").n_points == 1
     assert result["results"].columns[:6] == ("scenario", "gamma", "apf_radius",
                                              "apf_intensity", "seed", "agent")  # fmt: skip
+
+
+def test_a_users_model_module_is_imported_by_the_config(tmp_path, monkeypatch):
+    # conf/model/<name>.yaml names the module (`model_module`); validation imports it, so the
+    # model registers itself without any library edit
+    (tmp_path / "my_vehicle.py").write_text(
+        "import dataclasses\n"
+        "import jaxugv\n"
+        "from jaxugv.unicycle import UNICYCLE\n"
+        "jaxugv.register(dataclasses.replace(UNICYCLE, name='my_vehicle'))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from experiments.config import ConfigError, validate
+
+    study = validate(base_config(model="my_vehicle", model_module="my_vehicle"))
+    assert study.model == "my_vehicle" and len(study.Q) == 4
+    with pytest.raises(ConfigError, match="'model_module' = 'no_such_module'"):
+        validate(base_config(model="x", model_module="no_such_module"))
