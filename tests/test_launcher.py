@@ -53,6 +53,6 @@ def test_submitit_local_two_job_sweep_and_merge(tmp_path):
     rows = read_csv(merged / "metrics.csv")
     assert [float(r["gamma"]) for r in rows] == [2.0, 4.0, 10.0, 25.0]
     assert [r["point"] for r in rows] == ["0", "1", "2", "3"]
-    for job, part in zip(jobs, (rows[:2], rows[2:])):
+    for i, (job, part) in enumerate(zip(jobs, (rows[:2], rows[2:]))):
         for a, b in zip(read_csv(job / "metrics.csv"), part):
-            assert {**a, "point": b["point"]} == b
+            assert {**a, "point": b["point"], "run": str(i)} == b  # `run`: which job
