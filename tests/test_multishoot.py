@@ -1,0 +1,170 @@
+"""Multiple shooting (jaxugv.multishoot, SPEC §11) against single shooting and a Riccati solution.
+
+Reference values come from :func:`jaxugv.pmp.solve_shooting` / :func:`jaxugv.pmp.predict` (the
+same discretisation: identical RK4 steps, so agreement is to rounding, not to discretisation
+error) and from scipy's Riccati integration (``riccati_S0``), never from multishoot itself.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxugv
+from jaxugv import multishoot as ms
+from jaxugv import pmp
+from jaxugv.dynamics import THESIS, rk4_step
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helpers import R_THESIS, S0_THESIS, newton_fn, riccati_S0, thesis_controller  # noqa: E402
+
+R_REF = jnp.array(R_THESIS)
+S_FIRST = jnp.array(S0_THESIS)  # thesis first sample: u1 saturated
+S_SMALL = jnp.array([19.0, 0.0, 0.4])  # small error: nothing saturates
+ZERO3 = jnp.zeros(3)
+LONG = dict(horizon_steps=200, segments=20)  # Tp = 1: 10 RK4 steps of 5 ms per segment
+
+
+@functools.cache
+def ms_fn(horizon_steps: int, segments: int):
+    """``jit((s0, r, lam_guess, cp) -> MultipleShootingSolution)``, nodes from integration."""
+    return jax.jit(
+        lambda s0, r, lam, cp: ms.solve_multiple_shooting(
+            s0, r, lam, ZERO3, cp, segments=segments, horizon_steps=horizon_steps
+        )
+    )
+
+
+@functools.cache
+def ms_nodes_fn(horizon_steps: int, segments: int):
+    """``jit((s0, r, lam_guess, nodes_guess, cp) -> MultipleShootingSolution)``."""
+    return jax.jit(
+        lambda s0, r, lam, nodes, cp: ms.solve_multiple_shooting(
+            s0, r, lam, ZERO3, cp, segments=segments, horizon_steps=horizon_steps, nodes_guess=nodes
+        )
+    )
+
+
+@functools.cache
+def initial_nodes_fn(horizon_steps: int, segments: int):
+    return jax.jit(
+        lambda s0, lam, r, cp: ms.initial_nodes(
+            s0, lam, r, ZERO3, cp, segments=segments, horizon_steps=horizon_steps
+        )
+    )
+
+
+@functools.cache
+def continuation_fn(horizon_steps: int, segments: int, tp_steps: int):
+    return jax.jit(
+        lambda s0, r, cp: ms.continuation_solve(
+            s0, r, ZERO3, cp, segments=segments, tp_steps=tp_steps, horizon_steps=horizon_steps
+        )
+    )
+
+
+@functools.cache
+def long_root():
+    """Continuation solve at Tp = 1 from the thesis first sample (shared by tests 4 and 5)."""
+    cp = thesis_controller(tp=1.0)
+    return cp, continuation_fn(LONG["horizon_steps"], LONG["segments"], 10)(S_FIRST, R_REF, cp)
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+
+
+# ------------------------------------------------------------------ 1. M = 1 is single shooting
+@pytest.mark.parametrize("s0", [S_FIRST, S_SMALL], ids=["first_sample", "small_error"])
+def test_one_segment_is_single_shooting(s0):
+    cp = thesis_controller()
+    ref = newton_fn(20)(s0, R_REF, ZERO3, cp)
+    sol = ms_fn(20, 1)(s0, R_REF, ZERO3, cp)
+    assert int(sol.status) == int(ref.status) == jaxugv.CONVERGED
+    assert sol.nodes.shape == (0, 6)
+    # same residual, same Newton iterates (the backtracking never triggers near quadratic
+    # convergence): only the order of float operations differs, so 1e-9 is ~1e6 ulp of margin
+    assert _rel(sol.lam0, ref.lam0) < 1e-9
+    assert int(sol.iterations) == int(ref.iterations)
+    np.testing.assert_allclose(sol.jac_inv, ref.jac_inv, rtol=1e-8, atol=1e-12)
+
+
+# ------------------------------------------------------------------ 2. M > 1, same discretisation
+@pytest.mark.parametrize("segments", [4, 5])
+def test_segments_agree_with_single_shooting(segments):
+    cp = thesis_controller()
+    ref = newton_fn(20)(S_FIRST, R_REF, ZERO3, cp)
+    sol = ms_fn(20, segments)(S_FIRST, R_REF, ZERO3, cp)
+    assert int(sol.status) == jaxugv.CONVERGED
+    assert float(sol.residual) <= 1e-10  # continuity and terminal residuals together
+    # the discrete TPBVP is the same (the RK4 steps are only grouped), so the root is too; the
+    # costate is ~3e4 and Newton stops at 1e-10 absolute: 1e-8 relative is far above both
+    assert _rel(sol.lam0, ref.lam0) < 1e-8
+    path = pmp.predict(ref.lam0, S_FIRST, R_REF, ZERO3, cp, horizon_steps=20, keep_path=True)
+    starts = path[20 // segments : 20 : 20 // segments]
+    assert sol.nodes.shape == (segments - 1, 6)
+    assert _rel(sol.nodes, starts) < 1e-8
+    # the condensed Jacobian inverse is single shooting's (chain rule along a continuous path)
+    np.testing.assert_allclose(sol.jac_inv, ref.jac_inv, rtol=1e-6, atol=1e-12)
+
+
+# ------------------------------------------------------------------ 3. LQ check at Tp = 1
+def test_long_horizon_theta_channel_is_riccati():
+    """From ``x = xr, v = 0`` the x-v subsystem stays exactly at its reference (``lam1 = lam2 = 0``
+    gives ``u1 = 0``, an invariant solution), so the x-v coupling is not merely second order but
+    zero, and ``lamdot3 = -2 Q33 e3`` exactly: the theta channel is the scalar LQ problem
+    ``A = 0, B = 1, Q = 200, R = 15, P = 50`` and ``lam3(0) = 2 S(0) e3(0)``.
+    Tolerance: RK4's global relative error on this Hamiltonian flow (rates +-sqrt(Q/R) = 3.65/s,
+    h = 5 ms) is about ``T lam (h lam)^4 / 120 = 3.4e-9``; Newton's 1e-10 absolute on
+    ``lam3 ~ 1.1`` and scipy's 1e-12 add little: 1e-8 relative."""
+    cp = thesis_controller(tp=1.0)
+    e3 = 0.01
+    s0 = jnp.array([20.0, 0.0, np.pi / 6 + e3])
+    nodes = initial_nodes_fn(**LONG)(s0, ZERO3, R_REF, cp)
+    sol = ms_nodes_fn(**LONG)(s0, R_REF, ZERO3, nodes, cp)
+    assert int(sol.status) == jaxugv.CONVERGED
+    S0 = riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 1.0)[0, 0]
+    assert abs(float(sol.lam0[2]) / (2 * S0 * e3) - 1) < 1e-8
+    assert float(jnp.max(jnp.abs(sol.lam0[:2]))) < 1e-9  # the x-v channel stays at rest
+
+
+# ------------------------------------------------------------------ 4. cold start at Tp = 1
+def test_continuation_reaches_long_horizon_root():
+    cp, sol = long_root()
+    single = newton_fn(200)(S_FIRST, R_REF, ZERO3, cp)
+    assert int(single.status) != jaxugv.CONVERGED  # SPEC §11: single shooting fails at Tp = 1
+    assert float(single.residual) > 1.0
+    assert int(sol.status) == jaxugv.CONVERGED
+    assert float(sol.residual) <= 1e-8
+    # a genuine root of the full-horizon problem: re-solving from it takes no step
+    again = ms_nodes_fn(**LONG)(S_FIRST, R_REF, sol.lam0, sol.nodes, cp)
+    assert int(again.iterations) == 0 and float(again.residual) <= 1e-8
+
+
+# ------------------------------------------------------------------ 5. warm start
+def test_shifted_nodes_warm_start():
+    cp, sol = long_root()
+    ts = 0.01
+    s1 = rk4_step(THESIS, S_FIRST, ts, sol.u0, jnp.zeros(2), ZERO3)  # one plant step with u0
+    shift = jax.jit(
+        lambda nodes, lam, s0, cp: ms.shift_nodes(nodes, lam, s0, R_REF, ZERO3, cp, ts=ts)
+    )
+    lam_guess, nodes_guess = shift(sol.nodes, sol.lam0, S_FIRST, cp)
+    warm = ms_nodes_fn(**LONG)(s1, R_REF, lam_guess, nodes_guess, cp)
+    cold_nodes = initial_nodes_fn(**LONG)(s1, sol.lam0, R_REF, cp)  # = nodes_guess=None
+    cold = ms_nodes_fn(**LONG)(s1, R_REF, sol.lam0, cold_nodes, cp)
+    assert int(warm.status) == jaxugv.CONVERGED
+    assert int(warm.iterations) < int(cold.iterations)
+
+
+# ------------------------------------------------------------------ 6. validation
+def test_segments_must_divide_horizon():
+    cp = thesis_controller()
+    with pytest.raises(ValueError, match=r"horizon_steps = 20 .* segments = 3"):
+        ms.solve_multiple_shooting(S_FIRST, R_REF, ZERO3, ZERO3, cp, segments=3, horizon_steps=20)
