@@ -44,6 +44,9 @@ solver:
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
   warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
   line_search: 0       # > 0: safeguarded Broyden + Newton damped by up to this many halvings
+  segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
+                       # 1 = single shooting (the thesis). Long horizons (Tp >= 0.5) need M > 1
+  continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
 plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
 chunk_size: 256        # lanes per compiled call (null = the whole batch); bounds peak memory,
                        # and each finished chunk is stored (a rerun in the same run dir resumes)

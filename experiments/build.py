@@ -141,6 +141,8 @@ def make_problem(study: Study) -> jaxugv.Problem:
         method=study.method,
         warm_start=study.warm_start,
         line_search=study.line_search,
+        segments=study.segments,
+        continuation=study.continuation,
         apf_placement=study.apf_placement if study.apf_on else None,
         topology=study.topology,
         model=get_model(study.model),

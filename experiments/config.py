@@ -57,6 +57,8 @@ class Study:
     formation_shape: str = "polygon"
     disturbance_kind: str = "constant"
     disturbance_shared: bool = True
+    segments: int = 1
+    continuation: int | None = None
 
     def values(self, key: str) -> tuple:
         """The values of axis ``key``."""
@@ -165,6 +167,13 @@ def validate(cfg: dict) -> Study:
         _fail("disturbance.shared", shared, "must be true or false")
     formation = cfg.get("formation") or {}
     w_bound = cfg.get("w_bound")
+    horizon_steps = _integer("horizon_steps", cfg.get("horizon_steps"), minimum=1)
+    segments = _integer("solver.segments", solver.get("segments", 1), minimum=1)
+    if horizon_steps % segments:
+        _fail("solver.segments", segments, f"must divide horizon_steps = {horizon_steps}")
+    continuation = solver.get("continuation")
+    if continuation is not None:
+        continuation = _integer("solver.continuation", continuation, minimum=1)
     return Study(
         model=name,
         axes=axes,
@@ -173,7 +182,7 @@ def validate(cfg: dict) -> Study:
         master_ref=_model_vector(cfg, "master_ref", model.master_ref, name),
         t_stop=t_stop,
         Ts=Ts,
-        horizon_steps=_integer("horizon_steps", cfg.get("horizon_steps"), minimum=1),
+        horizon_steps=horizon_steps,
         w_bar=_vector("w_bar", cfg.get("w_bar"), model.nw, nonneg=True),
         w_bound=None if w_bound is None else _vector("w_bound", w_bound, model.nw, nonneg=True),
         Q=_model_vector(cfg, "Q", model.Q, name, positive=True),
@@ -187,6 +196,8 @@ def validate(cfg: dict) -> Study:
         tol=_number("solver.tol", solver.get("tol"), positive=True),
         warm_start=_choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
         line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
+        segments=segments,
+        continuation=continuation,
         formation_shape=_choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
         disturbance_kind=kind,
         disturbance_shared=shared,

@@ -24,3 +24,20 @@ STATUS_NAMES = ("converged", "not_converged", "diverged")
 def status_name(code: int) -> str:
     """Name of a status code (``0 -> 'converged'``, ...)."""
     return STATUS_NAMES[int(code)]
+
+
+#: Why an agent made its scenario diverge (``Trajectory.failed``, the ``failure`` metric); 0: it
+#: did not. ``saturated_game``: the solve failed (``DIVERGED`` or ``patience`` unconverged
+#: samples) in an unbounded min-max game while the agent's control sat at its bound: the
+#: disturbance player's Riccati equation escapes when the control cannot answer (SPEC §11),
+#: so the robust TPBVP has no proper solution; the remedy is a bounded player (``w_bound``).
+#: ``saturation``: pinned at a control bound with a stuck error (SPEC §3, from the metrics).
+FAILURE_NAMES = (
+    "none",
+    "costate_escape",
+    "not_converged",
+    "plant",
+    "saturated_game",
+    "saturation",
+)
+FAILURE_CODES = {name: code for code, name in enumerate(FAILURE_NAMES)}

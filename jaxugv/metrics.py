@@ -22,7 +22,10 @@ of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fol
 - ``failed_agent`` / ``failed_at``: for a diverged scenario the agent that made it diverge
   first and the time (s) it did (lowest index on ties; ``-1`` for both when none), the same
   for every agent of the scenario; a scenario diverged by saturation alone reports its first
-  stuck agent and the start of its saturated tail.
+  stuck agent and the start of its saturated tail;
+- ``failure``: why, the same for every agent of the scenario (``jaxugv.FAILURE_NAMES``:
+  ``costate_escape``, ``not_converged``, ``plant``, ``saturated_game``, ``saturation``;
+  ``none`` when it did not diverge; a code here, its name in ``metrics.csv``).
 
 The fold sees the samples it is given: :func:`summarise` of a trajectory recorded every ``k``
 samples counts tails and times in recorded samples (use ``k = 1`` for the metrics, as the
@@ -36,7 +39,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
-from jaxugv._types import DIVERGED, Array
+from jaxugv._types import DIVERGED, FAILURE_CODES, Array
 from jaxugv.dynamics import THESIS
 from jaxugv.geometry import distance_to, distances_to_others
 from jaxugv.model import Model
@@ -62,6 +65,7 @@ OTHER_METRICS = (
     "saturated",
     "failed_agent",
     "failed_at",
+    "failure",
 )
 
 
@@ -90,6 +94,7 @@ class RunningMetrics(NamedTuple):
     err_tail: Array  # [N] |r - s| at the first sample of the saturation tail
     failed_k: Array  # [] sample at which the scenario diverged (-1: never)
     failed_agent: Array  # [] the agent that made it diverge (-1: none)
+    failure: Array  # [] why (a jaxugv.FAILURE_NAMES code, 0: none)
 
 
 def trapezoid_unit(y: Array, axis: int = 0) -> Array:
@@ -126,6 +131,7 @@ def init(n_agents: int, nu: int = 2, nx: int = 3, dtype=jnp.float64) -> RunningM
         err_tail=inf,
         failed_k=jnp.int32(-1),
         failed_agent=jnp.int32(-1),
+        failure=jnp.int32(0),
     )
 
 
@@ -151,7 +157,8 @@ def update(
     abs_u = jnp.abs(log.u[:, model.consumption_control])
     saturated = jnp.abs(log.u) >= u_max * (1.0 - 1e-9)
     err = log.ref - log.s
-    failed = jnp.zeros(log.s.shape[0], bool) if log.failed is None else log.failed
+    cause = jnp.zeros(log.s.shape[0], jnp.int32) if log.failed is None else log.failed
+    failed = cause != 0
     first_failure = (m.failed_k < 0) & jnp.any(failed)
     tail_start = n_samples - options.saturation_tail
     return RunningMetrics(
@@ -172,6 +179,7 @@ def update(
         err_tail=jnp.where(m.count == tail_start, _norm(err), m.err_tail),
         failed_k=jnp.where(first_failure, m.count, m.failed_k),
         failed_agent=jnp.where(first_failure, jnp.argmax(failed), m.failed_agent).astype(jnp.int32),
+        failure=jnp.where(first_failure, cause[jnp.argmax(failed)], m.failure).astype(jnp.int32),
     )
 
 
@@ -201,6 +209,7 @@ def finalize(
     tail_start = m.count - jnp.max(m.sat_streak[agent])
     failed_k = jnp.where(by_saturation, tail_start, m.failed_k)
     failed_agent = jnp.where(by_saturation, agent, m.failed_agent)
+    failure = jnp.where(by_saturation, FAILURE_CODES["saturation"], m.failure)
     per_lane = lambda a: jnp.broadcast_to(a, (n,))
     errors = {name: m.err_last[:, i] for i, name in enumerate(model.error_names)}
     return {
@@ -216,6 +225,7 @@ def finalize(
         "saturated": saturated,
         "failed_agent": per_lane(failed_agent),
         "failed_at": per_lane(jnp.where(failed_k >= 0, failed_k * params.ts, -1.0)),
+        "failure": per_lane(failure),
         "status": jnp.where(stuck, DIVERGED, m.status_max),
     }
 

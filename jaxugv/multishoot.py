@@ -18,7 +18,8 @@ vmapped over segments (:func:`segment_flows`), so a Newton step costs about one 
 integration with its ``2 nx`` tangents, plus one plain integration per trial step. ``dG/dX`` is
 block-bidiagonal (identity on ``z_j``, ``-J_j`` on ``z_{j-1}``, only the ``lam`` columns of the
 first block since ``s0`` is fixed; the terminal row is ``dG_M/dz_M J_M``); it is assembled
-densely and solved by ``jnp.linalg.solve``: at ``M 2 nx <= ~100`` this is cheaper than anything
+densely and solved by :func:`jaxugv.linalg.solve` (pivoted elimination in XLA operations: see
+there why not LAPACK): at ``M 2 nx <= ~100`` this is cheaper than anything
 clever. For large ``M`` the alternative is block elimination (condensing: eliminate the nodes
 segment by segment, ``O(M nx^3)``). The short segments are what helps at long horizons: each
 ``J_j`` is well conditioned where the single-shooting Jacobian (their product) is not. Measured
@@ -35,12 +36,14 @@ start at long horizons: :func:`continuation_solve` (continuation in ``Tp``).
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxugv import linalg
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import RepulsiveField
 from jaxugv.costs import terminal_cost
@@ -118,6 +121,13 @@ def _unpack(X: Array, s0: Array, segments: int) -> Array:
 def _residual(Z0: Array, Z_end: Array, r: Array, cp: ControllerParams) -> Array:
     continuity = Z0[1:] - Z_end[:-1]
     return jnp.concatenate([continuity.ravel(), _terminal(Z_end[-1], r, cp)])
+
+
+def _full_residual(X, *, s0, r, d, cp, segments, horizon_steps, model, field) -> Array:
+    """``G(X)`` [n] of the module docstring: every segment integrated (vmapped), no tangents."""
+    Z0 = _unpack(X, s0, segments)
+    flow = _segment_flow(segments, r, d, cp, horizon_steps, model, field)
+    return _residual(Z0, jax.vmap(flow)(Z0), r, cp)
 
 
 def _jacobian(Z_end: Array, J: Array, r: Array, cp: ControllerParams) -> Array:
@@ -199,10 +209,7 @@ def solve_multiple_shooting(
         )  # fmt: skip
     kw = dict(horizon_steps=horizon_steps, model=model, field=field)
 
-    def residual(X):
-        Z0 = _unpack(X, s0, segments)
-        flow = _segment_flow(segments, r, d, cp, horizon_steps, model, field)
-        return _residual(Z0, jax.vmap(flow)(Z0), r, cp)
+    residual = partial(_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
 
     def costates(X):
         return jnp.concatenate([X[:nx], _unpack(X, s0, segments)[1:, nx:].ravel()])
@@ -222,7 +229,7 @@ def solve_multiple_shooting(
         A = _jacobian(Z_end, J, r, cp)
         G = _residual(Z0, Z_end, r, cp)
         rhs = jnp.concatenate([-G[:, None], jnp.eye(G.shape[0], nx, -G.shape[0] + nx)], 1)
-        sol = jnp.linalg.solve(A, rhs)
+        sol = linalg.solve(A, rhs)
         dX, jac_inv = sol[:, 0], sol[:nx, 1:]
 
         def trial(c):  # X + t dX, t = 1, 1/2, ..., 1/2^line_search
@@ -238,7 +245,7 @@ def solve_multiple_shooting(
         c = lax.while_loop(retry, trial, (jnp.ones((), G.dtype), state.X, G, 0))
         return _State(c[1], c[2], jac_inv, state.iterations + 1)
 
-    X0 = jnp.concatenate([lam_guess, nodes_guess.ravel()])
+    X0 = pack(lam_guess, nodes_guess)
     state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
     state = lax.while_loop(cond, newton_step, state)
     res = jnp.max(jnp.abs(state.G))
@@ -250,6 +257,43 @@ def solve_multiple_shooting(
     nodes = _unpack(state.X, s0, segments)[1:]
     its, jac_inv = state.iterations, state.jac_inv
     return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes)
+
+
+def implicit_root(
+    X_solved: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    segments: int,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """The root ``X* = (lam0, nodes)`` of ``G`` as a differentiable function of
+    ``(s0, r, d, cp, field)``, as :func:`jaxugv.pmp.implicit_root` for single shooting.
+
+    ``X_solved`` is :func:`solve_multiple_shooting`'s root on stopped inputs (its value is
+    returned unchanged); the derivatives are the implicit function theorem's, ``dX*/dtheta =
+    -(dG/dX)^-1 dG/dtheta`` (``lax.custom_root``, dense ``dG/dX`` by forward mode): the Newton
+    iterations are never differentiated. ``X*[:nx]`` is ``lam*(t_k)``.
+    """
+
+    residual = partial(
+        _full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments,
+        horizon_steps=horizon_steps, model=model, field=field,
+    )  # fmt: skip
+
+    def tangent_solve(g, y):
+        return linalg.solve(jax.jacfwd(g)(y), y)
+
+    return lax.custom_root(residual, lax.stop_gradient(X_solved), lambda f, x0: x0, tangent_solve)
+
+
+def pack(lam0: Array, nodes: Array) -> Array:
+    """``X = (lam0, z_1, ..., z_{M-1})`` [nx + (M-1) 2nx] from ``lam0 [nx]`` and ``nodes``."""
+    return jnp.concatenate([lam0, nodes.ravel()])
 
 
 def shift_nodes(

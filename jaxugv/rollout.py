@@ -28,12 +28,19 @@ from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
 from jaxugv import disturbance as dist
-from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv import multishoot as ms
+from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
 from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
 from jaxugv.dynamics import THESIS, rk4_step
 from jaxugv.formation import SHAPES, formation_references
 from jaxugv.model import Model
-from jaxugv.pmp import ControllerParams, implicit_root, saddle_point, solve_shooting
+from jaxugv.pmp import (
+    ControllerParams,
+    implicit_root,
+    optimal_control,
+    saddle_point,
+    solve_shooting,
+)
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
 
 SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
@@ -59,6 +66,8 @@ class Problem(NamedTuple):
     formation_shape: str = "polygon"  # jaxugv.formation.SHAPES
     disturbance: str = "constant"  # plant disturbance model, jaxugv.disturbance.KINDS
     disturbance_shared: bool = True  # piecewise / gauss_markov: one draw for all agents
+    segments: int = 1  # multiple shooting (jaxugv.multishoot, SPEC §11): M segments; 1 = single
+    continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
 
 
 class ScenarioParams(NamedTuple):
@@ -99,7 +108,8 @@ class Trajectory(NamedTuple):
     residual: Array  # [T, N] final boundary residual max |F|
     status: Array  # [T, N] solve status (DIVERGED once the scenario froze)
     apf_force: Array  # [T, N, 2] APF force on each agent at t_k (zeros when off)
-    failed: Array | None = None  # [T, N] bool: agent i made the scenario diverge at t_k
+    failed: Array | None = None  # [T, N] int: why agent i made the scenario diverge at t_k
+    # (a jaxugv.FAILURE_NAMES code; 0: it did not)
     w: Array | None = None  # [T, N, nw] true plant disturbance held over [t_k, t_k+1)
 
 
@@ -113,6 +123,8 @@ class _LoopState(NamedTuple):
     alive: Array  # [] bool
     k: Array  # [] sample index
     w_state: Array  # [N, nw] state of the disturbance process (gauss_markov)
+    lam_shifted: Array  # [N, nx] multiple shooting: lam(t_k) guess, the last solution shifted
+    nodes: Array  # [N, M-1, 2nx] multiple shooting: interior nodes guess, shifted by Ts
 
 
 def controller_params(params: ScenarioParams) -> ControllerParams:
@@ -158,8 +170,18 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
 
 
+def continuation_stages(problem: Problem) -> int:
+    """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.multishoot.
+    continuation_solve`): ``problem.continuation``, or by default 1 (none: the thesis' cold
+    start) for single shooting and 10 for multiple shooting (SPEC §11: from zero costates
+    Newton stalls at Tp = 1; 10 stages solve Tp/10, 2Tp/10, ... each from the last)."""
+    if problem.continuation is not None:
+        return problem.continuation
+    return 1 if problem.segments == 1 else 10
+
+
 def validate_problem(problem: Problem) -> None:
-    """Check the enumerated options of ``problem`` (ValueError naming the bad value)."""
+    """Check the options of ``problem`` (ValueError naming the bad value)."""
     for key, value, allowed in (
         ("apf_placement", problem.apf_placement, (None, *PLACEMENTS)),
         ("topology", problem.topology, TOPOLOGIES),
@@ -172,6 +194,16 @@ def validate_problem(problem: Problem) -> None:
             raise ValueError(f"{key} = {value!r}: expected one of {allowed}")
     if not isinstance(problem.model, Model):
         raise ValueError(f"model = {problem.model!r}: expected a jaxugv.model.Model")
+    segments = problem.segments
+    if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
+        raise ValueError(f"segments = {segments!r}: expected an integer >= 1")
+    if problem.horizon_steps % segments:
+        raise ValueError(
+            f"horizon_steps = {problem.horizon_steps} is not a multiple of segments = {segments}"
+        )
+    stages = problem.continuation
+    if stages is not None and (not isinstance(stages, int) or isinstance(stages, bool) or stages < 1):
+        raise ValueError(f"continuation = {stages!r}: expected an integer >= 1 (or None: auto)")
 
 
 def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
@@ -247,47 +279,65 @@ def closed_loop(
     entry (fields without the time axis); :func:`simulate` stacks the logs,
     :func:`jaxugv.online.simulate_metrics` folds them into running metrics instead.
 
+    The per-sample solver: single shooting (:func:`jaxugv.pmp.solve_shooting`, warm-started by
+    extrapolated costates) for ``problem.segments == 1``; multiple shooting
+    (:func:`jaxugv.multishoot.solve_multiple_shooting`) otherwise, warm-started by the previous
+    sample's solution shifted by ``Ts`` (:func:`jaxugv.multishoot.shift_nodes`), with exact
+    Newton steps (``method`` applies to single shooting only) and backtracking always on (at
+    least 8 halvings: the safeguard is part of the method). The first solve starts from the
+    continuation in ``Tp`` of :func:`continuation_stages` (1 stage: none).
+
     ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
     re-attached by the implicit function theorem at the solution (:func:`jaxugv.pmp.
-    implicit_root`), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*``
-    without differentiating the Newton/Broyden iterations. At a sample whose solve did not
-    converge the theorem does not apply: its costate is held constant for the derivative.
+    implicit_root`, or :func:`jaxugv.multishoot.implicit_root` on the whole multiple-shooting
+    root), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*`` without
+    differentiating the Newton/Broyden iterations. At a sample whose solve did not converge the
+    theorem does not apply: its costate is held constant for the derivative.
     """
     validate_problem(problem)
     model = problem.model
     cps = controller_params(params)
+    segments = problem.segments
     options = dict(
         horizon_steps=problem.horizon_steps,
         max_iter=problem.max_iter,
         tol=problem.tol,
         lam_max=problem.lam_max,
-        line_search=problem.line_search,
         model=model,
     )
+    ms_options = dict(options, segments=segments, line_search=max(problem.line_search, 8))
 
-    def solve(s, r, lam, d, fields, jac_inv, active=True, controller=None):
-        def one(s, r, lam, d, cp, field, jac_inv):
+    def solve(s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None):
+        def one(s, r, lam, nodes, d, cp, field, jac_inv):
+            if segments > 1:
+                return ms.solve_multiple_shooting(
+                    s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **ms_options
+                )
             return solve_shooting(
-                s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active, **options
-            )
+                s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
+                line_search=problem.line_search, **options,
+            )  # fmt: skip
 
-        return jax.vmap(one)(
-            s, r, lam, d, cps if controller is None else controller, fields, jac_inv
-        )
+        controller = cps if controller is None else controller
+        return jax.vmap(one)(s, r, lam, nodes, d, controller, fields, jac_inv)
 
     def differentiable_solve(state, ref, lam_guess, d_pred, fields, guess):
         """Solve on stopped inputs, then re-attach lam* by the implicit function theorem."""
         sg = lax.stop_gradient
-        sol = solve(
-            *map(sg, (state.s, ref, lam_guess, d_pred, fields, guess)), state.alive, sg(cps)
-        )
+        inputs = map(sg, (state.s, ref, lam_guess, state.nodes, d_pred, fields, guess))
+        sol = solve(*inputs, state.alive, sg(cps))
         # saved for the backward pass, so its rematerialisation never re-runs the solver
         sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
-        root = partial(implicit_root, horizon_steps=problem.horizon_steps, model=model)
-        lam_star = jax.vmap(lambda lam, s, r, d, cp, f: root(lam, s, r, d, cp, field=f))(
-            sol.lam0, state.s, ref, d_pred, cps, fields
+        if segments > 1:
+            root = partial(ms.implicit_root, segments=segments, horizon_steps=problem.horizon_steps)
+            X = jax.vmap(ms.pack)(sol.lam0, sol.nodes)
+        else:
+            root = partial(implicit_root, horizon_steps=problem.horizon_steps)
+            X = sol.lam0
+        X_star = jax.vmap(lambda X, s, r, d, cp, f: root(X, s, r, d, cp, model=model, field=f))(
+            X, state.s, ref, d_pred, cps, fields
         )
-        lam_star = checkpoint_name(lam_star, SOLVER_OUTPUT)
+        lam_star = checkpoint_name(X_star[:, : model.nx], SOLVER_OUTPUT)
         # the implicit derivative holds at a root only: an unconverged sample passes none
         converged = (sol.status == CONVERGED)[:, None]
         lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
@@ -295,6 +345,19 @@ def closed_loop(
             state.s, lam_star, d_pred, cps
         )
         return sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+
+    def shifted(sol, s, ref, d_pred, fields):
+        """Next sample's multiple-shooting guess: this solution advanced by ``Ts``."""
+        if segments == 1:
+            return sol.lam0, sol.nodes
+        shift = partial(ms.shift_nodes, ts=params.ts, model=model)
+        args = map(lax.stop_gradient, (sol.nodes, sol.lam0, s, ref, d_pred, cps, fields))
+        return jax.vmap(lambda *a: shift(*a[:-1], field=a[-1]))(*args)
+
+    def _saturated(s, lam, d):
+        """[N] whether a control component of ``u*(s, lam)`` sits at its bound."""
+        u = jax.vmap(partial(optimal_control, model=model))(s, lam, d, cps)
+        return jnp.any(jnp.abs(u) >= cps.u_max[:, None] * (1.0 - 1e-9), axis=-1)
 
     def plant(s, u, w, d):
         return jax.vmap(lambda s, u, w, d: rk4_step(model, s, params.ts, u, w, d))(s, u, w, d)
@@ -308,22 +371,29 @@ def closed_loop(
         ref = references(state.s)
         force, d_pred, d_plant, fields = _exogenous(problem, params, state.s)
         guess = state.jac_inv if problem.method == "broyden" else None
-        lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
+        if segments > 1:
+            lam_guess = state.lam_shifted
+        else:
+            lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
         if differentiable:
             sol = differentiable_solve(state, ref, lam_guess, d_pred, fields, guess)
         else:
-            sol = solve(state.s, ref, lam_guess, d_pred, fields, guess, state.alive)
+            sol = solve(state.s, ref, lam_guess, state.nodes, d_pred, fields, guess, state.alive)
+        if segments == 1:
+            sol = sol_with_nodes(sol, state.nodes)
         valid = (state.alive & (sol.status != DIVERGED))[:, None]
         u = jnp.where(valid, sol.u0, 0.0)
         w, w_state = _plant_disturbance(problem, params, state.k, state.w_state)
         s_next = plant(state.s, u, w, d_plant)
         fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
-        bad = (  # [N] what makes the scenario diverge, per agent (SPEC §3)
-            (sol.status == DIVERGED)
-            | (fail_streak >= problem.patience)
-            | ~jnp.all(jnp.isfinite(s_next), axis=-1)
-            | (jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max)
+        cause = failure_cause(
+            sol.status == DIVERGED,
+            fail_streak >= problem.patience,
+            ~jnp.all(jnp.isfinite(s_next), axis=-1)
+            | (jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max),
+            saturated_game=_unbounded_game(cps) & _saturated(state.s, lam_guess, d_pred),
         )
+        bad = cause != 0  # [N] what makes the scenario diverge, per agent (SPEC §3)
         alive_next = state.alive & ~jnp.any(bad)
         log = Trajectory(
             s=state.s,
@@ -335,40 +405,80 @@ def closed_loop(
             residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
             status=jnp.where(state.alive, sol.status, DIVERGED),
             apf_force=force,
-            failed=state.alive & bad,
+            failed=jnp.where(state.alive, cause, 0),
             w=w,
         )
+        lam_shifted, nodes = shifted(sol, state.s, ref, d_pred, fields)
+        keep = lambda new, old: jnp.where(alive_next, new, old)
         next_state = _LoopState(
-            s=jnp.where(alive_next, s_next, state.s),
-            lam=jnp.where(alive_next, sol.lam0, state.lam),
+            s=keep(s_next, state.s),
+            lam=keep(sol.lam0, state.lam),
             lam_history=jnp.stack([state.lam, state.lam_history[0]]),
             history=jnp.minimum(state.history + 1, 3),
-            jac_inv=jnp.where(alive_next, sol.jac_inv, state.jac_inv),
+            jac_inv=keep(sol.jac_inv, state.jac_inv),
             fail_streak=fail_streak,
             alive=alive_next,
             k=state.k + 1,
             w_state=w_state,
+            lam_shifted=keep(lam_shifted, state.lam_shifted),
+            nodes=keep(nodes, state.nodes),
         )
         return next_state, log
 
-    lam0 = jnp.zeros_like(params.s0) if lam_init is None else lam_init
-    if problem.method == "broyden":  # one exact Jacobian seeds the quasi-Newton chain
-        _, d_pred, _, fields = _exogenous(problem, params, params.s0)
-        jac_inv0 = solve(params.s0, references(params.s0), lam0, d_pred, fields, None).jac_inv
+    s0 = params.s0
+    nx = s0.shape[-1]
+    lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
+    nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
+    stages = continuation_stages(problem)
+    if stages > 1 or segments > 1:  # cold start: continuation in Tp (or the integrated nodes)
+        _, d_pred, _, fields = _exogenous(problem, params, s0)
+        cold = partial(ms.continuation_solve, tp_steps=stages, **ms_options)
+        first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
+            s0, references(s0), lam0, d_pred, cps, fields
+        )
+        first = jax.tree.map(lax.stop_gradient, first)
+        lam0, nodes0 = (first.lam0, first.nodes) if segments > 1 else (first.lam0, nodes0)
+    if problem.method == "broyden" and segments == 1:  # one exact Jacobian seeds Broyden
+        _, d_pred, _, fields = _exogenous(problem, params, s0)
+        jac_inv0 = solve(s0, references(s0), lam0, nodes0, d_pred, fields, None).jac_inv
     else:
-        jac_inv0 = jnp.zeros((*params.s0.shape, params.s0.shape[-1]), params.s0.dtype)
+        jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
     init = _LoopState(
-        s=params.s0,
+        s=s0,
         lam=lam0,
         lam_history=jnp.stack([lam0, lam0]),
         history=jnp.int32(0),  # lam0 is a guess, not a solution
         jac_inv=jac_inv0,
-        fail_streak=jnp.zeros(params.s0.shape[0], jnp.int32),
+        fail_streak=jnp.zeros(s0.shape[0], jnp.int32),
         alive=jnp.array(True),
         k=jnp.int32(0),
-        w_state=_initial_disturbance_state(problem, params, params.s0.dtype),
+        w_state=_initial_disturbance_state(problem, params, s0.dtype),
+        lam_shifted=lam0,
+        nodes=nodes0,
     )
     return step, init
+
+
+def _unbounded_game(cps: ControllerParams) -> Array:
+    """[N] whether the agent plays a min-max game whose disturbance player is unbounded."""
+    return (cps.inv_gamma > 0) & jnp.any(jnp.isinf(cps.w_bound), axis=-1)
+
+
+def failure_cause(diverged, stalled, plant_bad, *, saturated_game) -> Array:
+    """Per-agent failure code (:data:`jaxugv.FAILURE_NAMES`, 0: none) of one sample: the solve
+    ``diverged`` (costate escape), ``stalled`` (``patience`` samples unconverged), the plant
+    state is bad; a solver failure of an agent with ``saturated_game`` is named as such."""
+    solver = diverged | stalled
+    return jnp.select(
+        [solver & saturated_game, diverged, stalled, plant_bad],
+        [FAILURE_CODES[c] for c in ("saturated_game", "costate_escape", "not_converged", "plant")],
+        0,
+    ).astype(jnp.int32)
+
+
+def sol_with_nodes(sol, nodes: Array) -> ms.MultipleShootingSolution:
+    """A single-shooting solution as a multiple-shooting one (its empty ``[N, 0, 2nx]`` nodes)."""
+    return ms.MultipleShootingSolution(*sol, nodes=nodes)
 
 
 def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:

@@ -38,7 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from jaxugv import axes
-from jaxugv._types import STATUS_NAMES
+from jaxugv._types import FAILURE_NAMES, STATUS_NAMES
+
+#: Metrics stored as codes and written to ``metrics.csv`` by name.
+NAMED_METRICS = {"status": STATUS_NAMES, "failure": FAILURE_NAMES}
 from jaxugv.axes import csv_coordinates
 from jaxugv.dynamics import THESIS
 from jaxugv.metrics import metric_names
@@ -321,11 +324,10 @@ class StudyResults:
                     **csv_coordinates(point),
                     "agent": agent,
                     **{k: v for k, v in point.items() if k not in (*axes.BY_COLUMN, "n_agents")},
-                    "status": STATUS_NAMES[int(self.metrics["status"][p, agent])],
                 }
                 for k, v in self.metrics.items():
-                    if k != "status":
-                        row[k] = float(v[p, agent])
+                    names = NAMED_METRICS.get(k)
+                    row[k] = float(v[p, agent]) if names is None else names[int(v[p, agent])]
                 rows.append(row)
         return rows
 
