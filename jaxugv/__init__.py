@@ -10,8 +10,8 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxugv._types import CONVERGED as CONVERGED  # noqa: E402
 from jaxugv._types import DIVERGED as DIVERGED  # noqa: E402
-from jaxugv._types import NOT_CONVERGED as NOT_CONVERGED  # noqa: E402
 from jaxugv._types import FAILURE_NAMES as FAILURE_NAMES  # noqa: E402
+from jaxugv._types import NOT_CONVERGED as NOT_CONVERGED  # noqa: E402
 from jaxugv._types import STATUS_NAMES as STATUS_NAMES  # noqa: E402
 from jaxugv.disturbance import thesis_disturbance as thesis_disturbance  # noqa: E402
 from jaxugv.dynamics import THESIS as THESIS  # noqa: E402

@@ -202,7 +202,8 @@ def validate_problem(problem: Problem) -> None:
             f"horizon_steps = {problem.horizon_steps} is not a multiple of segments = {segments}"
         )
     stages = problem.continuation
-    if stages is not None and (not isinstance(stages, int) or isinstance(stages, bool) or stages < 1):
+    bad_stages = not isinstance(stages, int) or isinstance(stages, bool) or stages < 1
+    if stages is not None and bad_stages:
         raise ValueError(f"continuation = {stages!r}: expected an integer >= 1 (or None: auto)")
 
 

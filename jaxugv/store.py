@@ -39,12 +39,12 @@ import numpy as np
 
 from jaxugv import axes
 from jaxugv._types import FAILURE_NAMES, STATUS_NAMES
-
-#: Metrics stored as codes and written to ``metrics.csv`` by name.
-NAMED_METRICS = {"status": STATUS_NAMES, "failure": FAILURE_NAMES}
 from jaxugv.axes import csv_coordinates
 from jaxugv.dynamics import THESIS
 from jaxugv.metrics import metric_names
+
+#: Metrics stored as codes and written to ``metrics.csv`` by name.
+NAMED_METRICS = {"status": STATUS_NAMES, "failure": FAILURE_NAMES}
 
 log = logging.getLogger(__name__)
 
