@@ -16,7 +16,15 @@ function, to bound memory). Numpy at B=1 is Python-loop bound, so it runs only -
 (0.5 s) of the transient: an upper bound on its per-step cost. Correctness in passing: lane 0
 (seed 0) of every numpy run must match the JAX state at the same sample to 1e-8.
 
+Long horizons (SPEC §11): --tp, --horizon-steps and --segments time the same workload with
+another horizon (``ScenarioParams.tp``), RK4 step count and multiple-shooting segment count
+(``Problem(segments=M)``; M > 1 always takes exact Newton steps, so --methods collapses to one
+row labelled ``ms M=..``, and the numpy reference, single shooting only, is skipped). E.g. Tp = 1
+with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 20. Defaults (0.1, 20, 1)
+are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
+
 Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
+        python benchmarks/bench_closed_loop.py --tp 1 --horizon-steps 200 --segments 20
 """
 
 import argparse
@@ -43,8 +51,8 @@ ints = lambda text: [int(x) for x in text.split(",") if x]
 disturbances = lambda b: np.stack([J.thesis_disturbance(seed) for seed in range(b)])
 
 
-def scenario_params(w):
-    """ScenarioParams with leading axis B = len(w) on every field."""
+def scenario_params(w, tp=TP):
+    """ScenarioParams with leading axis B = len(w) on every field (horizon ``tp``)."""
     b = len(w)
     tile = lambda a, *shape: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (b, *shape))
     given = dict(
@@ -57,7 +65,7 @@ def scenario_params(w):
         inv_gamma=tile(0.0),
         w_bound=tile([np.inf] * 2, 2),
         u_max=tile(U_MAX),
-        tp=tile(TP),
+        tp=tile(tp),
         ts=tile(TS),
         formation_radius=tile(RADIUS),
     )
@@ -69,12 +77,15 @@ def scenario_params(w):
     return J.ScenarioParams(**given, **rest)
 
 
-def bench_jax(method, b, n_steps, repeats):
-    problem = J.Problem(n_agents=1, n_steps=n_steps, horizon_steps=20, method=method)
+def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1):
+    """Time the compiled closed loop; returns ``(row, lane-0 state path [n_steps+1, 3])``."""
+    problem = J.Problem(
+        n_agents=1, n_steps=n_steps, horizon_steps=horizon_steps, method=method, segments=segments
+    )
     chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
     n_chunks = -(-b // chunk)
     w = disturbances(n_chunks * chunk)  # last chunk padded with extra seeds (timed, not counted)
-    chunks = [scenario_params(w[i * chunk : (i + 1) * chunk]) for i in range(n_chunks)]
+    chunks = [scenario_params(w[i * chunk : (i + 1) * chunk], tp) for i in range(n_chunks)]
     t0 = time.perf_counter()
     shared = (False,) * len(chunks[0])  # every field batched (see scenario_params)
     lowered = J.rollout._simulate_batch.lower(problem, chunks[0], shared)
@@ -82,7 +93,7 @@ def bench_jax(method, b, n_steps, repeats):
     compile_s = time.perf_counter() - t0
     best = np.inf
     for _ in range(repeats):
-        it_sum, n_fail, traj = 0, 0, None
+        it_sum, n_fail, n_div, traj = 0, 0, 0, None
         t0 = time.perf_counter()
         for i, par in enumerate(chunks):
             traj = jax.block_until_ready(compiled(par))
@@ -90,25 +101,30 @@ def bench_jax(method, b, n_steps, repeats):
                 lane0 = np.asarray(traj.s[0, :, 0])  # [n+1, 3] path of seed 0
             it_sum += int(traj.iterations.sum())
             n_fail += int((traj.status != J.CONVERGED).sum())
+            n_div += int((traj.status == J.DIVERGED).sum())
         best = min(best, time.perf_counter() - t0)
         del traj
     lane_steps, padded = b * (n_steps + 1), n_chunks * chunk * (n_steps + 1)
     return dict(
         impl="jax",
-        method=method,
+        method=method if segments == 1 else f"ms M={segments}",
         B=b,
         n_steps=n_steps,
+        tp=tp,
+        horizon_steps=horizon_steps,
+        segments=segments,
         chunk=chunk,
         compile_s=compile_s,
         run_s=best,
         us_per_step=best / lane_steps * 1e6,
         steps_per_s=lane_steps / best,
         mean_iter=it_sum / padded,
-        not_converged=n_fail,
+        not_converged=n_fail,  # lane-samples not CONVERGED (diverged ones included)
+        diverged=n_div,  # lane-samples DIVERGED (frozen lanes: their solves cost nothing)
     ), lane0
 
 
-def bench_numpy(b, t_stop, repeats):
+def bench_numpy(b, t_stop, repeats, tp=TP, horizon_steps=20):
     w = disturbances(b)
     best, out = np.inf, None
     for _ in range(repeats):
@@ -122,10 +138,10 @@ def bench_numpy(b, t_stop, repeats):
             w,
             [0.0] * b,
             u_max=U_MAX,
-            Tp=TP,
+            Tp=tp,
             Ts=TS,
             t_stop=t_stop,
-            horizon_steps=20,
+            horizon_steps=horizon_steps,
         )
         best = min(best, time.perf_counter() - t0)
     n_steps = out["s"].shape[0] - 1
@@ -168,26 +184,52 @@ def main():
     )
     ap.add_argument("--methods", default="broyden,newton")
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
+    ap.add_argument("--tp", type=float, default=TP, help="prediction horizon Tp (s)")
+    ap.add_argument(
+        "--horizon-steps", type=int, default=20, help="RK4 steps over Tp (step Tp/this)"
+    )
+    ap.add_argument(
+        "--segments",
+        type=int,
+        default=1,
+        help="multiple-shooting segments M (divides --horizon-steps; 1 = single shooting; "
+        "M > 1: one exact-Newton row, no numpy reference)",
+    )
     args = ap.parse_args()
+    if args.horizon_steps % args.segments:
+        ap.error(f"--horizon-steps {args.horizon_steps} is not a multiple of --segments")
     n_steps = int(round(args.t_stop / TS))
+    horizon = dict(tp=args.tp, horizon_steps=args.horizon_steps)
+    default_horizon = (args.tp, args.horizon_steps, args.segments) == (TP, 20, 1)
     print(
         f"jax {jax.__version__}, device {jax.devices()[0].device_kind} "
         f"({jax.devices()[0].platform}), x64={jax.config.jax_enable_x64}, "
-        f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}",
+        f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}"
+        + (
+            ""
+            if default_horizon
+            else f", Tp={args.tp:g} s, horizon_steps={args.horizon_steps}, segments={args.segments}"
+        ),
         flush=True,
     )
+    methods = args.methods.split(",")
+    if args.segments > 1:  # multiple shooting: exact Newton whatever the method
+        methods, args.numpy_batch_sizes = ["newton"], []
+        print("  multiple shooting: one exact-Newton row; numpy reference skipped", flush=True)
 
     rows, np_paths = [], {}
     for b in args.numpy_batch_sizes:
         t_stop = min(args.numpy_b1_t_stop, args.t_stop) if b == 1 else args.t_stop
-        row, np_paths[b] = bench_numpy(b, t_stop, args.repeats)
+        row, np_paths[b] = bench_numpy(b, t_stop, args.repeats, **horizon)
         rows.append(row)
         print(f"  numpy B={b}: {row['run_s']:.2f} s ({row['n_steps']} steps)", flush=True)
     np_rows = {r["B"]: r for r in rows}
     max_diff = {}
-    for method in args.methods.split(","):
+    for method in methods:
         for b in args.batch_sizes:
-            row, lane0 = bench_jax(method, b, n_steps, args.repeats)
+            row, lane0 = bench_jax(
+                method, b, n_steps, args.repeats, **horizon, segments=args.segments
+            )
             nb = b if b in np_rows else min(np_rows, key=lambda x: (abs(x - b), x), default=None)
             if nb is not None:
                 row["speedup_vs_numpy"] = np_rows[nb]["us_per_step"] / row["us_per_step"]
@@ -231,6 +273,12 @@ def main():
         "one exact-Newton seed); numpy rows count exact Newton steps."
     )
     print(f"samples not converged to 1e-10 (all rows): {sum(r['not_converged'] for r in rows)}")
+    n_div = sum(r.get("diverged", 0) for r in rows)
+    if n_div:
+        print(
+            f"!!! {n_div} lane-samples DIVERGED (frozen lanes cost no solve: their run time "
+            "is not the workload's) !!!"
+        )
     for method, d in max_diff.items():
         ok = d <= 1e-8
         print(
@@ -238,7 +286,10 @@ def main():
             f"{'OK (<= 1e-8)' if ok else '!!! WARNING: EXCEEDS 1e-8 !!!'}"
         )
     if args.out:
-        meta = dict(jax=jax.__version__, device=jax.devices()[0].device_kind, t_stop=args.t_stop)
+        meta = dict(
+            jax=jax.__version__, device=jax.devices()[0].device_kind, t_stop=args.t_stop, **horizon
+        )
+        meta["segments"] = args.segments
         args.out.write_text(json.dumps(dict(**meta, rows=rows), indent=2))
         print(f"rows written to {args.out}")
 

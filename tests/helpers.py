@@ -196,8 +196,9 @@ def direct_J(U, s0, r, cp) -> float:
     )
 
 
-def direct_solve(s0, r, cp, M: int):
-    """Minimise :func:`direct_cost` over ``U [M, 2]``, ``|U| <= u_max``, by scipy L-BFGS-B.
+def direct_solve(s0, r, cp, M: int, U0=None):
+    """Minimise :func:`direct_cost` over ``U [M, 2]``, ``|U| <= u_max``, by scipy L-BFGS-B
+    from ``U0`` (default zeros).
 
     Gradients by ``jax.grad``. ``ftol = 0`` so that only the projected-gradient test
     (``gtol = 1e-9``) stops it, or the line search at the roundoff floor of ``J`` (scipy then
@@ -216,7 +217,7 @@ def direct_solve(s0, r, cp, M: int):
 
     res = minimize(
         fun,
-        np.zeros(2 * M),
+        np.zeros(2 * M) if U0 is None else np.clip(np.asarray(U0, float).ravel(), -u_max, u_max),
         jac=True,
         method="L-BFGS-B",
         bounds=[(-u_max, u_max)] * (2 * M),

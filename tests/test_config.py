@@ -75,6 +75,10 @@ def test_list_values_become_axes():
         ("u_max=[20,nan]", "u_max", "nan"),
         ("formation_radius=[3,-1]", "formation_radius", "-1"),
         ("w_bar=[0.2]", "w_bar", "[0.2]"),
+        # issue 10: multiple shooting
+        ("solver.segments=3", "solver.segments", "3"),  # horizon_steps = 20
+        ("solver.segments=0", "solver.segments", "0"),
+        ("solver.continuation=0", "solver.continuation", "0"),
     ],
 )
 def test_bad_values_name_key_and_value(override, key, shown):

@@ -22,13 +22,24 @@ from jaxugv import pmp
 from jaxugv.dynamics import THESIS, rk4_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from helpers import R_THESIS, S0_THESIS, newton_fn, riccati_S0, thesis_controller  # noqa: E402
+from helpers import (  # noqa: E402
+    R_THESIS,
+    S0_THESIS,
+    direct_J,
+    direct_solve,
+    newton_fn,
+    path_fn,
+    pmp_cost,
+    riccati_S0,
+    thesis_controller,
+)
 
 R_REF = jnp.array(R_THESIS)
 S_FIRST = jnp.array(S0_THESIS)  # thesis first sample: u1 saturated
 S_SMALL = jnp.array([19.0, 0.0, 0.4])  # small error: nothing saturates
 ZERO3 = jnp.zeros(3)
 LONG = dict(horizon_steps=200, segments=20)  # Tp = 1: 10 RK4 steps of 5 ms per segment
+M_LONG_DIRECT = 100  # direct intervals at Tp = 1: 10 ms, two RK4 substeps of 5 ms
 
 
 @functools.cache
@@ -161,6 +172,41 @@ def test_shifted_nodes_warm_start():
     cold = ms_nodes_fn(**LONG)(s1, R_REF, sol.lam0, cold_nodes, cp)
     assert int(warm.status) == jaxugv.CONVERGED
     assert int(warm.iterations) < int(cold.iterations)
+
+
+# ------------------------------------------------------------------ 5b. direct method at Tp = 1
+def test_long_horizon_root_matches_direct_method():
+    """The Tp = 1 root from the thesis' first sample (u1 saturated) against a direct method
+    (tests/helpers.direct_solve: piecewise-constant controls on 100 intervals of 10 ms, RK4).
+
+    The PMP path is rebuilt segment by segment from the nodes (integrating 1 s from lam0 alone
+    is what fails). Its cost by Simpson (pmp_cost) and by the direct discretisation of its
+    interval means must agree to the piecewise-constant gap ``sum R Delta^2/12 ∫ udot^2`` (~2e-6
+    relative), and the direct method warm-started there must stay within that gap (a KKT point
+    of the direct problem next to the PMP optimum). Measured along the way: from zero controls
+    L-BFGS-B stops at another KKT point ~1e-3 worse; the continuation found the better one, so
+    the test also asserts the direct method cannot beat it.
+    """
+    cp, sol = long_root()
+    M, steps = LONG["segments"], LONG["horizon_steps"] // LONG["segments"]
+    cps = cp._replace(tp=cp.tp / M)
+    starts = np.vstack([np.concatenate([S_FIRST, sol.lam0]), np.asarray(sol.nodes)])
+    paths = [path_fn(steps)(z0[3:], z0[:3], R_REF, cps) for z0 in starts]
+    z = np.vstack([np.asarray(p[0])[:-1] for p in paths] + [np.asarray(paths[-1][0])[-1:]])
+    u = np.vstack([np.asarray(p[1])[:-1] for p in paths] + [np.asarray(paths[-1][1])[-1:]])
+    assert z.shape == (LONG["horizon_steps"] + 1, 6)
+    J_pmp = pmp_cost(z, u, R_REF, cp)
+    h, delta = 1.0 / LONG["horizon_steps"], 1.0 / M_LONG_DIRECT
+    gap = float((np.asarray(cp.R) * (np.diff(u, axis=0) / h) ** 2).sum() * h * delta**2 / 12)
+    U_pmp = (u[0:-1:2] + 4 * u[1::2] + u[2::2]) / 6  # Simpson means over the 10 ms intervals
+    J_means = direct_J(U_pmp, S_FIRST, R_REF, cp)
+    assert 0 <= J_means - J_pmp < 3 * gap, (J_means - J_pmp, gap)
+    U, J_dir, res = direct_solve(S_FIRST, R_REF, cp, M_LONG_DIRECT, U0=U_pmp)
+    assert res.proj_grad < 1e-3 * float(np.max(np.abs(res.jac))), res.message
+    assert J_pmp - 1e-7 * J_pmp <= J_dir <= J_means
+    assert (J_dir - J_pmp) / J_pmp < 1e-5
+    _, J_cold, _ = direct_solve(S_FIRST, R_REF, cp, M_LONG_DIRECT)
+    assert J_cold > J_pmp - 1e-7 * J_pmp
 
 
 # ------------------------------------------------------------------ 6. validation
