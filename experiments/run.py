@@ -13,6 +13,7 @@ Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (rel
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import logging
@@ -213,11 +214,24 @@ def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) 
     lanes = results.take(batch.first)
     diverged = np.any(lanes.metrics["status"] == jaxugv.DIVERGED, axis=1)
     if diverged.any():
+        causes = collections.Counter(
+            jaxugv.FAILURE_NAMES[int(c)] for c in lanes.metrics["failure"][diverged, 0]
+        )
         log.warning(
-            "%d of %d lanes diverged: flagged (status, failed_agent, failed_at) in metrics.csv",
+            "%d of %d lanes diverged (%s): flagged (status, failure, failed_agent, failed_at) "
+            "in metrics.csv",
             int(diverged.sum()),
             len(batch.first),
+            ", ".join(f"{n} {name}" for name, n in sorted(causes.items())),
         )
+        if causes.get("saturated_game"):
+            log.warning(
+                "saturated_game: the min-max solve failed while the control sat at its bound; "
+                "an unbounded disturbance player has no saddle point there over long horizons "
+                "(SPEC §11): bound it with w_bound=[...] or shorten Tp. A gamma below the "
+                "critical value of the horizon (jaxugv.robust.model_critical_gammas; it grows "
+                "with Tp) drives the control into saturation the same way"
+            )
     errors = [k for k in results.metrics if k.startswith("err_")]
     for row in rows[:MAX_LOGGED_ROWS]:
         e = ", ".join(f"{row[k]:+.4f}" for k in errors)
