@@ -93,13 +93,14 @@ def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1):
     compile_s = time.perf_counter() - t0
     best = np.inf
     for _ in range(repeats):
-        it_sum, n_fail, n_div, traj = 0, 0, 0, None
+        it_sum, it_lane_max, n_fail, n_div, traj = 0, 0, 0, 0, None
         t0 = time.perf_counter()
         for i, par in enumerate(chunks):
             traj = jax.block_until_ready(compiled(par))
             if i == 0:
                 lane0 = np.asarray(traj.s[0, :, 0])  # [n+1, 3] path of seed 0
             it_sum += int(traj.iterations.sum())
+            it_lane_max += int(traj.iterations.max(axis=(0, 2)).sum())  # [T]: max over lanes
             n_fail += int((traj.status != J.CONVERGED).sum())
             n_div += int((traj.status == J.DIVERGED).sum())
         best = min(best, time.perf_counter() - t0)
@@ -119,6 +120,8 @@ def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1):
         us_per_step=best / lane_steps * 1e6,
         steps_per_s=lane_steps / best,
         mean_iter=it_sum / padded,
+        # per sample, the most iterations of any lane of a chunk (what a vmapped loop runs)
+        lane_max_iter=it_lane_max / (n_chunks * (n_steps + 1)),
         not_converged=n_fail,  # lane-samples not CONVERGED (diverged ones included)
         diverged=n_div,  # lane-samples DIVERGED (frozen lanes: their solves cost nothing)
     ), lane0

@@ -12,19 +12,21 @@ NMPC, float64, one JAX CPU device; lane b has the plant disturbance ``thesis_dis
   Tp = 1.0, H = 200, M = --long-segments (default 10 and 20), 5 ms RK4 steps as at Tp = 0.1
 
 compile s = trace + lower + XLA compile, timed apart; run s = best of --repeats calls of the
-compiled loop; us/UGV-step = run s / (B (n_steps + 1)) 1e6; ratio = us/UGV-step over that of the
-Tp = 0.1 M = 1 broyden row at the same B. "nc / div" counts lane-samples not converged (diverged
-included) / diverged: a diverged lane is frozen and costs no more solves, so a row with div > 0
-times less than the workload (flagged in the table).
+compiled loop (--long-repeats for the slow Tp = 1 rows); us/UGV-step = run s / (B (n_steps + 1))
+1e6; ratio = us/UGV-step over that of the Tp = 0.1 M = 1 broyden row at the same B. "nc / div"
+counts lane-samples not converged (diverged included) / diverged. A diverged lane is frozen and
+costs no more solves, so a row with div > 0 (flagged "!!") times the stall before the freeze
+(continuation plus `patience` samples at the Newton cap), not the workload.
 
 CasADi rows (benchmarks/casadi_reference.py, ``simulate_casadi``): direct multiple shooting of
 the same optimal control problem, N = Tp / 5 ms intervals (--casadi-intervals 200 at Tp = 1, and
 N = 20 at Tp = 0.1 for context), one RK4 step of h = 5 ms per interval on the state augmented by
 the running cost, piecewise-constant control boxed by |u_i| <= u_max, SQP (``sqpmethod``, exact
 Hessian, qrqp, tol 1e-8), warm start shifted by Ts = 2h; it applies U_0 for Ts to the RK4 plant
-with the true w. CasADi solves one lane at a time (a Python loop of NLP calls), so it runs lane
-0 (seed 0) only; its us/UGV-step at B = 64 is that of B = 1 (64 lanes cost 64 times one lane on
-one core), listed as "64 (scaled)" with the ratio against the JAX B = 64 reference.
+with the true w; the time is the whole receding-horizon Python loop (solve + plant step). CasADi
+solves one lane at a time, so it runs lane 0 (seed 0) only; its us/UGV-step at B = 64 is that of
+B = 1 (64 lanes cost 64 times one lane on one core), listed as "64 (scaled)" with the ratio
+against the JAX B = 64 reference.
 
 Agreement (JAX Tp = 1 lane 0 against CasADi at Tp = 1, max over the 401 samples per state
 component): the two discretise differently. JAX applies the continuous PMP control u*(t_k), the
@@ -41,19 +43,19 @@ stays near +1e-3 (measured: with Ts = 5 ms the JAX loop does not oscillate and i
 CasADi's). So theta is checked to 0.1 rad only, and the size of that oscillation is printed.
 A diverged JAX row is reported, not compared.
 
-Cost split (--split, on by default; --split-only skips the rest): one Newton step of
-``jaxugv.multishoot.solve_multiple_shooting`` at Tp = 1, M = --split-segments (default 10: 57
-unknowns) at the thesis first sample (the iterate of a 10-stage continuation solve), in its
-pieces: the Jacobian (``segment_flows``: the vmapped jacfwd over segments, plus the dense
-assembly and the residual), the linear solve of ``[A | -G, e_lam]`` (1 + nx right-hand sides, as
-the solver does) by ``jnp.linalg.solve`` (LAPACK) and by ``jaxugv.linalg.eliminate`` (pure XLA),
-and one line-search trial (``_full_residual``: a plain integration). Each piece is compiled
-alone, vmapped over B lanes, repeated K times inside one ``lax.fori_loop`` (each repetition
-depends on the last, so nothing is hoisted) and timed best of --repeats; us per call of the B
-lanes and the share of a step (Jacobian + solve + one trial) are printed.
+Cost split (on by default; --no-split skips it, --split-only runs only it): one Newton step of
+``jaxugv.multishoot.solve_multiple_shooting`` at Tp = 1, M = each of --split-segments (default
+10: 57 unknowns; 20: 117), at the thesis first sample (the iterate of a 10-stage continuation
+solve), in its pieces: the Jacobian (``segment_flows``: the vmapped jacfwd over segments, plus
+the dense assembly and the residual), the linear solve of ``[A | -G, e_lam]`` (1 + nx right-hand
+sides, as the solver does) by ``jnp.linalg.solve`` (LAPACK) and by ``jaxugv.linalg.eliminate``
+(pure XLA), and one line-search trial (``_full_residual``: a plain integration). Each piece is
+compiled alone, vmapped over B lanes, repeated K times inside one ``lax.fori_loop`` (each
+repetition depends on the last, so nothing is hoisted) and timed best of --repeats; us per call
+of the B lanes and the share of a step (Jacobian + solve + one trial) are printed.
 
 Usage:  python benchmarks/bench_horizon.py [--t-stop 4] [--batch-sizes 1,64] [--out rows.json]
-        python benchmarks/bench_horizon.py --split-only
+        python benchmarks/bench_horizon.py --split-only --split-segments 10,20
 """
 
 import argparse
@@ -86,8 +88,9 @@ def jax_rows(args, n_steps):
     rows, paths = [], {}
     for tp, h, m, method in cases:
         for b in args.batch_sizes:
+            repeats = args.repeats if tp == 0.1 else args.long_repeats
             row, lane0 = bc.bench_jax(
-                method, b, n_steps, args.repeats, tp=tp, horizon_steps=h, segments=m
+                method, b, n_steps, repeats, tp=tp, horizon_steps=h, segments=m
             )
             row["solver"] = f"jax {method}" if m == 1 else "jax newton (ms)"
             rows.append(row)
@@ -121,6 +124,7 @@ def casadi_row(tp, n_intervals, n_steps, repeats):
         run_s=best["wall_s"],
         us_per_step=best["per_step_us"],
         mean_iter=float(best["sqp_iters"].mean()),
+        lane_max_iter=float(best["sqp_iters"].mean()),  # one lane
         not_converged=int((~best["success"]).sum()),
         diverged=0,
     )
@@ -140,9 +144,9 @@ def print_table(rows):
     }
     print(
         "\n| solver | Tp s | H | M | B | compile s | run s | us/UGV-step | ratio vs Tp=0.1 M=1 "
-        "| mean iter/sample | nc / div |"
+        "| mean iter/sample | lane-max iter/sample | nc / div |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     out = []
     for r in rows:
         scaled = [r]
@@ -157,12 +161,15 @@ def print_table(rows):
             print(
                 f"| {s['solver']} | {s['tp']:g} | {s['horizon_steps']} | {m} | {b} | "
                 f"{s['compile_s']:.2f} | {run} | {s['us_per_step']:.1f} | {ratio:.2f}x | "
-                f"{s['mean_iter']:.2f} | {s['not_converged']} / {s['diverged']}{flag} |"
+                f"{s['mean_iter']:.2f} | {s['lane_max_iter']:.2f} | "
+                f"{s['not_converged']} / {s['diverged']}{flag} |"
             )
             out.append(dict(s, ratio=ratio))
     print(
         "H: RK4 steps over Tp (casadi: intervals, one RK4 step each); compile: casadi's NLP "
-        "build; iter: Newton steps (jax; broyden: Broyden steps) or SQP iterations (casadi); "
+        "build; iter: Newton steps (jax; broyden: Broyden steps) or SQP iterations (casadi), "
+        "lane-max: per sample the most of any of the B lanes (a vmapped while loop runs that "
+        "many); "
         "nc / div: lane-samples not converged / diverged (!!: diverged lanes are frozen, so "
         "that row's time is not the workload's)."
     )
@@ -340,6 +347,9 @@ def main():
     ap.add_argument("--t-stop", type=float, default=4.0, help="simulated seconds (4: transient)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs, best kept")
     ap.add_argument("--long-segments", type=ints, default=[10, 20], help="M at Tp = 1")
+    ap.add_argument(
+        "--long-repeats", type=int, default=2, help="timed runs of the Tp = 1 rows (slow)"
+    )
     ap.add_argument("--casadi-intervals", type=int, default=200, help="CasADi N at Tp = 1")
     ap.add_argument(
         "--casadi-check-intervals",
@@ -349,7 +359,7 @@ def main():
     )
     ap.add_argument("--casadi-repeats", type=int, default=2)
     ap.add_argument("--no-casadi", action="store_true")
-    ap.add_argument("--split-segments", type=int, default=10)
+    ap.add_argument("--split-segments", type=ints, default=[10], help="M of the cost split")
     split = ap.add_mutually_exclusive_group()
     split.add_argument("--no-split", action="store_true", help="skip the Newton-step cost split")
     split.add_argument("--split-only", action="store_true", help="only the cost split")
@@ -386,7 +396,9 @@ def main():
         if cas:
             ok = agreement(paths, cas, n_steps)
     if not args.no_split:
-        result["split"] = cost_split(args.split_segments, args.batch_sizes, args.repeats)
+        result["split"] = [
+            cost_split(m, args.batch_sizes, args.repeats) for m in args.split_segments
+        ]
     print(f"\nwall {time.perf_counter() - t_start:.0f} s")
     if args.out:
         args.out.write_text(json.dumps(result, indent=2, default=float))
