@@ -132,9 +132,7 @@ def test_saturated_unbounded_game_is_named_and_the_bounded_game_rescues_it():
 def test_gradient_through_multiple_shooting_matches_central_differences():
     """Tp = 0.5 (single shooting diverges from here on, SPEC §11; 10 ms RK4 steps) with M = 5
     segments: the implicit derivative of the whole multiple-shooting root (lam0 and the nodes)."""
-    problem = jaxugv.Problem(
-        n_agents=1, n_steps=8, horizon_steps=50, segments=5, continuation=1
-    )
+    problem = jaxugv.Problem(n_agents=1, n_steps=8, horizon_steps=50, segments=5, continuation=1)
     params = stack([_long()._replace(tp=jnp.asarray(0.5)), _long(w=(-0.05, 0.1))])
     params = params._replace(tp=jnp.full((2,), 0.5))
     start = G.weights_of(jax.tree.map(lambda a: a[0], params))
@@ -147,8 +145,6 @@ def test_gradient_through_multiple_shooting_matches_central_differences():
     [(3, 20, "not a multiple of segments = 3"), (0, 20, "segments = 0"), (2.0, 20, "segments")],
 )
 def test_bad_segments_are_rejected_before_compiling(segments, horizon_steps, message):
-    problem = jaxugv.Problem(
-        n_agents=1, n_steps=2, horizon_steps=horizon_steps, segments=segments
-    )
+    problem = jaxugv.Problem(n_agents=1, n_steps=2, horizon_steps=horizon_steps, segments=segments)
     with pytest.raises(ValueError, match=message):
         jaxugv.simulate(problem, scenario(1))
