@@ -431,17 +431,19 @@ def closed_loop(
     lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
     nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
     stages = continuation_stages(problem)
+    ref0 = references(s0)
+    _, d_pred0, _, fields0 = _exogenous(problem, params, s0)
     if stages > 1 or segments > 1:  # cold start: continuation in Tp (or the integrated nodes)
-        _, d_pred, _, fields = _exogenous(problem, params, s0)
         cold = partial(ms.continuation_solve, tp_steps=stages, **ms_options)
         first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
-            s0, references(s0), lam0, d_pred, cps, fields
+            s0, ref0, lam0, d_pred0, cps, fields0
         )
         first = jax.tree.map(lax.stop_gradient, first)
-        lam0, nodes0 = (first.lam0, first.nodes) if segments > 1 else (first.lam0, nodes0)
+        lam0 = first.lam0
+        if segments > 1:
+            nodes0 = first.nodes
     if problem.method == "broyden" and segments == 1:  # one exact Jacobian seeds Broyden
-        _, d_pred, _, fields = _exogenous(problem, params, s0)
-        jac_inv0 = solve(s0, references(s0), lam0, nodes0, d_pred, fields, None).jac_inv
+        jac_inv0 = solve(s0, ref0, lam0, nodes0, d_pred0, fields0, None).jac_inv
     else:
         jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
     init = _LoopState(
