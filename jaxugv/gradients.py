@@ -30,7 +30,6 @@ zeros, never NaN.
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -90,11 +89,16 @@ class Objective(NamedTuple):
     smooth_abs: float = 1e-3  # eps of the smooth |u1|
 
 
+def tracking_rate(log, W) -> Array:
+    """``(r - s)' W (r - s)`` per agent ``[N]`` of one sample's log (``W`` the diagonal)."""
+    e = log.ref - log.s
+    return jnp.sum(jnp.asarray(W)[None] * e * e, axis=-1)
+
+
 def _sample_cost(objective: Objective, log, ts, model: Model) -> Array:
     """Per-agent cost rate of one sample ``[N]``."""
-    e = log.ref - log.s
     W = model.Q if objective.state_weight is None else objective.state_weight
-    tracking = jnp.sum(jnp.asarray(W)[None] * e * e, axis=-1)
+    tracking = tracking_rate(log, W)
     u_c = log.u[:, model.consumption_control]
     consumption = jnp.sqrt(u_c**2 + objective.smooth_abs**2)
     n = log.s.shape[0]
@@ -108,24 +112,48 @@ def _sample_cost(objective: Objective, log, ts, model: Model) -> Array:
     return ts * cost
 
 
+def fold_closed_loop(
+    problem: Problem,
+    params: ScenarioParams,
+    update,
+    carry0,
+    *,
+    differentiable: bool = True,
+    record=None,
+):
+    """Fold every sample's log of one scenario's closed loop into a carry:
+    ``carry_{k+1} = update(carry_k, log_k)`` over the ``T = n_steps + 1`` samples.
+
+    Returns ``(carry_T, diverged)`` (whether any sample was ``DIVERGED``), and with ``record``
+    also ``record(log_k)`` stacked over the samples. ``differentiable``:
+    the loop of ``closed_loop(differentiable=True)``, each sample ``jax.checkpoint``-ed keeping
+    only the carry and the solved costates (see the module docstring); otherwise the plain loop
+    (the same values, to rounding, at a fraction of the cost, with nothing to differentiate).
+    """
+    step, init = closed_loop(problem, params, differentiable=differentiable)
+
+    def fold(carry, _):
+        state, acc, diverged = carry
+        state, log = step(state, None)
+        kept = None if record is None else record(log)
+        return (state, update(acc, log), diverged | jnp.any(log.status == DIVERGED)), kept
+
+    if differentiable:
+        policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
+        fold = jax.checkpoint(fold, policy=policy)
+    (_, acc, diverged), kept = lax.scan(
+        fold, (init, carry0, jnp.array(False)), None, length=problem.n_steps + 1
+    )
+    return (acc, diverged) if record is None else (acc, diverged, kept)
+
+
 def scenario_objective(
     problem: Problem, params: ScenarioParams, objective: Objective = Objective()
 ) -> tuple[Array, Array]:
     """``(J, diverged)`` of one scenario: the objective and whether any sample diverged."""
-    step, init = closed_loop(problem, params, differentiable=True)
-    policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
-
-    @partial(jax.checkpoint, policy=policy)
-    def fold(carry, _):
-        state, total, diverged = carry
-        state, log = step(state, None)
-        total = total + _sample_cost(objective, log, params.ts, problem.model)
-        return (state, total, diverged | jnp.any(log.status == DIVERGED)), None
-
+    update = lambda total, log: total + _sample_cost(objective, log, params.ts, problem.model)
     zero = jnp.zeros(problem.n_agents, params.s0.dtype)
-    (_, total, diverged), _ = lax.scan(
-        fold, (init, zero, jnp.array(False)), None, length=problem.n_steps + 1
-    )
+    total, diverged = fold_closed_loop(problem, params, update, zero)
     return jnp.mean(total), diverged
 
 

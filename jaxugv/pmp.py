@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxugv import linalg
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import RepulsiveField, repulsive_potential
 from jaxugv.costs import running_cost, terminal_cost
@@ -215,7 +216,7 @@ def implicit_root(
         )
 
     def tangent_solve(g, y):
-        return jnp.linalg.solve(jax.jacfwd(g)(y), y)
+        return linalg.solve(jax.jacfwd(g)(y), y)  # safe in sharded CPU programs
 
     return lax.custom_root(residual, lax.stop_gradient(lam_solved), lambda f, x0: x0, tangent_solve)
 

@@ -60,18 +60,31 @@ def compiled_batch(
     else:
         one = partial(simulate_recorded, problem, every=record_every, options=options)
     batch = jax.vmap(one, in_axes=(_axes(shared),))
+    specs = ScenarioParams(*(P() if is_shared else P(LANES) for is_shared in shared))
+    return over_devices(batch, n_devices, (specs,))
+
+
+def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:
+    """``jit(batch)`` on one device; on several, ``batch`` sharded over their leading lane
+    axis with ``jax.shard_map`` (``in_specs``: a prefix pytree of the arguments,
+    ``P(LANES)`` for lane-batched leaves, ``P()`` for shared ones; outputs are lane-batched).
+
+    The lane count of a call must be a multiple of ``n_devices`` (:func:`chunk_plan`).
+    """
     if n_devices == 1:
         return jax.jit(batch)
     mesh = jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
-    specs = ScenarioParams(*(P() if is_shared else P(LANES) for is_shared in shared))
     # check_vma=False: the per-lane while loops carry solver state that starts replicated
     # (identities, zeros) and becomes lane-varying; every lane is independent by construction.
     sharded = jax.shard_map(
-        batch, mesh=mesh, in_specs=(specs,), out_specs=P(LANES), check_vma=False
+        batch, mesh=mesh, in_specs=in_specs, out_specs=P(LANES), check_vma=False
     )
-    shardings = ScenarioParams(*(NamedSharding(mesh, s) for s in specs))
+    is_spec = lambda x: isinstance(x, P)
+    shardings = jax.tree.map(lambda spec: NamedSharding(mesh, spec), in_specs, is_leaf=is_spec)
     run = jax.jit(sharded)
-    return lambda params: run(jax.device_put(params, shardings))
+    if isinstance(in_specs, P):
+        return lambda *args: run(*jax.device_put(args, NamedSharding(mesh, in_specs)))
+    return lambda *args: run(*jax.device_put(args, shardings))
 
 
 def batch_size(params: ScenarioParams) -> int:
@@ -103,6 +116,38 @@ def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:
     return -(-chunk // n_devices) * n_devices
 
 
+def map_chunks(
+    fn: Callable,
+    take: Callable[[np.ndarray], object],
+    n_lanes: int,
+    chunk: int,
+    on_chunk: Callable | None = None,
+    skip: Callable[[int], object] | None = None,
+) -> list:
+    """``fn(take(lanes))`` for consecutive chunks of ``chunk`` lanes of ``0..n_lanes-1``; the
+    last chunk is padded by repeating its last lane (one compiled shape) and the padding is cut
+    from the outputs (a pytree of arrays with the lane axis first, brought to numpy).
+
+    ``skip(index)`` may return a finished chunk's outputs (resume: not recomputed);
+    ``on_chunk(index, lanes, outputs)`` sees every computed chunk before the next one starts.
+    Returns the outputs of every chunk, in order.
+    """
+    outs = []
+    for index, start in enumerate(range(0, n_lanes, chunk)):
+        lanes = np.arange(start, min(start + chunk, n_lanes))
+        done = skip(index) if skip is not None else None
+        if done is not None:
+            outs.append(done)
+            continue
+        padded = np.concatenate([lanes, np.full(chunk - len(lanes), lanes[-1])])
+        out = jax.device_get(fn(take(padded)))
+        out = jax.tree.map(lambda a: np.asarray(a)[: len(lanes)], out)
+        if on_chunk is not None:
+            on_chunk(index, lanes, out)
+        outs.append(out)
+    return outs
+
+
 def run_chunked(
     problem: Problem,
     params: ScenarioParams,
@@ -128,27 +173,15 @@ def run_chunked(
     chunk = chunk_plan(n, chunk_size, n_devices)
     shared = tuple(isinstance(f, int | float) for f in params)
     fn = compiled_batch(problem, shared, n_devices, metrics_only, record_every, metric_options)
-    metrics, trajs = [], []
-    for index, start in enumerate(range(0, n, chunk)):
-        lanes = np.arange(start, min(start + chunk, n))
-        done = skip(index) if skip is not None else None
-        if done is not None:
-            if not metrics_only:
-                done, traj = done
-                trajs.append(traj)
-            metrics.append(done)
-            continue
-        padded = np.concatenate([lanes, np.full(chunk - len(lanes), lanes[-1])])
-        out = fn(take_lanes(params, padded))
-        extra = {}
-        if not metrics_only:
-            out, traj = out
-            extra["traj"] = jax.tree.map(lambda a: np.asarray(a)[: len(lanes)], traj)
-            trajs.append(extra["traj"])
-        out = {k: np.asarray(v)[: len(lanes)] for k, v in jax.device_get(out).items()}
+
+    def stored(index, lanes, out):
         if on_chunk is not None:
-            on_chunk(index, lanes, out, **extra)
-        metrics.append(out)
+            extra = {} if metrics_only else {"traj": out[1]}
+            on_chunk(index, lanes, out if metrics_only else out[0], **extra)
+
+    outs = map_chunks(fn, lambda lanes: take_lanes(params, lanes), n, chunk, stored, skip)
+    metrics = outs if metrics_only else [out[0] for out in outs]
+    trajs = [] if metrics_only else [out[1] for out in outs]
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
     traj = None if metrics_only else jax.tree.map(lambda *a: np.concatenate(a), *trajs)
     return merged, traj
