@@ -24,6 +24,7 @@ from jaxugv.formation import SHAPES
 from jaxugv.model import get_model, model_names
 from jaxugv.rollout import WARM_STARTS
 from jaxugv.topology import TOPOLOGIES
+from jaxugv.worstcase import DAMAGES, Attack
 
 METHODS = ("broyden", "newton")
 __all__ = ["ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate"]
@@ -282,4 +283,69 @@ def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
         boot_seed=_integer("boot_seed", cfg.get("boot_seed", 0), minimum=0),
         confidence=confidence,
         mc_plots=_flag(cfg, "mc_plots", True),
+    )
+
+
+@dataclass(frozen=True)
+class WorstCaseOptions:
+    """The ``worstcase`` keys of ``experiments/worstcase.py`` and ``tune.py worst_case=true``."""
+
+    attack: Attack  # the static ascent options (jaxugv.worstcase)
+    restarts: int  # random restarts batched by vmap
+    mc_samples: int  # Monte-Carlo constant draws scored for comparison (seeds 0..n-1)
+    seed: int  # of the random restarts (jaxugv.worstcase.random_starts)
+    init_from_mc: bool  # restart 0 starts from the point's worst Monte-Carlo draw
+    eval_batch: int  # (point, disturbance) pairs per compiled evaluation call
+
+
+def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
+    """Check the ``worstcase`` mapping of ``cfg`` against the validated ``study``."""
+    wc = cfg.get("worstcase")
+    if not isinstance(wc, dict):
+        _fail("worstcase", wc, "must be a mapping (see conf/worstcase.yaml)")
+    known = {
+        "intervals", "shared", "iterations", "learning_rate", "damage", "state_weight",
+        "restarts", "mc_samples", "seed", "init_from_mc", "eval_batch",
+    }  # fmt: skip
+    for key in wc:
+        if key not in known:
+            _fail(f"worstcase.{key}", wc[key], f"unknown key; expected some of {sorted(known)}")
+    damage = _choice("worstcase.damage", wc.get("damage", "tracking"), DAMAGES)
+    if damage == "min_distance" and study.n_agents < 2:
+        _fail("worstcase.damage", damage, f"needs n_agents >= 2 (n_agents = {study.n_agents})")
+    if study.disturbance_kind not in ("constant", "per_agent"):
+        _fail(
+            "disturbance.kind",
+            study.disturbance_kind,
+            "the worst-case study scores the seed's constant draw: expected constant or per_agent",
+        )
+    weight = wc.get("state_weight")
+    shared = wc.get("shared", True)
+    if not isinstance(shared, bool):
+        _fail("worstcase.shared", shared, "must be true or false")
+    attack = Attack(
+        intervals=_integer("worstcase.intervals", wc.get("intervals", 10), minimum=1),
+        shared=shared,
+        iterations=_integer("worstcase.iterations", wc.get("iterations", 30), minimum=1),
+        learning_rate=_number(
+            "worstcase.learning_rate", wc.get("learning_rate", 0.1), positive=True
+        ),
+        damage=damage,
+        state_weight=None
+        if weight is None
+        else _vector("worstcase.state_weight", weight, len(study.Q), positive=True),
+    )
+    if attack.intervals > study.n_steps + 1:
+        _fail(
+            "worstcase.intervals",
+            attack.intervals,
+            f"must be <= the run's {study.n_steps + 1} samples",
+        )
+    return WorstCaseOptions(
+        attack=attack,
+        restarts=_integer("worstcase.restarts", wc.get("restarts", 4), minimum=1),
+        mc_samples=_integer("worstcase.mc_samples", wc.get("mc_samples", 64), minimum=1),
+        seed=_integer("worstcase.seed", wc.get("seed", 0), minimum=0),
+        init_from_mc=_flag(wc, "init_from_mc", True),
+        eval_batch=_integer("worstcase.eval_batch", wc.get("eval_batch", 32), minimum=1),
     )

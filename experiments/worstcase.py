@@ -1,0 +1,476 @@
+"""``python experiments/worstcase.py [KEY=VALUE ...]``: the worst bounded disturbance of every study
+point, found by gradient (SPEC §13, :mod:`jaxugv.worstcase`).
+
+For every distinct point of the study grid (``scenario x gamma x apf x Tp x ...``, the same axes
+as ``run.py``), in chunks of ``chunk_size`` points through the results store of the run
+directory (a rerun with ``hydra.run.dir=DIR`` resumes after the last finished chunk):
+
+1. **Comparisons**, scored by the same damage in one batched call: no disturbance, the point's
+   own seed draw (the thesis' seed 42 by default), and ``worstcase.mc_samples`` Monte-Carlo
+   constant draws with the same bounds (seeds ``0..n-1``: the thesis draw, or the per-agent
+   draw when ``worstcase.shared=false``). The seed's run also records the game's predicted
+   worst case ``w*(t_k)`` of every agent.
+2. **The attack**: ``worstcase.restarts`` projected-Adam ascents of ``worstcase.iterations``
+   steps from random profiles (restart 0 from the point's worst Monte-Carlo draw when
+   ``worstcase.init_from_mc``), all (point, restart) pairs in one ``vmap``, sharded over the
+   devices.
+3. **Replays** at sample resolution: the best profile of every restart (the reported damage is
+   this re-evaluation; it equals the ascent's own value to rounding) and the game's ``w*``
+   clipped to the bounds, per agent (plain NMPC predicts ``w* = 0``: its replay is the
+   undisturbed run).
+
+Writes ``worstcase.csv`` (one row per study point and agent, after the study's coordinate
+columns): ``damage_*`` is the agent's damage under the disturbance named (``worst``: the profile
+worst for the point; ``mc_worst``: the Monte-Carlo draw worst for the point; ``mc_median``: the
+agent's median over the draws; ``thesis_seed``, ``game_wstar``, ``undisturbed``), and
+``point_damage_*`` the point's damage (summed over agents; for ``min_distance`` the worst
+agent's), the same on every row of the point. ``iterations`` (most gradient steps a restart
+ran), ``restarts``, ``restarts_diverged`` and ``mc_diverged`` (runs the disturbance made
+diverge: the worst case, damage ``inf``), ``status`` (``diverged`` when the attack made the
+controller diverge). Also ``worst_disturbance.npz`` (profiles, histories) and, unless
+``plots=false``, ``worst_disturbance.png`` and ``damage_vs_gamma.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from functools import lru_cache
+from pathlib import Path
+
+from experiments.runtime import use_host_cores
+
+if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
+    use_host_cores()
+
+import hydra  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+import jaxugv  # noqa: E402
+from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
+from experiments.config import (  # noqa: E402
+    WorstCaseOptions,
+    validate,
+    validate_options,
+    validate_worstcase,
+)
+from experiments.run import check_devices, params_digest  # noqa: E402
+from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from jaxugv import store  # noqa: E402
+from jaxugv import worstcase as wc  # noqa: E402
+from jaxugv.axes import csv_coordinates  # noqa: E402
+from jaxugv.disturbance import constant_draw  # noqa: E402
+from jaxugv.study import map_chunks, over_devices, take_lanes  # noqa: E402
+
+log = logging.getLogger(__name__)
+logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+
+#: The disturbances every point is scored under, besides the Monte-Carlo draws and the attack.
+REFERENCES = ("undisturbed", "thesis_seed", "game_wstar")
+DAMAGE_COLUMNS = ("worst", "mc_worst", "mc_median", *REFERENCES)
+COUNT_COLUMNS = ("iterations", "restarts", "restarts_diverged", "mc_diverged", "status")
+
+
+def csv_columns(coordinates) -> tuple[str, ...]:
+    return (
+        *coordinates,
+        "study",
+        "point",
+        "agent",
+        *(f"damage_{c}" for c in DAMAGE_COLUMNS),
+        *(f"point_damage_{c}" for c in DAMAGE_COLUMNS),
+        *COUNT_COLUMNS,
+    )
+
+
+# --------------------------------------------------------------------- compiled pieces
+def _all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
+    """Every field with the lane axis (plain-number fields broadcast), for sharding."""
+    return jaxugv.ScenarioParams(
+        *(np.full(n, f) if isinstance(f, int | float) else np.asarray(f) for f in params)
+    )
+
+
+@lru_cache(maxsize=16)
+def _evaluator(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
+    """``(params [E], sequences [E, T, N, nw]) -> evaluate`` of every pair."""
+    one = lambda p, seq: wc.evaluate(problem, p, seq, attack)
+    return over_devices(jax.vmap(one), n_devices)
+
+
+@lru_cache(maxsize=16)
+def _ascender(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
+    """``(params [E], z0 [E, K, Na, nw]) -> AscentResult`` of one restart per pair."""
+    one = lambda p, z0: jax.tree.map(lambda a: a[0], wc.ascend(problem, p, z0[None], attack))
+    return over_devices(jax.vmap(one), n_devices)
+
+
+def _pairs(fn, params, lanes, payload, batch: int, n_devices: int):
+    """``fn`` over (lane, payload) pairs in calls of exactly ``batch`` pairs (rounded up to the
+    device count; the last call padded), so every call of a study has one compiled shape."""
+    chunk = -(-batch // n_devices) * n_devices
+    take = lambda idx: (_all_lanes(take_lanes(params, lanes[idx]), len(idx)), payload[idx])
+    outs = map_chunks(lambda args: fn(*args), take, len(lanes), chunk)
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+def mc_profiles(opts: WorstCaseOptions, n_agents: int, nw: int) -> np.ndarray:
+    """Normalised Monte-Carlo constant draws ``[M, Na, nw]`` (``w = w_bar * z``): seeds
+    ``0..M-1`` of the thesis draw (shared) or of the per-agent draw."""
+    kind, n = ("constant", 1) if opts.attack.shared else ("per_agent", n_agents)
+    ones = np.ones(nw)
+    return np.stack([constant_draw(kind, j, n, ones) for j in range(opts.mc_samples)])
+
+
+def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n_devices: int):
+    """Everything of the worst-case study for the distinct lanes ``lanes`` (numpy arrays with
+    the lane axis first; see the module docstring)."""
+    problem, params, attack = batch.problem, batch.params, opts.attack
+    n, nw, T = problem.n_agents, problem.model.nw, problem.n_steps + 1
+    L, M, R = len(lanes), opts.mc_samples, opts.restarts
+    w_bar = np.broadcast_to(np.asarray(params.w_bar)[lanes], (L, nw))
+    seed_w = np.broadcast_to(np.asarray(params.w)[lanes].reshape(L, -1, nw), (L, n, nw))
+    to_w = lambda z: z * w_bar[:, None, None, :]  # [L, S, Na, nw] -> absolute values
+    mc_z = mc_profiles(opts, n, nw)
+    mc = np.broadcast_to(mc_z[None], (L, *mc_z.shape))  # [L, M, Na, nw]
+    constants = np.concatenate(
+        [np.zeros((L, 1, n, nw)), seed_w[:, None], np.broadcast_to(to_w(mc), (L, M, n, nw))], 1
+    )  # [L, 2 + M, N, nw]: undisturbed, seed, draws
+    S = constants.shape[1]
+    sequences = np.broadcast_to(constants[:, :, None], (L, S, T, n, nw)).reshape(L * S, T, n, nw)
+    evaluate = _evaluator(problem, attack, n_devices)
+    per1, tot1, div1, wstar = _pairs(
+        evaluate, params, np.repeat(lanes, S), sequences, opts.eval_batch, n_devices
+    )
+    per1, tot1, div1 = per1.reshape(L, S, n), tot1.reshape(L, S), div1.reshape(L, S)
+    w_star = wstar.reshape(L, S, T, n, nw)[:, 1]  # the seed's run
+
+    z0 = np.asarray(wc.random_starts(opts.seed, R, wc.profile_shape(attack, problem)))
+    z0 = np.broadcast_to(z0[None], (L, *z0.shape)).copy()
+    mc_point = tot1[:, 2:]
+    mc_worst = np.argmax(np.where(np.isnan(mc_point), -np.inf, mc_point), axis=1)  # [L]
+    if opts.init_from_mc:
+        z0[:, 0] = mc[np.arange(L), mc_worst][:, None]  # constant over the intervals
+    ascent = _pairs(  # one call: all (point, restart) pairs of the chunk
+        _ascender(problem, attack, n_devices),
+        params,
+        np.repeat(lanes, R),
+        z0.reshape(L * R, *z0.shape[2:]),
+        L * R,
+        n_devices,
+    )
+    ascent = jax.tree.map(lambda a: a.reshape(L, R, *a.shape[1:]), ascent)
+
+    best = to_w(np.asarray(wc.expand(jnp.moveaxis(ascent.z, 2, 0), T)).transpose(1, 2, 0, 3, 4))
+    best = np.broadcast_to(best, (L, R, T, n, nw))
+    box = w_bar[:, None, None, :]
+    replay = np.clip(w_star, -box, box)[:, None]  # [L, 1, T, N, nw]
+    seq2 = np.concatenate([replay, best], axis=1).reshape(L * (1 + R), T, n, nw)
+    per2, tot2, div2, _ = _pairs(
+        evaluate, params, np.repeat(lanes, 1 + R), seq2, opts.eval_batch, n_devices
+    )
+    per2, tot2 = per2.reshape(L, 1 + R, n), tot2.reshape(L, 1 + R)
+    return {
+        "per_undisturbed": per1[:, 0],
+        "per_thesis_seed": per1[:, 1],
+        "per_mc": per1[:, 2:],
+        "point_mc": mc_point,
+        "mc_diverged": div1[:, 2:],
+        "per_game_wstar": per2[:, 0],
+        "point_game_wstar": tot2[:, 0],
+        "per_restart": per2[:, 1:],
+        "point_restart": tot2[:, 1:],
+        "ascent_damage": ascent.damage,
+        "ascent_diverged": ascent.diverged,
+        "ascent_iterations": ascent.iterations,
+        "ascent_history": ascent.history,
+        "ascent_path": ascent.path,
+        "profiles": ascent.z,
+        "point_undisturbed": tot1[:, 0],
+        "point_thesis_seed": tot1[:, 1],
+        "z0": z0,
+    }
+
+
+# --------------------------------------------------------------------- tables
+def _first_max(a: np.ndarray) -> np.ndarray:
+    """Index of the largest entry along the last axis (inf counts, nan never wins)."""
+    return np.argmax(np.where(np.isnan(a), -np.inf, a), axis=-1)
+
+
+def point_table(out: dict) -> dict:
+    """Per lane ``{column: [L, N]}`` (``damage_*``) and ``[L]`` (``point_damage_*``, counts)."""
+    L = out["point_mc"].shape[0]
+    rows = np.arange(L)
+    worst = _first_max(out["point_restart"])
+    mc = _first_max(out["point_mc"])
+    table = {
+        "damage_worst": out["per_restart"][rows, worst],
+        "damage_mc_worst": out["per_mc"][rows, mc],
+        "damage_mc_median": np.median(out["per_mc"], axis=1),
+        "point_damage_worst": out["point_restart"][rows, worst],
+        "point_damage_mc_worst": out["point_mc"][rows, mc],
+        "point_damage_mc_median": np.median(out["point_mc"], axis=1),
+        "iterations": out["ascent_iterations"].max(axis=1),
+        "restarts_diverged": out["ascent_diverged"].sum(axis=1),
+        "mc_diverged": out["mc_diverged"].sum(axis=1),
+        "worst_restart": worst,
+    }
+    for ref in REFERENCES:
+        table[f"damage_{ref}"] = out[f"per_{ref}"]
+        table[f"point_damage_{ref}"] = out[f"point_{ref}"]
+    return table
+
+
+def csv_rows(batch: StudyBatch, table: dict, restarts: int) -> list[dict]:
+    rows = []
+    for p, lane in enumerate(batch.inverse):
+        for agent in range(batch.study.n_agents):
+            point = batch.points[p]
+            row = {**csv_coordinates(point.columns, batch.columns), "study": point.study}
+            row.update(point=point.index, agent=agent)
+            for c in DAMAGE_COLUMNS:
+                row[f"damage_{c}"] = float(table[f"damage_{c}"][lane, agent])
+                row[f"point_damage_{c}"] = float(table[f"point_damage_{c}"][lane])
+            diverged = not np.isfinite(table["point_damage_worst"][lane])
+            row.update(
+                iterations=int(table["iterations"][lane]),
+                restarts=restarts,
+                restarts_diverged=int(table["restarts_diverged"][lane]),
+                mc_diverged=int(table["mc_diverged"][lane]),
+                status="diverged" if diverged else "converged",
+            )
+            rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------------- the study
+def _manifest(batch: StudyBatch, opts: WorstCaseOptions, chunk: int) -> dict:
+    return {
+        "config": {
+            "study": dataclasses.asdict(batch.study),
+            "worstcase": {**dataclasses.asdict(opts), "attack": opts.attack._asdict()},
+            "chunk_size": chunk,
+            "params": params_digest(batch.params),
+            "jaxugv": jaxugv.__version__,
+            "kind": "worstcase",
+        },
+        "n_lanes": len(batch.first),
+        "chunk_size": chunk,
+    }
+
+
+def run(cfg: dict, out_dir: Path) -> dict:
+    """Validate ``cfg`` (before anything is compiled), attack every distinct point in chunks
+    through the results store of ``out_dir`` (resuming finished chunks), write the tables."""
+    study = validate(cfg)
+    opts = validate_worstcase(cfg, study)
+    run_opts = validate_options(cfg)
+    check_devices(run_opts)
+    enable_compilation_cache(run_opts.compilation_cache)
+    out_dir = Path(out_dir)
+    batch = study_batch(study)
+    n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
+    n_lanes = len(batch.first)
+    chunk = store.chunk_lanes(n_lanes, run_opts.chunk_size)
+    run_store = store.RunStore(out_dir, _manifest(batch, opts, chunk), resume=run_opts.resume)
+    attack = opts.attack
+    log.info(
+        "worst-case search: %d points (%d distinct) x %d agents, %.3g s; %s damage, K = %d"
+        " intervals (%s), %d restarts x %d iterations, %d Monte-Carlo draws; %d chunk(s)",
+        len(batch.points),
+        n_lanes,
+        study.n_agents,
+        study.t_stop,
+        attack.damage,
+        attack.intervals,
+        "shared" if attack.shared else "per agent",
+        opts.restarts,
+        attack.iterations,
+        opts.mc_samples,
+        run_store.n_chunks,
+    )
+    t0 = time.perf_counter()
+
+    def compute(lanes):  # the last chunk comes padded with repeats: the same compiled shapes
+        t = time.perf_counter()
+        out = attack_chunk(batch, lanes, opts, n_devices)
+        log.info("chunk of %d points: %.1f s", len(lanes), time.perf_counter() - t)
+        return out
+
+    outs = map_chunks(
+        compute,
+        lambda lanes: lanes,
+        n_lanes,
+        chunk,
+        on_chunk=run_store.save,
+        skip=run_store.skip,
+    )
+    out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    wall = time.perf_counter() - t0
+    table = point_table(out)
+    rows = csv_rows(batch, table, opts.restarts)
+    store.write_csv(out_dir / "worstcase.csv", rows, csv_columns(batch.columns))
+    _write_profiles(out_dir, batch, out, table)
+    _log_summary(batch, table, out, wall, run_store)
+    if run_opts.plots:
+        _write_figures(out_dir, batch, out, table)
+    return {
+        "study": study,
+        "batch": batch,
+        "rows": rows,
+        "table": table,
+        "raw": out,
+        "wall_s": wall,
+    }
+
+
+def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> None:
+    """``worst_disturbance.npz``: per point the worst profile ``w [P, K, Na, nw]`` (absolute),
+    every restart's ``[P, R, K, Na, nw]``, the ascent histories, the interval start times."""
+    lanes = batch.inverse
+    w_bar = np.broadcast_to(
+        np.asarray(batch.params.w_bar), (len(batch.first), batch.problem.model.nw)
+    )
+    scale = w_bar[:, None, None, None, :]
+    profiles = out["profiles"] * scale  # [L, R, K, Na, nw]
+    worst = profiles[np.arange(len(profiles)), table["worst_restart"]]
+    K = profiles.shape[2]
+    coords = point_coords(batch.points, batch.columns)
+    arrays = {f"coord__{k}": v for k, v in coords.items()}
+    arrays.update(
+        worst=worst[lanes],
+        restarts=profiles[lanes],
+        history=out["ascent_history"][lanes],
+        start=out["z0"][lanes] * scale[lanes],
+        point_damage_worst=table["point_damage_worst"][lanes],
+        t_start=np.arange(K) * (batch.problem.n_steps + 1) / K * batch.study.Ts,
+    )
+    store.atomic_write(out_dir / "worst_disturbance.npz", lambda fh: np.savez(fh, **arrays))
+
+
+def _log_summary(batch: StudyBatch, table: dict, out: dict, wall: float, run_store) -> None:
+    gap = np.abs(out["point_restart"] - out["ascent_damage"])
+    finite = np.isfinite(gap)
+    rel = float(np.max(gap[finite] / np.abs(out["ascent_damage"][finite]))) if finite.any() else 0.0
+    log.info(
+        "%d distinct points in %.1f s (%d chunk(s), %d resumed); replayed profiles agree with the"
+        " ascent's values to %.1e (relative)",
+        len(batch.first),
+        wall,
+        run_store.n_chunks,
+        len(run_store.resumed),
+        rel,
+    )
+    below = table["point_damage_worst"] < table["point_damage_mc_worst"]
+    if below.any():
+        log.warning(
+            "%d point(s) where the attack found less than the worst Monte-Carlo draw: raise"
+            " worstcase.iterations / restarts (init_from_mc=true starts from that draw)",
+            int(below.sum()),
+        )
+    for i in batch.first:
+        point = batch.points[i]
+        lane = batch.inverse[i]
+        log.info(
+            "%-32s worst %.6g  MC worst %.6g  MC median %.6g  undisturbed %.6g  seed %.6g"
+            "  game w* %.6g%s",
+            point.label.rsplit("_p", 1)[0],
+            *(table[f"point_damage_{c}"][lane] for c in DAMAGE_COLUMNS),
+            "  (diverged under attack)"
+            if not np.isfinite(table["point_damage_worst"][lane])
+            else "",
+        )
+
+
+def _write_figures(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    from jaxugv import plotting
+
+    study, model = batch.study, batch.problem.model
+    lanes = batch.first
+    w_bar = np.broadcast_to(np.asarray(batch.params.w_bar), (len(lanes), model.nw))
+    K = out["profiles"].shape[2]
+    T = batch.problem.n_steps + 1
+    edges = np.arange(K + 1) * T / K * study.Ts
+    fig, axes = plt.subplots(model.nw, 1, figsize=(7, 2.2 * model.nw + 1), sharex=True)
+    axes = np.atleast_1d(axes)
+    for i in lanes[:8]:
+        lane = batch.inverse[i]
+        z = out["profiles"][lane, table["worst_restart"][lane], :, 0]  # [K, nw] (agent 0)
+        label = batch.points[i].label.rsplit("_p", 1)[0].replace("_", " ")
+        for c in range(model.nw):
+            w = z[:, c] * w_bar[lane, c]
+            axes[c].stairs(w, edges, lw=1.4, label=label)
+    for c in range(model.nw):
+        axes[c].set_ylabel(f"w{c + 1}")
+        axes[c].grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("t (s)")
+    axes[0].set_title("worst disturbance found (agent 0's profile)")
+    plotting.save(fig, out_dir / "worst_disturbance.png")
+
+    plotting.save(_damage_vs_gamma(batch, table), out_dir / "damage_vs_gamma.png")
+
+
+def _damage_vs_gamma(batch: StudyBatch, table: dict):
+    """Point damage against gamma, min-max NMPC (lines) vs plain NMPC (horizontal): absolute
+    (left) and added by the disturbance, ``damage - damage_undisturbed`` (right). A point the
+    attack made diverge is marked with an ``x`` at the top of its panel."""
+    import matplotlib.pyplot as plt
+
+    lanes = [int(i) for i in batch.first]
+    robust = sorted((batch.points[i].gamma, batch.inverse[i]) for i in lanes
+                    if batch.points[i].scenario == "robust")  # fmt: skip
+    plain = [batch.inverse[i] for i in lanes if batch.points[i].scenario == "nominal"][:1]
+    base = table["point_damage_undisturbed"]
+    styles = {"worst": ("o", "-", "worst found"), "mc_worst": ("s", "--", "MC worst"),
+              "mc_median": ("^", ":", "MC median")}  # fmt: skip
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, added in zip(axes, (False, True)):
+        for key, (marker, ls, name) in styles.items():
+            values = table[f"point_damage_{key}"] - (base if added else 0.0)
+            color = None
+            if robust:
+                g = np.asarray([r[0] for r in robust])
+                v = np.asarray([values[lane] for _, lane in robust])
+                line = ax.plot(g, np.where(np.isfinite(v), v, np.nan), marker=marker, ls=ls,
+                               label=f"min-max, {name}")  # fmt: skip
+                color = line[0].get_color()
+                if (~np.isfinite(v)).any():
+                    top = (
+                        np.nanmax(np.where(np.isfinite(v), v, np.nan))
+                        if np.isfinite(v).any()
+                        else 1
+                    )
+                    ax.plot(g[~np.isfinite(v)], np.full((~np.isfinite(v)).sum(), top), "x",
+                            color=color, ms=10, label=f"min-max, {name}: diverged")  # fmt: skip
+            for lane in plain:
+                if np.isfinite(values[lane]):
+                    ax.axhline(values[lane], ls=ls, color=color or "gray", alpha=0.5, lw=1.2,
+                               label=f"plain NMPC, {name}")  # fmt: skip
+        ax.set_xlabel("gamma")
+        ax.set_xscale("log")
+        ax.grid(True, alpha=0.3)
+        ax.set_ylabel("damage added by the disturbance" if added else "damage")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(f"worst-case {batch.problem.model.name} formation damage")
+    axes[1].set_title("minus the undisturbed run's damage")
+    fig.tight_layout()
+    return fig
+
+
+@hydra.main(config_path="../conf", config_name="worstcase", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    with reported_errors(log, out_dir):
+        run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+
+
+if __name__ == "__main__":
+    main()
