@@ -47,6 +47,18 @@ solver:
   segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
                        # 1 = single shooting (the thesis). Long horizons (Tp >= 0.5) need M > 1
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
+worstcase:             # worst-case disturbance search (experiments/worstcase.py, SPEC §13)
+  damage: tracking     # tracking (Ts sum (s-r)'W(s-r), summed over agents) | final_error | min_distance
+  state_weight: null   # W of the damage; null = the model's Q (thesis: [10000, 500, 200])
+  intervals: 10        # K piecewise-constant intervals of w(t) over the run, |w_i| <= w_bar_i
+  shared: true         # one profile for every agent (false: one per agent)
+  restarts: 4          # random starting profiles per point (batched by vmap)
+  iterations: 30       # projected Adam steps per restart
+  learning_rate: 0.1   # Adam step in units of the bound w_bar (cosine decay to a tenth)
+  init_from_mc: true   # restart 0 starts from the point's worst Monte-Carlo draw
+  mc_samples: 64       # Monte-Carlo constant draws (seeds 0..n-1) scored for comparison
+  seed: 0              # of the random restarts
+  eval_batch: 32       # (point, disturbance) pairs per compiled evaluation call
 plots: true            # trajectory / control PNGs (false: metrics-only mode, no T-sized arrays)
 chunk_size: 256        # lanes per compiled call (null = the whole batch); bounds peak memory,
                        # and each finished chunk is stored (a rerun in the same run dir resumes)

@@ -24,6 +24,9 @@ grad_check: true       # finite-difference check of the gradient once at the sta
 grad_check_seeds: 2    # ... on seeds 0..grad_check_seeds-1
 grad_check_t_stop: 0.5 # ... over this simulated time
 plots: true            # objective_history.png, closed_loop.png
+worst_case: false      # true: min over the weights of the worst-case damage found by the attack
+                       # (experiments/robust_tuning.py; the worstcase.* keys of config.yaml:
+                       # its iterations are the attack steps per outer iteration)
 solver:                # tuned weights saturate often: the safeguarded, damped solver (pmp.py)
   line_search: 4
 

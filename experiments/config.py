@@ -221,10 +221,10 @@ class RunOptions:
     max_animations: int = 4  # at most this many points get a GIF
 
 
-def _flag(cfg: dict, key: str, default: bool) -> bool:
+def _flag(cfg: dict, key: str, default: bool, name: str | None = None) -> bool:
     value = cfg.get(key, default)
     if not isinstance(value, bool):
-        _fail(key, value, "must be true or false")
+        _fail(name or key, value, "must be true or false")
     return value
 
 
@@ -290,12 +290,12 @@ def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
 class WorstCaseOptions:
     """The ``worstcase`` keys of ``experiments/worstcase.py`` and ``tune.py worst_case=true``."""
 
-    attack: Attack  # the static ascent options (jaxugv.worstcase)
-    restarts: int  # random restarts batched by vmap
-    mc_samples: int  # Monte-Carlo constant draws scored for comparison (seeds 0..n-1)
-    seed: int  # of the random restarts (jaxugv.worstcase.random_starts)
-    init_from_mc: bool  # restart 0 starts from the point's worst Monte-Carlo draw
-    eval_batch: int  # (point, disturbance) pairs per compiled evaluation call
+    attack: Attack = Attack()  # the static ascent options (jaxugv.worstcase)
+    restarts: int = 4  # random restarts batched by vmap
+    mc_samples: int = 64  # Monte-Carlo constant draws scored for comparison (seeds 0..n-1)
+    seed: int = 0  # of the random restarts (jaxugv.worstcase.random_starts)
+    init_from_mc: bool = True  # restart 0 starts from the point's worst Monte-Carlo draw
+    eval_batch: int = 32  # (point, disturbance) pairs per compiled evaluation call
 
 
 def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
@@ -310,7 +310,7 @@ def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
     for key in wc:
         if key not in known:
             _fail(f"worstcase.{key}", wc[key], f"unknown key; expected some of {sorted(known)}")
-    damage = _choice("worstcase.damage", wc.get("damage", "tracking"), DAMAGES)
+    damage = _choice("worstcase.damage", wc.get("damage", Attack().damage), DAMAGES)
     if damage == "min_distance" and study.n_agents < 2:
         _fail("worstcase.damage", damage, f"needs n_agents >= 2 (n_agents = {study.n_agents})")
     if study.disturbance_kind not in ("constant", "per_agent"):
@@ -320,15 +320,20 @@ def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
             "the worst-case study scores the seed's constant draw: expected constant or per_agent",
         )
     weight = wc.get("state_weight")
-    shared = wc.get("shared", True)
+    shared = wc.get("shared", Attack().shared)
     if not isinstance(shared, bool):
         _fail("worstcase.shared", shared, "must be true or false")
+    default = Attack()
     attack = Attack(
-        intervals=_integer("worstcase.intervals", wc.get("intervals", 10), minimum=1),
+        intervals=_integer(
+            "worstcase.intervals", wc.get("intervals", default.intervals), minimum=1
+        ),
         shared=shared,
-        iterations=_integer("worstcase.iterations", wc.get("iterations", 30), minimum=1),
+        iterations=_integer(
+            "worstcase.iterations", wc.get("iterations", default.iterations), minimum=1
+        ),
         learning_rate=_number(
-            "worstcase.learning_rate", wc.get("learning_rate", 0.1), positive=True
+            "worstcase.learning_rate", wc.get("learning_rate", default.learning_rate), positive=True
         ),
         damage=damage,
         state_weight=None
@@ -343,9 +348,17 @@ def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
         )
     return WorstCaseOptions(
         attack=attack,
-        restarts=_integer("worstcase.restarts", wc.get("restarts", 4), minimum=1),
-        mc_samples=_integer("worstcase.mc_samples", wc.get("mc_samples", 64), minimum=1),
-        seed=_integer("worstcase.seed", wc.get("seed", 0), minimum=0),
-        init_from_mc=_flag(wc, "init_from_mc", True),
-        eval_batch=_integer("worstcase.eval_batch", wc.get("eval_batch", 32), minimum=1),
+        restarts=_integer(
+            "worstcase.restarts", wc.get("restarts", WorstCaseOptions.restarts), minimum=1
+        ),
+        mc_samples=_integer(
+            "worstcase.mc_samples", wc.get("mc_samples", WorstCaseOptions.mc_samples), minimum=1
+        ),
+        seed=_integer("worstcase.seed", wc.get("seed", WorstCaseOptions.seed), minimum=0),
+        init_from_mc=_flag(
+            wc, "init_from_mc", WorstCaseOptions.init_from_mc, name="worstcase.init_from_mc"
+        ),
+        eval_batch=_integer(
+            "worstcase.eval_batch", wc.get("eval_batch", WorstCaseOptions.eval_batch), minimum=1
+        ),
     )

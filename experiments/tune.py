@@ -143,6 +143,10 @@ def run(cfg: dict, out_dir: Path) -> dict:
     study, opts = validate_tune(cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if opts.worst_case is not None:  # against the attack (experiments/robust_tuning.py)
+        from experiments import robust_tuning
+
+        return robust_tuning.run(study, opts, out_dir, natural, write_json)
     t_start = time.perf_counter()
     problem, train, heldout, first = build_batches(study, opts)
     w0 = weights_of(first)  # the config's (thesis) weights, shared by every agent
@@ -371,7 +375,8 @@ def main(cfg: DictConfig) -> float:
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     with reported_errors(log, out_dir):
         result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
-    return float(result["objective_final"] or math.nan)
+    final = result["worst_case"]["heldout_final"] if "worst_case" in result else None
+    return float(result.get("objective_final") or final or math.nan)
 
 
 if __name__ == "__main__":

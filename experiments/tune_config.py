@@ -14,12 +14,14 @@ from experiments.config import (
     MAX_SEED,
     ConfigError,
     Study,
+    WorstCaseOptions,
     _fail,
     _flag,
     _integer,
     _number,
     _vector,
     validate,
+    validate_worstcase,
 )
 from jaxugv.gradients import Objective
 
@@ -44,6 +46,7 @@ class TuneOptions:
     grad_check_seeds: int
     grad_check_t_stop: float
     plots: bool
+    worst_case: WorstCaseOptions | None = None  # worst_case=true: tune against the attack
 
     @property
     def mask(self) -> tuple[bool, ...]:
@@ -135,4 +138,5 @@ def validate_tune(cfg: dict) -> tuple[Study, TuneOptions]:
         grad_check_seeds=gc_seeds,
         grad_check_t_stop=gc_t_stop,
         plots=_flag(cfg, "plots", True),
+        worst_case=validate_worstcase(cfg, study) if _flag(cfg, "worst_case", False) else None,
     )

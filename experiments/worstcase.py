@@ -46,7 +46,6 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 
 import hydra  # noqa: E402
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
@@ -132,9 +131,10 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     problem, params, attack = batch.problem, batch.params, opts.attack
     n, nw, T = problem.n_agents, problem.model.nw, problem.n_steps + 1
     L, M, R = len(lanes), opts.mc_samples, opts.restarts
+    t0 = time.perf_counter()
     w_bar = np.broadcast_to(np.asarray(params.w_bar)[lanes], (L, nw))
     seed_w = np.broadcast_to(np.asarray(params.w)[lanes].reshape(L, -1, nw), (L, n, nw))
-    to_w = lambda z: z * w_bar[:, None, None, :]  # [L, S, Na, nw] -> absolute values
+    to_w = lambda z: z * w_bar.reshape(L, *(1,) * (z.ndim - 2), nw)  # [L, ..., nw]: absolute
     mc_z = mc_profiles(opts, n, nw)
     mc = np.broadcast_to(mc_z[None], (L, *mc_z.shape))  # [L, M, Na, nw]
     constants = np.concatenate(
@@ -147,6 +147,7 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         evaluate, params, np.repeat(lanes, S), sequences, opts.eval_batch, n_devices
     )
     per1, tot1, div1 = per1.reshape(L, S, n), tot1.reshape(L, S), div1.reshape(L, S)
+    log.info("%d comparison runs: %.1f s", L * S, time.perf_counter() - t0)
     w_star = wstar.reshape(L, S, T, n, nw)[:, 1]  # the seed's run
 
     z0 = np.asarray(wc.random_starts(opts.seed, R, wc.profile_shape(attack, problem)))
@@ -164,8 +165,9 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         n_devices,
     )
     ascent = jax.tree.map(lambda a: a.reshape(L, R, *a.shape[1:]), ascent)
+    log.info("%d ascents x %d steps: %.1f s", L * R, attack.iterations, time.perf_counter() - t0)
 
-    best = to_w(np.asarray(wc.expand(jnp.moveaxis(ascent.z, 2, 0), T)).transpose(1, 2, 0, 3, 4))
+    best = to_w(np.asarray(wc.expand(ascent.z, T, axis=2)))  # [L, R, T, Na, nw]
     best = np.broadcast_to(best, (L, R, T, n, nw))
     box = w_bar[:, None, None, :]
     replay = np.clip(w_star, -box, box)[:, None]  # [L, 1, T, N, nw]
@@ -174,6 +176,9 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         evaluate, params, np.repeat(lanes, 1 + R), seq2, opts.eval_batch, n_devices
     )
     per2, tot2 = per2.reshape(L, 1 + R, n), tot2.reshape(L, 1 + R)
+    log.info(
+        "%d replays: %.1f s (compile included throughout)", L * (1 + R), time.perf_counter() - t0
+    )
     return {
         "per_undisturbed": per1[:, 0],
         "per_thesis_seed": per1[:, 1],

@@ -38,6 +38,16 @@ def solve(A: Array, B: Array) -> Array:
     return eliminate(A, B) if lapack_may_deadlock() else jnp.linalg.solve(A, B)
 
 
+def solve_linear(A: Array, y: Array) -> Array:
+    """``A^-1 y`` as a function JAX can transpose in ``y`` (the tangent solve of
+    ``lax.custom_root``, transposed by reverse-mode autodiff): :func:`solve`'s dispatch, with
+    :func:`eliminate` applied to the identity (``A^-1`` from ``A`` alone, then a matrix
+    product): eliminating on ``[A | y]`` would divide by entries that depend on ``y``."""
+    if lapack_may_deadlock():
+        return eliminate(A, jnp.eye(A.shape[-1], dtype=A.dtype)) @ y
+    return jnp.linalg.solve(A, y)
+
+
 def eliminate(A: Array, B: Array) -> Array:
     """``X = A^-1 B`` for ``A [n, n]`` and ``B [n]`` or ``[n, k]`` (vmap for batches).
 

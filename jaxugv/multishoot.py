@@ -286,7 +286,7 @@ def implicit_root(
     )  # fmt: skip
 
     def tangent_solve(g, y):
-        return linalg.solve(jax.jacfwd(g)(y), y)
+        return linalg.solve_linear(jax.jacfwd(g)(y), y)
 
     return lax.custom_root(residual, lax.stop_gradient(X_solved), lambda f, x0: x0, tangent_solve)
 

@@ -216,7 +216,7 @@ def implicit_root(
         )
 
     def tangent_solve(g, y):
-        return linalg.solve(jax.jacfwd(g)(y), y)  # safe in sharded CPU programs
+        return linalg.solve_linear(jax.jacfwd(g)(y), y)  # safe in sharded CPU programs
 
     return lax.custom_root(residual, lax.stop_gradient(lam_solved), lambda f, x0: x0, tangent_solve)
 

@@ -90,11 +90,11 @@ def sequence_problem(problem: Problem) -> Problem:
     return problem._replace(disturbance="sequence")
 
 
-def expand(z: Array, n_samples: int) -> Array:
-    """A profile over ``K`` intervals at sample resolution: ``[K, ...] -> [T, ...]``, sample
-    ``k`` taking interval ``floor(k K / T)`` (the ``sequence`` kind's own indexing)."""
-    n_int = z.shape[0]
-    return z[(jnp.arange(n_samples) * n_int) // n_samples]
+def expand(z: Array, n_samples: int, axis: int = 0) -> Array:
+    """A profile over ``K`` intervals (along ``axis``) at sample resolution, ``K -> T``: sample
+    ``k`` takes interval ``floor(k K / T)`` (the ``sequence`` kind's own indexing)."""
+    n_int = jnp.shape(z)[axis]
+    return jnp.take(jnp.asarray(z), (jnp.arange(n_samples) * n_int) // n_samples, axis=axis)
 
 
 def disturbance_of(params: ScenarioParams, z: Array) -> Array:

@@ -88,9 +88,7 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
         params = take_lanes(batch.params, np.array([lane]))
         z = np.asarray(wc.random_starts(12345, 64, wc.profile_shape(attack, problem)))
         w = np.asarray(params.w_bar)[0] * z  # [64, K, 1, nw]
-        seqs = np.broadcast_to(
-            w[:, (np.arange(T) * attack.intervals) // T], (64, T, problem.n_agents, 2)
-        )
+        seqs = np.broadcast_to(wc.expand(w, T, axis=1), (64, T, problem.n_agents, 2))
         evaluate = worstcase._evaluator(problem, attack, 1)
         _, random_damage, diverged, _ = worstcase._pairs(
             evaluate, batch.params, np.full(64, lane), seqs, opts.eval_batch, 1
@@ -191,3 +189,29 @@ def test_outputs_and_resume(grid):
 def test_config_errors_name_the_key(override, key, tmp_path):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         worstcase.run(config(**override), tmp_path)
+
+
+def test_worst_case_tuning_writes_both_players(tmp_path):
+    """``tune.py worst_case=true``: alternating attack and Adam; the defended value of an
+    iteration is the max over the attack's own best profiles (Danskin), held-out attacks are
+    scored before and after, untuned weights stay."""
+    from test_tune import composed
+
+    from experiments import tune
+
+    cfg = composed(
+        "worst_case=true", "iterations=2", "n_agents=2", "t_stop=0.5", "tune=[Q,R,P]",
+        "plots=false", "grad_check=false",
+        *(f"worstcase.{k}={v}" for k, v in ATTACK.items()),
+    )  # fmt: skip
+    result = tune.run(cfg, tmp_path)
+    wc_result = result["worst_case"]
+    for key in ("heldout_initial", "heldout_final", "train_initial", "train_final"):
+        assert math.isfinite(wc_result[key]), key
+    history = wc_result["history"]
+    assert [h["iteration"] for h in history] == [0, 1, 2]
+    for h in history:
+        assert h["defended_damage"] == pytest.approx(h["attack_damage"], rel=1e-10)
+    assert result["weights_final"]["gamma"] == pytest.approx(10.0)
+    assert result["weights_final"]["Q"] != pytest.approx(result["weights_initial"]["Q"])
+    assert (tmp_path / "tuning.json").exists()
