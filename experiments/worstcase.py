@@ -359,9 +359,10 @@ def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) ->
 
 
 def _log_summary(batch: StudyBatch, table: dict, out: dict, wall: float, run_store) -> None:
-    gap = np.abs(out["point_restart"] - out["ascent_damage"])
-    finite = np.isfinite(gap)
-    rel = float(np.max(gap[finite] / np.abs(out["ascent_damage"][finite]))) if finite.any() else 0.0
+    found, replayed = out["ascent_damage"], out["point_restart"]
+    finite = np.isfinite(found) & np.isfinite(replayed)
+    gap = np.abs(replayed[finite] - found[finite]) / np.abs(found[finite])
+    rel = float(np.max(gap)) if finite.any() else 0.0
     log.info(
         "%d distinct points in %.1f s (%d chunk(s), %d resumed); replayed profiles agree with the"
         " ascent's values to %.1e (relative)",

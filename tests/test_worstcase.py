@@ -43,6 +43,10 @@ def config(**overrides):
     return cfg
 
 
+#: the tests of the shared grid run on one xdist worker (``--dist loadgroup``): one fixture
+on_grid = pytest.mark.xdist_group("worstcase_grid")
+
+
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("grid")
@@ -77,6 +81,7 @@ def test_gradient_matches_central_differences():
         assert abs(float(jnp.vdot(g, v)) - float(fd)) <= 1e-5 * abs(float(fd)), (k, fd)
 
 
+@on_grid
 def test_attack_beats_the_best_of_64_random_sequences(grid):
     result, _ = grid
     batch, table = result["batch"], result["table"]
@@ -100,6 +105,7 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
         assert found > table["point_damage_undisturbed"][lane]
 
 
+@on_grid
 def test_bounds_hold_at_every_iterate(grid):
     raw = grid[0]["raw"]
     path, profiles = raw["ascent_path"], raw["profiles"]
@@ -109,6 +115,7 @@ def test_bounds_hold_at_every_iterate(grid):
     assert np.mean(np.abs(path[:, :, -1]) == 1.0) > 0.25
 
 
+@on_grid
 def test_replayed_profile_equals_the_ascent_value(grid):
     raw = grid[0]["raw"]
     finite = np.isfinite(raw["ascent_damage"])
@@ -118,6 +125,7 @@ def test_replayed_profile_equals_the_ascent_value(grid):
     )
 
 
+@on_grid
 def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path):
     result, _ = grid
     again = worstcase.run(config(), tmp_path / "again")["raw"]
@@ -129,6 +137,7 @@ def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path)
         np.testing.assert_allclose(result["raw"][key][lane], value[0], rtol=1e-12, err_msg=key)
 
 
+@on_grid
 def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     result, _ = grid
     table, raw = result["table"], result["raw"]
@@ -149,6 +158,7 @@ def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     assert not any(isinstance(v, float) and math.isnan(v) for r in rows for v in r.values())
 
 
+@on_grid
 def test_game_wstar_replay(grid):
     """Plain NMPC predicts w* = 0 (its replay is the undisturbed run); the game does not."""
     table = grid[0]["table"]
@@ -157,6 +167,7 @@ def test_game_wstar_replay(grid):
     assert table["point_damage_game_wstar"][robust] != table["point_damage_undisturbed"][robust]
 
 
+@on_grid
 def test_outputs_and_resume(grid):
     result, out = grid
     batch = result["batch"]
@@ -182,7 +193,7 @@ def test_outputs_and_resume(grid):
         (dict(worstcase=dict(ATTACK, damage="min_distance"), n_agents=1), "worstcase.damage"),
         (dict(worstcase=dict(ATTACK, restarts=0)), "worstcase.restarts"),
         (dict(worstcase=dict(ATTACK, intervals=1000)), "worstcase.intervals"),
-        (dict(disturbance=dict(kind="piecewise", period=0.1)), "disturbance.kind"),
+        (dict(disturbance=dict(kind="piecewise", period=0.1, tau=1.0)), "disturbance.kind"),
         (dict(worstcase=None), "worstcase"),
     ],
 )
