@@ -108,12 +108,14 @@ def _ascender(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
     return over_devices(jax.vmap(one), n_devices)
 
 
-def _pairs(fn, params, lanes, payload, batch: int, n_devices: int):
-    """``fn`` over (lane, payload) pairs in calls of exactly ``batch`` pairs (rounded up to the
-    device count; the last call padded), so every call of a study has one compiled shape."""
+def _pairs(fn, params, lanes, payload, batch: int, n_devices: int, keep=lambda out: out):
+    """``keep(fn(params of lanes[i], payload(i)))`` over the pairs ``i`` in calls of exactly
+    ``batch`` pairs (rounded up to the device count; the last call padded), so every call of a
+    study has one compiled shape. ``payload(indices)`` builds a call's inputs (host memory stays
+    ``O(batch)``); ``keep`` picks what of a call's outputs is gathered."""
     chunk = -(-batch // n_devices) * n_devices
-    take = lambda idx: (_all_lanes(take_lanes(params, lanes[idx]), len(idx)), payload[idx])
-    outs = map_chunks(lambda args: fn(*args), take, len(lanes), chunk)
+    take = lambda idx: (_all_lanes(take_lanes(params, lanes[idx]), len(idx)), payload(idx))
+    outs = map_chunks(lambda args: keep(fn(*args)), take, len(lanes), chunk)
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
@@ -139,16 +141,27 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     mc = np.broadcast_to(mc_z[None], (L, *mc_z.shape))  # [L, M, Na, nw]
     constants = np.concatenate(
         [np.zeros((L, 1, n, nw)), seed_w[:, None], np.broadcast_to(to_w(mc), (L, M, n, nw))], 1
-    )  # [L, 2 + M, N, nw]: undisturbed, seed, draws
+    )  # [L, 2 + M, N, nw]: undisturbed, the seed's draw, the Monte-Carlo draws
     S = constants.shape[1]
-    sequences = np.broadcast_to(constants[:, :, None], (L, S, T, n, nw)).reshape(L * S, T, n, nw)
+    flat = constants.reshape(L * S, n, nw)
+    held = lambda idx: np.broadcast_to(flat[idx][:, None], (len(idx), T, n, nw))
     evaluate = _evaluator(problem, attack, n_devices)
-    per1, tot1, div1, wstar = _pairs(
-        evaluate, params, np.repeat(lanes, S), sequences, opts.eval_batch, n_devices
-    )
-    per1, tot1, div1 = per1.reshape(L, S, n), tot1.reshape(L, S), div1.reshape(L, S)
+    pairs = np.repeat(lanes, S)
+    first_two = np.arange(L * S).reshape(L, S)[:, :2].ravel()  # their w* is replayed
+    per_a, tot_a, div_a, w_star = _pairs(
+        evaluate, params, pairs[first_two], lambda idx: held(first_two[idx]), opts.eval_batch,
+        n_devices,
+    )  # fmt: skip
+    draws = np.arange(L * S).reshape(L, S)[:, 2:].ravel()
+    per_b, tot_b, div_b = _pairs(
+        evaluate, params, pairs[draws], lambda idx: held(draws[idx]), opts.eval_batch,
+        n_devices, keep=lambda out: out[:3],
+    )  # fmt: skip
+    per1 = np.concatenate([per_a.reshape(L, 2, n), per_b.reshape(L, M, n)], axis=1)
+    tot1 = np.concatenate([tot_a.reshape(L, 2), tot_b.reshape(L, M)], axis=1)
+    div1 = np.concatenate([div_a.reshape(L, 2), div_b.reshape(L, M)], axis=1)
     log.info("%d comparison runs: %.1f s", L * S, time.perf_counter() - t0)
-    w_star = wstar.reshape(L, S, T, n, nw)[:, 1]  # the seed's run
+    w_star = w_star.reshape(L, 2, T, n, nw)[:, 1]  # the seed's run
 
     z0 = np.asarray(wc.random_starts(opts.seed, R, wc.profile_shape(attack, problem)))
     z0 = np.broadcast_to(z0[None], (L, *z0.shape)).copy()
@@ -160,21 +173,28 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         _ascender(problem, attack, n_devices),
         params,
         np.repeat(lanes, R),
-        z0.reshape(L * R, *z0.shape[2:]),
+        lambda idx: z0.reshape(L * R, *z0.shape[2:])[idx],
         L * R,
         n_devices,
     )
     ascent = jax.tree.map(lambda a: a.reshape(L, R, *a.shape[1:]), ascent)
     log.info("%d ascents x %d steps: %.1f s", L * R, attack.iterations, time.perf_counter() - t0)
 
-    best = to_w(np.asarray(wc.expand(ascent.z, T, axis=2)))  # [L, R, T, Na, nw]
-    best = np.broadcast_to(best, (L, R, T, n, nw))
     box = w_bar[:, None, None, :]
-    replay = np.clip(w_star, -box, box)[:, None]  # [L, 1, T, N, nw]
-    seq2 = np.concatenate([replay, best], axis=1).reshape(L * (1 + R), T, n, nw)
-    per2, tot2, div2, _ = _pairs(
-        evaluate, params, np.repeat(lanes, 1 + R), seq2, opts.eval_batch, n_devices
-    )
+    replay = np.clip(w_star, -box, box)  # [L, T, N, nw]: the game's w*, within the bounds
+
+    found = to_w(np.asarray(wc.expand(ascent.z, T, axis=2)))  # [L, R, T, Na, nw]
+
+    def replays(idx):  # pair i: lane i // (1 + R), then the w* replay or restart i % (1 + R) - 1
+        lane, which = np.divmod(idx, 1 + R)
+        best = found[lane, np.maximum(which - 1, 0)]
+        best = np.broadcast_to(best, (len(idx), T, n, nw))
+        return np.where((which == 0)[:, None, None, None], replay[lane], best)
+
+    per2, tot2, _ = _pairs(
+        evaluate, params, np.repeat(lanes, 1 + R), replays, opts.eval_batch, n_devices,
+        keep=lambda out: out[:3],
+    )  # fmt: skip
     per2, tot2 = per2.reshape(L, 1 + R, n), tot2.reshape(L, 1 + R)
     log.info(
         "%d replays: %.1f s (compile included throughout)", L * (1 + R), time.perf_counter() - t0
