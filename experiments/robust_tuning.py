@@ -32,12 +32,15 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
+from experiments import worstcase
 from experiments.build import study_batch
 from experiments.tune_config import HELDOUT_START, TuneOptions
 from jaxugv import worstcase as wc
 from jaxugv.gradients import Weights, weights_of, with_weights
+from jaxugv.study import take_lanes
 
 log = logging.getLogger(__name__)
 
@@ -48,17 +51,21 @@ def _finite(x) -> float | None:
 
 
 def make_players(problem, attack: wc.Attack, optimizer, mask: tuple[bool, ...]):
-    """``(attack_step, defend_step)``, both jitted:
+    """``(attack_step, defend_step)``:
 
-    - ``attack_step(weights, params, z) -> AscentResult``: the inner max from profiles ``z``;
+    - ``attack_step(weights, lanes, z) -> AscentResult``: the inner max from profiles ``z``
+      ``[R, K, Na, nw]``, one (point, restart) pair per restart (``lanes``: the point repeated,
+      :func:`experiments.worstcase.all_lanes`) through the worst-case
+      study's own compiled ascent (:mod:`experiments.worstcase`; the weights are values);
     - ``defend_step(weights, opt_state, params, z) -> (weights', opt_state', value, per
-      restart damages)``: one Adam step on ``max_r D(weights, z_r)`` (untuned fields' gradient
-      zeroed; diverged or non-finite restarts left out of the max).
+      restart damages)``, jitted: one Adam step on ``max_r D(weights, z_r)`` (untuned fields'
+      gradient zeroed; diverged or non-finite restarts left out of the max).
     """
     mask_tree = Weights(*mask)
+    ascender = worstcase.ascender(problem, attack, 1)
 
-    def attack_step(weights, params, z):
-        return wc.ascend(problem, with_weights(params, weights), z, attack)
+    def attack_step(weights, lanes, z):  # lanes: the point once per restart (all_lanes)
+        return ascender(with_weights_batch(lanes, weights), z)
 
     def worst(weights, params, z):
         p = with_weights(params, weights)
@@ -83,7 +90,12 @@ def make_players(problem, attack: wc.Attack, optimizer, mask: tuple[bool, ...]):
         )
         return new, opt_state, value, totals
 
-    return jax.jit(attack_step), jax.jit(defend_step)
+    return attack_step, jax.jit(defend_step)
+
+
+def with_weights_batch(params, weights: Weights):
+    """:func:`jaxugv.gradients.with_weights` on every lane of a batch."""
+    return jax.vmap(lambda p: with_weights(p, weights))(params)
 
 
 def run(study, opts: TuneOptions, out_dir: Path, natural, write_json) -> dict:
@@ -95,6 +107,9 @@ def run(study, opts: TuneOptions, out_dir: Path, natural, write_json) -> dict:
     batch = study_batch(study)
     problem = batch.problem
     params = jax.tree.map(lambda a: jnp.asarray(a)[0], batch.params)  # the disturbance: attacked
+    lanes = worstcase.all_lanes(
+        take_lanes(batch.params, np.zeros(wcopts.restarts, int)), wcopts.restarts
+    )
     w0 = weights_of(params)
     shape = wc.profile_shape(attack, problem)
     z_train = wc.random_starts(wcopts.seed, wcopts.restarts, shape)
@@ -114,7 +129,7 @@ def run(study, opts: TuneOptions, out_dir: Path, natural, write_json) -> dict:
     )
 
     def heldout(weights):
-        res = attack_step(weights, params, z_heldout)
+        res = attack_step(weights, lanes, z_heldout)
         return float(jnp.max(res.damage)), int(jnp.sum(res.diverged))
 
     heldout_initial, heldout_initial_div = heldout(w0)
@@ -124,7 +139,7 @@ def run(study, opts: TuneOptions, out_dir: Path, natural, write_json) -> dict:
     history, rejected = [], []
     for k in range(opts.iterations + 1):
         t0 = time.perf_counter()
-        inner = attack_step(weights, params, z_train)
+        inner = attack_step(weights, lanes, z_train)
         n_div = int(jnp.sum(inner.diverged))
         found = float(jnp.max(inner.damage))
         if n_div and k > 0:  # the attack broke these weights: back, halve the step

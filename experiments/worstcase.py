@@ -87,7 +87,7 @@ def csv_columns(coordinates) -> tuple[str, ...]:
 
 
 # --------------------------------------------------------------------- compiled pieces
-def _all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
+def all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
     """Every field with the lane axis (plain-number fields broadcast), for sharding."""
     return jaxugv.ScenarioParams(
         *(np.full(n, f) if isinstance(f, int | float) else np.asarray(f) for f in params)
@@ -95,26 +95,26 @@ def _all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
 
 
 @lru_cache(maxsize=16)
-def _evaluator(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
+def evaluator(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
     """``(params [E], sequences [E, T, N, nw]) -> evaluate`` of every pair."""
     one = lambda p, seq: wc.evaluate(problem, p, seq, attack)
     return over_devices(jax.vmap(one), n_devices)
 
 
 @lru_cache(maxsize=16)
-def _ascender(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
+def ascender(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
     """``(params [E], z0 [E, K, Na, nw]) -> AscentResult`` of one restart per pair."""
     one = lambda p, z0: jax.tree.map(lambda a: a[0], wc.ascend(problem, p, z0[None], attack))
     return over_devices(jax.vmap(one), n_devices)
 
 
-def _pairs(fn, params, lanes, payload, batch: int, n_devices: int, keep=lambda out: out):
+def pairs(fn, params, lanes, payload, batch: int, n_devices: int, keep=lambda out: out):
     """``keep(fn(params of lanes[i], payload(i)))`` over the pairs ``i`` in calls of exactly
     ``batch`` pairs (rounded up to the device count; the last call padded), so every call of a
     study has one compiled shape. ``payload(indices)`` builds a call's inputs (host memory stays
     ``O(batch)``); ``keep`` picks what of a call's outputs is gathered."""
     chunk = -(-batch // n_devices) * n_devices
-    take = lambda idx: (_all_lanes(take_lanes(params, lanes[idx]), len(idx)), payload(idx))
+    take = lambda idx: (all_lanes(take_lanes(params, lanes[idx]), len(idx)), payload(idx))
     outs = map_chunks(lambda args: keep(fn(*args)), take, len(lanes), chunk)
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
@@ -145,16 +145,16 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     S = constants.shape[1]
     flat = constants.reshape(L * S, n, nw)
     held = lambda idx: np.broadcast_to(flat[idx][:, None], (len(idx), T, n, nw))
-    evaluate = _evaluator(problem, attack, n_devices)
-    pairs = np.repeat(lanes, S)
+    evaluate = evaluator(problem, attack, n_devices)
+    lane_of_pair = np.repeat(lanes, S)
     first_two = np.arange(L * S).reshape(L, S)[:, :2].ravel()  # their w* is replayed
-    per_a, tot_a, div_a, w_star = _pairs(
-        evaluate, params, pairs[first_two], lambda idx: held(first_two[idx]), opts.eval_batch,
-        n_devices,
+    per_a, tot_a, div_a, w_star = pairs(
+        evaluate, params, lane_of_pair[first_two], lambda idx: held(first_two[idx]),
+        opts.eval_batch, n_devices,
     )  # fmt: skip
     draws = np.arange(L * S).reshape(L, S)[:, 2:].ravel()
-    per_b, tot_b, div_b = _pairs(
-        evaluate, params, pairs[draws], lambda idx: held(draws[idx]), opts.eval_batch,
+    per_b, tot_b, div_b = pairs(
+        evaluate, params, lane_of_pair[draws], lambda idx: held(draws[idx]), opts.eval_batch,
         n_devices, keep=lambda out: out[:3],
     )  # fmt: skip
     per1 = np.concatenate([per_a.reshape(L, 2, n), per_b.reshape(L, M, n)], axis=1)
@@ -169,8 +169,8 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     mc_worst = np.argmax(np.where(np.isnan(mc_point), -np.inf, mc_point), axis=1)  # [L]
     if opts.init_from_mc:
         z0[:, 0] = mc[np.arange(L), mc_worst][:, None]  # constant over the intervals
-    ascent = _pairs(  # one call: all (point, restart) pairs of the chunk
-        _ascender(problem, attack, n_devices),
+    ascent = pairs(  # one call: all (point, restart) pairs of the chunk
+        ascender(problem, attack, n_devices),
         params,
         np.repeat(lanes, R),
         lambda idx: z0.reshape(L * R, *z0.shape[2:])[idx],
@@ -191,7 +191,7 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         best = np.broadcast_to(best, (len(idx), T, n, nw))
         return np.where((which == 0)[:, None, None, None], replay[lane], best)
 
-    per2, tot2, _ = _pairs(
+    per2, tot2, _ = pairs(
         evaluate, params, np.repeat(lanes, 1 + R), replays, opts.eval_batch, n_devices,
         keep=lambda out: out[:3],
     )  # fmt: skip

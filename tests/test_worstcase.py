@@ -94,8 +94,8 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
         z = np.asarray(wc.random_starts(12345, 64, wc.profile_shape(attack, problem)))
         w = np.asarray(params.w_bar)[0] * z  # [64, K, 1, nw]
         seqs = np.broadcast_to(wc.expand(w, T, axis=1), (64, T, problem.n_agents, 2))
-        evaluate = worstcase._evaluator(problem, attack, 1)
-        _, random_damage, diverged, _ = worstcase._pairs(
+        evaluate = worstcase.evaluator(problem, attack, 1)
+        _, random_damage, diverged, _ = worstcase.pairs(
             evaluate, batch.params, np.full(64, lane), seqs, opts.eval_batch, 1
         )
         assert not diverged.any()
@@ -202,7 +202,8 @@ def test_config_errors_name_the_key(override, key, tmp_path):
         worstcase.run(config(**override), tmp_path)
 
 
-def test_worst_case_tuning_writes_both_players(tmp_path):
+@on_grid  # the attack shares the grid's compiled ascent (same problem, attack and 3 restarts)
+def test_worst_case_tuning_writes_both_players(grid, tmp_path):
     """``tune.py worst_case=true``: alternating attack and Adam; the defended value of an
     iteration is the max over the attack's own best profiles (Danskin), held-out attacks are
     scored before and after, untuned weights stay."""
@@ -212,7 +213,7 @@ def test_worst_case_tuning_writes_both_players(tmp_path):
 
     cfg = composed(
         "worst_case=true", "iterations=2", "n_agents=2", "t_stop=0.5", "tune=[Q,R,P]",
-        "plots=false", "grad_check=false",
+        "plots=false", "grad_check=false", "solver.line_search=0",
         *(f"worstcase.{k}={v}" for k, v in ATTACK.items()),
     )  # fmt: skip
     result = tune.run(cfg, tmp_path)
