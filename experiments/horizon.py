@@ -55,7 +55,7 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 import hydra  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import (  # noqa: E402
@@ -67,7 +67,7 @@ from experiments.build import (  # noqa: E402
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
 from experiments.run import check_devices, run_study  # noqa: E402
-from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.axes import SPEC_COLUMNS  # noqa: E402
 from jaxugv.formation import formation_references  # noqa: E402
@@ -1191,9 +1191,7 @@ def write_figures(out_dir: Path, res: dict) -> None:
 
 @hydra.main(config_path="../conf", config_name="horizon", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        run_horizon(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    run_job(run_horizon, cfg, log)
 
 
 if __name__ == "__main__":

@@ -19,11 +19,11 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 
 import hydra  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 from experiments import run as run_study  # noqa: E402
 from experiments.config import validate_montecarlo  # noqa: E402
-from experiments.runtime import reported_errors  # noqa: E402
+from experiments.runtime import run_job  # noqa: E402
 from jaxugv import DIVERGED, store  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
 from jaxugv.montecarlo import mc_columns, statistics_table  # noqa: E402
@@ -94,9 +94,7 @@ def write_figures(out_dir: Path, lanes: StudyResults) -> None:
 
 @hydra.main(config_path="../conf", config_name="montecarlo", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    run_job(run, cfg, log)
 
 
 if __name__ == "__main__":

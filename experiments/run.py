@@ -29,13 +29,13 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 import hydra  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
-from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
@@ -286,9 +286,7 @@ def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    result = run_job(run, cfg, log)
     errors = [k for k in result["columns"] if k.startswith("err_")]
     return float(max(sum(abs(r[k]) for k in errors) for r in result["rows"]))  # for sweepers
 

@@ -69,3 +69,14 @@ def reported_errors(log: logging.Logger, out_dir: Path):
             "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
         )
         raise SystemExit(130) from None
+
+
+def run_job(run, cfg, log: logging.Logger):
+    """The body of an entry point's ``@hydra.main``: ``run(plain config, hydra's run
+    directory)`` inside :func:`reported_errors`; returns what ``run`` returns."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    with reported_errors(log, out_dir):
+        return run(OmegaConf.to_container(cfg, resolve=True), out_dir)

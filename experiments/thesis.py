@@ -34,7 +34,7 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 import hydra  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import (  # noqa: E402
@@ -49,7 +49,7 @@ from experiments.config import ConfigError, Study, validate, validate_options  #
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.run import check_devices, run_study  # noqa: E402
-from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.axes import SPEC_COLUMNS  # noqa: E402
 from jaxugv.robust import closed_loop_bracket, model_critical_gammas, refinement_gammas  # noqa: E402
@@ -328,9 +328,7 @@ def _animate(out_dir: Path, model, ts: float, lanes: dict) -> None:
 
 @hydra.main(config_path="../conf", config_name="thesis", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        run_thesis(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    run_job(run_thesis, cfg, log)
 
 
 if __name__ == "__main__":

@@ -40,11 +40,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import point_params, stack_params, study_batch  # noqa: E402
-from experiments.runtime import reported_errors  # noqa: E402
+from experiments.runtime import run_job  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.gradients import (  # noqa: E402
@@ -372,9 +372,7 @@ def _write_figures(out_dir, problem, heldout, w0, w1, history, study, seed: int)
 
 @hydra.main(config_path="../conf", config_name="tune", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        result = run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    result = run_job(run, cfg, log)
     final = result["worst_case"]["heldout_final"] if "worst_case" in result else None
     return float(result.get("objective_final") or final or math.nan)
 

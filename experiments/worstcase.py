@@ -47,7 +47,7 @@ if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is 
 import hydra  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
@@ -58,7 +58,7 @@ from experiments.config import (  # noqa: E402
     validate_worstcase,
 )
 from experiments.run import check_devices, params_digest  # noqa: E402
-from experiments.runtime import enable_compilation_cache, reported_errors  # noqa: E402
+from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv import worstcase as wc  # noqa: E402
 from jaxugv.axes import csv_coordinates  # noqa: E402
@@ -493,9 +493,7 @@ def _damage_vs_gamma(batch: StudyBatch, table: dict):
 
 @hydra.main(config_path="../conf", config_name="worstcase", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    with reported_errors(log, out_dir):
-        run(OmegaConf.to_container(cfg, resolve=True), out_dir)
+    run_job(run, cfg, log)
 
 
 if __name__ == "__main__":
