@@ -13,7 +13,8 @@ Kinds (SPEC §12): ``constant`` one draw shared by all agents (the thesis); ``pe
 constant draw per agent; ``piecewise`` a new ``U(-w_bar, w_bar)`` draw every ``period`` seconds;
 ``gauss_markov`` an Ornstein-Uhlenbeck process of time constant ``tau`` and stationary standard
 deviation ``sigma = w_bar / sqrt(3)`` (the uniform's), clipped to ``[-w_bar, w_bar]``;
-``sequence`` explicit values ``[K, N, nw]`` over ``K`` equal intervals of the run.
+``sequence`` explicit values ``[K, N, nw]`` (or ``[K, 1, nw]``, shared) over ``K`` equal
+intervals of the run: the differentiable input of the worst-case search (:mod:`jaxugv.worstcase`).
 
 Reproducibility: every key is derived from the seed alone,
 ``key(agent) = fold_in(PRNGKey(seed), agent)`` (agent 0 for every agent when ``shared``), then

@@ -217,14 +217,20 @@ def finite_difference_check(
     eps: float = 1e-5,
     directions: int = 3,
     seed: int = 0,
+    value_and_grad=None,
 ) -> dict:
     """Directional derivatives: ``g . v`` against central differences ``(J(w + eps v) -
     J(w - eps v)) / 2 eps`` along ``directions`` random unit vectors ``v`` over every weight.
 
+    ``value_and_grad(w) -> GradientResult`` (default: ``jit`` of :func:`batch_objective_and_grad`
+    on ``params``) gives both the gradient and the values, so the check compiles one function
+    (pass an already compiled one to compile none).
     Returns ``{"rel_err": max over directions of |g.v - fd| / max(|fd|, tiny), "pairs": ...}``.
     """
-    f = jax.jit(lambda w: batch_objective(problem, w, params, objective)[0])
-    g = jax.jit(lambda w: batch_objective_and_grad(problem, w, params, objective).grad)(weights)
+    if value_and_grad is None:
+        value_and_grad = jax.jit(lambda w: batch_objective_and_grad(problem, w, params, objective))
+    g = value_and_grad(weights).grad
+    f = lambda w: value_and_grad(w).value
     flat, unravel = ravel_pytree(weights)
     g_flat, _ = ravel_pytree(g)
     rng = jax.random.PRNGKey(seed)

@@ -65,18 +65,21 @@ def test_implicit_shooting_derivative_equals_unrolled_newton():
         lam, _ = jax.lax.scan(newton, jnp.zeros(3), None, length=12)
         return lam, F(lam)
 
-    lam_u, res = unrolled(*x)
+    lam_u, res = jax.jit(unrolled)(*x)
     assert float(jnp.max(jnp.abs(res))) < 1e-9  # fully converged
-    np.testing.assert_allclose(implicit(*x), lam_u, rtol=1e-10, atol=1e-8)
-    for argnum in (0, 1):
-        a = jax.jacrev(implicit, argnums=argnum)(*x)  # reverse mode, as in the closed loop
-        b = jax.jacfwd(lambda *y: unrolled(*y)[0], argnums=argnum)(*x)
+    np.testing.assert_allclose(jax.jit(implicit)(*x), lam_u, rtol=1e-10, atol=1e-8)
+    for argnum in (0, 1):  # jitted: one compile each, instead of op-by-op dispatch
+        a = jax.jit(jax.jacrev(implicit, argnums=argnum))(*x)  # reverse mode, as in the loop
+        b = jax.jit(jax.jacfwd(lambda *y: unrolled(*y)[0], argnums=argnum))(*x)
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(b))))
 
 
-def test_closed_loop_gradient_matches_central_differences(start):
-    params = stack([GOOD_1, GOOD_2])
-    check = G.finite_difference_check(PROBLEM, start, params, OBJECTIVE, eps=1e-5, directions=3)
+def test_closed_loop_gradient_matches_central_differences(grad_fn, start):
+    params = stack([GOOD_1, GOOD_2, GOOD_2])  # the shape of the other tests: no new compile
+    check = G.finite_difference_check(
+        PROBLEM, start, params, OBJECTIVE, eps=1e-5, directions=3,
+        value_and_grad=lambda w: grad_fn(w, params),
+    )  # fmt: skip
     assert check["rel_err"] < 1e-4, check["pairs"]
     assert all(abs(g) > 1e-3 for g, _ in check["pairs"])  # not a trivially zero gradient
 
