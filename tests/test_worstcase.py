@@ -3,7 +3,8 @@
 One small study (2 agents, 0.5 s, K = 4 intervals, 3 restarts x 6 steps, 8 Monte-Carlo draws)
 over ``scenario x w_scale``: ``w_scale = 1e9`` makes every disturbance blow the plant up (the lane
 that diverges under attack), in the same batch as the ordinary lanes. Every run shares the two
-compiled shapes (chunk_size 1: one point per chunk), so the solo run and the reruns only compute.
+compiled shapes (chunk_size 1: one point per chunk), so the solo run and the reruns only compute
+(``--dist loadfile`` keeps a file's tests, hence its module fixtures, on one xdist worker).
 """
 
 import math
@@ -43,10 +44,6 @@ def config(**overrides):
     return cfg
 
 
-#: the tests of the shared grid run on one xdist worker (``--dist loadgroup``): one fixture
-on_grid = pytest.mark.xdist_group("worstcase_grid")
-
-
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("grid")
@@ -81,7 +78,6 @@ def test_gradient_matches_central_differences():
         assert abs(float(jnp.vdot(g, v)) - float(fd)) <= 1e-5 * abs(float(fd)), (k, fd)
 
 
-@on_grid
 def test_attack_beats_the_best_of_64_random_sequences(grid):
     result, _ = grid
     batch, table = result["batch"], result["table"]
@@ -96,7 +92,7 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
         seqs = np.broadcast_to(wc.expand(w, T, axis=1), (64, T, problem.n_agents, 2))
         evaluate = worstcase.evaluator(problem, attack, 1)
         _, random_damage, diverged, _ = worstcase.pairs(
-            evaluate, batch.params, np.full(64, lane), seqs, opts.eval_batch, 1
+            evaluate, batch.params, np.full(64, lane), lambda idx: seqs[idx], opts.eval_batch, 1
         )
         assert not diverged.any()
         found = table["point_damage_worst"][lane]
@@ -105,7 +101,6 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
         assert found > table["point_damage_undisturbed"][lane]
 
 
-@on_grid
 def test_bounds_hold_at_every_iterate(grid):
     raw = grid[0]["raw"]
     path, profiles = raw["ascent_path"], raw["profiles"]
@@ -115,7 +110,6 @@ def test_bounds_hold_at_every_iterate(grid):
     assert np.mean(np.abs(path[:, :, -1]) == 1.0) > 0.25
 
 
-@on_grid
 def test_replayed_profile_equals_the_ascent_value(grid):
     raw = grid[0]["raw"]
     finite = np.isfinite(raw["ascent_damage"])
@@ -125,7 +119,6 @@ def test_replayed_profile_equals_the_ascent_value(grid):
     )
 
 
-@on_grid
 def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path):
     result, _ = grid
     again = worstcase.run(config(), tmp_path / "again")["raw"]
@@ -137,7 +130,6 @@ def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path)
         np.testing.assert_allclose(result["raw"][key][lane], value[0], rtol=1e-12, err_msg=key)
 
 
-@on_grid
 def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     result, _ = grid
     table, raw = result["table"], result["raw"]
@@ -158,7 +150,6 @@ def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     assert not any(isinstance(v, float) and math.isnan(v) for r in rows for v in r.values())
 
 
-@on_grid
 def test_game_wstar_replay(grid):
     """Plain NMPC predicts w* = 0 (its replay is the undisturbed run); the game does not."""
     table = grid[0]["table"]
@@ -167,7 +158,6 @@ def test_game_wstar_replay(grid):
     assert table["point_damage_game_wstar"][robust] != table["point_damage_undisturbed"][robust]
 
 
-@on_grid
 def test_outputs_and_resume(grid):
     result, out = grid
     batch = result["batch"]
@@ -202,9 +192,9 @@ def test_config_errors_name_the_key(override, key, tmp_path):
         worstcase.run(config(**override), tmp_path)
 
 
-@on_grid  # the attack shares the grid's compiled ascent (same problem, attack and 3 restarts)
 def test_worst_case_tuning_writes_both_players(grid, tmp_path):
-    """``tune.py worst_case=true``: alternating attack and Adam; the defended value of an
+    """(After the grid: its attack shares the grid's compiled ascent, same problem and attack.)
+    ``tune.py worst_case=true``: alternating attack and Adam; the defended value of an
     iteration is the max over the attack's own best profiles (Danskin), held-out attacks are
     scored before and after, untuned weights stay."""
     from test_tune import composed
