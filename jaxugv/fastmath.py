@@ -63,24 +63,29 @@ def sincos(x: Array) -> tuple[Array, Array]:
 
 
 @jax.custom_jvp
-def sin(x: Array) -> Array:
-    """``sin x`` (see module docstring)."""
+def _sin(x: Array) -> Array:
     return sincos(x)[0]
 
 
 @jax.custom_jvp
-def cos(x: Array) -> Array:
-    """``cos x`` (see module docstring)."""
+def _cos(x: Array) -> Array:
     return sincos(x)[1]
 
 
-@sin.defjvp
+#: ``sin x`` and ``cos x`` (see module docstring) behind a ``jit`` boundary: traced once per
+#: argument signature and reused, where a bare ``custom_jvp`` is re-traced at every call and
+#: again by every batching rule it passes through (a closed loop calls them hundreds of times).
+sin = jax.jit(_sin)
+cos = jax.jit(_cos)
+
+
+@_sin.defjvp
 def _sin_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return sin(x), cos(x) * dx
 
 
-@cos.defjvp
+@_cos.defjvp
 def _cos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return cos(x), -sin(x) * dx

@@ -130,6 +130,13 @@ def _full_residual(X, *, s0, r, d, cp, segments, horizon_steps, model, field) ->
     return _residual(Z0, jax.vmap(flow)(Z0), r, cp)
 
 
+#: :func:`_full_residual` behind a ``jit`` boundary, traced once per signature and reused by
+#: every call site of a solve (see ``jaxugv.pmp._traced_residual``).
+_traced_full_residual = jax.jit(
+    _full_residual, static_argnames=("segments", "horizon_steps", "model")
+)
+
+
 def _jacobian(Z_end: Array, J: Array, r: Array, cp: ControllerParams) -> Array:
     """Dense ``dG/dX`` from the segment Jacobians (rows as ``G``, columns as ``X``)."""
     M, n2, _ = J.shape
@@ -209,7 +216,7 @@ def solve_multiple_shooting(
         )  # fmt: skip
     kw = dict(horizon_steps=horizon_steps, model=model, field=field)
 
-    residual = partial(_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
+    residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
 
     def costates(X):
         return jnp.concatenate([X[:nx], _unpack(X, s0, segments)[1:, nx:].ravel()])
@@ -281,7 +288,7 @@ def implicit_root(
     """
 
     residual = partial(
-        _full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments,
+        _traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments,
         horizon_steps=horizon_steps, model=model, field=field,
     )  # fmt: skip
 

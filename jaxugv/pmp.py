@@ -190,6 +190,13 @@ def shooting_residual(
     return zT[nx:] - jax.grad(terminal_cost)(zT[:nx], r, cp.P)
 
 
+#: :func:`shooting_residual` behind a ``jit`` boundary: a solve evaluates ``F`` at several places
+#: (first guess, Broyden, Newton's Jacobian and step, line search); JAX traces a jitted function
+#: once per argument signature and reuses the jaxpr, so the RK4 horizon is traced once per solve
+#: instead of once per call site (tracing time; XLA inlines the calls, the program is unchanged).
+_traced_residual = jax.jit(shooting_residual, static_argnames=("horizon_steps", "model"))
+
+
 def implicit_root(
     lam_solved: Array,
     s0: Array,
@@ -211,7 +218,7 @@ def implicit_root(
     """
 
     def residual(lam):
-        return shooting_residual(
+        return _traced_residual(
             lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
         )
 
@@ -277,7 +284,7 @@ def solve_shooting(
     """
 
     def residual(lam):
-        return shooting_residual(
+        return _traced_residual(
             lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
         )
 
