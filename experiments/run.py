@@ -37,7 +37,7 @@ from experiments.config import ConfigError, validate, validate_options  # noqa: 
 from experiments.results import write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
-from jaxugv import store  # noqa: E402
+from jaxugv import memory, store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
@@ -106,6 +106,13 @@ def run_study(
     n_devices = jax.local_device_count() if opts.devices is None else opts.devices
     options = MetricOptions(safety_radius=study.safety_radius)
     chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, n_devices)
+    try:  # before anything compiles: a study whose chunk cannot fit is refused, not crashed
+        memory.check(
+            batch.problem, chunk, n_devices, metrics_only=metrics_only,
+            record_every=opts.record_every,
+        )  # fmt: skip
+    except MemoryError as err:
+        raise ConfigError(str(err)) from None
     run_store = store.RunStore(
         out_dir,
         _manifest(batch, options, chunk),

@@ -52,6 +52,7 @@ from omegaconf import DictConfig  # noqa: E402
 import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import (  # noqa: E402
+    ConfigError,
     WorstCaseOptions,
     validate,
     validate_options,
@@ -59,7 +60,7 @@ from experiments.config import (  # noqa: E402
 )
 from experiments.run import check_devices, params_digest  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
-from jaxugv import store  # noqa: E402
+from jaxugv import memory, store  # noqa: E402
 from jaxugv import worstcase as wc  # noqa: E402
 from jaxugv.axes import csv_coordinates  # noqa: E402
 from jaxugv.disturbance import constant_draw  # noqa: E402
@@ -302,6 +303,10 @@ def run(cfg: dict, out_dir: Path) -> dict:
     n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
     n_lanes = len(batch.first)
     chunk = store.chunk_lanes(n_lanes, run_opts.chunk_size)
+    try:  # the largest call: the comparisons' pairs or the chunk's (point, restart) pairs
+        memory.check(batch.problem, max(opts.eval_batch, chunk * opts.restarts), n_devices)
+    except MemoryError as err:
+        raise ConfigError(str(err)) from None
     run_store = store.RunStore(out_dir, _manifest(batch, opts, chunk), resume=run_opts.resume)
     attack = opts.attack
     log.info(
