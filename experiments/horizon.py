@@ -66,7 +66,7 @@ from experiments.build import (  # noqa: E402
     stack_params,
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
-from experiments.run import check_devices, run_study  # noqa: E402
+from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.axes import SPEC_COLUMNS  # noqa: E402
@@ -82,8 +82,6 @@ from jaxugv.robust import (  # noqa: E402
 from jaxugv.study import device_count  # noqa: E402
 
 log = logging.getLogger(__name__)
-logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
-STUDIES = "studies"  # subdirectory of the run dir: one results store per compiled call
 COLUMNS = SPEC_COLUMNS + ("Tp",)  # coordinate columns of every call
 PLAYERS = ("unbounded", "bounded")
 LEADING = ("part", "call", "player", "Tp", "horizon_steps", "segments")  # horizon.csv

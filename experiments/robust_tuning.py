@@ -26,7 +26,6 @@ to the last ones without, and the learning rate is halved (as ``backtrack`` does
 from __future__ import annotations
 
 import logging
-import math
 import time
 from pathlib import Path
 
@@ -37,17 +36,13 @@ import optax
 
 from experiments import worstcase
 from experiments.build import study_batch
+from experiments.tune import _finite, natural, write_json
 from experiments.tune_config import HELDOUT_START, TuneOptions
 from jaxugv import worstcase as wc
 from jaxugv.gradients import Weights, weights_of, with_weights
 from jaxugv.study import take_lanes
 
 log = logging.getLogger(__name__)
-
-
-def _finite(x) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def make_players(problem, attack: wc.Attack, optimizer, mask: tuple[bool, ...]):
@@ -98,9 +93,9 @@ def with_weights_batch(params, weights: Weights):
     return jax.vmap(lambda p: with_weights(p, weights))(params)
 
 
-def run(study, opts: TuneOptions, out_dir: Path, natural, write_json) -> dict:
+def run(study, opts: TuneOptions, out_dir: Path) -> dict:
     """Alternate the attack and Adam on the weights; write ``tuning.json`` (see the module
-    docstring). ``natural`` and ``write_json`` are :mod:`experiments.tune`'s."""
+    docstring)."""
     wcopts = opts.worst_case
     attack = wcopts.attack
     t_start = time.perf_counter()

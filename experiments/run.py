@@ -43,8 +43,8 @@ from jaxugv.progress import Progress  # noqa: E402
 from jaxugv.study import run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
-logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no TPU probe noise
 MAX_LOGGED_ROWS = 60
+STUDIES = "studies"  # sub-directory of a run dir: one results store per compiled call
 
 
 def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:

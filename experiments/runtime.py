@@ -19,6 +19,9 @@ import logging
 import os
 from pathlib import Path
 
+# every entry point imports this module first: no TPU-probe noise in their logs
+logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+
 HOST_FLAG = "--xla_force_host_platform_device_count"
 
 

@@ -48,7 +48,7 @@ from experiments.build import (  # noqa: E402
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
-from experiments.run import check_devices, run_study  # noqa: E402
+from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.axes import SPEC_COLUMNS  # noqa: E402
@@ -56,8 +56,6 @@ from jaxugv.robust import closed_loop_bracket, model_critical_gammas, refinement
 from jaxugv.rollout import reformation_tolerance_met, restart_params  # noqa: E402
 
 log = logging.getLogger(__name__)
-logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
-STUDIES = "studies"  # subdirectory of the run dir: one results store per compiled call
 
 
 @dataclasses.dataclass

@@ -59,7 +59,6 @@ from jaxugv.gradients import (  # noqa: E402
 from jaxugv.study import take_lanes  # noqa: E402
 
 log = logging.getLogger(__name__)
-logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
 
 
 def make_step(problem, objective: Objective, optimizer, mask: tuple[bool, ...]):
@@ -146,7 +145,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     if opts.worst_case is not None:  # against the attack (experiments/robust_tuning.py)
         from experiments import robust_tuning
 
-        return robust_tuning.run(study, opts, out_dir, natural, write_json)
+        return robust_tuning.run(study, opts, out_dir)
     t_start = time.perf_counter()
     problem, train, heldout, first = build_batches(study, opts)
     w0 = weights_of(first)  # the config's (thesis) weights, shared by every agent

@@ -67,7 +67,6 @@ from jaxugv.disturbance import constant_draw  # noqa: E402
 from jaxugv.study import map_chunks, over_devices, take_lanes  # noqa: E402
 
 log = logging.getLogger(__name__)
-logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
 
 #: The disturbances every point is scored under, besides the Monte-Carlo draws and the attack.
 REFERENCES = ("undisturbed", "thesis_seed", "game_wstar")
@@ -120,6 +119,13 @@ def pairs(fn, params, lanes, payload, batch: int, n_devices: int, keep=lambda ou
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
+def lane_bounds(batch: StudyBatch) -> np.ndarray:
+    """``w_bar [L, nw]`` of every distinct lane (the study's bound times its ``w_scale``)."""
+    return np.broadcast_to(
+        np.asarray(batch.params.w_bar), (len(batch.first), batch.problem.model.nw)
+    )
+
+
 def mc_profiles(opts: WorstCaseOptions, n_agents: int, nw: int) -> np.ndarray:
     """Normalised Monte-Carlo constant draws ``[M, Na, nw]`` (``w = w_bar * z``): seeds
     ``0..M-1`` of the thesis draw (shared) or of the per-agent draw."""
@@ -135,7 +141,7 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     n, nw, T = problem.n_agents, problem.model.nw, problem.n_steps + 1
     L, M, R = len(lanes), opts.mc_samples, opts.restarts
     t0 = time.perf_counter()
-    w_bar = np.broadcast_to(np.asarray(params.w_bar)[lanes], (L, nw))
+    w_bar = lane_bounds(batch)[lanes]
     seed_w = np.broadcast_to(np.asarray(params.w)[lanes].reshape(L, -1, nw), (L, n, nw))
     to_w = lambda z: z * w_bar.reshape(L, *(1,) * (z.ndim - 2), nw)  # [L, ..., nw]: absolute
     mc_z = mc_profiles(opts, n, nw)
@@ -363,10 +369,7 @@ def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) ->
     """``worst_disturbance.npz``: per point the worst profile ``w [P, K, Na, nw]`` (absolute),
     every restart's ``[P, R, K, Na, nw]``, the ascent histories, the interval start times."""
     lanes = batch.inverse
-    w_bar = np.broadcast_to(
-        np.asarray(batch.params.w_bar), (len(batch.first), batch.problem.model.nw)
-    )
-    scale = w_bar[:, None, None, None, :]
+    scale = lane_bounds(batch)[:, None, None, None, :]
     profiles = out["profiles"] * scale  # [L, R, K, Na, nw]
     worst = profiles[np.arange(len(profiles)), table["worst_restart"]]
     K = profiles.shape[2]
@@ -425,7 +428,7 @@ def _write_figures(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> 
 
     study, model = batch.study, batch.problem.model
     lanes = batch.first
-    w_bar = np.broadcast_to(np.asarray(batch.params.w_bar), (len(lanes), model.nw))
+    w_bar = lane_bounds(batch)
     K = out["profiles"].shape[2]
     T = batch.problem.n_steps + 1
     edges = np.arange(K + 1) * T / K * study.Ts

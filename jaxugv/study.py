@@ -82,8 +82,6 @@ def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable
     is_spec = lambda x: isinstance(x, P)
     shardings = jax.tree.map(lambda spec: NamedSharding(mesh, spec), in_specs, is_leaf=is_spec)
     run = jax.jit(sharded)
-    if isinstance(in_specs, P):
-        return lambda *args: run(*jax.device_put(args, NamedSharding(mesh, in_specs)))
     return lambda *args: run(*jax.device_put(args, shardings))
 
 

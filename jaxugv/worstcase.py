@@ -116,6 +116,7 @@ def damage(
     """``(per-agent damage [N], point damage [], diverged [])`` of one scenario whose plant
     disturbance is ``sequence [K, Na, nw]`` (absolute values; see the module docstring); with
     ``record`` also the game's ``w* [T, N, nw]`` of every sample."""
+    validate_attack(attack, problem.n_agents)
     model = problem.model
     W = model.Q if attack.state_weight is None else attack.state_weight
     n = problem.n_agents
