@@ -149,6 +149,9 @@ def make_problem(study: Study) -> jaxugv.Problem:
         formation_shape=study.formation_shape,
         disturbance=study.disturbance_kind,
         disturbance_shared=study.disturbance_shared,
+        max_neighbors=study.max_neighbors,
+        cell_capacity=study.cell_capacity,
+        neighbor_radius=study.safety_radius,
     )
 
 

@@ -22,7 +22,7 @@ from jaxugv.axes import MAX_SEED, SCENARIOS, ConfigError
 from jaxugv.disturbance import KINDS as DISTURBANCE_KINDS
 from jaxugv.formation import SHAPES
 from jaxugv.model import get_model, model_names
-from jaxugv.rollout import WARM_STARTS
+from jaxugv.rollout import WARM_STARTS, Problem
 from jaxugv.topology import TOPOLOGIES
 from jaxugv.worstcase import DAMAGES, Attack
 
@@ -60,6 +60,8 @@ class Study:
     disturbance_shared: bool = True
     segments: int = 1
     continuation: int | None = None
+    max_neighbors: int | None = None  # topology_max_neighbors (None: all pairs)
+    cell_capacity: int = Problem._field_defaults["cell_capacity"]  # topology_cell_capacity
 
     def values(self, key: str) -> tuple:
         """The values of axis ``key``."""
@@ -175,6 +177,9 @@ def validate(cfg: dict) -> Study:
     continuation = solver.get("continuation")
     if continuation is not None:
         continuation = _integer("solver.continuation", continuation, minimum=1)
+    max_neighbors = cfg.get("topology_max_neighbors")
+    if max_neighbors is not None:
+        max_neighbors = _integer("topology_max_neighbors", max_neighbors, minimum=1)
     return Study(
         model=name,
         axes=axes,
@@ -202,6 +207,12 @@ def validate(cfg: dict) -> Study:
         formation_shape=_choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
         disturbance_kind=kind,
         disturbance_shared=shared,
+        max_neighbors=max_neighbors,
+        cell_capacity=_integer(
+            "topology_cell_capacity",
+            cfg.get("topology_cell_capacity", Problem._field_defaults["cell_capacity"]),
+            minimum=1,
+        ),
     )
 
 

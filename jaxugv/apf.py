@@ -38,7 +38,12 @@ class ApfParams(NamedTuple):
 
 def repulsive_forces(p: Array, links: Array, apf: ApfParams) -> Array:
     """Total APF force on every agent, ``p [N, 2]``, ``links [N, N]`` (0/1) -> ``[N, 2]``."""
-    diff, d = pairwise(p)
+    return neighbor_forces(*pairwise(p), links, apf)
+
+
+def neighbor_forces(diff: Array, d: Array, links: Array, apf: ApfParams) -> Array:
+    """``sum_j F_ij`` over the neighbours ``j`` of every agent: ``diff [N, K, 2] = p_i - p_j``,
+    ``d [N, K]``, ``links [N, K]`` (0/1; ``K = N`` all pairs, or neighbour lists) -> ``[N, 2]``."""
     active = (links > 0) & (d < apf.radius) & (d > 0.0)
     scale = jnp.where(active, apf.intensity * jnp.exp(-d) / jnp.where(active, d, 1.0), 0.0)
     return jnp.sum(scale[..., None] * diff, axis=1)
@@ -47,7 +52,7 @@ def repulsive_forces(p: Array, links: Array, apf: ApfParams) -> Array:
 class RepulsiveField(NamedTuple):
     """Neighbours seen by one agent for the ``cost`` placement, held over the horizon."""
 
-    points: Array  # [K, 2] neighbour positions at t_k
+    points: Array  # [K, 2] neighbour positions at t_k (K = N, or the neighbour list's length)
     mask: Array  # [K] 1 where linked (0 for the agent itself and unlinked agents)
     apf: ApfParams
 

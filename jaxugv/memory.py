@@ -7,7 +7,9 @@ lanes of a :class:`jaxugv.Problem`, from the arrays the closed loop cannot avoid
   ``p_i - p_j`` of all pairs (``jaxugv.geometry.pairwise``, for the APF, the radius topology and
   the ``min_distance`` metric), ``[lanes, N, N, 2]`` float64 plus an ``[N, N]`` mask:
   ``17 N^2`` bytes a lane (XLA's own failed allocation for ``N = 100,000`` was
-  170,044,403,528 bytes, ``17.0 N^2``);
+  170,044,403,528 bytes, ``17.0 N^2``); with ``Problem.max_neighbors`` the neighbour lists of
+  :mod:`jaxugv.neighbors` instead: ``M = 9 cell_capacity`` candidates an agent, their
+  ``[N, M, 2]`` differences, ``[N, M]`` distances and mask, ``25 N M`` bytes a lane;
 - **recorded trajectories** (``metrics_only=False``): every field of :class:`jaxugv.Trajectory`
   for ``ceil(T / record_every)`` samples, in float64.
 
@@ -25,6 +27,7 @@ import jax
 from jaxugv.rollout import Problem
 
 PAIR_BYTES = 17  # [N, N, 2] float64 differences + [N, N] bool mask, per pair (see above)
+CANDIDATE_BYTES = 25  # [N, M, 2] + [N, M] float64 + [N, M] bool, per candidate slot
 
 
 def trajectory_floats(problem: Problem) -> int:
@@ -39,7 +42,12 @@ def chunk_bytes(
 ) -> int:
     """Lower bound on the bytes one device holds for ``lanes`` lanes (module docstring)."""
     n = problem.n_agents
-    pairwise = PAIR_BYTES * n * n if n > 1 else 0
+    if n == 1:
+        pairwise = 0
+    elif problem.max_neighbors is None:
+        pairwise = PAIR_BYTES * n * n
+    else:
+        pairwise = CANDIDATE_BYTES * n * 9 * problem.cell_capacity
     recorded = 0
     if not metrics_only:
         samples = math.ceil((problem.n_steps + 1) / record_every)
@@ -89,14 +97,21 @@ def check(
     total = need * (n_devices if cpu else 1)  # CPU devices share the host's memory
     have = available_bytes() if available is None else available
     if have is not None and total > have:
+        dense = problem.max_neighbors is None
+        geometry = (
+            f"{PAIR_BYTES} N^2 bytes of pairwise geometry"
+            if dense
+            else f"{CANDIDATE_BYTES} N x 9 cell_capacity bytes of neighbour lists"
+        )
         where = "the host" if cpu else "one device"
         raise MemoryError(
             f"study too large: n_agents = {problem.n_agents}, chunk_size = {chunk} lanes"
             f" ({per_device} per device) need at least {gib(total)} on {where}"
-            f" ({PAIR_BYTES} N^2 bytes of pairwise geometry a lane"
+            f" ({geometry} a lane"
             + ("" if metrics_only else ", plus the recorded trajectories")
             + f"), {gib(have)} available; lower chunk_size"
             + (" or record fewer samples (record_every, plots=false)" if not metrics_only else "")
-            + " or n_agents"
+            + (" or n_agents" if dense else " or topology_cell_capacity or n_agents")
+            + (", or set topology_max_neighbors (neighbour lists, O(N) memory)" if dense else "")
         )
     return total

@@ -25,7 +25,12 @@ of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fol
   stuck agent and the start of its saturated tail;
 - ``failure``: why, the same for every agent of the scenario (``jaxugv.FAILURE_NAMES``:
   ``costate_escape``, ``not_converged``, ``plant``, ``saturated_game``, ``saturation``;
-  ``none`` when it did not diverge; a code here, its name in ``metrics.csv``).
+  ``none`` when it did not diverge; a code here, its name in ``metrics.csv``);
+- ``neighbor_overflow``: samples at which the agent's neighbour search was incomplete (a cell
+  held more than ``Problem.cell_capacity`` agents: its APF force and ``min_distance`` may miss
+  an agent; always 0 with the dense geometry). With ``Problem.max_neighbors`` the closest
+  approach is searched within the search radius (:func:`jaxugv.rollout.search_radius`):
+  ``min_distance = inf`` says no agent came that close.
 
 The fold sees the samples it is given: :func:`summarise` of a trajectory recorded every ``k``
 samples counts tails and times in recorded samples (use ``k = 1`` for the metrics, as the
@@ -66,6 +71,7 @@ OTHER_METRICS = (
     "failed_agent",
     "failed_at",
     "failure",
+    "neighbor_overflow",
 )
 
 
@@ -95,6 +101,7 @@ class RunningMetrics(NamedTuple):
     failed_k: Array  # [] sample at which the scenario diverged (-1: never)
     failed_agent: Array  # [] the agent that made it diverge (-1: none)
     failure: Array  # [] why (a jaxugv.FAILURE_NAMES code, 0: none)
+    overflow_samples: Array  # samples whose neighbour search missed agents (limited geometry)
 
 
 def trapezoid_unit(y: Array, axis: int = 0) -> Array:
@@ -132,6 +139,7 @@ def init(n_agents: int, nu: int = 2, nx: int = 3, dtype=jnp.float64) -> RunningM
         failed_k=jnp.int32(-1),
         failed_agent=jnp.int32(-1),
         failure=jnp.int32(0),
+        overflow_samples=zi,
     )
 
 
@@ -152,7 +160,10 @@ def update(
     """Fold one sample's log (:class:`jaxugv.Trajectory` fields ``[N, ...]``, no time axis) of a
     run of ``n_samples`` samples into the carry."""
     p = model.position(log.s)
-    others = distances_to_others(p)  # [N, N]
+    nearest = log.nearest  # the neighbour-limited loop logs its own (None: dense)
+    overflow = log.overflow
+    if nearest is None:
+        nearest = jnp.min(distances_to_others(p), axis=-1)  # of [N, N]
     d_master = distance_to(p, 0)  # [N]
     abs_u = jnp.abs(log.u[:, model.consumption_control])
     saturated = jnp.abs(log.u) >= u_max * (1.0 - 1e-9)
@@ -166,8 +177,8 @@ def update(
         abs_u_sum=m.abs_u_sum + abs_u,
         abs_u_first=jnp.where(m.count == 0, abs_u, m.abs_u_first),
         abs_u_last=abs_u,
-        min_distance=jnp.minimum(m.min_distance, jnp.min(others, axis=-1)),
-        close_samples=m.close_samples + jnp.any(others < options.safety_radius, axis=-1),
+        min_distance=jnp.minimum(m.min_distance, nearest),
+        close_samples=m.close_samples + (nearest < options.safety_radius),
         master_max=jnp.maximum(m.master_max, d_master),
         master_min=jnp.minimum(m.master_min, d_master),
         iters_max=jnp.maximum(m.iters_max, log.iterations),
@@ -180,6 +191,7 @@ def update(
         failed_k=jnp.where(first_failure, m.count, m.failed_k),
         failed_agent=jnp.where(first_failure, jnp.argmax(failed), m.failed_agent).astype(jnp.int32),
         failure=jnp.where(first_failure, cause[jnp.argmax(failed)], m.failure).astype(jnp.int32),
+        overflow_samples=m.overflow_samples + (0 if overflow is None else overflow),
     )
 
 
@@ -226,6 +238,7 @@ def finalize(
         "failed_agent": per_lane(failed_agent),
         "failed_at": per_lane(jnp.where(failed_k >= 0, failed_k * params.ts, -1.0)),
         "failure": per_lane(failure),
+        "neighbor_overflow": m.overflow_samples,
         "status": jnp.where(stuck, DIVERGED, m.status_max),
     }
 

@@ -29,10 +29,13 @@ from jax.ad_checkpoint import checkpoint_name
 
 from jaxugv import disturbance as dist
 from jaxugv import multishoot as ms
+from jaxugv import neighbors as nb
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
-from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, repulsive_forces
+from jaxugv.apf import PLACEMENTS, ApfParams, RepulsiveField, neighbor_forces
 from jaxugv.dynamics import THESIS, rk4_step
 from jaxugv.formation import SHAPES, formation_references
+from jaxugv.geometry import pairwise
+from jaxugv.metrics import MetricOptions
 from jaxugv.model import Model
 from jaxugv.pmp import (
     ControllerParams,
@@ -41,7 +44,7 @@ from jaxugv.pmp import (
     saddle_point,
     solve_shooting,
 )
-from jaxugv.topology import TOPOLOGIES, radius_adjacency, star_adjacency
+from jaxugv.topology import TOPOLOGIES, radius_adjacency, radius_links, star_adjacency, star_links
 
 SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
 
@@ -68,6 +71,10 @@ class Problem(NamedTuple):
     disturbance_shared: bool = True  # piecewise / gauss_markov: one draw for all agents
     segments: int = 1  # multiple shooting (jaxugv.multishoot, SPEC §11): M segments; 1 = single
     continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
+    # neighbour-limited geometry (jaxugv.neighbors): None = all N^2 pairs (the thesis' way)
+    max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
+    cell_capacity: int = 32  # agents per cell of the neighbour search (more are counted)
+    neighbor_radius: float = MetricOptions().safety_radius  # least search radius (min_distance)
 
 
 class ScenarioParams(NamedTuple):
@@ -111,6 +118,9 @@ class Trajectory(NamedTuple):
     failed: Array | None = None  # [T, N] int: why agent i made the scenario diverge at t_k
     # (a jaxugv.FAILURE_NAMES code; 0: it did not)
     w: Array | None = None  # [T, N, nw] true plant disturbance held over [t_k, t_k+1)
+    # neighbour-limited geometry only (Problem.max_neighbors; None otherwise):
+    nearest: Array | None = None  # [T, N] distance to the closest agent (inf: none in range)
+    overflow: Array | None = None  # [T, N] bool: the agent's neighbour search missed agents
 
 
 class _LoopState(NamedTuple):
@@ -170,6 +180,53 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
 
 
+def search_radius(problem: Problem, params: ScenarioParams) -> Array:
+    """Side ``h`` of the neighbour search's cells: every distance the loop needs is below it
+    (the link radius, the APF radius, ``neighbor_radius`` for the metrics)."""
+    h = jnp.asarray(problem.neighbor_radius, jnp.result_type(float))
+    if problem.apf_placement is not None:
+        h = jnp.maximum(h, params.apf_radius)
+        if problem.topology == "radius":
+            h = jnp.maximum(h, params.topology_radius)
+    return h
+
+
+class Geometry(NamedTuple):
+    """Pairs of one sample: ``diff [N, K, 2]``, ``dist [N, K]``, APF ``links [N, K]`` and the
+    ``K`` neighbours' ``index [N, K]`` (``K = N`` dense; None where nothing asks for them) and,
+    neighbour-limited only, ``nearest [N]`` and ``overflow [N]``."""
+
+    diff: Array | None = None
+    dist: Array | None = None
+    links: Array | None = None
+    index: Array | None = None
+    nearest: Array | None = None
+    overflow: Array | None = None
+
+
+def geometry(problem: Problem, params: ScenarioParams, p: Array) -> Geometry:
+    """Dense: all pairs (only with the APF on; the metrics form their own). Neighbour-limited
+    (``max_neighbors = k``): the cell search (:mod:`jaxugv.neighbors`), the topology's links on
+    the candidates, then the ``k`` nearest linked ones (SPEC §5-§6 with a cap of ``k``)."""
+    apf_on = problem.apf_placement is not None
+    if problem.max_neighbors is None:
+        if not apf_on:
+            return Geometry()
+        diff, d = pairwise(p)
+        index = jnp.broadcast_to(jnp.arange(p.shape[0]), d.shape)
+        return Geometry(diff, d, _links(problem, params, p), index)
+    c = nb.cell_candidates(p, search_radius(problem, params), problem.cell_capacity)
+    found = dict(nearest=nb.nearest_distance(c), overflow=c.overflow)
+    if not apf_on:
+        return Geometry(**found)
+    if problem.topology == "radius":
+        linked = radius_links(c.index, c.dist, c.valid, params.topology_radius)
+    else:
+        linked = star_links(c.index) & c.valid
+    c, linked = nb.nearest_linked(c, linked, problem.max_neighbors)
+    return Geometry(c.diff, c.dist, linked.astype(p.dtype), c.index, **found)
+
+
 def continuation_stages(problem: Problem) -> int:
     """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.multishoot.
     continuation_solve`): ``problem.continuation``, or by default 1 (none: the thesis' cold
@@ -201,6 +258,15 @@ def validate_problem(problem: Problem) -> None:
         raise ValueError(
             f"horizon_steps = {problem.horizon_steps} is not a multiple of segments = {segments}"
         )
+    for key, value in (
+        ("max_neighbors", problem.max_neighbors),
+        ("cell_capacity", problem.cell_capacity),
+    ):
+        bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
+        if bad and not (key == "max_neighbors" and value is None):
+            raise ValueError(f"{key} = {value!r}: expected an integer >= 1")
+    if not problem.neighbor_radius > 0:
+        raise ValueError(f"neighbor_radius = {problem.neighbor_radius!r}: expected a radius > 0")
     stages = problem.continuation
     bad_stages = not isinstance(stages, int) or isinstance(stages, bool) or stages < 1
     if stages is not None and bad_stages:
@@ -209,26 +275,27 @@ def validate_problem(problem: Problem) -> None:
 
 def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
     """APF force at ``t_k`` and where it enters: ``(force [N, 2], d_prediction [N, nx],
-    d_plant [N, nx], fields)`` (``fields``: the neighbours of the ``cost`` placement)."""
+    d_plant [N, nx], fields, geometry)`` (``fields``: the neighbours of the ``cost``
+    placement; ``geometry``: :func:`geometry`, whose ``nearest`` and ``overflow`` are logged)."""
     model = problem.model
     zeros = jnp.zeros_like(s)
-    if problem.apf_placement is None:
-        return jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None
-    apf = ApfParams(params.apf_radius, params.apf_intensity)
     p = model.position(s)
-    links = _links(problem, params, p)
-    force = repulsive_forces(p, links, apf)
+    geo = geometry(problem, params, p)
+    if problem.apf_placement is None:
+        return jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None, geo
+    apf = ApfParams(params.apf_radius, params.apf_intensity)
+    force = neighbor_forces(geo.diff, geo.dist, geo.links, apf)
     if problem.apf_placement == "prediction":
-        return force, model.apf_push(force), zeros, None
+        return force, model.apf_push(force), zeros, None, geo
     if problem.apf_placement == "plant":
-        return force, zeros, model.apf_push(force), None
+        return force, zeros, model.apf_push(force), None, geo
     n = s.shape[0]
     fields = RepulsiveField(
-        points=jnp.broadcast_to(p, (n, *p.shape)),
-        mask=links,
+        points=p[geo.index],
+        mask=geo.links,
         apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
     )
-    return force, zeros, zeros, fields
+    return force, zeros, zeros, fields, geo
 
 
 def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_state: Array):
@@ -370,7 +437,7 @@ def closed_loop(
 
     def step(state: _LoopState, _):
         ref = references(state.s)
-        force, d_pred, d_plant, fields = _exogenous(problem, params, state.s)
+        force, d_pred, d_plant, fields, geo = _exogenous(problem, params, state.s)
         guess = state.jac_inv if problem.method == "broyden" else None
         if segments > 1:
             lam_guess = state.lam_shifted
@@ -408,6 +475,8 @@ def closed_loop(
             apf_force=force,
             failed=jnp.where(state.alive, cause, 0),
             w=w,
+            nearest=geo.nearest,
+            overflow=geo.overflow,
         )
         lam_shifted, nodes = shifted(sol, state.s, ref, d_pred, fields)
         keep = lambda new, old: jnp.where(alive_next, new, old)
@@ -432,7 +501,7 @@ def closed_loop(
     nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
     stages = continuation_stages(problem)
     ref0 = references(s0)
-    _, d_pred0, _, fields0 = _exogenous(problem, params, s0)
+    _, d_pred0, _, fields0, _ = _exogenous(problem, params, s0)
     if stages > 1 or segments > 1:  # cold start: continuation in Tp (or the integrated nodes)
         cold = partial(ms.continuation_solve, tp_steps=stages, **ms_options)
         first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(

@@ -8,6 +8,11 @@
   repair is symmetric, so it cannot isolate another node).
 
 Masks and ``where``, no Python branches on values: the topology can be recomputed every sample.
+
+The same two graphs on neighbour lists (:mod:`jaxugv.neighbors`, ``[N, M]`` candidates instead
+of ``[N, N]``): :func:`star_links` and :func:`radius_links`, which repairs exactly as the dense
+graph does as long as an isolated agent's nearest neighbour is among its candidates (always
+when it is closer than the search radius; a farther one is too far for the APF to act anyway).
 """
 
 from __future__ import annotations
@@ -39,3 +44,22 @@ def radius_adjacency(p: Array, radius: Array) -> Array:
     repair = isolated[:, None] & (jnp.arange(n)[None, :] == nearest[:, None])
     linked = linked | repair | repair.T
     return linked.astype(p.dtype)
+
+
+def star_links(index: Array) -> Array:
+    """Star links ``[N, M]`` of every agent to its candidates ``index [N, M]`` (one is agent 0)."""
+    me = jnp.arange(index.shape[0])[:, None]
+    return (me == 0) != (index == 0)
+
+
+def radius_links(index: Array, dist: Array, valid: Array, radius: Array) -> Array:
+    """Radius graph on candidate lists (``[N, M]``), isolated agents repaired symmetrically:
+    ``i ~ j`` if ``d_ij < radius``, or if one of them is isolated and the other its nearest."""
+    linked = valid & (dist < radius)
+    isolated = ~jnp.any(linked, axis=1)
+    col = jnp.argmin(jnp.where(valid, dist, jnp.inf), axis=1)
+    nearest = jnp.where(jnp.any(valid, axis=1), index[jnp.arange(index.shape[0]), col], -1)
+    me = jnp.arange(index.shape[0])[:, None]
+    mine = isolated[:, None] & (index == nearest[:, None])
+    theirs = isolated[index] & (nearest[index] == me)
+    return linked | (valid & (mine | theirs))

@@ -79,6 +79,9 @@ def test_list_values_become_axes():
         ("solver.segments=3", "solver.segments", "3"),  # horizon_steps = 20
         ("solver.segments=0", "solver.segments", "0"),
         ("solver.continuation=0", "solver.continuation", "0"),
+        # issue 12: neighbour-limited geometry
+        ("topology_max_neighbors=0", "topology_max_neighbors", "0"),
+        ("topology_cell_capacity=2.5", "topology_cell_capacity", "2.5"),
     ],
 )
 def test_bad_values_name_key_and_value(override, key, shown):
