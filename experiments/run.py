@@ -40,7 +40,7 @@ from jaxugv import axes as ax  # noqa: E402
 from jaxugv import memory, store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
 from jaxugv.progress import Progress  # noqa: E402
-from jaxugv.study import run_chunked  # noqa: E402
+from jaxugv.study import device_plan, run_chunked  # noqa: E402
 
 log = logging.getLogger(__name__)
 MAX_LOGGED_ROWS = 60
@@ -105,10 +105,12 @@ def run_study(
     study = batch.study
     n_devices = jax.local_device_count() if opts.devices is None else opts.devices
     options = MetricOptions(safety_radius=study.safety_radius)
-    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, n_devices)
+    # fewer lanes than devices: the agents are split instead (run_chunked plans the same)
+    planned, lane_devices = device_plan(batch.problem, len(batch.first), n_devices)
+    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, lane_devices)
     try:  # before anything compiles: a study whose chunk cannot fit is refused, not crashed
         memory.check(
-            batch.problem, chunk, n_devices, metrics_only=metrics_only,
+            planned, chunk, lane_devices, metrics_only=metrics_only,
             record_every=opts.record_every,
         )  # fmt: skip
     except MemoryError as err:

@@ -64,7 +64,8 @@ from jaxugv import memory, store  # noqa: E402
 from jaxugv import worstcase as wc  # noqa: E402
 from jaxugv.axes import csv_coordinates  # noqa: E402
 from jaxugv.disturbance import constant_draw  # noqa: E402
-from jaxugv.study import map_chunks, over_devices, take_lanes  # noqa: E402
+from jaxugv.sharding import over_devices  # noqa: E402
+from jaxugv.study import map_chunks, take_lanes  # noqa: E402
 
 log = logging.getLogger(__name__)
 

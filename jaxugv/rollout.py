@@ -44,6 +44,7 @@ from jaxugv.pmp import (
     saddle_point,
     solve_shooting,
 )
+from jaxugv.sharding import over_agents
 from jaxugv.topology import TOPOLOGIES, radius_adjacency, radius_links, star_adjacency, star_links
 
 SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
@@ -75,6 +76,7 @@ class Problem(NamedTuple):
     max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
     cell_capacity: int = 32  # agents per cell of the neighbour search (more are counted)
     neighbor_radius: float = MetricOptions().safety_radius  # least search radius (min_distance)
+    agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
 
 
 class ScenarioParams(NamedTuple):
@@ -261,10 +263,15 @@ def validate_problem(problem: Problem) -> None:
     for key, value in (
         ("max_neighbors", problem.max_neighbors),
         ("cell_capacity", problem.cell_capacity),
+        ("agent_shards", problem.agent_shards),
     ):
         bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
         if bad and not (key == "max_neighbors" and value is None):
             raise ValueError(f"{key} = {value!r}: expected an integer >= 1")
+    if problem.agent_shards > jax.local_device_count():
+        raise ValueError(
+            f"agent_shards = {problem.agent_shards}: only {jax.local_device_count()} local devices"
+        )
     if not problem.neighbor_radius > 0:
         raise ValueError(f"neighbor_radius = {problem.neighbor_radius!r}: expected a radius > 0")
     stages = problem.continuation
@@ -376,7 +383,7 @@ def closed_loop(
     ms_options = dict(options, segments=segments, line_search=max(problem.line_search, 8))
 
     def solve(s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None):
-        def one(s, r, lam, nodes, d, cp, field, jac_inv):
+        def one(s, r, lam, nodes, d, cp, field, jac_inv, active):
             if segments > 1:
                 return ms.solve_multiple_shooting(
                     s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **ms_options
@@ -387,7 +394,9 @@ def closed_loop(
             )  # fmt: skip
 
         controller = cps if controller is None else controller
-        return jax.vmap(one)(s, r, lam, nodes, d, controller, fields, jac_inv)
+        per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
+        every = lambda args, active: jax.vmap(partial(one, active=active))(*args)
+        return over_agents(every, problem.agent_shards)(per_agent, jnp.asarray(active))
 
     def differentiable_solve(state, ref, lam_guess, d_pred, fields, guess):
         """Solve on stopped inputs, then re-attach lam* by the implicit function theorem."""

@@ -9,9 +9,11 @@ chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
   ``T`` is kept, so peak memory is bounded by the chunk, whatever the grid size.
 - **Trajectories** (``metrics_only=False``): :func:`jaxugv.online.simulate_recorded` keeps every
   ``record_every``-th sample (memory ``O(T / record_every)``); metrics still see every sample.
-- **Devices**: a chunk is split over ``devices`` local devices (default: all) with
-  ``jax.shard_map``; each device runs its lanes' loops independently (no collective inside the
-  loop). The chunk is padded to a multiple of the device count. On this 2-core CPU, run with
+- **Devices** (:mod:`jaxugv.sharding`): a chunk is split over ``devices`` local devices
+  (default: all) with ``jax.shard_map``; each device runs its lanes' loops independently (no
+  collective inside the loop). The chunk is padded to a multiple of the device count. A study
+  with fewer lanes than devices (one big formation) splits the **agents** of every sample over
+  the devices instead (:func:`device_plan`). On this 2-core CPU, run with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
   runs the vmapped loop on one thread); the same code shards over GPUs.
 
@@ -27,14 +29,12 @@ from functools import lru_cache, partial
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxugv.metrics import MetricOptions
 from jaxugv.online import simulate_metrics, simulate_recorded
 from jaxugv.rollout import Problem, ScenarioParams
-
-LANES = "lanes"  # mesh axis the batch is sharded over
+from jaxugv.sharding import LANES, over_devices
 
 
 def _axes(shared: tuple[bool, ...]) -> ScenarioParams:
@@ -64,27 +64,6 @@ def compiled_batch(
     return over_devices(batch, n_devices, (specs,))
 
 
-def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:
-    """``jit(batch)`` on one device; on several, ``batch`` sharded over their leading lane
-    axis with ``jax.shard_map`` (``in_specs``: a prefix pytree of the arguments,
-    ``P(LANES)`` for lane-batched leaves, ``P()`` for shared ones; outputs are lane-batched).
-
-    The lane count of a call must be a multiple of ``n_devices`` (:func:`chunk_plan`).
-    """
-    if n_devices == 1:
-        return jax.jit(batch)
-    mesh = jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
-    # check_vma=False: the per-lane while loops carry solver state that starts replicated
-    # (identities, zeros) and becomes lane-varying; every lane is independent by construction.
-    sharded = jax.shard_map(
-        batch, mesh=mesh, in_specs=in_specs, out_specs=P(LANES), check_vma=False
-    )
-    is_spec = lambda x: isinstance(x, P)
-    shardings = jax.tree.map(lambda spec: NamedSharding(mesh, spec), in_specs, is_leaf=is_spec)
-    run = jax.jit(sharded)
-    return lambda *args: run(*jax.device_put(args, shardings))
-
-
 def batch_size(params: ScenarioParams) -> int:
     """``B``, the leading axis of the batched fields."""
     return int(np.shape(params.s0)[0])
@@ -105,6 +84,22 @@ def device_count(devices: int | None = None) -> int:
     if isinstance(devices, bool) or not isinstance(devices, int) or not 1 <= devices <= available:
         raise ValueError(f"devices = {devices!r}: expected an integer in 1..{available}")
     return devices
+
+
+#: Agents a device must get before a lone formation is split over agents (below, the per-sample
+#: gather costs more than the device saves)
+MIN_AGENTS_PER_DEVICE = 64
+
+
+def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem, int]:
+    """``(problem, lane devices)``: lanes over the devices, or, with fewer lanes than devices
+    and at least :data:`MIN_AGENTS_PER_DEVICE` agents a device, every lane on all of them with
+    its agents split (``Problem.agent_shards``; results equal the unsplit run to rounding)."""
+    if problem.agent_shards > 1:  # the caller split the agents already: lanes stay together
+        return problem, 1
+    if n_lanes < n_devices and problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices:
+        return problem._replace(agent_shards=n_devices), 1
+    return problem, n_devices
 
 
 def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:
@@ -167,7 +162,7 @@ def run_chunked(
     ``record_every`` samples) are gathered on the host.
     """
     n = batch_size(params)
-    n_devices = device_count(devices)
+    problem, n_devices = device_plan(problem, n, device_count(devices))
     chunk = chunk_plan(n, chunk_size, n_devices)
     shared = tuple(isinstance(f, int | float) for f in params)
     fn = compiled_batch(problem, shared, n_devices, metrics_only, record_every, metric_options)

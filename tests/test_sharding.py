@@ -12,7 +12,7 @@ from conftest import ROOT
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
-from jaxugv.study import chunk_plan, device_count, run_chunked
+from jaxugv.study import chunk_plan, device_count, device_plan, run_chunked
 
 W = jaxugv.thesis_disturbance(42)
 
@@ -38,6 +38,14 @@ out = {{"devices": jax.local_device_count()}}
 for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
     m, _ = run_chunked(problem, params, devices=devices, chunk_size=chunk)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
+# one lane of 7 agents (odd: padded to 8) split over the 2 devices, APF on the radius graph
+seven = stack([scenario(7, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF)._replace(
+    apf_radius=2.0, apf_intensity=10.0)])
+problem = jaxugv.Problem(n_agents=7, n_steps=40, apf_placement="prediction", topology="radius")
+for name, shards in [("whole", 1), ("split", 2)]:
+    m, traj = run_chunked(problem._replace(agent_shards=shards), seven, metrics_only=False)
+    out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
+    out[name + "_s"] = np.asarray(traj.s).tolist()
 print(json.dumps(out))
 """
 
@@ -61,6 +69,22 @@ def test_results_are_identical_across_device_counts():
             elif not key.startswith("newton_iters"):  # counts may differ at the tolerance
                 np.testing.assert_allclose(got[stable], ref[stable], rtol=1e-10, atol=1e-10)
     assert np.all(np.asarray(out["one"]["status"])[2] == jaxugv.DIVERGED)
+    # agents split over the devices: the same closed loop (a different batch shape may round
+    # differently, so Broyden counts may differ at the tolerance; the rest agrees to 1e-10)
+    np.testing.assert_allclose(out["split_s"], out["whole_s"], rtol=1e-10, atol=1e-10)
+    for key, ref in out["whole"].items():
+        if not key.startswith("newton_iters"):
+            np.testing.assert_allclose(out["split"][key], ref, rtol=1e-10, atol=1e-10)
+    assert np.all(np.asarray(out["whole"]["status"]) == jaxugv.CONVERGED)
+
+
+def test_a_lone_big_formation_is_split_over_agents():
+    big, small = jaxugv.Problem(n_agents=1000, n_steps=1), jaxugv.Problem(n_agents=6, n_steps=1)
+    split, lane_devices = device_plan(big, 1, 2)
+    assert (split.agent_shards, lane_devices) == (2, 1)
+    assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
+    assert device_plan(small, 1, 2) == (small, 2)  # too few agents to pay for the gather
+    assert device_plan(split, 1, 2) == (split, 1)  # already split: never nested
 
 
 def test_chunk_plan_rounds_up_to_the_device_count():
