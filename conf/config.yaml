@@ -40,7 +40,7 @@ topology_radius: 10.0  # link radius of the time-varying topology
 safety_radius: 0.5     # distance counted as a near collision in close_samples
 topology_max_neighbors: null  # k: each agent feels its k nearest linked agents, found by a cell
                        # list without an [N, N] matrix (large N); null = all pairs (the thesis)
-topology_cell_capacity: 32  # agents per cell of that search (a fuller cell: neighbor_overflow)
+topology_cell_capacity: 16  # agents per cell of that search (a fuller cell: neighbor_overflow)
 solver:
   method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
   max_iter: 20

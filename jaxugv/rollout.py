@@ -74,7 +74,7 @@ class Problem(NamedTuple):
     continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
     # neighbour-limited geometry (jaxugv.neighbors): None = all N^2 pairs (the thesis' way)
     max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
-    cell_capacity: int = 32  # agents per cell of the neighbour search (more are counted)
+    cell_capacity: int = 16  # agents per cell of the neighbour search (more are counted)
     neighbor_radius: float = MetricOptions().safety_radius  # least search radius (min_distance)
     agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
 
@@ -183,13 +183,18 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
 
 
 def search_radius(problem: Problem, params: ScenarioParams) -> Array:
-    """Side ``h`` of the neighbour search's cells: every distance the loop needs is below it
-    (the link radius, the APF radius, ``neighbor_radius`` for the metrics)."""
+    """Side ``h`` of the neighbour search's cells: ``max(apf_radius, neighbor_radius)`` (the
+    APF on), else ``neighbor_radius`` (the metrics' closest approach).
+
+    The link radius ``R`` needs no cover: the APF acts below ``r`` only, and the ``k`` nearest
+    linked agents closer than ``r`` are the ``k`` nearest of those within ``R`` that act (they
+    rank first). An agent with no candidate within ``r < R`` may be taken as isolated and
+    repaired to a candidate at least ``r`` away: a link without force, so the forces are those
+    of the full graph; for ``r > R`` every agent within ``R`` is a candidate and the repair is
+    exact where it acts."""
     h = jnp.asarray(problem.neighbor_radius, jnp.result_type(float))
     if problem.apf_placement is not None:
         h = jnp.maximum(h, params.apf_radius)
-        if problem.topology == "radius":
-            h = jnp.maximum(h, params.topology_radius)
     return h
 
 

@@ -92,14 +92,23 @@ MIN_AGENTS_PER_DEVICE = 64
 
 
 def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem, int]:
-    """``(problem, lane devices)``: lanes over the devices, or, with fewer lanes than devices
-    and at least :data:`MIN_AGENTS_PER_DEVICE` agents a device, every lane on all of them with
-    its agents split (``Problem.agent_shards``; results equal the unsplit run to rounding)."""
+    """``(problem, lane devices)``: lanes over the devices, or every lane on all of them with
+    its agents split (``Problem.agent_shards``; results equal the unsplit run to rounding).
+
+    The agents are split when there are fewer lanes than devices (padding would run copies),
+    at least :data:`MIN_AGENTS_PER_DEVICE` agents a device, and neighbour lists
+    (``Problem.max_neighbors``): then the whole-formation part of a sample is ``O(N)`` and
+    the solves dominate. With all ``N^2`` pairs that part dominates a big formation and stays
+    whole on every device (XLA's CPU backend threads it over the cores by itself; measured at
+    ``N = 1000``, splitting the solves then ran 1.4x slower), so the lone lane runs on one
+    device, without the padding copy."""
     if problem.agent_shards > 1:  # the caller split the agents already: lanes stay together
         return problem, 1
-    if n_lanes < n_devices and problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices:
+    if n_lanes >= n_devices:
+        return problem, n_devices
+    if problem.max_neighbors is not None and problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices:
         return problem._replace(agent_shards=n_devices), 1
-    return problem, n_devices
+    return problem, 1 if problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices else n_devices
 
 
 def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:

@@ -79,12 +79,14 @@ def test_results_are_identical_across_device_counts():
 
 
 def test_a_lone_big_formation_is_split_over_agents():
-    big, small = jaxugv.Problem(n_agents=1000, n_steps=1), jaxugv.Problem(n_agents=6, n_steps=1)
+    dense = jaxugv.Problem(n_agents=1000, n_steps=1)
+    big, small = dense._replace(max_neighbors=8), jaxugv.Problem(n_agents=6, n_steps=1)
     split, lane_devices = device_plan(big, 1, 2)
     assert (split.agent_shards, lane_devices) == (2, 1)
     assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
     assert device_plan(small, 1, 2) == (small, 2)  # too few agents to pay for the gather
     assert device_plan(split, 1, 2) == (split, 1)  # already split: never nested
+    assert device_plan(dense, 1, 2) == (dense, 1)  # N^2 pairs: one device, no padding copy
 
 
 def test_chunk_plan_rounds_up_to_the_device_count():

@@ -1,0 +1,152 @@
+"""Big formations (issue 12): agents split over the devices, neighbour lists, memory.
+
+Workload: one lane (one formation), the thesis vehicle and weights, nominal scenario (disturbance
+``thesis_disturbance(42)``), ``grid`` formation of spacing 1.5 around the master, which drives
+from ``(5, 0, 0)`` to ``(20, 0, pi/6)``; the followers start on their slots (so the formation
+moves as a whole and the APF acts between neighbours 1.5 apart), APF intensity 10, radius 2,
+``prediction`` placement, ``radius`` topology (link radius 10), metrics-only. Rows:
+
+- ``N = 1000`` all pairs on 1 device (the baseline) and on 2 (the agents split,
+  :func:`jaxugv.study.device_plan`): speed-up, CPU use, largest difference of the metrics;
+- ``N = 1000`` and ``N = 10000`` with ``max_neighbors = k`` (cell list, :mod:`jaxugv.neighbors`)
+  on 2 devices: wall, peak resident memory; the all-pairs memory bound for comparison.
+
+Each row runs in a fresh process (``XLA_FLAGS`` before JAX starts; peak RSS is per process).
+``wall`` is the first call (trace + compile + run), ``run`` a second call of the compiled
+function; ``us/UGV-step = run / (N x samples)``, ``cpu`` = process CPU time / wall of the run.
+
+Usage:  python benchmarks/bench_scale.py [--samples 100] [--k 8] [--sizes 1000,10000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def worker(n: int, k: int | None, samples: int) -> dict:
+    import resource
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxugv
+    from jaxugv import memory
+    from jaxugv.formation import formation_references
+
+    problem = jaxugv.Problem(
+        n_agents=n,
+        n_steps=samples - 1,
+        apf_placement="prediction",
+        topology="radius",
+        formation_shape="grid",
+        max_neighbors=k,
+    )
+    model = problem.model
+    master = jnp.broadcast_to(jnp.array([5.0, 0.0, 0.0]), (n, 3))
+    s0 = formation_references(master, jnp.array([20.0, 0.0, np.pi / 6]), 1.5, model, "grid")
+    s0 = s0.at[0].set(master[0])
+    tile = lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (1, n, len(v)))
+    f = lambda v: jnp.asarray([v], jnp.float64)
+    params = jaxugv.ScenarioParams(
+        s0=s0[None],
+        master_ref=jnp.array([[20.0, 0.0, np.pi / 6]]),
+        Q=tile(model.Q),
+        R=tile(model.R),
+        P=tile(model.P),
+        w=jnp.asarray(jaxugv.thesis_disturbance(42))[None],
+        inv_gamma=f(0.0),
+        w_bound=jnp.full((1, 2), jnp.inf),
+        u_max=f(20.0),
+        tp=f(0.1),
+        ts=f(0.01),
+        formation_radius=f(1.5),
+        apf_radius=f(2.0),
+        apf_intensity=f(10.0),
+        topology_radius=f(10.0),
+    )
+    t0 = time.perf_counter()
+    m, _ = jaxugv.run_chunked(problem, params)
+    wall = time.perf_counter() - t0
+    c0, t1 = time.process_time(), time.perf_counter()
+    m, _ = jaxugv.run_chunked(problem, params)
+    run, cpu = time.perf_counter() - t1, time.process_time() - c0
+    dense_bound = memory.chunk_bytes(problem._replace(max_neighbors=None), 1)
+    status = np.asarray(m["status"])
+    return dict(
+        n_agents=n,
+        k=k,
+        devices=jax.local_device_count(),
+        samples=samples,
+        wall_s=round(wall, 2),
+        run_s=round(run, 3),
+        us_per_ugv_step=round(run / (n * samples) * 1e6, 2),
+        cpu_use=round(cpu / run, 2),
+        peak_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+        dense_pairs_bound_mib=round(dense_bound / 2**20),
+        converged=int((status == jaxugv.CONVERGED).sum()),
+        diverged=int((status == jaxugv.DIVERGED).sum()),
+        overflow_samples=int(np.asarray(m["neighbor_overflow"]).sum()),
+        min_distance=float(np.min(m["min_distance"])),
+        metrics={key: np.asarray(v, float).tolist() for key, v in m.items()},
+    )
+
+
+def spawn(n: int, k: int | None, samples: int, devices: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    code = (
+        f"import json, sys; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
+        f"from bench_scale import worker; print(json.dumps(worker({n}, {k!r}, {samples})))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-3000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=100)
+    parser.add_argument("--k", type=int, default=8)
+    parser.add_argument("--sizes", default="1000,10000")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    import numpy as np
+
+    sizes = [int(x) for x in args.sizes.split(",")]
+    rows = []
+    if 1000 in sizes:
+        one = spawn(1000, None, args.samples, 1)
+        two = spawn(1000, None, args.samples, 2)
+        diff = max(
+            float(np.max(np.abs(np.asarray(two["metrics"][key]) - np.asarray(value))))
+            for key, value in one["metrics"].items()
+            if not key.startswith("newton_iters")
+        )
+        two["speedup_vs_1_device"] = round(one["run_s"] / two["run_s"], 2)
+        two["max_metric_diff_vs_1_device"] = diff
+        rows += [one, two]
+    rows += [spawn(n, args.k, args.samples, 2) for n in sizes]
+    header = ("n_agents", "k", "devices", "wall_s", "run_s", "us_per_ugv_step", "cpu_use")
+    header += ("peak_mib", "dense_pairs_bound_mib", "converged", "diverged", "overflow_samples")
+    print(" | ".join(header + ("speedup_vs_1_device", "max_metric_diff_vs_1_device")))
+    for row in rows:
+        extra = [row.get("speedup_vs_1_device", ""), row.get("max_metric_diff_vs_1_device", "")]
+        print(" | ".join(str(v) for v in [*(row[h] for h in header), *extra]))
+    if args.out:
+        for row in rows:
+            row.pop("metrics")
+        args.out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
