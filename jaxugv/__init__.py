@@ -2,11 +2,22 @@
 
 Importing jaxugv enables float64 (``jax_enable_x64``): the shooting Newton needs residuals far
 below float32's resolution of costates of order 1e3 (see :mod:`jaxugv.pmp`).
+
+``JAXUGV_X64=0`` in the environment (read once, at import; anything but 0 or 1 is refused) turns
+x64 off instead, for float32 experiments such as ``benchmarks/bench_gpu.py``: the library then
+runs in float32. The default ``solver.tol`` of 1e-10 lies below float32's residual floor (about
+5e-4 on the thesis problem): the first solve iterates on rounding noise until its costate escapes,
+and every lane diverges at t = 0. Use ``solver.tol`` of 1e-3 or more in float32.
 """
+
+import os
 
 import jax
 
-jax.config.update("jax_enable_x64", True)
+_X64 = os.environ.get("JAXUGV_X64", "1")
+if _X64 not in ("0", "1"):
+    raise ValueError(f"JAXUGV_X64 = {_X64!r}: expected 0 (float32) or 1 (float64, the default)")
+jax.config.update("jax_enable_x64", _X64 == "1")
 
 from jaxugv._types import CONVERGED as CONVERGED  # noqa: E402
 from jaxugv._types import DIVERGED as DIVERGED  # noqa: E402
