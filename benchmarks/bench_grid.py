@@ -38,41 +38,62 @@ GRID = dict(
 )
 
 
+def grid_config(t_stop: float) -> dict:
+    """The grid's config: the repo's default config with :data:`GRID`, metrics only, the APF on
+    the prediction (the thesis placement). Puts the checkout and ``tests/`` on ``sys.path``."""
+    sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+    from tests_support import base_config
+
+    cfg = base_config(plots=False, t_stop=t_stop, **GRID)
+    cfg["apf"]["placement"] = "prediction"
+    return cfg
+
+
+def build_batch(cfg: dict):
+    """The entry points' config-to-batch builder: ``study_batch(validate(cfg))``."""
+    from experiments.build import study_batch
+    from experiments.config import validate
+
+    return study_batch(validate(cfg))
+
+
+def run_batch(batch, chunk_size: int | None) -> dict:
+    """Run a batch's distinct lanes once, metrics only: lane metrics ``{name: [L, N]}`` (trace
+    and compile included on the first call with this structure)."""
+    import jaxugv
+
+    options = jaxugv.MetricOptions(safety_radius=batch.study.safety_radius)
+    metrics, _ = jaxugv.run_chunked(
+        batch.problem, batch.params, chunk_size=chunk_size, metric_options=options
+    )
+    return metrics
+
+
 def worker(t_stop: float, chunk_size: int | None) -> dict:
     """Run the grid once in this process (JAX configured by the parent's XLA_FLAGS)."""
     import resource
 
-    sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+    cfg = grid_config(t_stop)
     import jax
-    from tests_support import base_config
 
     import jaxugv
-    from experiments.build import study_batch
-    from experiments.config import validate
 
-    cfg = base_config(plots=False, t_stop=t_stop, **GRID)
-    cfg["apf"]["placement"] = "prediction"
     t0 = time.perf_counter()
-    study = validate(cfg)
-    batch = study_batch(study)  # the entry points' config-to-batch builder
-    points, first = batch.points, batch.first
-    options = jaxugv.MetricOptions(safety_radius=study.safety_radius)
-    metrics, _ = jaxugv.run_chunked(
-        batch.problem, batch.params, chunk_size=chunk_size, metric_options=options
-    )
+    batch = build_batch(cfg)
+    metrics = run_batch(batch, chunk_size)
     wall = time.perf_counter() - t0
     status = metrics["status"][batch.inverse]
-    samples = study.n_steps + 1
+    samples = batch.study.n_steps + 1
     return dict(
         devices=jax.local_device_count(),
         chunk_size=chunk_size,
-        points=len(points),
-        computed_lanes=len(first),
+        points=len(batch.points),
+        computed_lanes=len(batch.first),
         rollouts=int(status.size),
         samples=samples,
         wall_s=wall,
         ugv_steps_per_s=status.size * samples / wall,
-        us_per_computed_ugv_step=wall / (len(first) * study.n_agents * samples) * 1e6,
+        us_per_computed_ugv_step=wall / (len(batch.first) * batch.study.n_agents * samples) * 1e6,
         peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         diverged_rollouts=int((status == jaxugv.DIVERGED).sum()),
         mean_iterations=float(metrics["newton_iters_mean"].mean()),
