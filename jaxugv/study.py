@@ -14,6 +14,10 @@ chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
   loop). The chunk is padded to a multiple of the device count. On this 2-core CPU, run with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
   runs the vmapped loop on one thread); the same code shards over GPUs.
+- **Warm runs** (``export_dir``, default off): the chunk program is serialized with
+  ``jax.export`` (:mod:`jaxugv.exported`, sharded programs included), so a later process with
+  the same structure, code and environment loads it instead of tracing; results are bitwise the
+  same.
 
 Lanes are independent, so results do not depend on the chunk size or the device count (tested;
 Broyden iteration counts may differ by one where a residual sits at the tolerance, see
@@ -30,11 +34,13 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxugv import exported
 from jaxugv.metrics import MetricOptions
 from jaxugv.online import simulate_metrics, simulate_recorded
-from jaxugv.rollout import Problem, ScenarioParams
+from jaxugv.rollout import Problem, ScenarioParams, Trajectory
 
 LANES = "lanes"  # mesh axis the batch is sharded over
+exported.serializable(ScenarioParams, Trajectory)  # the chunk function's argument and result
 
 
 def _axes(shared: tuple[bool, ...]) -> ScenarioParams:
@@ -49,11 +55,14 @@ def compiled_batch(
     metrics_only: bool = True,
     record_every: int = 1,
     options: MetricOptions = MetricOptions(),
+    export_dir: str | None = None,
 ):
     """The jitted chunk function ``params [C, ...] -> metrics`` (or ``(metrics, traj)``).
 
     Cached per static configuration: every chunk of every call with the same structure reuses
-    one compiled executable (values never recompile).
+    one compiled executable (values never recompile). With ``export_dir``, the program is
+    serialized there (:func:`jaxugv.exported.cached_export`): a later process with the same
+    structure, code and environment loads it instead of tracing.
     """
     if metrics_only:
         one = partial(simulate_metrics, problem, options=options)
@@ -61,7 +70,25 @@ def compiled_batch(
         one = partial(simulate_recorded, problem, every=record_every, options=options)
     batch = jax.vmap(one, in_axes=(_axes(shared),))
     specs = ScenarioParams(*(P() if is_shared else P(LANES) for is_shared in shared))
-    return over_devices(batch, n_devices, (specs,))
+    fn = over_devices(batch, n_devices, (specs,))
+    if export_dir is None:
+        return fn
+    static = {
+        "function": "jaxugv.study.compiled_batch",
+        "problem": problem,
+        "shared": shared,
+        "n_devices": n_devices,
+        "metrics_only": metrics_only,
+        "record_every": record_every,
+        "options": options,
+    }
+    mesh = lane_mesh(n_devices) if n_devices > 1 else None
+    return exported.cached_export(fn, static, export_dir, mesh)
+
+
+def lane_mesh(n_devices: int) -> jax.sharding.Mesh:
+    """The 1-D mesh of the first ``n_devices`` local devices, axis :data:`LANES`."""
+    return jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
 
 
 def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:
@@ -73,7 +100,7 @@ def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable
     """
     if n_devices == 1:
         return jax.jit(batch)
-    mesh = jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
+    mesh = lane_mesh(n_devices)
     # check_vma=False: the per-lane while loops carry solver state that starts replicated
     # (identities, zeros) and becomes lane-varying; every lane is independent by construction.
     sharded = jax.shard_map(
@@ -157,6 +184,7 @@ def run_chunked(
     devices: int | None = None,
     on_chunk: Callable[[int, np.ndarray, dict], None] | None = None,
     skip: Callable[[int], dict | None] | None = None,
+    export_dir: str | None = None,
 ):
     """Run a batch in chunks; return ``(metrics {name: [B, N]}, trajectory or None)``.
 
@@ -164,13 +192,17 @@ def run_chunked(
     real lanes (and ``traj=`` its numpy trajectory when ``metrics_only=False``). ``skip(index)``
     may return what a chunk finished earlier gave (resume): its metrics, or ``(metrics, traj)``
     when trajectories are recorded; that chunk is not recomputed. Trajectories (recorded every
-    ``record_every`` samples) are gathered on the host.
+    ``record_every`` samples) are gathered on the host. ``export_dir`` (default: off) keeps the
+    serialized chunk program there, so a repeated run skips tracing (:mod:`jaxugv.exported`;
+    results are bitwise the same).
     """
     n = batch_size(params)
     n_devices = device_count(devices)
     chunk = chunk_plan(n, chunk_size, n_devices)
     shared = tuple(isinstance(f, int | float) for f in params)
-    fn = compiled_batch(problem, shared, n_devices, metrics_only, record_every, metric_options)
+    fn = compiled_batch(
+        problem, shared, n_devices, metrics_only, record_every, metric_options, export_dir
+    )
 
     def stored(index, lanes, out):
         if on_chunk is not None:

@@ -1,0 +1,172 @@
+"""The disk cache of exported chunk programs: a hit skips tracing and changes no bit; anything
+that decides the program (structure, code, versions) misses; a corrupt entry falls back."""
+
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from conftest import ROOT
+from scenarios import ROBUST_REF, scenario, stack
+
+import jaxugv
+from jaxugv import exported, study
+from jaxugv.study import run_chunked
+
+# The smallest closed loop that still solves the min-max game (lane 0) and plain NMPC (lane 1):
+# one agent, three samples, a short Newton (about 2.5 s to compile, 1.3 s to trace).
+PROBLEM = jaxugv.Problem(n_agents=1, n_steps=3, horizon_steps=4, max_iter=3, method="newton")
+W = jaxugv.thesis_disturbance(42)
+PARAMS = stack([scenario(1, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF), scenario(1)])
+ARGS = (study.take_lanes(PARAMS, np.arange(2)),)  # one chunk, as run_chunked passes it
+STATIC = {"problem": PROBLEM, "metrics_only": True}
+
+
+@pytest.fixture(scope="module")
+def plain():
+    """Metrics of the plain jit (no export), one device."""
+    metrics, _ = run_chunked(PROBLEM, PARAMS)
+    return metrics
+
+
+@pytest.fixture
+def traces(monkeypatch):
+    """Counts the traces of the lane function (``compiled_batch`` rebuilt around a counter)."""
+    calls = []
+    original = study.simulate_metrics
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(study, "simulate_metrics", counted)
+    study.compiled_batch.cache_clear()
+    yield calls
+    study.compiled_batch.cache_clear()
+
+
+def _plain_fn():
+    return study.compiled_batch(PROBLEM, (False,) * len(PARAMS), 1)
+
+
+def _entries(directory):
+    return sorted(directory.glob(f"*{exported.SUFFIX}"))
+
+
+def test_a_hit_skips_tracing_and_is_bitwise_identical(plain, tmp_path, traces):
+    miss, _ = run_chunked(PROBLEM, PARAMS, export_dir=str(tmp_path))
+    assert len(traces) == 1 and len(_entries(tmp_path)) == 1
+    study.compiled_batch.cache_clear()  # a fresh process, as far as the caches go
+    hit, _ = run_chunked(PROBLEM, PARAMS, export_dir=str(tmp_path))
+    assert len(traces) == 1  # loaded: the lane function was not traced
+    assert len(_entries(tmp_path)) == 1
+    assert set(hit) == set(plain) == set(miss)
+    for k in plain:  # the same program: every bit equal, nan included
+        assert np.array_equal(hit[k], plain[k], equal_nan=True), k
+        assert np.array_equal(miss[k], plain[k], equal_nan=True), k
+        assert hit[k].dtype == plain[k].dtype, k
+
+
+def test_b_structure_change_misses(tmp_path):
+    _, first, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    assert not hit
+    _, again, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    assert hit and again == first
+    changed = {**STATIC, "problem": PROBLEM._replace(max_iter=4)}  # a Problem field
+    _, second, hit = exported.load_or_export(_plain_fn(), ARGS, changed, tmp_path)
+    assert not hit and second != first and len(_entries(tmp_path)) == 2
+    # another agent count: other shapes and another Problem, so another key (not exported)
+    two = study.take_lanes(stack([scenario(2), scenario(2)]), np.arange(2))
+    wider = {**STATIC, "problem": PROBLEM._replace(n_agents=2)}
+    assert exported.entry_key((two,), wider) != exported.entry_key(ARGS, STATIC)
+    assert exported.entry_key((two,), STATIC) != exported.entry_key(ARGS, STATIC)
+    assert exported.entry_key(ARGS, wider) != exported.entry_key(ARGS, STATIC)
+
+
+def test_c_code_or_version_change_misses(tmp_path, monkeypatch):
+    key = exported.entry_key(ARGS, STATIC)
+    _, first, _ = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    monkeypatch.setattr(exported, "source_digest", lambda: "an edited jaxugv")
+    assert exported.entry_key(ARGS, STATIC) != key
+    _, second, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    assert not hit and second != first
+    monkeypatch.undo()
+    assert exported.entry_key(ARGS, STATIC) == key
+    monkeypatch.setattr(jax, "__version__", "0.0.0")
+    assert exported.entry_key(ARGS, STATIC) != key
+
+
+def test_d_corrupt_entry_falls_back_and_is_overwritten(tmp_path, caplog):
+    _, path, _ = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    whole = path.read_bytes()
+    path.write_bytes(whole[:-100] + bytes(100))  # damaged payload: the checksum fails
+    with caplog.at_level(logging.WARNING, logger="jaxugv.exported"):
+        _, again, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
+    assert not hit and again == path and "corrupt" in caplog.text
+    assert path.read_bytes() == whole  # rewritten whole
+    assert exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)[2]
+    # a whole file (checksum right) that is no Exported: unreadable, so a miss, no crash
+    junk = b"not an exported function"
+    path.write_bytes(exported.MAGIC + hashlib.sha256(junk).digest() + junk)
+    assert exported._read(path) is None
+
+
+def test_unexportable_function_or_static_runs_traced(tmp_path, caplog):
+    def host(x):
+        return x * 2.0
+
+    callback = jax.jit(lambda x: jax.pure_callback(host, jax.typeof(x), x) + 1.0)
+    double = jax.jit(lambda x: 2.0 * x)
+    x = np.arange(3.0)
+    with caplog.at_level(logging.WARNING, logger="jaxugv.exported"):
+        out = exported.cached_export(callback, {"f": "callback"}, tmp_path)(x)
+        np.testing.assert_array_equal(out, 2.0 * x + 1.0)  # exact: one multiply, one add
+        assert "not exported" in caplog.text
+        caplog.clear()
+        out = exported.cached_export(double, {"f": object()}, tmp_path)(x)  # no stable key
+        np.testing.assert_array_equal(out, 2.0 * x)
+        assert "Unkeyable" in caplog.text
+    assert not _entries(tmp_path)
+
+
+def test_describe_is_by_value():
+    text = exported.describe(PROBLEM)
+    assert "0x" not in text and "jaxugv.dynamics.ugv" in text  # functions by name
+    assert text == exported.describe(jaxugv.Problem(**PROBLEM._asdict()))
+    assert text != exported.describe(PROBLEM._replace(tol=1e-9))
+    with pytest.raises(exported.Unkeyable):
+        exported.describe(object())
+
+
+# Runs in a child process: XLA_FLAGS must be set before JAX starts.
+SHARDED = r"""
+import json, sys
+sys.path[:0] = [{root!r}, {tests!r}]
+import numpy as np
+from jaxugv.study import run_chunked
+from test_exported import PARAMS, PROBLEM
+m, _ = run_chunked(PROBLEM, PARAMS, devices=2, export_dir={directory!r})
+print(json.dumps({{k: np.asarray(v, float).tolist() for k, v in m.items()}}))
+"""
+
+
+def test_sharded_program_is_exported_for_its_device_count(plain, tmp_path):
+    code = SHARDED.format(root=str(ROOT), tests=str(ROOT / "tests"), directory=str(tmp_path))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    (entry,) = _entries(tmp_path)
+    assert exported._read(entry).nr_devices == 2  # one program for the 2-device mesh
+    for key, ref in plain.items():  # as tests/test_sharding.py compares device counts
+        if key == "status":
+            np.testing.assert_array_equal(got[key], ref)
+        elif not key.startswith("newton_iters"):  # counts may differ at the tolerance
+            np.testing.assert_allclose(got[key], ref, rtol=1e-10, atol=1e-10, err_msg=key)
