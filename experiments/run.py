@@ -35,7 +35,7 @@ import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
-from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
+from experiments.runtime import enable_compilation_cache, export_dir, run_job  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
 from jaxugv import memory, store  # noqa: E402
 from jaxugv.metrics import MetricOptions, metric_names  # noqa: E402
@@ -148,6 +148,7 @@ def run_study(
         metric_options=options,
         on_chunk=on_chunk,
         skip=skip,
+        export_dir=export_dir(opts.compilation_cache),
     )
     wall = time.perf_counter() - t0
     points = batch.points

@@ -6,8 +6,9 @@
   count (1 turns it off); an ``XLA_FLAGS`` that already sets it wins. On a GPU machine the flag
   only concerns the (unused) host platform.
 - :func:`enable_compilation_cache`: JAX's persistent compilation cache, so a repeated run with
-  the same structure skips the XLA compile (tracing still runs). Config key
-  ``compilation_cache`` (a directory; null = off).
+  the same structure skips the XLA compile. Config key ``compilation_cache`` (a directory;
+  null = off). Its sub-folder :func:`export_dir` keeps the serialized chunk programs
+  (:mod:`jaxugv.exported`), so a repeated run skips tracing too.
 
 This module must not import JAX at module level.
 """
@@ -23,6 +24,7 @@ from pathlib import Path
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
 
 HOST_FLAG = "--xla_force_host_platform_device_count"
+EXPORTED = "exported"  # sub-folder of the compilation cache: serialized programs
 
 
 def use_host_cores() -> int:
@@ -49,6 +51,14 @@ def enable_compilation_cache(path: str | None) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def export_dir(path: str | None) -> str | None:
+    """The folder of serialized programs in the compilation cache ``path`` (``None``: off),
+    the ``export_dir`` of :func:`jaxugv.run_chunked`."""
+    if path is None:
+        return None
+    return str(Path(os.path.expanduser(str(path))) / EXPORTED)
 
 
 @contextlib.contextmanager

@@ -13,8 +13,11 @@ import numpy as np
 import pytest
 from conftest import ROOT
 from scenarios import ROBUST_REF, scenario, stack
+from tests_support import base_config
 
 import jaxugv
+from experiments import run
+from experiments.runtime import EXPORTED, export_dir
 from jaxugv import exported, study
 from jaxugv.study import run_chunked
 
@@ -170,3 +173,24 @@ def test_sharded_program_is_exported_for_its_device_count(plain, tmp_path):
             np.testing.assert_array_equal(got[key], ref)
         elif not key.startswith("newton_iters"):  # counts may differ at the tolerance
             np.testing.assert_allclose(got[key], ref, rtol=1e-10, atol=1e-10, err_msg=key)
+
+
+def test_entry_points_pass_the_folder_beside_the_compile_cache(monkeypatch, tmp_path):
+    assert export_dir(None) is None
+    assert export_dir("~/xla") == os.path.join(os.path.expanduser("~/xla"), EXPORTED)
+    seen = {}
+
+    def capture(*args, **kwargs):
+        seen.update(kwargs)
+        raise KeyError("captured")  # stop before anything compiles
+
+    monkeypatch.setattr(run, "enable_compilation_cache", lambda path: None)  # jax's config kept
+    monkeypatch.setattr(run, "run_chunked", capture)
+    cache = str(tmp_path / "xla")
+    cfg = base_config(n_agents=1, t_stop=0.01, plots=False, progress=False)
+    with pytest.raises(KeyError, match="captured"):
+        run.run({**cfg, "compilation_cache": cache}, tmp_path / "run")
+    assert seen["export_dir"] == export_dir(cache)
+    with pytest.raises(KeyError, match="captured"):
+        run.run({**cfg, "compilation_cache": None}, tmp_path / "run_off")
+    assert seen["export_dir"] is None
