@@ -31,6 +31,16 @@ def _mesh(n_devices: int, axis: str):
     return jax.make_mesh((n_devices,), (axis,), (AxisType.Auto,), devices=devices)
 
 
+def lane_mesh(n_devices: int) -> jax.sharding.Mesh:
+    """The 1-D mesh of the first ``n_devices`` local devices, axis :data:`LANES`."""
+    return _mesh(n_devices, LANES)
+
+
+def agent_mesh(n_shards: int) -> jax.sharding.Mesh:
+    """The 1-D mesh of the first ``n_shards`` local devices, axis :data:`AGENTS`."""
+    return _mesh(n_shards, AGENTS)
+
+
 def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:
     """``jit(batch)`` on one device; on several, ``batch`` sharded over their leading lane
     axis with ``jax.shard_map`` (``in_specs``: a prefix pytree of the arguments,
@@ -41,7 +51,7 @@ def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable
     """
     if n_devices == 1:
         return jax.jit(batch)
-    mesh = _mesh(n_devices, LANES)
+    mesh = lane_mesh(n_devices)
     # check_vma=False: the per-lane while loops carry solver state that starts replicated
     # (identities, zeros) and becomes lane-varying; every lane is independent by construction.
     sharded = jax.shard_map(
@@ -61,7 +71,7 @@ def over_agents(fn: Callable, n_shards: int) -> Callable:
     traced function (the closed loop's step); ``n_shards = 1`` is ``fn`` itself."""
     if n_shards == 1:
         return fn
-    mesh = _mesh(n_shards, AGENTS)
+    mesh = agent_mesh(n_shards)
     sharded = jax.shard_map(
         fn, mesh=mesh, in_specs=(P(AGENTS), P()), out_specs=P(AGENTS), check_vma=False
     )
