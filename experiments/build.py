@@ -151,7 +151,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
         disturbance_shared=study.disturbance_shared,
         max_neighbors=study.max_neighbors,
         cell_capacity=study.cell_capacity,
-        neighbor_radius=study.safety_radius,
+        min_search_radius=study.safety_radius,
     )
 
 

@@ -141,7 +141,7 @@ def run_study(
 
     t0 = time.perf_counter()
     lane_metrics, traj = run_chunked(
-        batch.problem,
+        planned,  # run_chunked keeps a plan (an agent split, or the devices) it is given
         batch.params,
         chunk_size=chunk,
         metrics_only=metrics_only,

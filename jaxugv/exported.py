@@ -17,8 +17,10 @@ the compiled executable too.
   tracing or lowering (:data:`FLAGS`: ``jax_enable_x64``, promotion modes, PRNG, shardy, ...);
 - the caller's static structure ``static`` (for a study: the ``Problem``, the shared fields,
   the metric options, ``metrics_only``, ``record_every``, the device count), described by value
-  (:func:`describe`: functions by module and name, plus their source outside ``jaxugv`` and
-  their closure cells; a value only describable by its address refuses the cache);
+  (:func:`describe`: functions and classes by module and name, and closure cells; a value
+  only describable by its address refuses the cache). **Code outside** jaxugv, jax, jaxlib and
+  numpy (:data:`VERSIONED`), e.g. a model of your own, refuses the cache: its source, and all
+  it calls, is not in the key, so that program is traced as before (never a stale one);
 - the input signature: tree structure, shapes, dtypes, weak types. Input shardings are left
   out on purpose: the export sees shapes only (its inputs are unsharded ``ShapeDtypeStruct``),
   so the same entry serves numpy and device arrays.
@@ -31,8 +33,8 @@ that cannot be written only costs the reuse. Entries are written atomically (tem
 ``os.replace``), so parallel writers leave one whole file.
 
 **Several devices.** A function sharded with ``jax.shard_map`` over a mesh (as
-:func:`jaxugv.study.over_devices` builds it, inputs placed with ``jax.device_put`` inside) exports
-as one program for that many devices (``Exported.nr_devices``); it is called under
+:func:`jaxugv.sharding.over_devices` builds it, inputs placed with ``jax.device_put`` inside)
+exports as one program for that many devices (``Exported.nr_devices``); it is called under
 ``jax.set_mesh(mesh)``, so ``mesh`` (same axis names and size) must be passed. Such an entry only
 serves runs with the same device count (it is part of the key).
 
@@ -61,6 +63,8 @@ from jaxugv.store import atomic_write
 log = logging.getLogger(__name__)
 
 PACKAGE = Path(__file__).resolve().parent  # the jaxugv sources hashed into every key
+#: packages whose code a key covers: jaxugv by its sources, the others by their versions
+VERSIONED = ("jaxugv", "jax", "jaxlib", "numpy")
 SUFFIX = ".jaxexport"
 MAGIC = b"jaxugv-exported-1\n"  # then sha256(payload), then the serialized Exported
 FLAGS = (  # config flags that change what a function traces or lowers to
@@ -95,9 +99,7 @@ def serializable(*types: type) -> None:
             _SERIALIZABLE.add(cls)
 
 
-@functools.lru_cache(maxsize=1)
-def source_digest() -> str:
-    """sha256 of the relative path and contents of every ``.py`` file of the package."""
+def _digest_sources() -> str:
     digest = hashlib.sha256()
     for path in sorted(PACKAGE.rglob("*.py")):
         digest.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0")
@@ -105,31 +107,50 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+_SOURCE_DIGEST = _digest_sources()  # at import: the code this process runs, not later edits
+
+
+def source_digest() -> str:
+    """sha256 of the relative path and contents of every ``.py`` file of the package, read when
+    the package was imported (an edit after the import must not key the old code's program)."""
+    return _SOURCE_DIGEST
+
+
 def _name(obj) -> str:
     return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', type(obj).__name__)}"
+
+
+def _versioned(obj) -> str:
+    """``module.name`` of a function or class whose code the key covers (:data:`VERSIONED`)."""
+    name = _name(obj)
+    top = (getattr(obj, "__module__", None) or "").split(".")[0]
+    if top not in (*VERSIONED, "builtins"):  # its code, and all it calls, would need keying
+        raise Unkeyable(f"{name}: code outside {', '.join(VERSIONED)} (e.g. a model of your own)")
+    return name
 
 
 def describe(value) -> str:
     """A description of a static value, the same in every process (no addresses).
 
     Plain values by ``repr``; tuples, NamedTuples, lists, dicts and dataclasses field by field;
-    functions by module and qualified name (their code is in :func:`source_digest` when it is
-    ``jaxugv``'s, else the sha256 of their source is added) and their closure cells;
-    ``functools.partial`` and wrappers (``__wrapped__``) through what they wrap; arrays by dtype,
-    shape and contents. Raises :class:`Unkeyable` for anything else whose ``repr`` holds an
-    address. (Two lambdas of one ``jaxugv`` function share a name: static functions there are
-    module-level ones, the model registry's.)
+    functions and classes by module and qualified name (their code is in the key through
+    :func:`source_digest` or the versions) and closure cells; ``functools.partial`` and
+    wrappers (``__wrapped__``) through what they wrap; arrays by dtype, shape and contents.
+    Raises :class:`Unkeyable` for code (functions, classes, their instances) outside
+    :data:`VERSIONED` and for anything else whose ``repr`` holds an address. (Two lambdas of
+    one ``jaxugv`` function share a name: static functions there are module-level ones, the
+    model registry's.)
     """
     if value is None or isinstance(value, bool | int | float | complex | str | bytes):
         return repr(value)
     if isinstance(value, type):
-        return _name(value)
+        return _versioned(value)
     if isinstance(value, tuple) and hasattr(value, "_fields"):  # NamedTuple
         items = (f"{k}={describe(v)}" for k, v in zip(value._fields, value))
-        return f"{_name(type(value))}({', '.join(items)})"
+        return f"{_versioned(type(value))}({', '.join(items)})"
     if dataclasses.is_dataclass(value):
         items = (f"{f.name}={describe(getattr(value, f.name))}" for f in dataclasses.fields(value))
-        return f"{_name(type(value))}({', '.join(items)})"
+        return f"{_versioned(type(value))}({', '.join(items)})"
     if isinstance(value, tuple | list):
         return f"{type(value).__name__}[{', '.join(map(describe, value))}]"
     if isinstance(value, dict):
@@ -143,13 +164,7 @@ def describe(value) -> str:
         return f"array({a.dtype}, {a.shape}, {hashlib.sha256(a.tobytes()).hexdigest()})"
     if inspect.isfunction(value) or inspect.ismethod(value):
         fn = getattr(value, "__func__", value)
-        text = _name(fn)
-        module = fn.__module__ or ""
-        if module != __package__ and not module.startswith(__package__ + "."):
-            try:
-                text += f"<{hashlib.sha256(inspect.getsource(fn).encode()).hexdigest()}>"
-            except (OSError, TypeError) as err:
-                raise Unkeyable(f"{text}: no source ({err})") from None
+        text = _versioned(fn)
         if fn.__closure__:
             text += describe(tuple(cell.cell_contents for cell in fn.__closure__))
         if inspect.ismethod(value):

@@ -160,10 +160,12 @@ def update(
     """Fold one sample's log (:class:`jaxugv.Trajectory` fields ``[N, ...]``, no time axis) of a
     run of ``n_samples`` samples into the carry."""
     p = model.position(log.s)
-    nearest = log.nearest  # the neighbour-limited loop logs its own (None: dense)
-    overflow = log.overflow
-    if nearest is None:
-        nearest = jnp.min(distances_to_others(p), axis=-1)  # of [N, N]
+    if log.nearest is None:  # all pairs [N, N]
+        others = distances_to_others(p)
+        nearest, close = jnp.min(others, axis=-1), jnp.any(others < options.safety_radius, -1)
+    else:  # the neighbour-limited loop logs its own (inf beyond its search radius)
+        nearest = log.nearest
+        close = nearest < options.safety_radius
     d_master = distance_to(p, 0)  # [N]
     abs_u = jnp.abs(log.u[:, model.consumption_control])
     saturated = jnp.abs(log.u) >= u_max * (1.0 - 1e-9)
@@ -178,7 +180,7 @@ def update(
         abs_u_first=jnp.where(m.count == 0, abs_u, m.abs_u_first),
         abs_u_last=abs_u,
         min_distance=jnp.minimum(m.min_distance, nearest),
-        close_samples=m.close_samples + (nearest < options.safety_radius),
+        close_samples=m.close_samples + close,
         master_max=jnp.maximum(m.master_max, d_master),
         master_min=jnp.minimum(m.master_min, d_master),
         iters_max=jnp.maximum(m.iters_max, log.iterations),
@@ -191,7 +193,7 @@ def update(
         failed_k=jnp.where(first_failure, m.count, m.failed_k),
         failed_agent=jnp.where(first_failure, jnp.argmax(failed), m.failed_agent).astype(jnp.int32),
         failure=jnp.where(first_failure, cause[jnp.argmax(failed)], m.failure).astype(jnp.int32),
-        overflow_samples=m.overflow_samples + (0 if overflow is None else overflow),
+        overflow_samples=m.overflow_samples + (0 if log.overflow is None else log.overflow),
     )
 
 

@@ -14,8 +14,10 @@ the closed loop uses this module instead, in two steps:
    ``k`` nearest, ranked by their float32 distance (XLA's fast top-k; exact distances follow,
    so only the order of neighbours closer than float32 can tell apart may differ).
 
-Memory and work are ``O(N M)`` a sample, plus an ``O(N log N)`` sort. Cell indices are clipped to
-``+-2^14`` so their key fits an int32 (cells beyond merge: more candidates, never fewer).
+Memory and work are ``O(N M)`` a sample, plus an ``O(N log N)`` sort. Cells are counted from the
+formation's lower-left corner and clipped to ``2^15 - 3`` a side so that their key fits an int32
+(cells beyond merge: more candidates, never fewer; a full cell is counted). Non-finite positions
+(a frozen lane) are binned at the corner.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from jax import lax
 from jaxugv._types import Array
 from jaxugv.geometry import safe_norm
 
-_CELL_LIMIT = 2**14 - 2  # |cell index| after clipping; the 3 x 3 block stays inside 2^14
+_CELL_LIMIT = 2**15 - 3  # last cell a side (then shifted by one: the 3 x 3 blocks in 0..2^15-1)
 _OFFSETS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int32)  # [9, 2]
 
 
@@ -44,15 +46,18 @@ class Candidates(NamedTuple):
 
 
 def _cell_key(cell: Array) -> Array:
-    """One int32 per cell ``[..., 2]`` (indices in ``[-2^14, 2^14)``)."""
-    return (cell[..., 0] + 2**14) * 2**15 + (cell[..., 1] + 2**14)
+    """One int32 per cell ``[..., 2]`` (indices in ``[0, 2^15)``: keys below ``2^30``)."""
+    return cell[..., 0] * 2**15 + cell[..., 1]
 
 
 def cell_candidates(p: Array, h: Array, capacity: int) -> Candidates:
     """Candidates of every agent at ``p [N, 2]`` within the ``3 x 3`` cells of side ``h``."""
     n = p.shape[0]
-    finite = jnp.where(jnp.isfinite(p), p, 0.0)  # a frozen lane's positions never index garbage
-    cell = jnp.clip(jnp.floor(finite / h), -_CELL_LIMIT, _CELL_LIMIT).astype(jnp.int32)
+    ok = jnp.isfinite(p)
+    corner = jnp.min(jnp.where(ok, p, jnp.inf), axis=0)
+    corner = jnp.where(jnp.isfinite(corner), corner, 0.0)
+    rel = jnp.where(ok, p - corner[None, :], 0.0)  # a frozen lane's positions never index garbage
+    cell = (jnp.clip(jnp.floor(rel / h), 0, _CELL_LIMIT) + 1).astype(jnp.int32)  # 1 .. 2^15-2
     key = _cell_key(cell)
     order = jnp.argsort(key)
     sorted_key = key[order]
@@ -74,9 +79,11 @@ def cell_candidates(p: Array, h: Array, capacity: int) -> Candidates:
     )
 
 
-def nearest_distance(c: Candidates) -> Array:
-    """``[N]`` distance to the closest candidate (``inf``: none within the search radius)."""
-    return jnp.min(jnp.where(c.valid, c.dist, jnp.inf), axis=-1)
+def nearest_distance(c: Candidates, h: Array) -> Array:
+    """``[N]`` distance to the closest other agent when it is closer than ``h`` (exact: it is a
+    candidate), else ``inf`` (a farther candidate need not be the closest agent)."""
+    d = jnp.min(jnp.where(c.valid, c.dist, jnp.inf), axis=-1)
+    return jnp.where(d < h, d, jnp.inf)
 
 
 def nearest_linked(c: Candidates, linked: Array, k: int) -> tuple[Candidates, Array]:

@@ -19,6 +19,13 @@ from jaxugv.rollout import Problem, ScenarioParams, Trajectory, closed_loop
 
 def _fold_step(problem: Problem, params: ScenarioParams, options: MetricOptions):
     """One closed-loop sample folded into the metrics: ``((state, m), _) -> ((state, m), log)``."""
+    limited = problem.max_neighbors is not None
+    if limited and options.safety_radius > problem.min_search_radius:
+        raise ValueError(
+            f"safety_radius = {options.safety_radius} > Problem.min_search_radius = "
+            f"{problem.min_search_radius}: the neighbour search would miss the near collisions"
+            " close_samples counts (raise min_search_radius)"
+        )
     step, loop_init = closed_loop(problem, params)
     n_samples = problem.n_steps + 1
 

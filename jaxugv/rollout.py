@@ -75,7 +75,8 @@ class Problem(NamedTuple):
     # neighbour-limited geometry (jaxugv.neighbors): None = all N^2 pairs (the thesis' way)
     max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
     cell_capacity: int = 16  # agents per cell of the neighbour search (more are counted)
-    neighbor_radius: float = MetricOptions().safety_radius  # least search radius (min_distance)
+    # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
+    min_search_radius: float = MetricOptions().safety_radius
     agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
 
 
@@ -183,16 +184,17 @@ def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
 
 
 def search_radius(problem: Problem, params: ScenarioParams) -> Array:
-    """Side ``h`` of the neighbour search's cells: ``max(apf_radius, neighbor_radius)`` (the
-    APF on), else ``neighbor_radius`` (the metrics' closest approach).
+    """Side ``h`` of the neighbour search's cells: ``max(apf_radius, min_search_radius)`` (the
+    APF on), else ``min_search_radius`` (the metrics' closest approach).
 
-    The link radius ``R`` needs no cover: the APF acts below ``r`` only, and the ``k`` nearest
-    linked agents closer than ``r`` are the ``k`` nearest of those within ``R`` that act (they
-    rank first). An agent with no candidate within ``r < R`` may be taken as isolated and
-    repaired to a candidate at least ``r`` away: a link without force, so the forces are those
-    of the full graph; for ``r > R`` every agent within ``R`` is a candidate and the repair is
-    exact where it acts."""
-    h = jnp.asarray(problem.neighbor_radius, jnp.result_type(float))
+    The link radius ``R`` needs no cover (given enough ``cell_capacity`` and no exact ties):
+    the APF acts below ``r <= h`` only, and the linked agents closer than ``r`` rank first
+    among the ``k`` nearest linked ones. With ``R <= h`` every agent within ``R`` is a
+    candidate, so isolation and the repair are exact. With ``R > h`` an agent may have no
+    candidate within ``R`` though it has a neighbour there: taken as isolated, it is repaired
+    to a candidate at least ``R > r`` away, a link without force (the links then differ from
+    the full graph's beyond ``h``; the forces do not)."""
+    h = jnp.asarray(problem.min_search_radius, jnp.result_type(float))
     if problem.apf_placement is not None:
         h = jnp.maximum(h, params.apf_radius)
     return h
@@ -200,7 +202,8 @@ def search_radius(problem: Problem, params: ScenarioParams) -> Array:
 
 class Geometry(NamedTuple):
     """Pairs of one sample: ``diff [N, K, 2]``, ``dist [N, K]``, APF ``links [N, K]`` and the
-    ``K`` neighbours' ``index [N, K]`` (``K = N`` dense; None where nothing asks for them) and,
+    ``K`` neighbours' ``index [N, K]`` (None: all ``N``, dense), all None when nothing asks
+    for them, and,
     neighbour-limited only, ``nearest [N]`` and ``overflow [N]``."""
 
     diff: Array | None = None
@@ -219,11 +222,10 @@ def geometry(problem: Problem, params: ScenarioParams, p: Array) -> Geometry:
     if problem.max_neighbors is None:
         if not apf_on:
             return Geometry()
-        diff, d = pairwise(p)
-        index = jnp.broadcast_to(jnp.arange(p.shape[0]), d.shape)
-        return Geometry(diff, d, _links(problem, params, p), index)
-    c = nb.cell_candidates(p, search_radius(problem, params), problem.cell_capacity)
-    found = dict(nearest=nb.nearest_distance(c), overflow=c.overflow)
+        return Geometry(*pairwise(p), _links(problem, params, p))  # index None: all agents
+    h = search_radius(problem, params)
+    c = nb.cell_candidates(p, h, problem.cell_capacity)
+    found = dict(nearest=nb.nearest_distance(c, h), overflow=c.overflow)
     if not apf_on:
         return Geometry(**found)
     if problem.topology == "radius":
@@ -277,8 +279,10 @@ def validate_problem(problem: Problem) -> None:
         raise ValueError(
             f"agent_shards = {problem.agent_shards}: only {jax.local_device_count()} local devices"
         )
-    if not problem.neighbor_radius > 0:
-        raise ValueError(f"neighbor_radius = {problem.neighbor_radius!r}: expected a radius > 0")
+    if not problem.min_search_radius > 0:
+        raise ValueError(
+            f"min_search_radius = {problem.min_search_radius!r}: expected a radius > 0"
+        )
     stages = problem.continuation
     bad_stages = not isinstance(stages, int) or isinstance(stages, bool) or stages < 1
     if stages is not None and bad_stages:
@@ -303,7 +307,7 @@ def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
         return force, zeros, model.apf_push(force), None, geo
     n = s.shape[0]
     fields = RepulsiveField(
-        points=p[geo.index],
+        points=jnp.broadcast_to(p, (n, *p.shape)) if geo.index is None else p[geo.index],
         mask=geo.links,
         apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
     )

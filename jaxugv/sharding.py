@@ -24,21 +24,17 @@ LANES = "lanes"  # mesh axis the batch of scenarios is sharded over
 AGENTS = "agents"  # mesh axis the agents of one sample are sharded over
 
 
-def _mesh(n_devices: int, axis: str):
-    # Auto axes: the compiler reshards the arrays a traced shard_map gets (the agents' mesh is
-    # entered from inside a jitted loop, on arrays of no particular sharding)
-    devices = jax.local_devices()[:n_devices]
-    return jax.make_mesh((n_devices,), (axis,), (AxisType.Auto,), devices=devices)
-
-
 def lane_mesh(n_devices: int) -> jax.sharding.Mesh:
     """The 1-D mesh of the first ``n_devices`` local devices, axis :data:`LANES`."""
-    return _mesh(n_devices, LANES)
+    return jax.make_mesh((n_devices,), (LANES,), devices=jax.local_devices()[:n_devices])
 
 
 def agent_mesh(n_shards: int) -> jax.sharding.Mesh:
-    """The 1-D mesh of the first ``n_shards`` local devices, axis :data:`AGENTS`."""
-    return _mesh(n_shards, AGENTS)
+    """The 1-D mesh of the first ``n_shards`` local devices, axis :data:`AGENTS`, of ``Auto``
+    type: the compiler reshards what the loop hands it (arrays of no particular sharding,
+    inside a jitted loop)."""
+    devices = jax.local_devices()[:n_shards]
+    return jax.make_mesh((n_shards,), (AGENTS,), (AxisType.Auto,), devices=devices)
 
 
 def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:

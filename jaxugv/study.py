@@ -12,8 +12,8 @@ chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
 - **Devices** (:mod:`jaxugv.sharding`): a chunk is split over ``devices`` local devices
   (default: all) with ``jax.shard_map``; each device runs its lanes' loops independently (no
   collective inside the loop). The chunk is padded to a multiple of the device count. A study
-  with fewer lanes than devices (one big formation) splits the **agents** of every sample over
-  the devices instead (:func:`device_plan`). On this 2-core CPU, run with
+  with fewer lanes than devices and a big formation with neighbour lists splits the **agents**
+  of every sample over the devices instead (:func:`device_plan`). On this 2-core CPU, run with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
   runs the vmapped loop on one thread); the same code shards over GPUs.
 - **Warm runs** (``export_dir``, default off): the chunk program is serialized with
@@ -119,23 +119,28 @@ MIN_AGENTS_PER_DEVICE = 64
 
 
 def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem, int]:
-    """``(problem, lane devices)``: lanes over the devices, or every lane on all of them with
-    its agents split (``Problem.agent_shards``; results equal the unsplit run to rounding).
+    """``(problem, lane devices)`` for ``n_lanes`` lanes on ``n_devices`` devices.
 
-    The agents are split when there are fewer lanes than devices (padding would run copies),
-    at least :data:`MIN_AGENTS_PER_DEVICE` agents a device, and neighbour lists
-    (``Problem.max_neighbors``): then the whole-formation part of a sample is ``O(N)`` and
-    the solves dominate. With all ``N^2`` pairs that part dominates a big formation and stays
-    whole on every device (XLA's CPU backend threads it over the cores by itself; measured at
-    ``N = 1000``, splitting the solves then ran 1.4x slower), so the lone lane runs on one
-    device, without the padding copy."""
+    - At least as many lanes as devices: the lanes are split (padded to a multiple).
+    - Fewer lanes, a big formation (:data:`MIN_AGENTS_PER_DEVICE` agents a device or more) with
+      neighbour lists (``Problem.max_neighbors``): the whole-formation part of a sample is
+      ``O(N)`` and the solves dominate, so every lane runs on all devices with its agents
+      split (``Problem.agent_shards``; results equal the unsplit run to rounding).
+    - Fewer lanes, a big formation with all ``N^2`` pairs, on the CPU: one device. That part
+      dominates, stays whole on every device, and XLA's CPU backend threads it over the cores
+      by itself; the padding copies of the other devices would compete for the same cores
+      (measured at ``N = 1000``: 16.4 s against 23.0 s with the copy; splitting the solves
+      was 1.4x slower still).
+    - Otherwise (small formations, accelerators) the lanes are split as before.
+    """
     if problem.agent_shards > 1:  # the caller split the agents already: lanes stay together
         return problem, 1
-    if n_lanes >= n_devices:
+    big = problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices
+    if n_lanes >= n_devices or not big:
         return problem, n_devices
-    if problem.max_neighbors is not None and problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices:
+    if problem.max_neighbors is not None:
         return problem._replace(agent_shards=n_devices), 1
-    return problem, 1 if problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices else n_devices
+    return problem, 1 if jax.default_backend() == "cpu" else n_devices
 
 
 def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:

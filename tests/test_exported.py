@@ -1,6 +1,7 @@
 """The disk cache of exported chunk programs: a hit skips tracing and changes no bit; anything
 that decides the program (structure, code, versions) misses; a corrupt entry falls back."""
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -144,6 +145,20 @@ def test_describe_is_by_value():
     assert text != exported.describe(PROBLEM._replace(tol=1e-9))
     with pytest.raises(exported.Unkeyable):
         exported.describe(object())
+
+
+def test_code_outside_jaxugv_is_never_keyed():
+    """A model of one's own: its source, and what it calls, is not in the key, so a program
+    using it must be traced every time, never loaded stale after an edit."""
+
+    def my_field(s, u, w, d):  # noqa: ARG001 (stands for a user's vector field)
+        return jaxugv.THESIS.vector_field(s, u, w, d)
+
+    mine = dataclasses.replace(jaxugv.THESIS, name="mine", vector_field=my_field)
+    with pytest.raises(exported.Unkeyable, match="test_exported"):
+        exported.describe(PROBLEM._replace(model=mine))
+    with pytest.raises(exported.Unkeyable):
+        exported.describe(type("Local", (), {"__module__": "my_models"}))
 
 
 # Runs in a child process: XLA_FLAGS must be set before JAX starts.

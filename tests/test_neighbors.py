@@ -39,16 +39,16 @@ def test_candidates_are_every_agent_within_the_radius(h):
     nearest = np.where(np.eye(len(p), dtype=bool), np.inf, d).min(1)
     close = nearest < h  # exact there; farther, some candidate or inf (none in the block)
     assert close.sum() > 100 and (h > 1 or (~close).sum() > 10)
-    found = np.asarray(nb.nearest_distance(c))
+    found = np.asarray(nb.nearest_distance(c, h))
     np.testing.assert_allclose(found[close], nearest[close], rtol=1e-14)
-    assert np.all(found[~close] >= h)
+    assert np.all(np.isinf(found[~close]))
 
 
 def test_a_full_cell_is_counted_not_hidden():
     p = np.concatenate([np.full((5, 2), 0.25) + 1e-3 * np.arange(5)[:, None], [[40.0, 40.0]]])
     c = nb.cell_candidates(jnp.asarray(p), jnp.asarray(1.0), capacity=3)
     assert np.asarray(c.overflow).tolist() == [True] * 5 + [False]
-    assert bool(jnp.all(jnp.isinf(nb.nearest_distance(c)[-1])))  # alone within the radius
+    assert bool(jnp.all(jnp.isinf(nb.nearest_distance(c, 1.0)[-1])))  # alone within the radius
 
 
 def test_topologies_on_candidate_lists_are_the_dense_graphs():
@@ -86,9 +86,31 @@ def test_k_nearest_force_is_the_sum_over_the_k_nearest_linked_agents():
     assert not np.allclose(force[0], dense[0])  # the master feels more than 3 followers densely
 
 
+@pytest.mark.parametrize("link_radius", [1.5, 10.0])  # repairs that act (R < r); R > h
+def test_forces_of_the_neighbour_lists_are_those_of_the_full_graph(link_radius):
+    # clusters, stragglers 2.6 from them (isolated for R = 1.5, within r = 3), lone agents
+    p = np.concatenate(
+        [_cloud(30, 1.5, 4), _cloud(30, 1.5, 5) + 9.0, [[4.1, 0.0], [0.0, 4.1], [30.0, 30.0]]]
+    )
+    n, r, m = len(p), 3.0, 5.0
+    params = scenario(n)._replace(
+        apf_radius=jnp.asarray(r),
+        apf_intensity=jnp.asarray(m),
+        topology_radius=jnp.asarray(link_radius),
+    )
+    problem = jaxugv.Problem(n_agents=n, n_steps=1, apf_placement="prediction", topology="radius")
+    geo = geometry(problem._replace(max_neighbors=n - 1, cell_capacity=n), params, jnp.asarray(p))
+    sparse = neighbor_forces(geo.diff, geo.dist, geo.links, ApfParams(r, m))
+    links = radius_adjacency(jnp.asarray(p), link_radius)
+    dense = repulsive_forces(jnp.asarray(p), links, ApfParams(r, m))
+    np.testing.assert_allclose(sparse, dense, rtol=1e-12, atol=1e-12)
+    if link_radius < r:  # the stragglers feel the clusters through their repair links only
+        assert float(jnp.min(jnp.abs(dense[60:62]).sum(-1))) > 1e-3
+
+
 def _spread_formation() -> ScenarioParams:
-    # agent 3 stands off on its own: the radius topology repairs it
-    s0 = jnp.array([[5.0, 0, 0], [5.1, 0, 0], [5.2, 0, 0], [9.0, 0, 0], [5.4, 0, 0], [5.5, 0, 0]])
+    # agent 3 stands off on its own (none within R = 2): repaired to agent 5, 2.7 away < r
+    s0 = jnp.array([[5.0, 0, 0], [5.1, 0, 0], [5.2, 0, 0], [8.2, 0, 0], [5.4, 0, 0], [5.5, 0, 0]])
     return scenario(6)._replace(
         s0=s0,
         apf_radius=jnp.asarray(3.5),
@@ -104,6 +126,8 @@ def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placem
     a = simulate(dense, params)
     b = simulate(dense._replace(max_neighbors=5, cell_capacity=6), params)
     assert float(jnp.max(jnp.abs(a.apf_force))) > 1.0  # the APF acts
+    if topology == "radius":
+        assert float(jnp.abs(a.apf_force[0, 3, 0])) > 0.1  # through the repair link
     for field in ("s", "u", "lam", "apf_force"):
         np.testing.assert_allclose(getattr(b, field), getattr(a, field), rtol=1e-10, atol=1e-10)
     ma, mb = jaxugv.summarise(a, params), jaxugv.summarise(b, params)
@@ -122,8 +146,28 @@ def test_memory_of_10000_agents_with_neighbour_lists_is_below_4_gib():
     memory.check(limited, chunk=2, available=2**31)
 
 
+def test_config_keys_reach_the_problem():
+    from tests_support import base_config
+
+    from experiments.build import make_problem
+    from experiments.config import validate
+
+    cfg = base_config(topology_max_neighbors=8, topology_cell_capacity=24, safety_radius=0.7)
+    problem = make_problem(validate(cfg))
+    assert (problem.max_neighbors, problem.cell_capacity, problem.min_search_radius) == (8, 24, 0.7)
+    assert make_problem(validate(base_config())).max_neighbors is None  # all pairs by default
+
+
+def test_a_search_that_would_miss_near_collisions_is_refused():
+    problem = jaxugv.Problem(n_agents=2, n_steps=1, max_neighbors=1, min_search_radius=0.5)
+    with pytest.raises(ValueError, match="safety_radius = 2.0"):
+        jaxugv.simulate_metrics(
+            problem, scenario(2), options=jaxugv.MetricOptions(safety_radius=2.0)
+        )
+
+
 @pytest.mark.parametrize(
-    "field, value", [("max_neighbors", 0), ("cell_capacity", 2.5), ("neighbor_radius", 0.0)]
+    "field, value", [("max_neighbors", 0), ("cell_capacity", 2.5), ("min_search_radius", 0.0)]
 )
 def test_bad_neighbour_options_are_named(field, value):
     problem = jaxugv.Problem(n_agents=2, n_steps=1)._replace(**{field: value})

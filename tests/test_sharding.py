@@ -84,7 +84,9 @@ def test_a_lone_big_formation_is_split_over_agents():
     split, lane_devices = device_plan(big, 1, 2)
     assert (split.agent_shards, lane_devices) == (2, 1)
     assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
-    assert device_plan(small, 1, 2) == (small, 2)  # too few agents to pay for the gather
+    assert device_plan(small, 1, 2) == (small, 2)  # too few agents: a padding lane, as before
+    few = small._replace(max_neighbors=3)
+    assert device_plan(few, 1, 2) == (few, 2)  # too few agents to pay for the gather
     assert device_plan(split, 1, 2) == (split, 1)  # already split: never nested
     assert device_plan(dense, 1, 2) == (dense, 1)  # N^2 pairs: one device, no padding copy
 
