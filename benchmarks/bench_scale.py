@@ -1,21 +1,27 @@
 """Big formations (issue 12): agents split over the devices, neighbour lists, memory.
 
-Workload: one lane (one formation), the thesis vehicle and weights, nominal scenario (disturbance
+Workload: one lane (one formation), the unicycle (``--model``; the thesis vehicle squeezes big
+formations onto rays from the origin) with its weights, nominal scenario (disturbance
 ``thesis_disturbance(42)``), ``grid`` formation of spacing 1.5 around the master, which drives
-from ``(5, 0, 0)`` to ``(20, 0, pi/6)``; the followers start on their slots (so the formation
+from the model's first initial state to its master reference (the unicycle: from the origin to
+``(10, 5, 0, 0)``); the followers start on their slots (so the formation
 moves as a whole and the APF acts between neighbours 1.5 apart), APF intensity 10, radius 2,
 ``prediction`` placement, ``radius`` topology (link radius 10), metrics-only. Rows:
 
-- ``N = 1000`` all pairs on 1 device (the baseline) and on 2 (the agents split,
-  :func:`jaxugv.study.device_plan`): speed-up, CPU use, largest difference of the metrics;
-- ``N = 1000`` and ``N = 10000`` with ``max_neighbors = k`` (cell list, :mod:`jaxugv.neighbors`)
-  on 2 devices: wall, peak resident memory; the all-pairs memory bound for comparison.
+- ``N = 1000``: all pairs on one device (what a lone all-pairs lane gets,
+  :func:`jaxugv.study.device_plan`), neighbour lists (``max_neighbors = k``, a cell list,
+  :mod:`jaxugv.neighbors`) on one device (the baseline) and on two (the agents split):
+  speed-up, CPU use, largest difference of the metrics;
+- ``N = 10000`` with neighbour lists on one device (:func:`jaxugv.study.device_plan`'s choice:
+  splitting its agents hung on this 2-core machine): wall, peak resident memory, against the
+  all-pairs memory bound.
 
 Each row runs in a fresh process (``XLA_FLAGS`` before JAX starts; peak RSS is per process).
 ``wall`` is the first call (trace + compile + run), ``run`` a second call of the compiled
 function; ``us/UGV-step = run / (N x samples)``, ``cpu`` = process CPU time / wall of the run.
 
 Usage:  python benchmarks/bench_scale.py [--samples 100] [--k 8] [--sizes 1000,10000]
+        python benchmarks/bench_scale.py --model thesis
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def worker(n: int, k: int | None, samples: int) -> dict:
+def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", split=False) -> dict:
     import resource
 
     import jax
@@ -42,23 +48,26 @@ def worker(n: int, k: int | None, samples: int) -> dict:
     from jaxugv import memory
     from jaxugv.formation import formation_references
 
+    model = jaxugv.get_model(model_name)
     problem = jaxugv.Problem(
+        model=model,
         n_agents=n,
         n_steps=samples - 1,
         apf_placement="prediction",
         topology="radius",
         formation_shape="grid",
         max_neighbors=k,
+        agent_shards=jax.local_device_count() if split else 1,  # else device_plan decides
     )
-    model = problem.model
-    master = jnp.broadcast_to(jnp.array([5.0, 0.0, 0.0]), (n, 3))
-    s0 = formation_references(master, jnp.array([20.0, 0.0, np.pi / 6]), 1.5, model, "grid")
-    s0 = s0.at[0].set(master[0])
+    start = jnp.asarray(model.initial_states(1)[0])
+    master = jnp.broadcast_to(start, (n, model.nx))
+    goal = jnp.asarray(model.master_ref, jnp.float64)
+    s0 = formation_references(master, goal, 1.5, model, "grid").at[0].set(start)
     tile = lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (1, n, len(v)))
     f = lambda v: jnp.asarray([v], jnp.float64)
     params = jaxugv.ScenarioParams(
         s0=s0[None],
-        master_ref=jnp.array([[20.0, 0.0, np.pi / 6]]),
+        master_ref=goal[None],
         Q=tile(model.Q),
         R=tile(model.R),
         P=tile(model.P),
@@ -100,12 +109,15 @@ def worker(n: int, k: int | None, samples: int) -> dict:
     )
 
 
-def spawn(n: int, k: int | None, samples: int, devices: int) -> dict:
+def spawn(n: int, k: int | None, samples: int, devices: int, model: str = "unicycle") -> dict:
+    """:func:`worker` in a fresh process with ``devices`` host devices (agents split over
+    them when there are several)."""
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     code = (
         f"import json, sys; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
-        f"from bench_scale import worker; print(json.dumps(worker({n}, {k!r}, {samples})))"
+        "from bench_scale import worker; "
+        f"print(json.dumps(worker({n}, {k!r}, {samples}, {model!r}, {devices > 1})))"
     )
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     if proc.returncode:
@@ -118,24 +130,27 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--k", type=int, default=8)
     parser.add_argument("--sizes", default="1000,10000")
+    parser.add_argument("--model", default="unicycle", help="a registered model (jaxugv.model)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     import numpy as np
 
     sizes = [int(x) for x in args.sizes.split(",")]
     rows = []
-    if 1000 in sizes:
-        one = spawn(1000, None, args.samples, 1)
-        two = spawn(1000, None, args.samples, 2)
-        diff = max(
+    for n in sizes:
+        if n > 2000:  # what a user gets: device_plan keeps a lone big formation on one device
+            rows.append(spawn(n, args.k, args.samples, 1, args.model))
+            continue
+        rows.append(spawn(n, None, args.samples, 1, args.model))  # all pairs
+        one = spawn(n, args.k, args.samples, 1, args.model)  # neighbour lists: the baseline
+        two = spawn(n, args.k, args.samples, 2, args.model)  # the agents split over two devices
+        two["speedup_vs_1_device"] = round(one["run_s"] / two["run_s"], 2)
+        two["max_metric_diff_vs_1_device"] = max(
             float(np.max(np.abs(np.asarray(two["metrics"][key]) - np.asarray(value))))
             for key, value in one["metrics"].items()
             if not key.startswith("newton_iters")
         )
-        two["speedup_vs_1_device"] = round(one["run_s"] / two["run_s"], 2)
-        two["max_metric_diff_vs_1_device"] = diff
         rows += [one, two]
-    rows += [spawn(n, args.k, args.samples, 2) for n in sizes]
     header = ("n_agents", "k", "devices", "wall_s", "run_s", "us_per_ugv_step", "cpu_use")
     header += ("peak_mib", "dense_pairs_bound_mib", "converged", "diverged", "overflow_samples")
     print(" | ".join(header + ("speedup_vs_1_device", "max_metric_diff_vs_1_device")))

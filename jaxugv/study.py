@@ -11,9 +11,9 @@ chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
   ``record_every``-th sample (memory ``O(T / record_every)``); metrics still see every sample.
 - **Devices** (:mod:`jaxugv.sharding`): a chunk is split over ``devices`` local devices
   (default: all) with ``jax.shard_map``; each device runs its lanes' loops independently (no
-  collective inside the loop). The chunk is padded to a multiple of the device count. A study
-  with fewer lanes than devices and a big formation with neighbour lists splits the **agents**
-  of every sample over the devices instead (:func:`device_plan`). On this 2-core CPU, run with
+  collective inside the loop). The chunk is padded to a multiple of the device count; a lone big
+  formation runs on one CPU device instead (:func:`device_plan`), or with its **agents** split
+  over the devices when ``Problem.agent_shards`` asks for it. On this 2-core CPU, run with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
   runs the vmapped loop on one thread); the same code shards over GPUs.
 - **Warm runs** (``export_dir``, default off): the chunk program is serialized with
@@ -113,34 +113,33 @@ def device_count(devices: int | None = None) -> int:
     return devices
 
 
-#: Agents a device must get before a lone formation is split over agents (below, the per-sample
-#: gather costs more than the device saves)
+#: Agents a device must get before a lone formation is kept on one CPU device (below, the padding
+#: copies cost nothing noticeable)
 MIN_AGENTS_PER_DEVICE = 64
 
 
 def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem, int]:
     """``(problem, lane devices)`` for ``n_lanes`` lanes on ``n_devices`` devices.
 
-    - At least as many lanes as devices: the lanes are split (padded to a multiple).
-    - Fewer lanes, a big formation (:data:`MIN_AGENTS_PER_DEVICE` agents a device or more) with
-      neighbour lists (``Problem.max_neighbors``): the whole-formation part of a sample is
-      ``O(N)`` and the solves dominate, so every lane runs on all devices with its agents
-      split (``Problem.agent_shards``; results equal the unsplit run to rounding).
-    - Fewer lanes, a big formation with all ``N^2`` pairs, on the CPU: one device. That part
-      dominates, stays whole on every device, and XLA's CPU backend threads it over the cores
-      by itself; the padding copies of the other devices would compete for the same cores
-      (measured at ``N = 1000``: 16.4 s against 23.0 s with the copy; splitting the solves
-      was 1.4x slower still).
-    - Otherwise (small formations, accelerators) the lanes are split as before.
+    - Agents split by the caller (``Problem.agent_shards > 1``): every lane on those devices.
+    - At least as many lanes as devices, or a small formation: the lanes are split (padded to
+      a multiple of the device count).
+    - Fewer lanes than devices and a big formation (:data:`MIN_AGENTS_PER_DEVICE` agents a
+      device or more), on the CPU: one device. The padding copies would compete for the same
+      cores, and XLA's CPU backend threads the whole-formation part (all ``N^2`` pairs, the
+      neighbour search's sort) over them by itself (measured at ``N = 1000``, all pairs:
+      16.4 s against 23.0 s with the padding copy).
+
+    Splitting the agents is not chosen here: it is 1.5-1.6x faster with neighbour lists at
+    ``N = 1000`` on 2 CPU devices, but a run of 10,000 unicycles hung (idle, after some
+    samples) on this 2-core machine, so it stays an explicit ``Problem.agent_shards``.
     """
-    if problem.agent_shards > 1:  # the caller split the agents already: lanes stay together
+    if problem.agent_shards > 1:  # the caller split the agents: lanes stay together
         return problem, 1
     big = problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices
-    if n_lanes >= n_devices or not big:
-        return problem, n_devices
-    if problem.max_neighbors is not None:
-        return problem._replace(agent_shards=n_devices), 1
-    return problem, 1 if jax.default_backend() == "cpu" else n_devices
+    if n_lanes < n_devices and big and jax.default_backend() == "cpu":
+        return problem, 1
+    return problem, n_devices
 
 
 def chunk_plan(n_lanes: int, chunk_size: int | None, n_devices: int = 1) -> int:

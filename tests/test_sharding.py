@@ -78,17 +78,14 @@ def test_results_are_identical_across_device_counts():
     assert np.all(np.asarray(out["whole"]["status"]) == jaxugv.CONVERGED)
 
 
-def test_a_lone_big_formation_is_split_over_agents():
-    dense = jaxugv.Problem(n_agents=1000, n_steps=1)
-    big, small = dense._replace(max_neighbors=8), jaxugv.Problem(n_agents=6, n_steps=1)
-    split, lane_devices = device_plan(big, 1, 2)
-    assert (split.agent_shards, lane_devices) == (2, 1)
+def test_a_lone_big_formation_runs_on_one_cpu_device():
+    big, small = jaxugv.Problem(n_agents=1000, n_steps=1), jaxugv.Problem(n_agents=6, n_steps=1)
+    assert device_plan(big, 1, 2) == (big, 1)  # no padding copy competing for the cores
+    assert device_plan(big._replace(max_neighbors=8), 1, 2)[1] == 1
     assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
-    assert device_plan(small, 1, 2) == (small, 2)  # too few agents: a padding lane, as before
-    few = small._replace(max_neighbors=3)
-    assert device_plan(few, 1, 2) == (few, 2)  # too few agents to pay for the gather
-    assert device_plan(split, 1, 2) == (split, 1)  # already split: never nested
-    assert device_plan(dense, 1, 2) == (dense, 1)  # N^2 pairs: one device, no padding copy
+    assert device_plan(small, 1, 2) == (small, 2)  # small: a padding lane, as before
+    split = big._replace(agent_shards=2)
+    assert device_plan(split, 1, 2) == (split, 1)  # agents split by the caller: never nested
 
 
 def test_chunk_plan_rounds_up_to_the_device_count():
