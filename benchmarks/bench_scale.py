@@ -3,8 +3,10 @@
 Workload: one lane (one formation), the unicycle (``--model``; the thesis vehicle squeezes big
 formations onto rays from the origin) with its weights, nominal scenario (disturbance
 ``thesis_disturbance(42)``), ``grid`` formation of spacing 1.5 around the master, which drives
-from the model's first initial state to its master reference (the unicycle: from the origin to
-``(10, 5, 0, 0)``); the followers start on their slots (so the formation
+from the model's first initial state 10 m straight ahead (a turn of a 150 m wide formation
+swings its far slots faster than the saturated followers can follow: with the unicycle's
+default reference ``(10, 5, 0, 0)``, agent 9900 stops converging and the lane diverges at 0.31 s);
+the followers start on their slots (so the formation
 moves as a whole and the APF acts between neighbours 1.5 apart), APF intensity 10, radius 2,
 ``prediction`` placement, ``radius`` topology (link radius 10), metrics-only. Rows:
 
@@ -61,7 +63,7 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", sp
     )
     start = jnp.asarray(model.initial_states(1)[0])
     master = jnp.broadcast_to(start, (n, model.nx))
-    goal = jnp.asarray(model.master_ref, jnp.float64)
+    goal = start.at[0].add(10.0)  # 10 m straight ahead: a turn swings the far slots too fast
     s0 = formation_references(master, goal, 1.5, model, "grid").at[0].set(start)
     tile = lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (1, n, len(v)))
     f = lambda v: jnp.asarray([v], jnp.float64)
