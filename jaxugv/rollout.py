@@ -202,9 +202,8 @@ def search_radius(problem: Problem, params: ScenarioParams) -> Array:
 
 class Geometry(NamedTuple):
     """Pairs of one sample: ``diff [N, K, 2]``, ``dist [N, K]``, APF ``links [N, K]`` and the
-    ``K`` neighbours' ``index [N, K]`` (None: all ``N``, dense), all None when nothing asks
-    for them, and,
-    neighbour-limited only, ``nearest [N]`` and ``overflow [N]``."""
+    ``K`` neighbours' ``index [N, K]`` (None: all ``N``, dense; all four None when nothing asks
+    for them); with neighbour lists also ``nearest [N]`` and ``overflow [N]`` (logged)."""
 
     diff: Array | None = None
     dist: Array | None = None
