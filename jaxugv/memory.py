@@ -34,7 +34,8 @@ def trajectory_floats(problem: Problem) -> int:
     """Numbers per agent and sample of a recorded :class:`jaxugv.Trajectory`."""
     m = problem.model
     # s, ref, lam [nx]; u [nu]; w_star, w [nw]; apf_force [2]; iterations, residual, status, failed
-    return 3 * m.nx + m.nu + 2 * m.nw + 2 + 4
+    # (and nearest, overflow with neighbour lists)
+    return 3 * m.nx + m.nu + 2 * m.nw + 2 + 4 + (0 if problem.max_neighbors is None else 2)
 
 
 def chunk_bytes(

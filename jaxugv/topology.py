@@ -55,11 +55,14 @@ def star_links(index: Array) -> Array:
 def radius_links(index: Array, dist: Array, valid: Array, radius: Array) -> Array:
     """Radius graph on candidate lists (``[N, M]``), isolated agents repaired symmetrically:
     ``i ~ j`` if ``d_ij < radius``, or if one of them is isolated and the other its nearest."""
+    n = index.shape[0]
     linked = valid & (dist < radius)
     isolated = ~jnp.any(linked, axis=1)
-    col = jnp.argmin(jnp.where(valid, dist, jnp.inf), axis=1)
-    nearest = jnp.where(jnp.any(valid, axis=1), index[jnp.arange(index.shape[0]), col], -1)
-    me = jnp.arange(index.shape[0])[:, None]
+    d = jnp.where(valid, dist, jnp.inf)
+    closest = valid & (d == jnp.min(d, axis=1, keepdims=True))
+    nearest = jnp.min(jnp.where(closest, index, n), axis=1)  # lowest index on ties, as dense
+    nearest = jnp.where(nearest < n, nearest, -1)  # -1: no candidate
+    me = jnp.arange(n)[:, None]
     mine = isolated[:, None] & (index == nearest[:, None])
     theirs = isolated[index] & (nearest[index] == me)
     return linked | (valid & (mine | theirs))

@@ -66,6 +66,18 @@ def test_topologies_on_candidate_lists_are_the_dense_graphs():
     assert dense[40].sum() == 1 and dense[41].sum() == 1  # the repairs were exercised
 
 
+def test_a_repair_between_equidistant_neighbours_picks_the_lowest_index_as_dense():
+    # agent 0 is isolated for R = 0.5, its two nearest (1 and 2) are 1 away, each paired; 2
+    # sits in agent 0's cell, 1 in the next one: first in candidate order is 2, not 1
+    p = np.array([[0.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 1.3], [0.0, -1.3], [5.0, 5.0]])
+    c = nb.cell_candidates(jnp.asarray(p), jnp.asarray(1.5), capacity=6)
+    first = int(c.index[0][np.flatnonzero(np.asarray(c.valid[0]) & np.isclose(c.dist[0], 1))[0]])
+    assert first == 2  # the case a plain argmin over the candidates gets wrong
+    dense = np.asarray(radius_adjacency(jnp.asarray(p), 0.5)) > 0
+    sparse = np.asarray(radius_links(c.index, c.dist, c.valid, 0.5))
+    assert set(np.asarray(c.index[0])[sparse[0]].tolist()) == set(np.flatnonzero(dense[0])) == {1}
+
+
 def test_k_nearest_force_is_the_sum_over_the_k_nearest_linked_agents():
     p = _cloud(60, 3.0, 3)
     k, r, m = 3, 2.0, 7.0
