@@ -24,6 +24,7 @@ import os
 
 import jax
 
+from jaxugv.neighbors import candidate_slots
 from jaxugv.rollout import Problem
 
 PAIR_BYTES = 17  # [N, N, 2] float64 differences + [N, N] bool mask, per pair (see above)
@@ -48,7 +49,7 @@ def chunk_bytes(
     elif problem.max_neighbors is None:
         pairwise = PAIR_BYTES * n * n
     else:
-        pairwise = CANDIDATE_BYTES * n * 9 * problem.cell_capacity
+        pairwise = CANDIDATE_BYTES * n * candidate_slots(problem.cell_capacity)
     recorded = 0
     if not metrics_only:
         samples = math.ceil((problem.n_steps + 1) / record_every)
@@ -99,20 +100,21 @@ def check(
     have = available_bytes() if available is None else available
     if have is not None and total > have:
         dense = problem.max_neighbors is None
-        geometry = (
-            f"{PAIR_BYTES} N^2 bytes of pairwise geometry"
+        counted = [
+            f"{PAIR_BYTES} N^2 bytes of pairwise geometry a lane"
             if dense
-            else f"{CANDIDATE_BYTES} N x 9 cell_capacity bytes of neighbour lists"
-        )
+            else f"{CANDIDATE_BYTES} N M bytes of neighbour lists a lane (M = 9 cell_capacity)"
+        ]
+        remedies = ["lower chunk_size"]
+        if not metrics_only:
+            counted.append("the recorded trajectories")
+            remedies.append("record fewer samples (record_every, plots=false)")
+        remedies += ["n_agents"] if dense else ["topology_cell_capacity", "n_agents"]
+        hint = ", or set topology_max_neighbors (neighbour lists, O(N) memory)" if dense else ""
         where = "the host" if cpu else "one device"
         raise MemoryError(
             f"study too large: n_agents = {problem.n_agents}, chunk_size = {chunk} lanes"
             f" ({per_device} per device) need at least {gib(total)} on {where}"
-            f" ({geometry} a lane"
-            + ("" if metrics_only else ", plus the recorded trajectories")
-            + f"), {gib(have)} available; lower chunk_size"
-            + (" or record fewer samples (record_every, plots=false)" if not metrics_only else "")
-            + (" or n_agents" if dense else " or topology_cell_capacity or n_agents")
-            + (", or set topology_max_neighbors (neighbour lists, O(N) memory)" if dense else "")
+            f" ({', plus '.join(counted)}), {gib(have)} available; {' or '.join(remedies)}{hint}"
         )
     return total

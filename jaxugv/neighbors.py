@@ -35,6 +35,11 @@ _CELL_LIMIT = 2**15 - 3  # last cell a side (then shifted by one: the 3 x 3 bloc
 _OFFSETS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int32)  # [9, 2]
 
 
+def candidate_slots(capacity: int) -> int:
+    """``M``, the candidate slots of an agent: ``capacity`` in each cell of its block."""
+    return len(_OFFSETS) * capacity
+
+
 class Candidates(NamedTuple):
     """The agents found near each agent, ``M`` slots per agent (arrays ``[N, M]`` unless noted)."""
 
