@@ -94,5 +94,6 @@ THESIS = register(
         master_ref=(10.0, 0.0, float(np.pi / 6)),
         initial_states=thesis_initial_states,
         channels=thesis_channels,
+        lanes_last=True,
     )
 )

@@ -50,6 +50,10 @@ class Model:
         initial_states: ``n_agents -> [N, nx]`` default initial states.
         channels: ``(Q, R, P, heading_ref) -> {name: (A, B, D, Qc, Rc, Pc)}`` linearised channel
             games about a reference at rest (critical gamma, SPEC §3), or ``None``.
+        lanes_last: the vector field broadcasts over trailing axes (``s[i]`` is component
+            ``i``, results stacked on axis 0), so the solver may evaluate a batch of lanes as
+            ``s [nx, B]`` (:mod:`jaxugv.lanes`; faster on the CPU). Declare it only for such a
+            field; ``tests/test_models.py`` checks the built-in ones against ``vmap``.
     """
 
     name: str
@@ -68,6 +72,7 @@ class Model:
     master_ref: tuple[float, ...]
     initial_states: Callable[[int], np.ndarray]
     channels: Callable[..., dict[str, Channel]] | None = None
+    lanes_last: bool = False
 
     def __post_init__(self):
         nx, nu = len(self.states), len(self.controls)

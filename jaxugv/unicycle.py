@@ -87,5 +87,6 @@ UNICYCLE = register(
         master_ref=(10.0, 5.0, 0.0, 0.0),
         initial_states=initial_states,
         channels=channels,
+        lanes_last=True,
     )
 )

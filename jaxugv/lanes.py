@@ -1,0 +1,92 @@
+"""Batched evaluation with the lanes last: a per-lane function that ``vmap`` runs as one call.
+
+``jax.vmap`` puts the batch axis first, so a batch of per-lane states ``s [nx]`` is ``[B, nx]``:
+the components of one lane are adjacent and a component of all lanes is strided. XLA's CPU
+loops over such arrays vectorise poorly, and the shooting residual (a 20-step RK4 horizon of a
+handful of scalar equations per lane) is made of exactly such loops. Evaluated on ``[nx, B]``
+arrays instead (a component of all lanes contiguous), the same code runs 1.6x faster on the
+CPU at B = 512, to the last bit (``benchmarks/bench_closed_loop.py``, issue 12).
+
+:func:`lanes_last` wraps a per-lane function ``fun(*args)`` whose arguments and results are
+scalars or vectors ``[k]``. Called on one lane it is ``fun``. Under ``vmap`` (any nesting:
+agents, then lanes of a study) it moves the lanes to a trailing axis, a vector ``[k]`` becoming
+``[k, B]`` and a scalar ``[1, B]``, calls ``fun`` once on those, and moves the lanes back. That
+requires ``fun`` to broadcast over a trailing axis: component ``i`` is ``x[i]``, vectors are built
+with ``jnp.stack(..., axis=0)``, sums over components are sums over axis 0 or over everything
+under ``jax.grad`` (the lanes are independent, so the gradient of the sum is per lane).
+Derivatives are those of ``fun`` per lane (``custom_jvp``: ``jax.custom_batching.custom_vmap``
+has no reverse mode of its own), so the wrapped function composes with ``grad`` and ``jvp``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+from jaxugv._types import Array
+
+#: The lane axis is padded (with copies of the last lane) to a multiple of this: every lane then
+#: takes the vectorised path of XLA's CPU loops, none the scalar remainder, whose rounding can
+#: differ (fused multiply-adds). A lane's result does not depend on the batch it is part of.
+LANE_MULTIPLE = 8
+
+
+def _to_lanes_last(x: Array, batched: bool, size: int) -> Array:
+    """A per-lane ``[k]`` (``[]``), batched as ``[size, k]`` (``[size]``) -> ``[k, size]``
+    (``[1, size]``); an unbatched one is broadcast."""
+    if x.ndim - batched > 1:
+        raise ValueError(f"lanes_last: per-lane arrays must be scalars or vectors, got {x.shape}")
+    if not batched:
+        x = jnp.broadcast_to(x, (size, *x.shape))
+    return x.reshape(size, -1).T
+
+
+def _merge_lanes(x: Array, batched: bool, size: int) -> Array:
+    """Lanes-last ``[k, B]`` batched again as ``[size, k, B]`` -> ``[k, size * B]``."""
+    if not batched:
+        x = jnp.broadcast_to(x, (size, *x.shape))
+    k, b = x.shape[1:]
+    return jnp.moveaxis(x, 0, 1).reshape(k, size * b)
+
+
+def _lanes_last_call(fun: Callable) -> Callable:
+    """``fun`` on lanes-last arrays; a further ``vmap`` merges its axis into the lanes."""
+    call = custom_vmap(fun)
+
+    @call.def_vmap
+    def rule(axis_size, in_batched, *args):
+        merged = jax.tree.map(
+            lambda x, b: _merge_lanes(x, b, axis_size), list(args), list(in_batched)
+        )
+        out = call(*merged)
+        split = lambda y: jnp.moveaxis(y.reshape(y.shape[0], axis_size, -1), 1, 0)
+        return jax.tree.map(split, out), jax.tree.map(lambda _: True, out)
+
+    return call
+
+
+def lanes_last(fun: Callable) -> Callable:
+    """``fun`` (per lane, vector results ``[k]``) evaluated lanes-last under ``vmap``."""
+    inner = _lanes_last_call(fun)
+    per_lane = custom_vmap(fun)
+
+    @per_lane.def_vmap
+    def rule(axis_size, in_batched, *args):
+        moved = jax.tree.map(
+            lambda x, b: _to_lanes_last(x, b, axis_size), list(args), list(in_batched)
+        )
+        padded = -axis_size % LANE_MULTIPLE
+        moved = jax.tree.map(lambda x: jnp.pad(x, ((0, 0), (0, padded)), mode="edge"), moved)
+        out = inner(*moved)
+        return jax.tree.map(lambda y: y[:, :axis_size].T, out), jax.tree.map(lambda _: True, out)
+
+    differentiable = jax.custom_jvp(per_lane)
+
+    @differentiable.defjvp
+    def tangent(primals, tangents):  # custom_vmap has no reverse mode: derive fun itself
+        return per_lane(*primals), jax.jvp(fun, primals, tangents)[1]
+
+    return differentiable
