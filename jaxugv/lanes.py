@@ -28,11 +28,6 @@ from jax.custom_batching import custom_vmap
 
 from jaxugv._types import Array
 
-#: The lane axis is padded (with copies of the last lane) to a multiple of this: every lane then
-#: takes the vectorised path of XLA's CPU loops, none the scalar remainder, whose rounding can
-#: differ (fused multiply-adds). A lane's result does not depend on the batch it is part of.
-LANE_MULTIPLE = 8
-
 
 def _to_lanes_last(x: Array, batched: bool, size: int) -> Array:
     """A per-lane ``[k]`` (``[]``), batched as ``[size, k]`` (``[size]``) -> ``[k, size]``
@@ -53,7 +48,8 @@ def _merge_lanes(x: Array, batched: bool, size: int) -> Array:
 
 
 def _lanes_last_call(fun: Callable) -> Callable:
-    """``fun`` on lanes-last arrays; a further ``vmap`` merges its axis into the lanes."""
+    """``fun`` on lanes-last arrays; a further ``vmap`` merges its axis into the lanes (so
+    ``fun`` runs once, on all of them)."""
     call = custom_vmap(fun)
 
     @call.def_vmap
@@ -78,10 +74,8 @@ def lanes_last(fun: Callable) -> Callable:
         moved = jax.tree.map(
             lambda x, b: _to_lanes_last(x, b, axis_size), list(args), list(in_batched)
         )
-        padded = -axis_size % LANE_MULTIPLE
-        moved = jax.tree.map(lambda x: jnp.pad(x, ((0, 0), (0, padded)), mode="edge"), moved)
         out = inner(*moved)
-        return jax.tree.map(lambda y: y[:, :axis_size].T, out), jax.tree.map(lambda _: True, out)
+        return jax.tree.map(lambda y: y.T, out), jax.tree.map(lambda _: True, out)
 
     differentiable = jax.custom_jvp(per_lane)
 
