@@ -66,6 +66,7 @@ def _lanes_last_call(fun: Callable) -> Callable:
 
 def lanes_last(fun: Callable) -> Callable:
     """``fun`` (per lane, vector results ``[k]``) evaluated lanes-last under ``vmap``."""
+    fun = jax.jit(fun)  # every call site and batching level reuses one trace per signature
     inner = _lanes_last_call(fun)
     per_lane = custom_vmap(fun)
 
