@@ -23,7 +23,7 @@ row labelled ``ms M=..``, and the numpy reference, single shooting only, is skip
 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 20. Defaults (0.1, 20, 1)
 are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
 
-Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
+Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json] [--layouts lanes_last]
         python benchmarks/bench_closed_loop.py --tp 1 --horizon-steps 200 --segments 20
 """
 
@@ -77,10 +77,15 @@ def scenario_params(w, tp=TP):
     return J.ScenarioParams(**given, **rest)
 
 
-def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1):
+def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, lanes_last=False):
     """Time the compiled closed loop; returns ``(row, lane-0 state path [n_steps+1, 3])``."""
     problem = J.Problem(
-        n_agents=1, n_steps=n_steps, horizon_steps=horizon_steps, method=method, segments=segments
+        n_agents=1,
+        n_steps=n_steps,
+        horizon_steps=horizon_steps,
+        method=method,
+        segments=segments,
+        lanes_last=lanes_last,
     )
     chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
     n_chunks = -(-b // chunk)
@@ -108,7 +113,8 @@ def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1):
     lane_steps, padded = b * (n_steps + 1), n_chunks * chunk * (n_steps + 1)
     return dict(
         impl="jax",
-        method=method if segments == 1 else f"ms M={segments}",
+        method=(method if segments == 1 else f"ms M={segments}")
+        + (" lanes-last" if lanes_last else ""),
         B=b,
         n_steps=n_steps,
         tp=tp,
@@ -186,6 +192,12 @@ def main():
         help="timed runs, best kept (a first call carries one-off cost)",
     )
     ap.add_argument("--methods", default="broyden,newton")
+    ap.add_argument(
+        "--layouts",
+        default="default,lanes_last",
+        help="residual batch layouts to time: default (vmap, lanes first) and/or lanes_last "
+        "(Problem(lanes_last=True), jaxugv/lanes.py)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
     ap.add_argument("--tp", type=float, default=TP, help="prediction horizon Tp (s)")
     ap.add_argument(
@@ -228,10 +240,17 @@ def main():
         print(f"  numpy B={b}: {row['run_s']:.2f} s ({row['n_steps']} steps)", flush=True)
     np_rows = {r["B"]: r for r in rows}
     max_diff = {}
-    for method in methods:
+    layouts = args.layouts.split(",")
+    for method, layout in ((m, lay) for m in methods for lay in layouts):
         for b in args.batch_sizes:
             row, lane0 = bench_jax(
-                method, b, n_steps, args.repeats, **horizon, segments=args.segments
+                method,
+                b,
+                n_steps,
+                args.repeats,
+                **horizon,
+                segments=args.segments,
+                lanes_last=layout == "lanes_last",
             )
             nb = b if b in np_rows else min(np_rows, key=lambda x: (abs(x - b), x), default=None)
             if nb is not None:
@@ -239,10 +258,11 @@ def main():
                 row["numpy_B"] = nb
             for path in np_paths.values():  # lane 0 of numpy vs JAX at the same sample
                 d = float(np.abs(path[-1] - lane0[len(path) - 1]).max())
-                max_diff[method] = max(max_diff.get(method, 0.0), d)
+                max_diff[row["method"]] = max(max_diff.get(row["method"], 0.0), d)
             rows.append(row)
             print(
-                f"  jax {method} B={b}: compile {row['compile_s']:.1f} s, run {row['run_s']:.2f} s",
+                f"  jax {row['method']} B={b}: compile {row['compile_s']:.1f} s, "
+                f"run {row['run_s']:.2f} s",
                 flush=True,
             )
 

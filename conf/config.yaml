@@ -50,6 +50,8 @@ solver:
   segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
                        # 1 = single shooting (the thesis). Long horizons (Tp >= 0.5) need M > 1
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
+  lanes_last: false    # true: residual batches on [nx, B] arrays, 1.3-1.7x faster on the CPU;
+                       # rounds apart (~1e-13), which moves chaotic edges (critical gamma)
 worstcase:             # worst-case disturbance search (experiments/worstcase.py, SPEC §13)
   damage: tracking     # tracking (Ts sum (s-r)'W(s-r), summed over agents) | final_error | min_distance
   state_weight: null   # W of the damage; null = the model's Q (thesis: [10000, 500, 200])

@@ -143,6 +143,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
         line_search=study.line_search,
         segments=study.segments,
         continuation=study.continuation,
+        lanes_last=study.lanes_last,
         apf_placement=study.apf_placement if study.apf_on else None,
         topology=study.topology,
         model=get_model(study.model),

@@ -62,6 +62,7 @@ class Study:
     continuation: int | None = None
     max_neighbors: int | None = None  # topology_max_neighbors (None: all pairs)
     cell_capacity: int = Problem._field_defaults["cell_capacity"]  # topology_cell_capacity
+    lanes_last: bool = Problem._field_defaults["lanes_last"]  # solver.lanes_last
 
     def values(self, key: str) -> tuple:
         """The values of axis ``key``."""
@@ -177,6 +178,11 @@ def validate(cfg: dict) -> Study:
     continuation = solver.get("continuation")
     if continuation is not None:
         continuation = _integer("solver.continuation", continuation, minimum=1)
+    lanes_last = _flag(
+        solver, "lanes_last", Problem._field_defaults["lanes_last"], "solver.lanes_last"
+    )
+    if lanes_last and not model.lanes_last:
+        _fail("solver.lanes_last", lanes_last, f"model {name!r} does not declare lanes_last")
     max_neighbors = cfg.get("topology_max_neighbors")
     if max_neighbors is not None:
         max_neighbors = _integer("topology_max_neighbors", max_neighbors, minimum=1)
@@ -204,6 +210,7 @@ def validate(cfg: dict) -> Study:
         line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
         segments=segments,
         continuation=continuation,
+        lanes_last=lanes_last,
         formation_shape=_choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
         disturbance_kind=kind,
         disturbance_shared=shared,

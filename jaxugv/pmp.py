@@ -33,12 +33,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxugv import linalg
+from jaxugv import lanes, linalg
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.apf import RepulsiveField, repulsive_potential
 from jaxugv.costs import running_cost, terminal_cost
 from jaxugv.dynamics import THESIS, rk4_step
-from jaxugv.lanes import lanes_last
 from jaxugv.model import Model
 from jaxugv.robust import worst_case_disturbance
 
@@ -205,8 +204,9 @@ _traced_residual = jax.jit(shooting_residual, static_argnames=("horizon_steps", 
 def _lanes_last_residual(horizon_steps: int, model: Model):
     """``(lam0, s0, r, d, cp) -> F`` of one lane, evaluated lanes-last under ``vmap``
     (:func:`jaxugv.lanes.lanes_last`): for a model whose vector field broadcasts over trailing
-    lanes (``Model.lanes_last``) and no APF cost term. Same values, 1.6x faster on the CPU."""
-    return lanes_last(partial(shooting_residual, horizon_steps=horizon_steps, model=model))
+    lanes (``Model.lanes_last``) and no APF cost term. The same values to rounding, faster on
+    the CPU."""
+    return lanes.lanes_last(partial(shooting_residual, horizon_steps=horizon_steps, model=model))
 
 
 def implicit_root(
@@ -264,6 +264,7 @@ def solve_shooting(
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 0,
+    lanes_last: bool = False,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
@@ -294,8 +295,9 @@ def solve_shooting(
     The returned ``jac_inv`` seeds the next sample's Broyden solve. ``active = False`` takes no
     step at all (a frozen lane of a batch must not keep the vmapped loop iterating).
 
-    Batched (``vmap``), the residual evaluations outside the Jacobian run lanes-last when the
-    model declares ``lanes_last`` and no APF cost term is given (:func:`_lanes_last_residual`).
+    ``lanes_last`` (batched by ``vmap``): the residual evaluations outside the Jacobian run on
+    ``[nx, B]`` arrays (:func:`_lanes_last_residual`) when the model declares ``lanes_last``
+    and no APF cost term is given; faster on the CPU, the same values to rounding.
     """
 
     def residual(lam):  # the one the Jacobian differentiates
@@ -303,9 +305,9 @@ def solve_shooting(
             lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
         )
 
-    if field is None and model.lanes_last:  # plain evaluations: lanes-last under vmap
-        lanes = _lanes_last_residual(horizon_steps, model)
-        evaluate = lambda lam: lanes(lam, s0, r, d, cp)
+    if lanes_last and field is None and model.lanes_last:  # plain evaluations, lanes last
+        lanes_residual = _lanes_last_residual(horizon_steps, model)
+        evaluate = lambda lam: lanes_residual(lam, s0, r, d, cp)
     else:
         evaluate = residual
 

@@ -78,6 +78,10 @@ class Problem(NamedTuple):
     # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
     min_search_radius: float = MetricOptions().safety_radius
     agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
+    # residual batches on [nx, B] arrays (jaxugv.lanes; the model must declare lanes_last):
+    # 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which moves chaotic
+    # edges such as the closed-loop critical gamma, so the reference results keep it off
+    lanes_last: bool = False
 
 
 class ScenarioParams(NamedTuple):
@@ -259,6 +263,11 @@ def validate_problem(problem: Problem) -> None:
             raise ValueError(f"{key} = {value!r}: expected one of {allowed}")
     if not isinstance(problem.model, Model):
         raise ValueError(f"model = {problem.model!r}: expected a jaxugv.model.Model")
+    if problem.lanes_last and not problem.model.lanes_last:
+        raise ValueError(
+            f"lanes_last = True: model {problem.model.name!r} does not declare lanes_last "
+            "(a vector field that broadcasts over trailing lanes, jaxugv.model.Model)"
+        )
     segments = problem.segments
     if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
         raise ValueError(f"segments = {segments!r}: expected an integer >= 1")
@@ -398,7 +407,7 @@ def closed_loop(
                 )
             return solve_shooting(
                 s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
-                line_search=problem.line_search, **options,
+                line_search=problem.line_search, lanes_last=problem.lanes_last, **options,
             )  # fmt: skip
 
         controller = cps if controller is None else controller

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
 from jaxugv import pmp
@@ -90,7 +91,7 @@ def test_solver_batch_equals_the_lane_first_solve():
 
     def solve(m, jac_inv=None):
         one = lambda s, r, l, d, cp, J: pmp.solve_shooting(
-            s, r, l, d, cp, jac_inv_guess=J, model=m, horizon_steps=10
+            s, r, l, d, cp, jac_inv_guess=J, model=m, horizon_steps=10, lanes_last=True
         )
         return jax.jit(jax.vmap(one))(s0, r, lam, d, cp, jac_inv)
 
@@ -100,3 +101,25 @@ def test_solver_batch_equals_the_lane_first_solve():
         np.testing.assert_array_equal(fast.status, ref.status)
         np.testing.assert_allclose(fast.lam0, ref.lam0, rtol=1e-10, atol=1e-8)
         np.testing.assert_allclose(fast.u0, ref.u0, rtol=1e-10, atol=1e-10)
+
+
+def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_models():
+    """``Problem(lanes_last=True)``: a robust formation batch equals the default run to the
+    solver's tolerance (the two programs round apart); a model that does not declare
+    ``lanes_last`` is refused, naming it."""
+    items = [
+        scenario(3, master_ref=ROBUST_REF),
+        scenario(3, w=jaxugv.thesis_disturbance(1), master_ref=ROBUST_REF, inv_gamma=0.1),
+    ]
+    default = jaxugv.Problem(n_agents=3, n_steps=120)
+    fast, ref = (
+        jaxugv.simulate_batch(problem, stack(items))
+        for problem in (default._replace(lanes_last=True), default)
+    )
+    np.testing.assert_array_equal(fast.status, ref.status)
+    for name in ("s", "u", "lam"):
+        a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
+    other = dataclasses.replace(get_model("thesis"), name="thesis-lane-first", lanes_last=False)
+    with pytest.raises(ValueError, match="thesis-lane-first"):
+        jaxugv.simulate(default._replace(model=other, lanes_last=True), items[0])

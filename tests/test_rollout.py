@@ -84,14 +84,14 @@ def test_batch_equals_per_item_and_does_not_recompile(monkeypatch):
     jax.block_until_ready(jaxugv.simulate_batch(problem, new_values))
     assert len(traces) == 1  # new values, same structure: no new trace, no compile
     monkeypatch.setattr(rollout, "simulate", traced_simulate)
-    for b, item in enumerate(items):  # to the solver's tolerance: the batched and the solo
-        solo = simulate(problem, item)  # program are compiled apart and may round apart
+    for b, item in enumerate(items):
+        solo = simulate(problem, item)
         for name in ("s", "u", "lam", "w_star"):
             np.testing.assert_allclose(
                 np.asarray(getattr(batch, name)[b]),
                 np.asarray(getattr(solo, name)),
-                atol=1e-9,
-                rtol=1e-9,
+                atol=1e-12,
+                rtol=1e-12,
                 err_msg=name,
             )
 

@@ -4,8 +4,8 @@ import json
 import os
 import subprocess
 import sys
-from functools import partial
 
+import jax
 import numpy as np
 import pytest
 from conftest import ROOT
@@ -106,14 +106,7 @@ def test_recording_every_k_samples_keeps_exactly_those_samples():
         m, traj = run_chunked(problem, params, metrics_only=False, record_every=every)
         kept = np.arange(0, 61, every)
         assert traj.s.shape == (2, len(kept), 2, 3)
-        # the same run to the solver's tolerance (two programs, compiled apart, round apart;
-        # the iterates then stop at other points below tol; a wrong sample is ~1e-2 off)
-        # (an iterate that lands just above tol takes one more step: iteration counts may differ)
-        same = partial(np.testing.assert_allclose, rtol=1e-9, atol=1e-9)
-        for name in traj._fields:
-            a, b = getattr(traj, name), getattr(full, name)
-            if b is not None and name not in ("iterations", "residual"):
-                same(np.asarray(a), np.asarray(b)[:, kept], err_msg=name)
+        for a, b in zip(jax.tree.leaves(traj), jax.tree.leaves(full)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:, kept])
         for key in full_m:  # the metrics still see every sample
-            if "iter" not in key and "residual" not in key:
-                same(m[key], full_m[key], err_msg=key)
+            np.testing.assert_array_equal(m[key], full_m[key], err_msg=key)
