@@ -23,7 +23,8 @@ row labelled ``ms M=..``, and the numpy reference, single shooting only, is skip
 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 20. Defaults (0.1, 20, 1)
 are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
 
-Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json] [--layouts lanes_last]
+Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
+        python benchmarks/bench_closed_loop.py --layouts lanes_last   # one layout only
         python benchmarks/bench_closed_loop.py --tp 1 --horizon-steps 200 --segments 20
 """
 
