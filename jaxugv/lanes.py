@@ -47,37 +47,36 @@ def _merge_lanes(x: Array, batched: bool, size: int) -> Array:
     return jnp.moveaxis(x, 0, 1).reshape(k, size * b)
 
 
+def _split_lanes(y: Array, size: int) -> Array:
+    """Inverse of :func:`_merge_lanes`: ``[k, size * B]`` -> ``[size, k, B]``."""
+    return jnp.moveaxis(y.reshape(y.shape[0], size, -1), 1, 0)
+
+
+def _vmap_rule(move_in: Callable, call: Callable, move_out: Callable) -> Callable:
+    """A ``custom_vmap`` rule: move every argument's lanes (``move_in``), ``call`` once on all,
+    move the results' lanes back (``move_out``); every result is batched."""
+
+    def rule(axis_size, in_batched, *args):
+        moved = jax.tree.map(lambda x, b: move_in(x, b, axis_size), list(args), list(in_batched))
+        out = jax.tree.map(lambda y: move_out(y, axis_size), call(*moved))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return rule
+
+
 def _lanes_last_call(fun: Callable) -> Callable:
     """``fun`` on lanes-last arrays; a further ``vmap`` merges its axis into the lanes (so
     ``fun`` runs once, on all of them)."""
     call = custom_vmap(fun)
-
-    @call.def_vmap
-    def rule(axis_size, in_batched, *args):
-        merged = jax.tree.map(
-            lambda x, b: _merge_lanes(x, b, axis_size), list(args), list(in_batched)
-        )
-        out = call(*merged)
-        split = lambda y: jnp.moveaxis(y.reshape(y.shape[0], axis_size, -1), 1, 0)
-        return jax.tree.map(split, out), jax.tree.map(lambda _: True, out)
-
+    call.def_vmap(_vmap_rule(_merge_lanes, call, _split_lanes))
     return call
 
 
 def lanes_last(fun: Callable) -> Callable:
     """``fun`` (per lane, vector results ``[k]``) evaluated lanes-last under ``vmap``."""
     fun = jax.jit(fun)  # every call site and batching level reuses one trace per signature
-    inner = _lanes_last_call(fun)
     per_lane = custom_vmap(fun)
-
-    @per_lane.def_vmap
-    def rule(axis_size, in_batched, *args):
-        moved = jax.tree.map(
-            lambda x, b: _to_lanes_last(x, b, axis_size), list(args), list(in_batched)
-        )
-        out = inner(*moved)
-        return jax.tree.map(lambda y: y.T, out), jax.tree.map(lambda _: True, out)
-
+    per_lane.def_vmap(_vmap_rule(_to_lanes_last, _lanes_last_call(fun), lambda y, _: y.T))
     differentiable = jax.custom_jvp(per_lane)
 
     @differentiable.defjvp
