@@ -78,9 +78,9 @@ class Problem(NamedTuple):
     # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
     min_search_radius: float = MetricOptions().safety_radius
     agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
-    # residual batches on [nx, B] arrays (jaxugv.lanes; the model must declare lanes_last):
-    # 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which moves chaotic
-    # edges such as the closed-loop critical gamma, so the reference results keep it off
+    # single shooting: residual batches on [nx, B] arrays (jaxugv.lanes; the model must declare
+    # lanes_last): 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which
+    # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
     lanes_last: bool = False
 
 
