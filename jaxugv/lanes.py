@@ -4,8 +4,9 @@
 the components of one lane are adjacent and a component of all lanes is strided. XLA's CPU
 loops over such arrays vectorise poorly, and the shooting residual (a 20-step RK4 horizon of a
 handful of scalar equations per lane) is made of exactly such loops. Evaluated on ``[nx, B]``
-arrays instead (a component of all lanes contiguous), the same code runs 1.6x faster on the
-CPU at B = 512, to the last bit (``benchmarks/bench_closed_loop.py``, issue 12).
+arrays instead (a component of all lanes contiguous), the same code runs 1.3-1.7x faster per
+closed-loop step on the CPU at B = 512 (``benchmarks/bench_closed_loop.py --layouts``, issue
+12). The values agree to rounding (~1e-13), not to the bit: the two layouts compile apart.
 
 :func:`lanes_last` wraps a per-lane function ``fun(*args)`` whose arguments and results are
 scalars or vectors ``[k]``. Called on one lane it is ``fun``. Under ``vmap`` (any nesting:

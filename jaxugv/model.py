@@ -53,7 +53,7 @@ class Model:
         lanes_last: the vector field broadcasts over trailing axes (``s[i]`` is component
             ``i``, results stacked on axis 0), so the solver may evaluate a batch of lanes as
             ``s [nx, B]`` (:mod:`jaxugv.lanes`; faster on the CPU). Declare it only for such a
-            field; ``tests/test_models.py`` checks the built-in ones against ``vmap``.
+            field; ``tests/test_lanes.py`` checks the built-in ones against ``vmap``.
     """
 
     name: str
