@@ -10,13 +10,12 @@ the followers start on their slots (so the formation
 moves as a whole and the APF acts between neighbours 1.5 apart), APF intensity 10, radius 2,
 ``prediction`` placement, ``radius`` topology (link radius 10), metrics-only. Rows:
 
-- ``N = 1000``: all pairs on one device (what a lone all-pairs lane gets,
-  :func:`jaxugv.study.device_plan`), neighbour lists (``max_neighbors = k``, a cell list,
-  :mod:`jaxugv.neighbors`) on one device (the baseline) and on two (the agents split):
-  speed-up, CPU use, largest difference of the metrics;
-- ``N = 10000`` with neighbour lists on one device (:func:`jaxugv.study.device_plan`'s choice:
-  splitting its agents hung on this 2-core machine): wall, peak resident memory, against the
-  all-pairs memory bound.
+- all pairs (``N <= 2000``) on 2 devices: :func:`jaxugv.study.device_plan` keeps a lone
+  all-pairs lane on one CPU device;
+- neighbour lists (``max_neighbors = k``, a cell list, :mod:`jaxugv.neighbors`) on one device
+  (the baseline) and on two, where ``device_plan`` splits the agents over them
+  (``agent_shards`` in the row): speed-up, CPU use, largest difference of the metrics; peak
+  resident memory against the all-pairs memory bound.
 
 Each row runs in a fresh process (``XLA_FLAGS`` before JAX starts; peak RSS is per process).
 ``wall`` is the first call (trace + compile + run), ``run`` a second call of the compiled
@@ -39,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", split=False) -> dict:
+def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle") -> dict:
     import resource
 
     import jax
@@ -49,6 +48,7 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", sp
     import jaxugv
     from jaxugv import memory
     from jaxugv.formation import formation_references
+    from jaxugv.study import device_plan
 
     model = jaxugv.get_model(model_name)
     problem = jaxugv.Problem(
@@ -59,7 +59,6 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", sp
         topology="radius",
         formation_shape="grid",
         max_neighbors=k,
-        agent_shards=jax.local_device_count() if split else 1,  # else device_plan decides
     )
     start = jnp.asarray(model.initial_states(1)[0])
     master = jnp.broadcast_to(start, (n, model.nx))
@@ -96,6 +95,7 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", sp
         n_agents=n,
         k=k,
         devices=jax.local_device_count(),
+        agent_shards=device_plan(problem, 1, jax.local_device_count())[0].agent_shards,
         samples=samples,
         wall_s=round(wall, 2),
         run_s=round(run, 3),
@@ -112,14 +112,13 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle", sp
 
 
 def spawn(n: int, k: int | None, samples: int, devices: int, model: str = "unicycle") -> dict:
-    """:func:`worker` in a fresh process with ``devices`` host devices (agents split over
-    them when there are several)."""
+    """:func:`worker` in a fresh process with ``devices`` host devices."""
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     code = (
         f"import json, sys; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
         "from bench_scale import worker; "
-        f"print(json.dumps(worker({n}, {k!r}, {samples}, {model!r}, {devices > 1})))"
+        f"print(json.dumps(worker({n}, {k!r}, {samples}, {model!r})))"
     )
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     if proc.returncode:
@@ -140,10 +139,8 @@ def main() -> None:
     sizes = [int(x) for x in args.sizes.split(",")]
     rows = []
     for n in sizes:
-        if n > 2000:  # what a user gets: device_plan keeps a lone big formation on one device
-            rows.append(spawn(n, args.k, args.samples, 1, args.model))
-            continue
-        rows.append(spawn(n, None, args.samples, 1, args.model))  # all pairs
+        if n <= 2000:
+            rows.append(spawn(n, None, args.samples, 2, args.model))  # all pairs
         one = spawn(n, args.k, args.samples, 1, args.model)  # neighbour lists: the baseline
         two = spawn(n, args.k, args.samples, 2, args.model)  # the agents split over two devices
         two["speedup_vs_1_device"] = round(one["run_s"] / two["run_s"], 2)
@@ -153,7 +150,8 @@ def main() -> None:
             if not key.startswith("newton_iters")
         )
         rows += [one, two]
-    header = ("n_agents", "k", "devices", "wall_s", "run_s", "us_per_ugv_step", "cpu_use")
+    header = ("n_agents", "k", "devices", "agent_shards", "wall_s", "run_s", "us_per_ugv_step")
+    header += ("cpu_use",)
     header += ("peak_mib", "dense_pairs_bound_mib", "converged", "diverged", "overflow_samples")
     print(" | ".join(header + ("speedup_vs_1_device", "max_metric_diff_vs_1_device")))
     for row in rows:

@@ -265,6 +265,7 @@ def solve_shooting(
     active: Array | bool = True,
     line_search: int = 0,
     lanes_last: bool = False,
+    lapack: bool = True,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
@@ -298,6 +299,11 @@ def solve_shooting(
     ``lanes_last`` (batched by ``vmap``): the residual evaluations outside the Jacobian run on
     ``[nx, B]`` arrays (:func:`_lanes_last_residual`) when the model declares ``lanes_last``
     and no APF cost term is given; faster on the CPU, the same values to rounding.
+
+    ``lapack = False``: Newton's ``J^-1 F`` and ``J^-1`` come from one pivoted elimination in
+    XLA operations (:func:`jaxugv.linalg.eliminate` on ``[J | F, I]``) instead of LAPACK, for
+    programs whose agents are split over several CPU devices, where jaxlib's batched LU can
+    deadlock on the shared thread pool (see :mod:`jaxugv.linalg`). Equal to rounding.
     """
 
     def residual(lam):  # the one the Jacobian differentiates
@@ -327,7 +333,12 @@ def solve_shooting(
 
     def newton_step(state):
         J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
-        dl = -jnp.linalg.solve(J, F)
+        if lapack:
+            dl, J_inv = -jnp.linalg.solve(J, F), jnp.linalg.inv(J)
+        else:  # both from one elimination on [F | I]
+            eye = jnp.eye(F.shape[0], dtype=F.dtype)
+            X = linalg.eliminate(J, jnp.concatenate([F[:, None], eye], axis=1))
+            dl, J_inv = -X[:, 0], X[:, 1:]
 
         def halve(c):  # backtracking: lam + t dl, t = 1, 1/2, ..., 1/2^line_search
             t, _, _, k = c
@@ -343,7 +354,7 @@ def solve_shooting(
             _, lam, F_new, _ = lax.while_loop(
                 no_decrease, halve, (jnp.ones((), F.dtype), lam, F_new, 0)
             )
-        return _SolverState(lam, F_new, jnp.linalg.inv(J), state.iterations + 1, state.broyden_ok)
+        return _SolverState(lam, F_new, J_inv, state.iterations + 1, state.broyden_ok)
 
     def broyden_step(state):
         dl = -state.M @ state.F

@@ -407,7 +407,8 @@ def closed_loop(
                 )
             return solve_shooting(
                 s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
-                line_search=problem.line_search, lanes_last=problem.lanes_last, **options,
+                line_search=problem.line_search, lanes_last=problem.lanes_last,
+                lapack=problem.agent_shards == 1, **options,
             )  # fmt: skip
 
         controller = cps if controller is None else controller

@@ -6,9 +6,11 @@
   formation): inside every sample the per-agent shooting solves are independent given the
   references and APF forces (computed on the whole formation first), so the agents of the
   sample are split over the devices and gathered back. ``Problem.agent_shards`` turns it on;
-  it is experimental: the rest of the sample is partitioned by the compiler around the
-  ``shard_map``, and a run of 10,000 unicycles on 2 CPU devices hung (idle) after some samples,
-  so :func:`jaxugv.study.device_plan` never chooses it by itself.
+  :func:`jaxugv.study.device_plan` chooses it for a lone big formation with neighbour lists.
+  The split solves take their Newton steps without LAPACK (``solve_shooting(lapack=False)``):
+  with jaxlib's batched LU, a run of 10,000 unicycles on 2 CPU devices deadlocked, both
+  intra-op pool threads waiting in the LU's ``ParallelBatchMap`` for work queued behind them
+  (native stacks by ``gdb``; see :mod:`jaxugv.linalg`).
 
 On this 2-core CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` exposes both cores as
 devices (one device runs a vmapped loop on one thread).

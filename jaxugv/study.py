@@ -12,10 +12,11 @@ chunk to ``on_chunk`` (to store it, report progress) before the next one starts.
 - **Devices** (:mod:`jaxugv.sharding`): a chunk is split over ``devices`` local devices
   (default: all) with ``jax.shard_map``; each device runs its lanes' loops independently (no
   collective inside the loop). The chunk is padded to a multiple of the device count; a lone big
-  formation runs on one CPU device instead (:func:`device_plan`), or with its **agents** split
-  over the devices when ``Problem.agent_shards`` asks for it. On this 2-core CPU, run with
-  ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use both cores (a single CPU device
-  runs the vmapped loop on one thread); the same code shards over GPUs.
+  formation has its **agents** split over the devices instead (with neighbour lists), or runs on
+  one CPU device (all pairs): :func:`device_plan`; ``Problem.agent_shards`` asks for the split.
+  On this 2-core CPU, run with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` to use
+  both cores (a single CPU device runs the vmapped loop on one thread); the same code shards
+  over GPUs.
 - **Warm runs** (``export_dir``, default off): the chunk program is serialized with
   ``jax.export`` (:mod:`jaxugv.exported`, sharded programs included), so a later process with
   the same structure, code and environment loads it instead of tracing; results are bitwise the
@@ -113,8 +114,8 @@ def device_count(devices: int | None = None) -> int:
     return devices
 
 
-#: Agents a device must get before a lone formation is kept on one CPU device (below, the padding
-#: copies cost nothing noticeable)
+#: Agents a device must get before a lone formation's agents are split over the devices or it is
+#: kept on one CPU device (:func:`device_plan`; below, the padding copies cost nothing noticeable)
 MIN_AGENTS_PER_DEVICE = 64
 
 
@@ -125,20 +126,24 @@ def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem
     - At least as many lanes as devices, or a small formation: the lanes are split (padded to
       a multiple of the device count).
     - Fewer lanes than devices and a big formation (:data:`MIN_AGENTS_PER_DEVICE` agents a
-      device or more), on the CPU: one device. The padding copies would compete for the same
-      cores, and XLA's CPU backend threads the whole-formation part (all ``N^2`` pairs, the
-      neighbour search's sort) over them by itself (measured at ``N = 1000``, all pairs:
-      16.4 s against 23.0 s with the padding copy).
-
-    Splitting the agents is not chosen here: it is 1.5-1.6x faster with neighbour lists at
-    ``N = 1000`` on 2 CPU devices, but a run of 10,000 unicycles hung (idle, after some
-    samples) on this 2-core machine, so it stays an explicit ``Problem.agent_shards``.
+      device or more) with neighbour lists (``Problem.max_neighbors``): the **agents** are
+      split over the devices (``agent_shards = n_devices``), every lane on all of them. The
+      per-agent solves are then the bulk of a sample (measured on 2 CPU devices, 100 samples of
+      the unicycle grid of ``benchmarks/bench_scale.py``: 2.1x at ``N = 1000``, 1.5x at
+      ``N = 10,000``).
+    - The same with all pairs, on the CPU: one device. The ``N^2`` geometry dominates and XLA's
+      CPU backend threads it over the cores by itself (``N = 1000``: 16.4 s against 23.0 s
+      with a padding copy of the lane; splitting the agents: 4.4 s against 4.0 s on one device,
+      and twice the compile).
     """
     if problem.agent_shards > 1:  # the caller split the agents: lanes stay together
         return problem, 1
     big = problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices
-    if n_lanes < n_devices and big and jax.default_backend() == "cpu":
-        return problem, 1
+    if n_lanes < n_devices and big:
+        if problem.max_neighbors is not None:
+            return problem._replace(agent_shards=n_devices), 1
+        if jax.default_backend() == "cpu":
+            return problem, 1
     return problem, n_devices
 
 

@@ -94,10 +94,13 @@ _D0 = jnp.zeros(3)
 
 
 @functools.cache
-def newton_fn(horizon_steps: int):
-    """``jit((s0, r, lam_guess, cp) -> ShootingSolution)``, Newton path."""
+def newton_fn(horizon_steps: int, lapack: bool = True):
+    """``jit((s0, r, lam_guess, cp) -> ShootingSolution)``, Newton path (``lapack``: its linear
+    algebra, see :func:`jaxugv.pmp.solve_shooting`)."""
     return jax.jit(
-        lambda s0, r, lam, cp: pmp.solve_shooting(s0, r, lam, _D0, cp, horizon_steps=horizon_steps)
+        lambda s0, r, lam, cp: pmp.solve_shooting(
+            s0, r, lam, _D0, cp, horizon_steps=horizon_steps, lapack=lapack
+        )
     )
 
 

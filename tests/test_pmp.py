@@ -160,6 +160,20 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
     np.testing.assert_allclose(np.asarray(newton.jac_inv) @ J, np.eye(3), rtol=0, atol=1e-6)
 
 
+def test_newton_without_lapack_equals_newton_with_it():
+    """The elimination path of split agents (no LAPACK, jaxugv.linalg) is the same Newton."""
+    cp = thesis_controller()
+    ref = newton_fn(20)(S_FIRST, R_REF, ZERO3, cp)
+    sol = newton_fn(20, lapack=False)(S_FIRST, R_REF, ZERO3, cp)
+    assert int(sol.status) == int(ref.status) == jaxugv.CONVERGED
+    assert int(sol.iterations) == int(ref.iterations)
+    scale = float(jnp.max(jnp.abs(ref.lam0)))
+    np.testing.assert_allclose(np.asarray(sol.lam0), np.asarray(ref.lam0), atol=1e-12 * scale)
+    # both invert the same Jacobian: M_elim @ M_lapack^-1 = I to rounding (J's cond is ~2 here)
+    product = np.asarray(sol.jac_inv) @ np.linalg.inv(np.asarray(ref.jac_inv))
+    np.testing.assert_allclose(product, np.eye(3), rtol=0, atol=1e-13)
+
+
 # ------------------------------------------------------------------ 3./4. direct method
 H_FINE = 100  # PMP horizon steps for the comparisons (h = 1e-3)
 M_DIRECT = 50  # direct intervals, Delta = 2e-3: two PMP steps per interval

@@ -78,10 +78,12 @@ def test_results_are_identical_across_device_counts():
     assert np.all(np.asarray(out["whole"]["status"]) == jaxugv.CONVERGED)
 
 
-def test_a_lone_big_formation_runs_on_one_cpu_device():
+def test_a_lone_big_formation_splits_its_agents_or_runs_on_one_cpu_device():
     big, small = jaxugv.Problem(n_agents=1000, n_steps=1), jaxugv.Problem(n_agents=6, n_steps=1)
-    assert device_plan(big, 1, 2) == (big, 1)  # no padding copy competing for the cores
-    assert device_plan(big._replace(max_neighbors=8), 1, 2)[1] == 1
+    assert device_plan(big, 1, 2) == (big, 1)  # all pairs: no padding copy competing for cores
+    listed = big._replace(max_neighbors=8)  # neighbour lists: the agents split over the devices
+    assert device_plan(listed, 1, 2) == (listed._replace(agent_shards=2), 1)
+    assert device_plan(listed, 2, 2) == (listed, 2)
     assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
     assert device_plan(small, 1, 2) == (small, 2)  # small: a padding lane, as before
     split = big._replace(agent_shards=2)
