@@ -129,12 +129,12 @@ def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem
       device or more) with neighbour lists (``Problem.max_neighbors``): the **agents** are
       split over the devices (``agent_shards = n_devices``), every lane on all of them. The
       per-agent solves are then the bulk of a sample (measured on 2 CPU devices, 100 samples of
-      the unicycle grid of ``benchmarks/bench_scale.py``: 2.1x at ``N = 1000``, 1.5x at
-      ``N = 10,000``).
-    - The same with all pairs, on the CPU: one device. The ``N^2`` geometry dominates and XLA's
-      CPU backend threads it over the cores by itself (``N = 1000``: 16.4 s against 23.0 s
-      with a padding copy of the lane; splitting the agents: 4.4 s against 4.0 s on one device,
-      and twice the compile).
+      the unicycle grid of ``benchmarks/bench_scale.py``, against one device: 1.7-2.1x at
+      ``N = 1000``, 1.5-1.8x at ``N = 10,000``).
+    - The same with all pairs, on the CPU: one device. The split covers the solves only, and
+      every device would still form all ``N^2`` pairs of the formation (``N = 1000``: 4.4 s
+      split against 4.6 s on one device, for twice the compile; a padding copy of the lane
+      instead: 23.0 s against 16.4 s).
     """
     if problem.agent_shards > 1:  # the caller split the agents: lanes stay together
         return problem, 1
