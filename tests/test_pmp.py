@@ -172,6 +172,10 @@ def test_newton_without_lapack_equals_newton_with_it():
     # both invert the same Jacobian: M_elim @ M_lapack^-1 = I to rounding (J's cond is ~2 here)
     product = np.asarray(sol.jac_inv) @ np.linalg.inv(np.asarray(ref.jac_inv))
     np.testing.assert_allclose(product, np.eye(3), rtol=0, atol=1e-13)
+    # and it calls no LAPACK kernel (whose batched LU deadlocks split CPU programs)
+    for lapack, calls in [(True, True), (False, False)]:
+        text = newton_fn(20, lapack).lower(S_FIRST, R_REF, ZERO3, cp).as_text()
+        assert ("lapack_" in text) == calls
 
 
 # ------------------------------------------------------------------ 3./4. direct method
