@@ -9,7 +9,9 @@ exact to rounding like LU. Why not ``jnp.linalg.solve``: on the CPU, jaxlib's ba
 it; with the CPU cores exposed as JAX devices (:mod:`experiments.runtime`) every pool thread
 already runs a device's program, so two sharded chunks wait on each other forever (measured
 with jax 0.10: a ``shard_map`` over 2 CPU devices of 4 agents' 51 x 51 multiple-shooting
-Newton systems hangs at 0 % CPU in ``ParallelBatchMap``). Pure XLA code cannot deadlock and
+Newton systems hangs at 0 % CPU in ``ParallelBatchMap``, and so did the 3 x 3 single-shooting
+Newton steps of 10,000 agents split over 2 CPU devices, which therefore use :func:`eliminate`:
+``jaxugv.pmp.solve_shooting(lapack=False)``). Pure XLA code cannot deadlock and
 runs unchanged on GPUs; at the sizes of :mod:`jaxugv.multishoot` (``n <= ~200``) it costs
 about as much as the Jacobian it solves with (measured: the Tp = 1, M = 10 closed loop runs
 about 2x slower than with LAPACK on one device, hence the dispatch).

@@ -77,7 +77,9 @@ class Problem(NamedTuple):
     cell_capacity: int = 16  # agents per cell of the neighbour search (more are counted)
     # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
     min_search_radius: float = MetricOptions().safety_radius
-    agent_shards: int = 1  # devices the agents' solves of a sample are split over (sharding)
+    # devices the agents' solves of a sample are split over (jaxugv.sharding; study.device_plan
+    # sets it for a lone big formation with neighbour lists)
+    agent_shards: int = 1
     # single shooting: residual batches on [nx, B] arrays (jaxugv.lanes; the model must declare
     # lanes_last): 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which
     # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
