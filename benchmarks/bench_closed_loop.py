@@ -25,6 +25,7 @@ are the thesis problem above. benchmarks/bench_horizon.py tabulates several hori
 
 Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
         python benchmarks/bench_closed_loop.py --layouts lanes_last   # one layout only
+        python benchmarks/bench_closed_loop.py --batch-sizes 512 --methods broyden --rtols 0,1e-12
         python benchmarks/bench_closed_loop.py --tp 1 --horizon-steps 200 --segments 20
 """
 
@@ -78,7 +79,9 @@ def scenario_params(w, tp=TP):
     return J.ScenarioParams(**given, **rest)
 
 
-def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, lanes_last=False):
+def bench_jax(
+    method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, lanes_last=False, rtol=0.0
+):
     """Time the compiled closed loop; returns ``(row, lane-0 state path [n_steps+1, 3])``."""
     problem = J.Problem(
         n_agents=1,
@@ -87,6 +90,7 @@ def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, 
         method=method,
         segments=segments,
         lanes_last=lanes_last,
+        rtol=rtol,
     )
     chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
     n_chunks = -(-b // chunk)
@@ -115,7 +119,8 @@ def bench_jax(method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, 
     return dict(
         impl="jax",
         method=(method if segments == 1 else f"ms M={segments}")
-        + (" lanes-last" if lanes_last else ""),
+        + (" lanes-last" if lanes_last else "")
+        + (f" rtol={rtol:g}" if rtol else ""),
         B=b,
         n_steps=n_steps,
         tp=tp,
@@ -199,6 +204,12 @@ def main():
         help="residual batch layouts to time: default (vmap, lanes first) and/or lanes_last "
         "(Problem(lanes_last=True), jaxugv/lanes.py)",
     )
+    ap.add_argument(
+        "--rtols",
+        default="0",
+        help="relative tolerances to time (Problem(rtol=...), jaxugv.pmp.tolerance; 0: the "
+        "absolute tol = 1e-10 only)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
     ap.add_argument("--tp", type=float, default=TP, help="prediction horizon Tp (s)")
     ap.add_argument(
@@ -242,7 +253,8 @@ def main():
     np_rows = {r["B"]: r for r in rows}
     max_diff = {}
     layouts = args.layouts.split(",")
-    for method, layout in ((m, lay) for m in methods for lay in layouts):
+    rtols = [float(x) for x in args.rtols.split(",")]
+    for method, layout, rtol in ((m, y, t) for m in methods for y in layouts for t in rtols):
         for b in args.batch_sizes:
             row, lane0 = bench_jax(
                 method,
@@ -252,6 +264,7 @@ def main():
                 **horizon,
                 segments=args.segments,
                 lanes_last=layout == "lanes_last",
+                rtol=rtol,
             )
             nb = b if b in np_rows else min(np_rows, key=lambda x: (abs(x - b), x), default=None)
             if nb is not None:

@@ -45,6 +45,7 @@ solver:
   method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
+  rtol: 0.0            # > 0: stop at tol + rtol max|lam| (relative to the costate; e.g. 1e-12)
   warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
   line_search: 0       # > 0: safeguarded Broyden + Newton damped by up to this many halvings
   segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;

@@ -138,6 +138,7 @@ def make_problem(study: Study) -> jaxugv.Problem:
         horizon_steps=study.horizon_steps,
         max_iter=study.max_iter,
         tol=study.tol,
+        rtol=study.rtol,
         method=study.method,
         warm_start=study.warm_start,
         line_search=study.line_search,

@@ -53,6 +53,7 @@ class Study:
     method: str
     max_iter: int
     tol: float
+    rtol: float = Problem._field_defaults["rtol"]  # solver.rtol
     warm_start: str = "quadratic"
     line_search: int = 0
     formation_shape: str = "polygon"
@@ -131,6 +132,14 @@ def _choice(key: str, value, allowed) -> str:
     return value
 
 
+def _rtol(value) -> float:
+    """``solver.rtol``: the relative part of the stopping threshold, in ``[0, 1)``."""
+    value = _number("solver.rtol", value, nonneg=True)
+    if value >= 1:
+        _fail("solver.rtol", value, "must be < 1 (a relative tolerance, e.g. 1e-12)")
+    return value
+
+
 def _model_vector(cfg: dict, key: str, default: tuple, model: str, **checks) -> tuple:
     """``cfg[key]`` checked against the model's length; ``null``: the model's default."""
     value = cfg.get(key)
@@ -206,6 +215,7 @@ def validate(cfg: dict) -> Study:
         method=_choice("solver.method", solver.get("method"), METHODS),
         max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
         tol=_number("solver.tol", solver.get("tol"), positive=True),
+        rtol=_rtol(solver.get("rtol", Problem._field_defaults["rtol"])),
         warm_start=_choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
         line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
         segments=segments,

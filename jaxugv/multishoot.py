@@ -49,7 +49,7 @@ from jaxugv.apf import RepulsiveField
 from jaxugv.costs import terminal_cost
 from jaxugv.dynamics import THESIS, rk4_step
 from jaxugv.model import Model
-from jaxugv.pmp import ControllerParams, augmented_field, predict, saddle_point
+from jaxugv.pmp import ControllerParams, augmented_field, predict, saddle_point, tolerance
 
 
 class MultipleShootingSolution(NamedTuple):
@@ -191,6 +191,7 @@ def solve_multiple_shooting(
     horizon_steps: int = 20,
     max_iter: int = 20,
     tol: float = 1e-10,
+    rtol: float = 0.0,
     lam_max: float = 1e8,
     model: Model = THESIS,
     field: RepulsiveField | None = None,
@@ -200,8 +201,9 @@ def solve_multiple_shooting(
     """Newton on ``G(X) = 0`` (module docstring) from ``(lam_guess, nodes_guess)``.
 
     ``nodes_guess = None`` takes :func:`initial_nodes` of ``lam_guess``. Stopping rule, status
-    and ``active`` as :func:`jaxugv.pmp.solve_shooting` (``DIVERGED``: non-finite ``G`` or a
-    costate, ``lam0`` or a node's, beyond ``lam_max``). ``jac_inv`` is the ``lam0``-rows /
+    and ``active`` as :func:`jaxugv.pmp.solve_shooting` (``rtol`` scales with the largest
+    costate, ``lam0``'s or a node's; ``DIVERGED``: non-finite ``G`` or such a costate beyond
+    ``lam_max``). ``jac_inv`` is the ``lam0``-rows /
     terminal-columns block of ``(dG/dX)^-1`` at the last Newton iterate, i.e. the inverse of
     the condensed (nodes eliminated) Jacobian ``dG_M/dlam0``: at a continuous path it equals
     single shooting's inverse Jacobian, so it can seed :func:`jaxugv.pmp.solve_shooting`'s
@@ -225,7 +227,7 @@ def solve_multiple_shooting(
         return jnp.all(jnp.isfinite(state.G)) & (jnp.max(jnp.abs(costates(state.X))) <= lam_max)
 
     def cond(state):
-        unconverged = jnp.max(jnp.abs(state.G)) > tol
+        unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, costates(state.X))
         return active & (state.iterations < max_iter) & unconverged & healthy(state)
 
     norm = lambda G: jnp.sqrt(jnp.sum(G * G))
@@ -256,9 +258,9 @@ def solve_multiple_shooting(
     state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
     state = lax.while_loop(cond, newton_step, state)
     res = jnp.max(jnp.abs(state.G))
-    status = jnp.where(
-        ~healthy(state), DIVERGED, jnp.where(res <= tol, CONVERGED, NOT_CONVERGED)
-    ).astype(jnp.int32)
+    met = res <= tolerance(tol, rtol, costates(state.X))
+    status = jnp.where(~healthy(state), DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED))
+    status = status.astype(jnp.int32)
     lam0 = state.X[:nx]
     u0, w0 = saddle_point(s0, lam0, d, cp, model)
     nodes = _unpack(state.X, s0, segments)[1:]

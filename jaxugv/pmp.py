@@ -240,6 +240,16 @@ def implicit_root(
     return lax.custom_root(residual, lax.stop_gradient(lam_solved), lambda f, x0: x0, tangent_solve)
 
 
+def tolerance(tol: float, rtol: float, costate: Array) -> Array | float:
+    """The stopping threshold on ``max |F|``: ``tol + rtol max |lam|`` (``rtol = 0``: ``tol``).
+
+    ``F`` is in costate units, so an absolute ``tol`` asks for ever more relative digits as the
+    costate grows (thesis transient: ``|lam| ~ 3e4``, so ``tol = 1e-10`` is ``3e-15`` relative,
+    at the rounding floor, and costs Broyden steps). With ``rtol`` the costate error is bounded
+    by ``|J^-1| (tol + rtol |lam|)`` and the control's by ``|B| / (2 R)`` times that."""
+    return tol + rtol * jnp.max(jnp.abs(costate)) if rtol else tol
+
+
 class _SolverState(NamedTuple):
     lam: Array  # [nx] current iterate
     F: Array  # [nx] residual at lam
@@ -259,6 +269,7 @@ def solve_shooting(
     horizon_steps: int = 20,
     max_iter: int = 20,
     tol: float = 1e-10,
+    rtol: float = 0.0,
     lam_max: float = 1e8,
     model: Model = THESIS,
     field: RepulsiveField | None = None,
@@ -269,7 +280,8 @@ def solve_shooting(
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
 
-    Stopping rule: ``max |F| <= tol`` (absolute, on the true residual) or ``max_iter`` steps.
+    Stopping rule: ``max |F| <= tol`` (absolute, on the true residual; plus ``rtol max |lam|``
+    when ``rtol > 0``, :func:`tolerance`) or ``max_iter`` steps.
 
     - **Newton** (``jac_inv_guess is None``): ``lam <- lam - J^-1 F`` with ``J = dF/dlam`` from
       forward-mode autodiff at every iterate (quadratic convergence; the reference method).
@@ -322,7 +334,7 @@ def solve_shooting(
 
     def keep_going(limit, broyden=False):
         def cond(state):
-            unconverged = jnp.max(jnp.abs(state.F)) > tol
+            unconverged = jnp.max(jnp.abs(state.F)) > tolerance(tol, rtol, state.lam)
             go = active & (state.iterations < limit) & unconverged & healthy(state)
             return go & state.broyden_ok if broyden else go
 
@@ -380,8 +392,8 @@ def solve_shooting(
         state = lax.while_loop(keep_going(max_iter // 2, broyden=True), broyden_step, state)
     state = lax.while_loop(keep_going(max_iter), newton_step, state)
     res = jnp.max(jnp.abs(state.F))
-    status = jnp.where(
-        ~healthy(state), DIVERGED, jnp.where(res <= tol, CONVERGED, NOT_CONVERGED)
-    ).astype(jnp.int32)
+    met = res <= tolerance(tol, rtol, state.lam)
+    status = jnp.where(~healthy(state), DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED))
+    status = status.astype(jnp.int32)
     u0, w0 = saddle_point(s0, state.lam, d, cp, model)
     return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)

@@ -58,6 +58,7 @@ class Problem(NamedTuple):
     horizon_steps: int = 20  # RK4 steps over Tp in the prediction
     max_iter: int = 20  # Newton iteration cap per sample
     tol: float = 1e-10  # Newton tolerance on max |F|
+    rtol: float = 0.0  # plus rtol max |lam| (pmp.tolerance); 0: absolute, the reference
     lam_max: float = 1e8  # costate magnitude flagged as divergence
     state_max: float = 1e6  # plant state magnitude flagged as divergence
     patience: int = 10  # consecutive non-converged samples flagged as divergence
@@ -289,6 +290,8 @@ def validate_problem(problem: Problem) -> None:
         raise ValueError(
             f"agent_shards = {problem.agent_shards}: only {jax.local_device_count()} local devices"
         )
+    if not (isinstance(problem.rtol, int | float) and 0 <= problem.rtol < 1):
+        raise ValueError(f"rtol = {problem.rtol!r}: expected a number in [0, 1)")
     if not problem.min_search_radius > 0:
         raise ValueError(
             f"min_search_radius = {problem.min_search_radius!r}: expected a radius > 0"
@@ -396,6 +399,7 @@ def closed_loop(
         horizon_steps=problem.horizon_steps,
         max_iter=problem.max_iter,
         tol=problem.tol,
+        rtol=problem.rtol,
         lam_max=problem.lam_max,
         model=model,
     )

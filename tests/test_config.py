@@ -54,6 +54,8 @@ def test_list_values_become_axes():
         ("solver.tol=0", "solver.tol", "0"),
         ("solver.max_iter=0", "solver.max_iter", "0"),
         ("solver.lanes_last=2", "solver.lanes_last", "2"),
+        ("solver.rtol=-1e-12", "solver.rtol", "-1e-12"),
+        ("solver.rtol=1", "solver.rtol", "1"),
         ("Ts=0", "Ts", "0"),
         ("apf.radius=0", "apf.radius", "0"),
         ("apf.radius=[1,-2]", "apf.radius", "-2"),

@@ -178,6 +178,13 @@ def test_newton_without_lapack_equals_newton_with_it():
         assert ("lapack_" in text) == calls
 
 
+@pytest.mark.parametrize("rtol", [-1e-12, 1.0, "1e-12"])
+def test_a_bad_relative_tolerance_is_named_before_compiling(rtol):
+    problem = jaxugv.Problem(n_agents=1, n_steps=2, rtol=rtol)
+    with pytest.raises(ValueError, match="rtol = "):
+        jaxugv.simulate(problem, _scenario(0.0))
+
+
 # ------------------------------------------------------------------ 3./4. direct method
 H_FINE = 100  # PMP horizon steps for the comparisons (h = 1e-3)
 M_DIRECT = 50  # direct intervals, Delta = 2e-3: two PMP steps per interval
@@ -441,29 +448,36 @@ def _scenario(inv_gamma: float) -> jaxugv.ScenarioParams:
     )
 
 
-@pytest.mark.parametrize("method", ["newton", "broyden"])
-def test_closed_loop_matches_numpy_reference(method):
+@pytest.mark.parametrize("method, rtol", [("newton", 0.0), ("broyden", 0.0), ("broyden", 1e-12)])
+def test_closed_loop_matches_numpy_reference(method, rtol):
     out = _numpy_closed_loop()
-    problem = jaxugv.Problem(n_agents=1, n_steps=CL_STEPS, method=method)
+    problem = jaxugv.Problem(n_agents=1, n_steps=CL_STEPS, method=method, rtol=rtol)
     for lane, inv_gamma in enumerate(INV_GAMMAS):  # nominal, robust
         traj = _simulate(problem, _scenario(float(inv_gamma)))
         assert np.all(np.asarray(traj.status) == jaxugv.CONVERGED)
         assert out["residual"][:, lane].max() < 1e-10
+        # the stopping rule: max |F| <= tol + rtol max |lam| (pmp.tolerance), used when rtol > 0
+        lam = np.asarray(traj.lam)[:, 0]
+        residual = np.asarray(traj.residual)[:, 0]
+        assert np.all(residual <= 1e-10 + rtol * np.abs(lam).max(axis=-1))
+        assert (residual.max() > 1e-10) == (rtol > 0)
+        # rtol = 1e-12: F to ~3e-8, so lam to 2x that (|J^-1| ~ 1, cond ~2) and u = -B'lam/(2R)
+        # (|B| <= 1, R = 15) to a fifteenth of it
+        lam_atol = 1e-9 + 2 * rtol * np.abs(lam).max()
         for key in ("s", "u"):
             jx = np.asarray(getattr(traj, key))[:, 0]  # [T, k], agent 0
             assert jx.shape == out[key][:, lane].shape
             # Both solve F = 0 to 1e-10 on lam ~ 3e4; |J^-1| ~ 1 so lam agrees to ~1e-10 and
             # u = -lam cos / 30 to ~1e-11; 50 plant steps of Ts = 0.01 keep states within 1e-11.
-            np.testing.assert_allclose(jx, out[key][:, lane], rtol=0, atol=1e-9)
-        lam = np.asarray(traj.lam)[:, 0]
-        np.testing.assert_allclose(lam, out["lam"][:, lane], rtol=1e-12, atol=1e-9)
+            np.testing.assert_allclose(jx, out[key][:, lane], rtol=0, atol=1e-9 + lam_atol / 15)
+        np.testing.assert_allclose(lam, out["lam"][:, lane], rtol=1e-12, atol=lam_atol)
         # The game's predicted worst case is w* = inv_gamma (lam2, lam3) / 2 (SPEC §3)
         # (tolerance: inv_gamma / 2 x the lam one).
         np.testing.assert_allclose(
             np.asarray(traj.w_star)[:, 0],
             0.5 * inv_gamma * out["lam"][:, lane, 1:],
             rtol=1e-12,
-            atol=0.5 * inv_gamma * 1e-9 + 1e-300,
+            atol=0.5 * inv_gamma * lam_atol + 1e-300,
         )
     # The robust lane really differs from the nominal one (the comparison is not vacuous).
     assert np.abs(out["u"][:, 1] - out["u"][:, 0]).max() > 1e-3
