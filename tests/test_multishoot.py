@@ -125,6 +125,23 @@ def test_segments_agree_with_single_shooting(segments):
     np.testing.assert_allclose(sol.jac_inv, ref.jac_inv, rtol=1e-6, atol=1e-12)
 
 
+def test_relative_tolerance_stops_multiple_shooting_earlier():
+    """``rtol``: Newton stops at ``max |G| <= tol + rtol max |costate|`` (pmp.tolerance)."""
+    cp = thesis_controller()
+    solve = lambda rtol: jax.jit(
+        lambda s0, r, lam, cp: ms.solve_multiple_shooting(
+            s0, r, lam, ZERO3, cp, segments=4, horizon_steps=20, rtol=rtol
+        )
+    )(S_FIRST, R_REF, ZERO3, cp)
+    exact, loose = solve(0.0), solve(1e-9)
+    assert int(exact.status) == int(loose.status) == jaxugv.CONVERGED
+    scale = max(float(jnp.max(jnp.abs(loose.lam0))), float(jnp.max(jnp.abs(loose.nodes[:, 3:]))))
+    assert 1e-10 < float(loose.residual) <= 1e-10 + 1e-9 * scale  # the relative rule stopped it
+    assert int(loose.iterations) < int(exact.iterations)
+    # Newton converges quadratically: one step short of the exact root, still within the bound
+    assert _rel(loose.lam0, exact.lam0) < 1e-9
+
+
 # ------------------------------------------------------------------ 3. LQ check at Tp = 1
 def test_long_horizon_theta_channel_is_riccati():
     """From ``x = xr, v = 0`` the x-v subsystem stays exactly at its reference (``lam1 = lam2 = 0``
