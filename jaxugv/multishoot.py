@@ -203,8 +203,8 @@ def solve_multiple_shooting(
     ``nodes_guess = None`` takes :func:`initial_nodes` of ``lam_guess``. Stopping rule, status
     and ``active`` as :func:`jaxugv.pmp.solve_shooting` (``rtol`` scales with the largest
     costate, ``lam0``'s or a node's; ``DIVERGED``: non-finite ``G`` or such a costate beyond
-    ``lam_max``). ``jac_inv`` is the ``lam0``-rows /
-    terminal-columns block of ``(dG/dX)^-1`` at the last Newton iterate, i.e. the inverse of
+    ``lam_max``). ``jac_inv`` is the ``lam0``-rows / terminal-columns block of
+    ``(dG/dX)^-1`` at the last Newton iterate, i.e. the inverse of
     the condensed (nodes eliminated) Jacobian ``dG_M/dlam0``: at a continuous path it equals
     single shooting's inverse Jacobian, so it can seed :func:`jaxugv.pmp.solve_shooting`'s
     Broyden path (identity if no step was taken).

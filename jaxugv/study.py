@@ -130,7 +130,7 @@ def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem
       split over the devices (``agent_shards = n_devices``), every lane on all of them. The
       per-agent solves are then the bulk of a sample (measured on 2 CPU devices, 100 samples of
       the unicycle grid of ``benchmarks/bench_scale.py``, against one device: 1.7-2.1x at
-      ``N = 1000``, 1.5-1.8x at ``N = 10,000``).
+      ``N = 1000``, 1.5-1.8x at ``N = 10,000``; not measured on GPUs).
     - The same with all pairs, on the CPU: one device. The split covers the solves only, and
       every device would still form all ``N^2`` pairs of the formation (``N = 1000``: 4.4 s
       split against 4.6 s on one device, for twice the compile; a padding copy of the lane
