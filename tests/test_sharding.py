@@ -46,6 +46,11 @@ for name, shards in [("whole", 1), ("split", 2)]:
     m, traj = run_chunked(problem._replace(agent_shards=shards), seven, metrics_only=False)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
     out[name + "_s"] = np.asarray(traj.s).tolist()
+    # LAPACK kernels in the program (the split one must have none: jaxugv.linalg's deadlock)
+    shared = tuple(isinstance(f, int | float) for f in seven)
+    planned = problem._replace(agent_shards=shards)
+    lowered = jaxugv.rollout._simulate_batch.lower(planned, seven, shared)
+    out[name + "_lapack"] = "lapack_" in lowered.as_text()
 print(json.dumps(out))
 """
 
@@ -76,6 +81,9 @@ def test_results_are_identical_across_device_counts():
         if not key.startswith("newton_iters"):
             np.testing.assert_allclose(out["split"][key], ref, rtol=1e-10, atol=1e-10)
     assert np.all(np.asarray(out["whole"]["status"]) == jaxugv.CONVERGED)
+    # the split program calls no LAPACK kernel (its batched LU deadlocked 10,000 split agents);
+    # the whole one does (Newton's solve), so the check can fail
+    assert out["whole_lapack"] and not out["split_lapack"]
 
 
 def test_a_lone_big_formation_splits_its_agents_or_runs_on_one_cpu_device():
