@@ -105,7 +105,8 @@ def run_study(
     study = batch.study
     n_devices = jax.local_device_count() if opts.devices is None else opts.devices
     options = MetricOptions(safety_radius=study.safety_radius)
-    # the devices the lanes get (a lone big formation: one CPU device); run_chunked keeps it
+    # the devices the lanes get (a lone big formation: its agents split, or one CPU device);
+    # run_chunked plans the same
     planned, lane_devices = device_plan(batch.problem, len(batch.first), n_devices)
     chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, lane_devices)
     try:  # before anything compiles: a study whose chunk cannot fit is refused, not crashed
