@@ -23,6 +23,12 @@ row labelled ``ms M=..``, and the numpy reference, single shooting only, is skip
 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 20. Defaults (0.1, 20, 1)
 are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
 
+One core (``--cores 1``, the default): the process is pinned to one CPU before JAX starts its CPU
+client, whose intra-op thread pool is sized by the affinity mask. With both cores of this 2-core
+machine visible (``--cores all``), XLA splits the loop's small kernels over the pool, and that runs
+slower here: at B = 512, 11.4-14.7 us/UGV-step against 7.6-8.2 us pinned (issue 12). The results
+may differ in the last bits between the two, as XLA compiles the split kernels apart.
+
 Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
         python benchmarks/bench_closed_loop.py --layouts lanes_last   # one layout only
         python benchmarks/bench_closed_loop.py --batch-sizes 512 --methods broyden --rtols 0,1e-12
@@ -31,6 +37,7 @@ Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -175,6 +182,16 @@ def bench_numpy(b, t_stop, repeats, tp=TP, horizon_steps=20):
     ), out["s"][:, 0]
 
 
+def pin_to_one_core() -> None:
+    """Run this process on one CPU (the lowest it may use). Must run before JAX's first operation:
+    the CPU client sizes its thread pool by the affinity mask when it starts."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("pin_to_one_core: JAX's backends are already started")
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--batch-sizes", type=ints, default=[1, 8, 64, 512, 1024, 4096])
@@ -198,6 +215,13 @@ def main():
         help="timed runs, best kept (a first call carries one-off cost)",
     )
     ap.add_argument("--methods", default="broyden,newton")
+    ap.add_argument(
+        "--cores",
+        choices=["1", "all"],
+        default="1",
+        help="1: pin the process to one CPU before JAX starts (one core, its thread pool "
+        "one thread); all: leave the affinity as it is",
+    )
     ap.add_argument(
         "--layouts",
         default="default,lanes_last",
@@ -223,6 +247,8 @@ def main():
         "M > 1: one exact-Newton row, no numpy reference)",
     )
     args = ap.parse_args()
+    if args.cores == "1":
+        pin_to_one_core()
     if args.horizon_steps % args.segments:
         ap.error(f"--horizon-steps {args.horizon_steps} is not a multiple of --segments")
     n_steps = int(round(args.t_stop / TS))
@@ -231,7 +257,8 @@ def main():
     print(
         f"jax {jax.__version__}, device {jax.devices()[0].device_kind} "
         f"({jax.devices()[0].platform}), x64={jax.config.jax_enable_x64}, "
-        f"t_stop={args.t_stop} s ({n_steps} steps), repeats={args.repeats}"
+        f"cpus={len(os.sched_getaffinity(0))}, t_stop={args.t_stop} s ({n_steps} steps), "
+        f"repeats={args.repeats}"
         + (
             ""
             if default_horizon
