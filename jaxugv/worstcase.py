@@ -43,7 +43,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from jax import lax
 
 from jaxugv._types import Array
@@ -162,6 +161,8 @@ class AscentResult(NamedTuple):
 def ascend(problem: Problem, params: ScenarioParams, z0: Array, attack: Attack) -> AscentResult:
     """Projected gradient ascent of the point damage from the profiles ``z0 [R, K, Na, nw]``
     (in ``[-1, 1]``) for one scenario (see the module docstring)."""
+    import optax  # here, not at the top: 0.1 s of the start-up of every run that never attacks
+
     schedule = optax.cosine_decay_schedule(attack.learning_rate, attack.iterations, alpha=0.1)
     optimizer = optax.adam(schedule)
 
