@@ -26,8 +26,8 @@ are the thesis problem above. benchmarks/bench_horizon.py tabulates several hori
 One core (``--cores 1``, the default): the process is pinned to one CPU before JAX starts its CPU
 client, whose intra-op thread pool is sized by the affinity mask. With both cores of this 2-core
 machine visible (``--cores all``), XLA splits the loop's small kernels over the pool, and that runs
-slower here: at B = 512, 11.4-14.7 us/UGV-step against 7.6-8.2 us pinned (issue 12). The results
-may differ in the last bits between the two, as XLA compiles the split kernels apart.
+slower here: at B = 512, 11.4-14.7 us/UGV-step against 7.6-8.2 us pinned (issue 12; the lane-0
+states agree with numpy to the same 1.6e-14 either way).
 
 Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
         python benchmarks/bench_closed_loop.py --layouts lanes_last   # one layout only
