@@ -5,6 +5,9 @@
   :func:`jaxugv.run_chunked` shards each chunk over them. ``JAXUGV_CPU_DEVICES=n`` sets the
   count (1 turns it off); an ``XLA_FLAGS`` that already sets it wins. On a GPU machine the flag
   only concerns the (unused) host platform.
+- MLIR locations without Python tracebacks (``JAX_TRACEBACK_IN_LOCATIONS_LIMIT=0`` unless the
+  environment sets it), set when this module is imported: a faster cold compile, the same
+  results.
 - :func:`enable_compilation_cache`: JAX's persistent compilation cache, so a repeated run with
   the same structure skips the XLA compile. Config key ``compilation_cache`` (a directory;
   null = off). Its sub-folder :func:`export_dir` keeps the serialized chunk programs
@@ -22,6 +25,11 @@ from pathlib import Path
 
 # every entry point imports this module first: no TPU-probe noise in their logs
 logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+# ... and before JAX: no Python tracebacks in the programs' MLIR locations. The programs and their
+# results are the same (bitwise), but XLA compiles the smaller metadata faster: the robust
+# run.py program in 3.7-4.6 s instead of 4.2-5.6 s (issue 12). A value in the environment wins
+# (e.g. 10, JAX's default, to see source lines in XLA's messages and in profiles).
+os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
 
 HOST_FLAG = "--xla_force_host_platform_device_count"
 EXPORTED = "exported"  # sub-folder of the compilation cache: serialized programs
