@@ -209,3 +209,36 @@ def test_entry_points_pass_the_folder_beside_the_compile_cache(monkeypatch, tmp_
     with pytest.raises(KeyError, match="captured"):
         run.run({**cfg, "compilation_cache": None}, tmp_path / "run_off")
     assert seen["export_dir"] is None
+
+
+def test_locations_without_tracebacks_change_no_bit(plain):
+    """The entry points' MLIR locations without Python tracebacks (``experiments/runtime.py``)
+    shrink the program's metadata only: the results are bitwise those of JAX's default."""
+    chunk = study.compiled_batch.__wrapped__(PROBLEM, (False,) * len(PARAMS), 1)
+    before = jax.config.jax_traceback_in_locations_limit
+    texts, outs = [], []
+    try:
+        for limit in (10, 0):
+            jax.config.update("jax_traceback_in_locations_limit", limit)
+            lowered = jax.jit(lambda p: chunk(p)).lower(*ARGS)  # a fresh jit: no cached lowering
+            texts.append(lowered.as_text(debug_info=True))
+            outs.append(jax.device_get(lowered.compile()(*ARGS)))
+    finally:
+        jax.config.update("jax_traceback_in_locations_limit", before)
+    assert len(texts[1]) < len(texts[0])  # the tracebacks were there, and are gone
+    for key, ref in outs[0].items():
+        np.testing.assert_array_equal(outs[1][key], ref, err_msg=key)
+        np.testing.assert_array_equal(outs[1][key][:2], plain[key], err_msg=key)
+
+
+def test_runtime_keeps_a_locations_limit_set_in_the_environment(monkeypatch):
+    import importlib
+
+    from experiments import runtime
+
+    monkeypatch.setenv("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "7")
+    importlib.reload(runtime)
+    assert os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"] == "7"
+    monkeypatch.delenv("JAX_TRACEBACK_IN_LOCATIONS_LIMIT")
+    importlib.reload(runtime)
+    assert os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"] == "0"
