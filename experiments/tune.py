@@ -28,6 +28,9 @@ those with the fewest excluded lanes, then the lowest training objective.
 
 from __future__ import annotations
 
+import experiments.runtime  # noqa: F401  (first, before JAX: the process-level set-up)
+
+# isort: split
 import dataclasses  # noqa: E402
 import json
 import logging
