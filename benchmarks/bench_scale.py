@@ -151,8 +151,8 @@ def main() -> None:
         )
         rows += [one, two]
     header = ("n_agents", "k", "devices", "agent_shards", "wall_s", "run_s", "us_per_ugv_step")
-    header += ("cpu_use",)
-    header += ("peak_mib", "dense_pairs_bound_mib", "converged", "diverged", "overflow_samples")
+    header += ("cpu_use", "peak_mib", "dense_pairs_bound_mib", "converged", "diverged")
+    header += ("overflow_samples",)
     print(" | ".join(header + ("speedup_vs_1_device", "max_metric_diff_vs_1_device")))
     for row in rows:
         extra = [row.get("speedup_vs_1_device", ""), row.get("max_metric_diff_vs_1_device", "")]

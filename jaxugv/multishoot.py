@@ -44,12 +44,19 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxugv import linalg
-from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv._types import Array
 from jaxugv.apf import RepulsiveField
 from jaxugv.costs import terminal_cost
 from jaxugv.dynamics import THESIS, rk4_step
 from jaxugv.model import Model
-from jaxugv.pmp import ControllerParams, augmented_field, predict, saddle_point, tolerance
+from jaxugv.pmp import (
+    ControllerParams,
+    augmented_field,
+    predict,
+    saddle_point,
+    solve_status,
+    tolerance,
+)
 
 
 class MultipleShootingSolution(NamedTuple):
@@ -258,9 +265,7 @@ def solve_multiple_shooting(
     state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
     state = lax.while_loop(cond, newton_step, state)
     res = jnp.max(jnp.abs(state.G))
-    met = res <= tolerance(tol, rtol, costates(state.X))
-    status = jnp.where(~healthy(state), DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED))
-    status = status.astype(jnp.int32)
+    status = solve_status(healthy(state), res <= tolerance(tol, rtol, costates(state.X)))
     lam0 = state.X[:nx]
     u0, w0 = saddle_point(s0, lam0, d, cp, model)
     nodes = _unpack(state.X, s0, segments)[1:]

@@ -250,6 +250,12 @@ def tolerance(tol: float, rtol: float, costate: Array) -> Array | float:
     return tol + rtol * jnp.max(jnp.abs(costate)) if rtol else tol
 
 
+def solve_status(healthy: Array, met: Array) -> Array:
+    """A solve's status: ``DIVERGED`` unless ``healthy`` (finite, costate within ``lam_max``),
+    else ``CONVERGED`` where the stopping threshold is ``met``, else ``NOT_CONVERGED``."""
+    return jnp.where(~healthy, DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED)).astype(jnp.int32)
+
+
 class _SolverState(NamedTuple):
     lam: Array  # [nx] current iterate
     F: Array  # [nx] residual at lam
@@ -392,8 +398,6 @@ def solve_shooting(
         state = lax.while_loop(keep_going(max_iter // 2, broyden=True), broyden_step, state)
     state = lax.while_loop(keep_going(max_iter), newton_step, state)
     res = jnp.max(jnp.abs(state.F))
-    met = res <= tolerance(tol, rtol, state.lam)
-    status = jnp.where(~healthy(state), DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED))
-    status = status.astype(jnp.int32)
+    status = solve_status(healthy(state), res <= tolerance(tol, rtol, state.lam))
     u0, w0 = saddle_point(s0, state.lam, d, cp, model)
     return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)
