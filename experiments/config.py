@@ -12,22 +12,41 @@ master_ref`` and supplies their defaults where the config leaves them ``null``.
 from __future__ import annotations
 
 import dataclasses
-import importlib
+import logging
+import math
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from jaxugv import axes as ax
 from jaxugv.apf import PLACEMENTS
 from jaxugv.axes import MAX_SEED, SCENARIOS, ConfigError
 from jaxugv.disturbance import KINDS as DISTURBANCE_KINDS
 from jaxugv.formation import SHAPES
-from jaxugv.model import get_model, model_names
+from jaxugv.model import PLUGIN_GROUP, Model, PluginError, get_model, model_names, plugin_names
+from jaxugv.pmp import reachable_tolerance
 from jaxugv.rollout import WARM_STARTS, Problem
 from jaxugv.topology import TOPOLOGIES
 from jaxugv.worstcase import DAMAGES, Attack
 
 METHODS = ("broyden", "newton")
+log = logging.getLogger(__name__)
 __all__ = ["ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate"]
+
+
+def register_model_configs() -> None:
+    """``model=<name>`` selects every installed model plugin: one entry of hydra's ``model``
+    config group per plugin (``model: <name>``), as ``conf/model/<name>.yaml`` is for the
+    built-in models. Reads the plugins' names only; none is imported."""
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    for name in plugin_names():
+        store.store(group="model", name=name, node={"model": name}, package="_global_")
+
+
+register_model_configs()  # every entry point imports this module before hydra composes
 
 
 @dataclass(frozen=True)
@@ -150,18 +169,28 @@ def _model_vector(cfg: dict, key: str, default: tuple, model: str, **checks) -> 
     return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
 
 
+def _model(cfg: dict) -> Model:
+    """The study's model: registered, or an installed plugin (:data:`jaxugv.model.PLUGIN_GROUP`);
+    no module is imported because the config names it."""
+    if "model_module" in cfg:
+        _fail(
+            "model_module",
+            cfg["model_module"],
+            f"removed: a model of your own is a plugin, an entry point of the group "
+            f"{PLUGIN_GROUP!r} that your package declares (README: adding a vehicle)",
+        )
+    name = cfg.get("model", "thesis")
+    if not isinstance(name, str) or name not in model_names():
+        _fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
+    try:
+        return get_model(name)
+    except PluginError as err:
+        _fail("model", name, str(err))
+
+
 def validate(cfg: dict) -> Study:
     """Check a study config; return a :class:`Study` or raise :class:`ConfigError`."""
-    name = cfg.get("model", "thesis")
-    module = cfg.get("model_module")  # a user's model: the module that registers it
-    if module is not None:
-        try:
-            importlib.import_module(module)
-        except ImportError as err:
-            _fail("model_module", module, f"cannot be imported ({err})")
-    if name not in model_names():
-        _fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
-    model = get_model(name)
+    model, name = _model(cfg), cfg.get("model", "thesis")
     axes, swept = ax.parse_axes(cfg)
     apf = cfg.get("apf") or {}
     if any(m is not None for m in axes["apf.intensity"]) and None in axes["apf.radius"]:
@@ -195,7 +224,7 @@ def validate(cfg: dict) -> Study:
     max_neighbors = cfg.get("topology_max_neighbors")
     if max_neighbors is not None:
         max_neighbors = _integer("topology_max_neighbors", max_neighbors, minimum=1)
-    return Study(
+    study = Study(
         model=name,
         axes=axes,
         swept=swept,
@@ -231,6 +260,44 @@ def validate(cfg: dict) -> Study:
             minimum=1,
         ),
     )
+    _check_solvable(study, model)
+    return study
+
+
+#: Single shooting diverges from this horizon on (s) with the thesis weights (SPEC §11).
+SINGLE_SHOOTING_MAX_TP = 0.5
+#: The longest multiple-shooting segment that converges from the thesis' starts (s, issue 10).
+SEGMENT_MAX = 0.1
+
+
+def _check_solvable(study: Study, model: Model) -> None:
+    """Refuse what cannot give the model's answer, warn about what is known to fail (before
+    anything compiles): a sample ``Ts`` longer than the horizon ``Tp`` (the plant would run past
+    the prediction), a ``solver.tol`` below one rounding unit of the start's terminal costate
+    (:func:`jaxugv.pmp.reachable_tolerance`; ``solver.rtol`` lifts the threshold with
+    ``|lam|``), single shooting from ``Tp`` = :data:`SINGLE_SHOOTING_MAX_TP`."""
+    for tp in study.axes["Tp"]:
+        if study.Ts > tp * (1 + 1e-12):
+            _fail("Ts", study.Ts, f"must be <= the prediction horizon Tp = {tp}")
+    error = np.asarray(study.master_ref) - np.asarray(model.initial_states(study.n_agents))[0]
+    floor = reachable_tolerance(study.P, error)
+    scale = floor / np.finfo(np.float64).eps
+    if study.tol + study.rtol * scale < floor:
+        _fail(
+            "solver.tol",
+            study.tol,
+            f"float64 cannot meet it: the start's terminal costate (~{scale:.3g}) resolves to "
+            f"{floor:.2g}; use solver.tol >= {floor:.2g} or solver.rtol",
+        )
+    long = [tp for tp in study.axes["Tp"] if tp >= SINGLE_SHOOTING_MAX_TP]
+    if long and study.segments == 1:
+        segments = math.ceil(max(long) / SEGMENT_MAX)
+        log.warning(
+            "Tp = %s with single shooting (solver.segments=1): it diverges from Tp = %g s with "
+            "the thesis weights (SPEC §11); set solver.segments so that Tp / segments <= %g s "
+            "(e.g. solver.segments=%d, a divisor of horizon_steps)",
+            ", ".join(map(str, long)), SINGLE_SHOOTING_MAX_TP, SEGMENT_MAX, segments,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)

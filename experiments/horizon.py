@@ -66,6 +66,7 @@ from experiments.build import (  # noqa: E402
     stack_params,
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
+from experiments.overrides import Keys  # noqa: E402
 from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
@@ -343,7 +344,6 @@ def unicycle_study(cfg: dict, hz: dict) -> Study:
     ucfg = {
         **cfg,
         "model": "unicycle",
-        "model_module": None,
         "n_agents": 1,
         "t_stop": un["t_stop"],
         "Q": None,
@@ -1187,9 +1187,23 @@ def write_figures(out_dir: Path, res: dict) -> None:
     )
 
 
+_HORIZON_OWN = (
+    "the horizon study sets its own (horizon.Tp, horizon.rk4_step, horizon.segment_max,"
+    " horizon.<part>.*)"
+)
+_HORIZON_KEYS = ("scenario", "gamma", "Tp", "horizon_steps", "solver.segments", "t_stop")
+KEYS = Keys(
+    "horizon.py",
+    unread={
+        **dict.fromkeys((*_HORIZON_KEYS, "master_ref", "w_bound"), _HORIZON_OWN),
+        "worstcase": "the worst-case search is experiments/worstcase.py",
+    },
+)
+
+
 @hydra.main(config_path="../conf", config_name="horizon", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    run_job(run_horizon, cfg, log)
+    run_job(run_horizon, cfg, log, KEYS)
 
 
 if __name__ == "__main__":

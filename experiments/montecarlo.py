@@ -23,6 +23,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 from experiments import run as run_study  # noqa: E402
 from experiments.config import validate_montecarlo  # noqa: E402
+from experiments.overrides import Keys  # noqa: E402
 from experiments.runtime import run_job  # noqa: E402
 from jaxugv import DIVERGED, store  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
@@ -92,9 +93,19 @@ def write_figures(out_dir: Path, lanes: StudyResults) -> None:
         mc_plots.save(mc_plots.plot_failure_rate(gammas, rates), out_dir / "mc_failure_rate.png")
 
 
+KEYS = Keys(
+    "montecarlo.py",
+    unread={
+        "seed": "its seeds are seeds=n (0..n-1) or seed_list=[...]",
+        "worstcase": "the worst-case search is experiments/worstcase.py",
+    },
+    exclusive=(("seeds", "seed_list"),),
+)
+
+
 @hydra.main(config_path="../conf", config_name="montecarlo", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    run_job(run, cfg, log)
+    run_job(run, cfg, log, KEYS)
 
 
 if __name__ == "__main__":

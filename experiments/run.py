@@ -34,6 +34,7 @@ from omegaconf import DictConfig  # noqa: E402
 import jaxugv  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
+from experiments.overrides import Keys  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, export_dir, run_job  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
@@ -295,9 +296,12 @@ def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int
         log.info("animation: %s", path)
 
 
+KEYS = Keys("run.py", unread={"worstcase": "the worst-case search is experiments/worstcase.py"})
+
+
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    result = run_job(run, cfg, log)
+    result = run_job(run, cfg, log, KEYS)
     errors = [k for k in result["columns"] if k.startswith("err_")]
     return float(max(sum(abs(r[k]) for k in errors) for r in result["rows"]))  # for sweepers
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 from pathlib import Path
 
 # every entry point imports this module first: no TPU-probe noise in their logs
@@ -92,12 +93,16 @@ def reported_errors(log: logging.Logger, out_dir: Path):
         raise SystemExit(130) from None
 
 
-def run_job(run, cfg, log: logging.Logger):
-    """The body of an entry point's ``@hydra.main``: ``run(plain config, hydra's run
+def run_job(run, cfg, log: logging.Logger, keys=None):
+    """The body of an entry point's ``@hydra.main``: the overrides checked against ``keys``
+    (:class:`experiments.overrides.Keys`: none ignored), then ``run(plain config, hydra's run
     directory)`` inside :func:`reported_errors`; returns what ``run`` returns."""
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
+    from experiments.overrides import Keys, check_hydra_job
+
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     with reported_errors(log, out_dir):
+        check_hydra_job(keys or Keys(entry=Path(sys.argv[0]).name))
         return run(OmegaConf.to_container(cfg, resolve=True), out_dir)

@@ -46,6 +46,7 @@ from experiments.build import (  # noqa: E402
     stack_params,
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
+from experiments.overrides import Keys  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
@@ -324,9 +325,20 @@ def _animate(out_dir: Path, model, ts: float, lanes: dict) -> None:
         animate_formation(p, out_dir / f"formation_{name}.gif", dt=ts, references=refs, title=name)
 
 
+_OWN_AXES = "the thesis job sets its own (thesis.gammas, thesis.apf_radii, thesis.apf_intensities)"
+KEYS = Keys(
+    "thesis.py",
+    unread={
+        **dict.fromkeys(("scenario", "gamma", "apf.radius", "apf.intensity"), _OWN_AXES),
+        "master_ref": "the thesis job sets thesis.single_ref and thesis.robust_ref",
+        "worstcase": "the worst-case search is experiments/worstcase.py",
+    },
+)
+
+
 @hydra.main(config_path="../conf", config_name="thesis", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    run_job(run_thesis, cfg, log)
+    run_job(run_thesis, cfg, log, KEYS)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
 from experiments.build import point_params, stack_params, study_batch  # noqa: E402
+from experiments.overrides import Keys  # noqa: E402
 from experiments.runtime import run_job  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
 from jaxugv import store  # noqa: E402
@@ -372,9 +373,15 @@ def _write_figures(out_dir, problem, heldout, w0, w1, history, study, seed: int)
     plotting.save(fig, out_dir / "closed_loop.png")
 
 
+KEYS = Keys(
+    "tune.py",
+    unread={"seed": "it trains on seeds 0..train_seeds-1 and holds out seeds from 1000"},
+)
+
+
 @hydra.main(config_path="../conf", config_name="tune", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    result = run_job(run, cfg, log)
+    result = run_job(run, cfg, log, KEYS)
     final = result["worst_case"]["heldout_final"] if "worst_case" in result else None
     return float(result.get("objective_final") or final or math.nan)
 

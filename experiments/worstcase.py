@@ -58,6 +58,7 @@ from experiments.config import (  # noqa: E402
     validate_options,
     validate_worstcase,
 )
+from experiments.overrides import Keys  # noqa: E402
 from experiments.run import check_devices, params_digest  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import memory, store  # noqa: E402
@@ -500,9 +501,12 @@ def _damage_vs_gamma(batch: StudyBatch, table: dict):
     return fig
 
 
+KEYS = Keys("worstcase.py")
+
+
 @hydra.main(config_path="../conf", config_name="worstcase", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    run_job(run, cfg, log)
+    run_job(run, cfg, log, KEYS)
 
 
 if __name__ == "__main__":

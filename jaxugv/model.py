@@ -6,8 +6,9 @@ becomes a reference state, where an APF force enters the prediction model, which
 magnitude is the "consumption", its default weights, initial states and master reference, and
 the linearised channels of the critical-gamma analysis. The solver, the closed loop, the
 metrics and the results store only go through it, so a new vehicle is one module that builds a
-:class:`Model` and calls :func:`register` (plus ``conf/model/<name>.yaml`` to select it from the
-command line). ``thesis`` (SPEC §1, :mod:`jaxugv.dynamics`) and ``unicycle`` (SPEC §10,
+:class:`Model`: registered in Python with :func:`register`, or, to select it from the command
+line (``model=<name>``), declared by the user's package as an entry point of the group
+:data:`PLUGIN_GROUP`. ``thesis`` (SPEC §1, :mod:`jaxugv.dynamics`) and ``unicycle`` (SPEC §10,
 :mod:`jaxugv.unicycle`) are built in.
 
 Conventions: ``s [nx]`` state, ``u [nu]`` control, ``w [nw]`` disturbance, ``d [nx]`` exogenous
@@ -133,6 +134,43 @@ class Model:
 
 _REGISTRY: dict[str, Model] = {}
 
+#: The entry-point group of model plugins: a package declares ``<name> = "pkg.module:OBJ"``
+#: (``OBJ`` a :class:`Model` named ``<name>``, or a function of no arguments returning one), and
+#: ``model=<name>`` loads it. Nothing else is imported because a config value says so.
+PLUGIN_GROUP = "jaxugv.models"
+
+
+class PluginError(ValueError):
+    """A model plugin that cannot be loaded, or that does not give the model it names."""
+
+
+def plugin_names() -> tuple[str, ...]:
+    """Names of the installed model plugins (group :data:`PLUGIN_GROUP`), none of them loaded."""
+    from importlib.metadata import entry_points
+
+    return tuple(sorted({ep.name for ep in entry_points(group=PLUGIN_GROUP)}))
+
+
+def _load_plugin(name: str) -> Model | None:
+    """Load and register the plugin ``name``; ``None`` when no installed package declares it."""
+    from importlib.metadata import entry_points
+
+    found = [ep for ep in entry_points(group=PLUGIN_GROUP) if ep.name == name]
+    if not found:
+        return None
+    ep = found[0]
+    try:
+        obj = ep.load()
+        model = obj if isinstance(obj, Model) else obj()
+    except Exception as err:  # a plugin's import or factory error, reported with its name
+        raise PluginError(f"plugin {ep.value!r} ({PLUGIN_GROUP}) failed to load: {err!r}") from err
+    if not isinstance(model, Model) or model.name != name:
+        raise PluginError(
+            f"plugin {ep.value!r} ({PLUGIN_GROUP}) must give a jaxugv.Model named {name!r}, "
+            f"got {model!r:.80}"
+        )
+    return register(model)
+
 
 def register(model: Model) -> Model:
     """Add ``model`` to the registry under its name (replacing a model of the same name)."""
@@ -141,14 +179,16 @@ def register(model: Model) -> Model:
 
 
 def model_names() -> tuple[str, ...]:
-    """Names of the registered models."""
-    return tuple(_REGISTRY)
+    """Names of the registered models and of the installed plugins (not yet loaded)."""
+    return tuple(dict.fromkeys((*_REGISTRY, *plugin_names())))
 
 
 def get_model(name: str | Model) -> Model:
-    """The registered model ``name`` (a :class:`Model` is returned as it is)."""
+    """The registered model ``name``, or the installed plugin of that name (loaded and
+    registered on first use); a :class:`Model` is returned as it is."""
     if isinstance(name, Model):
         return name
-    if name not in _REGISTRY:
-        raise KeyError(f"model = {name!r}: unknown; registered: {', '.join(_REGISTRY)}")
-    return _REGISTRY[name]
+    model = _REGISTRY.get(name) or _load_plugin(name)
+    if model is None:
+        raise KeyError(f"model = {name!r}: unknown; registered: {', '.join(model_names())}")
+    return model

@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxugv import lanes, linalg
@@ -248,6 +249,14 @@ def tolerance(tol: float, rtol: float, costate: Array) -> Array | float:
     at the rounding floor, and costs Broyden steps). With ``rtol`` the costate error is bounded
     by ``|J^-1| (tol + rtol |lam|)`` and the control's by ``|B| / (2 R)`` times that."""
     return tol + rtol * jnp.max(jnp.abs(costate)) if rtol else tol
+
+
+def reachable_tolerance(P, error) -> float:
+    """The smallest ``tol`` float64 can meet for a start at state error ``error``: one rounding
+    unit of the terminal costate ``2 P (s(T) - r)`` the residual compares with,
+    ``eps max|2 P error|`` (a lower bound: the running cost only adds to ``|lam|``)."""
+    scale = 2.0 * np.max(np.abs(np.asarray(P, np.float64) * np.asarray(error, np.float64)))
+    return float(np.finfo(np.float64).eps * scale)
 
 
 def solve_status(healthy: Array, met: Array) -> Array:

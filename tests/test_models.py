@@ -2,13 +2,16 @@
 this file runs through simulation, metrics and the results store without touching the library.
 """
 
+import sys
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ROOT
 from helpers import direct_cost, riccati_S0
+from hydra import compose, initialize_config_dir
 from scipy.optimize import minimize
 from tests_support import base_config
 
@@ -16,7 +19,7 @@ import jaxugv
 from experiments.results import read_csv
 from experiments.run import run
 from jaxugv import pmp
-from jaxugv.model import Model, get_model, model_names, register
+from jaxugv.model import PLUGIN_GROUP, Model, get_model, model_names, register
 from jaxugv.unicycle import UNICYCLE
 
 
@@ -206,19 +209,56 @@ def test_a_model_defined_in_a_test_file_runs_through_the_whole_pipeline(tmp_path
                                              "apf_intensity", "seed", "agent")  # fmt: skip
 
 
-def test_a_users_model_module_is_imported_by_the_config(tmp_path, monkeypatch):
-    # conf/model/<name>.yaml names the module (`model_module`); validation imports it, so the
-    # model registers itself without any library edit
-    (tmp_path / "my_vehicle.py").write_text(
+def _plugin_package(root, module_text: str, entries: str) -> None:
+    """An installed package as importlib.metadata sees one: a module and its dist-info, whose
+    entry points declare ``entries`` in the group jaxugv.models."""
+    (root / "my_vehicle.py").write_text(module_text)
+    info = root / "my_vehicle-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-vehicle\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\n{entries}")
+
+
+def test_a_users_model_is_a_plugin_loaded_only_when_selected(tmp_path, monkeypatch):
+    # a package declares its model as an entry point; model=<name> loads it (and only then)
+    _plugin_package(
+        tmp_path,
         "import dataclasses\n"
-        "import jaxugv\n"
         "from jaxugv.unicycle import UNICYCLE\n"
-        "jaxugv.register(dataclasses.replace(UNICYCLE, name='my_vehicle'))\n"
+        "LOADED = True\n"
+        "MODEL = dataclasses.replace(UNICYCLE, name='my_vehicle')\n"
+        "def other():\n"
+        "    return dataclasses.replace(UNICYCLE, name='my_other')\n",
+        "my_vehicle = my_vehicle:MODEL\nmy_other = my_vehicle:other\n"
+        "misnamed = my_vehicle:MODEL\nbroken = no_such_module:MODEL\n",
     )
     monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "my_vehicle", raising=False)
     from experiments.config import ConfigError, validate
 
-    study = validate(base_config(model="my_vehicle", model_module="my_vehicle"))
-    assert study.model == "my_vehicle" and len(study.Q) == 4
-    with pytest.raises(ConfigError, match="'model_module' = 'no_such_module'"):
-        validate(base_config(model="x", model_module="no_such_module"))
+    assert {"my_vehicle", "my_other", "broken"} <= set(model_names())
+    assert "my_vehicle" not in sys.modules  # listed, not imported
+    study = validate(base_config(model="my_vehicle"))
+    assert study.model == "my_vehicle" and len(study.Q) == 4 and "my_vehicle" in sys.modules
+    assert get_model("my_other").name == "my_other"  # a factory of no arguments
+    with pytest.raises(ConfigError, match="'model' = 'misnamed'.*named 'misnamed'"):
+        validate(base_config(model="misnamed"))
+    with pytest.raises(ConfigError, match="'model' = 'broken'.*no_such_module"):
+        validate(base_config(model="broken"))
+    # hydra's model group offers every plugin, as conf/model/<name>.yaml does the built-ins
+    from experiments.config import register_model_configs
+
+    register_model_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        assert compose(config_name="config", overrides=["model=my_other"]).model == "my_other"
+
+
+def test_no_module_is_imported_because_the_config_names_it(monkeypatch):
+    monkeypatch.delitem(sys.modules, "this", raising=False)
+    from experiments.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="'model_module' = 'this': removed.*jaxugv.models"):
+        validate(base_config(model_module="this"))
+    with pytest.raises(ConfigError, match="'model' = 'this': unknown model"):
+        validate(base_config(model="this"))
+    assert "this" not in sys.modules

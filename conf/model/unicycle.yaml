@@ -3,5 +3,5 @@
 # Defaults (Q, R, P, initial column behind the master, master reference (10, 5, 0, 0)) live
 # with the model (jaxugv/unicycle.py: UNICYCLE); keys left null in config.yaml take them.
 model: unicycle
-# A model of your own: conf/model/<name>.yaml with `model: <name>` and
-# `model_module: <your.module>` (imported by the config validation; it calls jaxugv.register).
+# A model of your own: a plugin, an entry point of the group jaxugv.models that your package
+# declares (README: adding a vehicle); model=<name> then selects it without a yaml file here.
