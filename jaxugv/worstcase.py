@@ -24,17 +24,20 @@ finite number of steps and keeps a non-zero gradient along the free components.
 
 **The ascent** (:func:`ascend`): ``iterations`` steps of Adam (``learning_rate`` in units of
 the bound, cosine-decayed to a tenth) on ``-damage`` with the projection, from ``R`` starting
-profiles batched by ``vmap``; each restart keeps the best iterate it evaluated. The gradient is
-that of :mod:`jaxugv.gradients` (implicit costate, checkpointed scan): the shooting iterations
-are never differentiated. A restart whose iterate makes the closed loop diverge has found the
-worst case: its damage is ``inf`` and it stops there (its later steps are masked); a non-finite
-gradient at a finite damage also stops it (never a NaN step). Nothing depends on the lane's
-position in a batch, so a study point in a grid equals its solo attack.
+profiles batched by ``vmap``; each restart keeps the best iterate it evaluated (the best so
+far, carried through the scan, the start included: ``>=`` its start and its last iterate,
+whatever a step of Adam did). The gradient is that of :mod:`jaxugv.gradients` (implicit
+costate, checkpointed scan): the shooting iterations are never differentiated. A restart whose
+iterate makes the closed loop diverge has found the worst case: its damage is ``inf`` and it
+stops there (its later steps are masked); a non-finite gradient at a finite damage also stops
+it (never a NaN step). Nothing depends on the lane's position in a batch, so a study point in
+a grid equals its solo attack.
 
 **Comparisons** (:func:`evaluate`): any disturbance given at sample resolution ``[T, N, nw]``
 (Monte-Carlo constant draws, the study seed's draw, the game's predicted ``w*`` replayed, the
 found profiles expanded by :func:`expand`) is scored by the same damage with the plain,
-non-differentiable closed loop (the same values to rounding).
+non-differentiable closed loop (the same values to rounding). ``experiments/worstcase.py``
+reports the worst of all of them and of the attack as the worst known.
 """
 
 from __future__ import annotations
@@ -150,8 +153,8 @@ def damage(
 class AscentResult(NamedTuple):
     """What :func:`ascend` found, per restart ``R``."""
 
-    z: Array  # [R, K, Na, nw] best profile evaluated (normalised: w = w_bar * z)
-    damage: Array  # [R] its point damage (inf: it made the closed loop diverge)
+    z: Array  # [R, K, Na, nw] best iterate evaluated, the start included (w = w_bar * z)
+    damage: Array  # [R] its point damage, max of history (inf: it made the loop diverge)
     diverged: Array  # [R] bool: the restart found a diverging disturbance
     iterations: Array  # [R] gradient evaluations until it stopped
     history: Array  # [R, iterations] point damage of every iterate (inf: diverged; nan after)

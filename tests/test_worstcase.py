@@ -7,6 +7,7 @@ compiled shapes (chunk_size 1: one point per chunk), so the solo run and the rer
 (``--dist loadfile`` keeps a file's tests, hence its module fixtures, on one xdist worker).
 """
 
+import csv
 import math
 
 import jax
@@ -95,7 +96,7 @@ def test_attack_beats_the_best_of_64_random_sequences(grid):
             evaluate, batch.params, np.full(64, lane), lambda idx: seqs[idx], opts.eval_batch, 1
         )
         assert not diverged.any()
-        found = table["point_damage_worst"][lane]
+        found = table["point_damage_attack"][lane]
         assert found >= random_damage.max(), (scenario, found, random_damage.max())
         assert found >= table["point_damage_mc_worst"][lane]
         assert found > table["point_damage_undisturbed"][lane]
@@ -119,6 +120,128 @@ def test_replayed_profile_equals_the_ascent_value(grid):
     )
 
 
+def _check_best_iterate(history, damage, iterations, path, profiles):
+    """Each restart's result is the best iterate it evaluated; returns its last one's damage."""
+    last = np.take_along_axis(history, iterations[..., None] - 1, axis=-1)[..., 0]
+    assert np.all(damage >= history[..., 0]) and np.all(damage >= last)
+    np.testing.assert_array_equal(damage, np.nanmax(history, axis=-1))
+    at = np.nanargmax(history, axis=-1)[..., None, None, None, None]
+    best_path = np.take_along_axis(path, at, axis=-4)[..., 0, :, :, :]
+    np.testing.assert_array_equal(profiles, best_path)
+    return last
+
+
+def test_ascent_keeps_its_best_iterate(grid):
+    """A restart's damage is the max of its history (>= its start and its last iterate) and its
+    profile the iterate that scored it: on the grid's restarts, and (the grid's compiled ascent,
+    new inputs) at bounds 30 x the grid's, where Adam steps of half the bound overshoot."""
+    result, _ = grid
+    batch, raw, R = result["batch"], result["raw"], ATTACK["restarts"]
+    keys = ("ascent_history", "ascent_damage", "ascent_iterations", "ascent_path", "profiles")
+    _check_best_iterate(*(raw[k] for k in keys))
+    np.testing.assert_array_equal(
+        result["table"]["point_damage_attack"], raw["point_restart"].max(axis=1)
+    )
+    attack = validate_worstcase(config(), batch.study).attack
+    lanes = np.repeat([lane_of(result, s, 1.0) for s in ("nominal", "robust")], R)
+    z0 = np.tile(wc.random_starts(7, R, wc.profile_shape(attack, batch.problem)), (2, 1, 1, 1))
+    wide = batch.params._replace(w_bar=np.asarray(batch.params.w_bar) * 30.0)
+    ascender = worstcase.ascender(batch.problem, attack, 1)
+    out = worstcase.pairs(ascender, wide, lanes, lambda idx: np.asarray(z0)[idx], R, 1)
+    assert np.all(np.isfinite(out.damage))
+    np.testing.assert_array_equal(out.path[:, 0], z0)
+    last = _check_best_iterate(out.history, out.damage, out.iterations, out.path, out.z)
+    assert np.any(last < out.damage), out.history  # the best is not the last: tracked
+
+
+def test_worst_is_the_max_of_every_column_and_names_its_source(grid):
+    result, out = grid
+    rows = result["rows"]
+    with open(out / "worstcase.csv") as fh:
+        assert [r["worst_source"] for r in csv.DictReader(fh)] == [r["worst_source"] for r in rows]
+    others = [c for c in worstcase.DAMAGE_COLUMNS if c != "worst"]
+    for row in rows:
+        worst = row["point_damage_worst"]
+        assert all(worst >= row[f"point_damage_{c}"] for c in others), row
+        source = row["worst_source"]
+        assert source in worstcase.SOURCES
+        assert row[f"point_damage_{source}"] == worst
+        assert row[f"damage_{source}"] == row["damage_worst"]
+        # the first of SOURCES at the max: none before it reaches it
+        before = worstcase.SOURCES[: worstcase.SOURCES.index(source)]
+        assert all(row[f"point_damage_{c}"] < worst for c in before), row
+
+
+def test_every_source_and_the_stored_worst_replay_to_their_damage(grid):
+    """The disturbance of every source (the game's w* as clipped and replayed), and the stored
+    worst profile of worst_disturbance.npz (at sample resolution and over the intervals),
+    scored by the library's evaluate, give their damage columns: a float64 sum of T N terms
+    agrees to ~T eps (1e-13); rtol 1e-9."""
+    result, out = grid
+    batch, table, raw = result["batch"], result["table"], result["raw"]
+    opts = validate_worstcase(config(), batch.study)
+    T, L, S = batch.problem.n_steps + 1, len(batch.first), len(worstcase.SOURCES)
+    w_bar = worstcase.lane_bounds(batch)
+    seqs = np.stack(
+        [worstcase.source_sequences(raw, table, w_bar, np.full(L, s)) for s in range(S)], 1
+    )  # [L, S, T, N, nw]
+    with np.load(out / "worst_disturbance.npz") as data:
+        stored = {k: data[k] for k in ("worst", "worst_sequence", "worst_source")}
+        stored_damage = data["point_damage_worst"]
+    np.testing.assert_array_equal(stored_damage, table["point_damage_worst"][batch.inverse])
+    ok = ~np.isnan(stored["worst"]).any(axis=(1, 2, 3))  # over the intervals unless w*
+    np.testing.assert_array_equal(~ok, stored["worst_source"] == "game_wstar")
+    from_intervals = np.asarray(wc.expand(stored["worst"][ok], T, axis=1))
+    lanes = np.concatenate([np.repeat(np.arange(L), S), batch.inverse, batch.inverse[ok]])
+    seq = np.concatenate([seqs.reshape(L * S, *seqs.shape[2:]), stored["worst_sequence"],
+                          from_intervals])  # fmt: skip
+    per_source = np.stack([table[f"point_damage_{s}"] for s in worstcase.SOURCES], 1)
+    expected = np.concatenate([per_source.ravel(), stored_damage, stored_damage[ok]])
+    _, damage, _, _ = worstcase.pairs(
+        worstcase.evaluator(batch.problem, opts.attack, 1), batch.params, lanes,
+        lambda idx: seq[idx], opts.eval_batch, 1,
+    )  # fmt: skip
+    np.testing.assert_allclose(damage, expected, rtol=1e-9)
+    robust = lane_of(result, "robust", 1.0)  # its w* replay is a disturbance of its own
+    assert np.abs(seqs[robust, worstcase.SOURCES.index("game_wstar")]).max() > 0
+
+
+def _fake_out(points: dict) -> dict:
+    """A chunk output of ``L`` lanes for :func:`worstcase.point_table`: ``points[source]`` the
+    point damages ``[L]`` (``[L, M]`` draws for ``mc``, ``[L, R]`` restarts for ``restart``),
+    every agent's damage a distinct share of its point's (2 agents)."""
+    share = lambda a, k: np.stack([a * (0.25 + k), a * (0.75 - k)], axis=-1)
+    out = {f"point_{k}": np.asarray(v, float) for k, v in points.items()}
+    for i, k in enumerate(points):
+        out[f"per_{k}"] = share(out[f"point_{k}"], 0.01 * i)
+    L, R = out["point_restart"].shape
+    out.update(ascent_iterations=np.ones((L, R), int), ascent_diverged=np.zeros((L, R), bool),
+               mc_diverged=np.isinf(out["point_mc"]))  # fmt: skip
+    return out
+
+
+def test_worst_source_ties_divergence_and_negated_distances():
+    """The rule on hand-made damages: the max over the sources, ties to the first of SOURCES,
+    inf beats everything, nan never wins, negative (min_distance) damages work alike."""
+    inf, nan = math.inf, math.nan
+    out = _fake_out(dict(
+        undisturbed=[1, 5, 1, 1, -0.5, 1],
+        thesis_seed=[2, 2, 2, inf, -0.9, 2],
+        mc=[[3, 2.5], [3, 1], [3, 6], [inf, inf], [-0.8, -0.7], [inf, 3]],
+        game_wstar=[2, 5, 2, 2, -0.4, 2],
+        restart=[[4, 5], [4, 4.5], [6, nan], [inf, inf], [-0.45, -0.6], [4, 5]],
+    ))  # fmt: skip
+    table = worstcase.point_table(out)
+    names = [worstcase.SOURCES[i] for i in table["worst_source"]]
+    assert names == ["attack", "undisturbed", "mc_worst", "thesis_seed", "game_wstar", "mc_worst"]
+    np.testing.assert_array_equal(table["point_damage_worst"], [5, 5, 6, inf, -0.4, inf])
+    np.testing.assert_array_equal(table["point_damage_attack"], [5, 4.5, 6, inf, -0.45, 5])
+    np.testing.assert_array_equal(table["attack_restart"], [1, 1, 0, 0, 0, 1])
+    for lane, name in enumerate(names):
+        np.testing.assert_array_equal(table["damage_worst"][lane], table[f"damage_{name}"][lane])
+    np.testing.assert_array_equal(table["damage_worst"][1], out["per_undisturbed"][1])
+
+
 def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path):
     result, _ = grid
     again = worstcase.run(config(), tmp_path / "again")["raw"]
@@ -137,6 +260,7 @@ def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     for scenario in ("nominal", "robust"):
         huge, ok = lane_of(result, scenario, HUGE), lane_of(result, scenario, 1.0)
         assert table["point_damage_worst"][huge] == math.inf
+        assert table["point_damage_attack"][huge] == math.inf
         assert table["restarts_diverged"][huge] == R and table["mc_diverged"][huge] == M
         assert np.all(raw["ascent_iterations"][huge] == 1)  # the first iterate diverged
         assert np.all(np.isinf(raw["ascent_history"][huge][:, 0]))
@@ -165,10 +289,15 @@ def test_outputs_and_resume(grid):
     assert header == list(worstcase.csv_columns(batch.columns))
     assert header[: len(batch.columns)] == list(batch.columns)
     assert len(result["rows"]) == len(batch.points) * batch.study.n_agents
+    P, N, T = len(batch.points), batch.study.n_agents, batch.problem.n_steps + 1
     with np.load(out / "worst_disturbance.npz") as data:
-        assert data["worst"].shape == (len(batch.points), ATTACK["intervals"], 1, 2)
+        assert data["worst"].shape == (P, ATTACK["intervals"], N, 2)
+        assert data["worst_sequence"].shape == (P, T, N, 2)
+        assert data["attack"].shape == (P, ATTACK["intervals"], 1, 2)
+        assert set(data["worst_source"]) <= set(worstcase.SOURCES)
         ok = np.isfinite(data["point_damage_worst"])
-        assert np.all(np.abs(data["worst"][ok]) <= 0.2 + 1e-12)
+        assert np.all(np.abs(data["worst_sequence"][ok]) <= 0.2 + 1e-12)
+        assert np.all(np.abs(data["attack"][ok]) <= 0.2 + 1e-12)
     resumed = worstcase.run(config(), out)
     assert resumed["wall_s"] < 5.0
     np.testing.assert_array_equal(resumed["table"]["point_damage_worst"],
