@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from experiments.runtime import use_host_cores
+from experiments.runtime import run_entry_point, use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -109,4 +109,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_entry_point(main)

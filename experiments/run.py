@@ -13,7 +13,6 @@ Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (rel
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
 import logging
@@ -21,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.runtime import use_host_cores
+from experiments.runtime import run_entry_point, use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -32,6 +31,7 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
 import jaxugv  # noqa: E402
+from experiments import diagnose  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
 from experiments.overrides import Keys  # noqa: E402
@@ -223,27 +223,8 @@ def run(cfg: dict, out_dir: Path) -> dict:
 
 
 def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) -> None:
-    lanes = results.take(batch.first)
-    diverged = np.any(lanes.metrics["status"] == jaxugv.DIVERGED, axis=1)
-    if diverged.any():
-        causes = collections.Counter(
-            jaxugv.FAILURE_NAMES[int(c)] for c in lanes.metrics["failure"][diverged, 0]
-        )
-        log.warning(
-            "%d of %d lanes diverged (%s): flagged (status, failure, failed_agent, failed_at) "
-            "in metrics.csv",
-            int(diverged.sum()),
-            len(batch.first),
-            ", ".join(f"{n} {name}" for name, n in sorted(causes.items())),
-        )
-        if causes.get("saturated_game"):
-            log.warning(
-                "saturated_game: the min-max solve failed while the control sat at its bound; "
-                "an unbounded disturbance player has no saddle point there over long horizons "
-                "(SPEC §11): bound it with w_bound=[...] or shorten Tp. A gamma below the "
-                "critical value of the horizon (jaxugv.robust.model_critical_gammas; it grows "
-                "with Tp) drives the control into saturation the same way"
-            )
+    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
+        log.log(level, "%s", line)
     errors = [k for k in results.metrics if k.startswith("err_")]
     for row in rows[:MAX_LOGGED_ROWS]:
         e = ", ".join(f"{row[k]:+.4f}" for k in errors)
@@ -307,4 +288,4 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    run_entry_point(main)

@@ -73,10 +73,11 @@ def export_dir(path: str | None) -> str | None:
 @contextlib.contextmanager
 def reported_errors(log: logging.Logger, out_dir: Path):
     """Run an entry point's body; turn its expected failures into one log line and an exit:
-    a bad config or a mismatched results store (``SystemExit`` with the message), an interrupt
-    (exit 130, saying where the finished chunks are and how to resume)."""
+    a bad config, a mismatched or unwritable results store, a write that found the disk full
+    or the directory read-only (``SystemExit`` with the message), an interrupt (exit 130,
+    saying where the finished chunks are and how to resume)."""
     from experiments.config import ConfigError
-    from jaxugv.store import StoreError
+    from jaxugv.store import StoreError, unwritable
 
     try:
         yield
@@ -86,11 +87,85 @@ def reported_errors(log: logging.Logger, out_dir: Path):
     except StoreError as err:
         log.error("%s", err)
         raise SystemExit(f"results store: {err}") from None
+    except OSError as err:
+        message = unwritable(err)
+        if message is None:
+            raise
+        log.error("%s", message)
+        raise SystemExit(message) from None
     except KeyboardInterrupt:
         log.error(
             "interrupted: finished chunks are in %s; resume: hydra.run.dir=%s", out_dir, out_dir
         )
         raise SystemExit(130) from None
+
+
+FULL_ERROR = "HYDRA_FULL_ERROR"  # hydra.main raises its errors instead of printing them
+
+
+def run_entry_point(main):
+    """Call an entry point's ``@hydra.main`` function ``main`` (the scripts' ``__main__``).
+
+    A run directory that hydra cannot write before the task starts (the folder, its log file:
+    hydra's "Unable to configure handler 'file'", ``.hydra/``; read-only or full) ends in one
+    line naming the path and what to do (``SystemExit``), not in hydra's traceback. hydra
+    reports any other error as it does itself; with ``HYDRA_FULL_ERROR=1`` nothing changes.
+    """
+    previous = os.environ.get(FULL_ERROR)
+    if previous == "1":
+        return main()
+    os.environ[FULL_ERROR] = "1"  # hydra raises: the error is looked at here first
+    try:
+        return main()
+    except Exception as err:
+        _restore_env(FULL_ERROR, previous)
+        message = _unwritable_cause(err)
+        if message is None:
+            _hydra_report(err)
+        raise SystemExit(f"run directory: {message}") from None
+    finally:
+        _restore_env(FULL_ERROR, previous)
+
+
+def _restore_env(name: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = value
+
+
+def _unwritable_cause(err: BaseException) -> str | None:
+    """The message of :func:`jaxugv.store.unwritable` for ``err`` or its first explicit cause
+    (``raise ... from``: hydra raises its log file's ``OSError`` as the cause of a
+    ``ValueError``) that is an ``OSError`` of a full or read-only file system, else None."""
+    from jaxugv.store import unwritable
+
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and unwritable(err):
+            return unwritable(err)
+        err = err.__cause__
+    return None
+
+
+def _hydra_report(err: Exception) -> None:
+    """Report ``err`` as ``hydra.main`` does (message, trimmed traceback, exit status 1)."""
+    try:
+        from hydra._internal.utils import run_and_report
+    except ImportError:  # another hydra: the full traceback
+        raise err from None
+    tb = err.__traceback__  # from hydra's own call of the app: it trims up to run_job again
+    while tb is not None and tb.tb_frame.f_code.co_name != "run_and_report":
+        tb = tb.tb_next
+    if tb is not None:
+        err = err.with_traceback(tb.tb_next)
+
+    def again():
+        raise err
+
+    run_and_report(again)
+    raise err
 
 
 def run_job(run, cfg, log: logging.Logger, keys=None):

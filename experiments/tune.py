@@ -48,7 +48,7 @@ from omegaconf import DictConfig  # noqa: E402
 import jaxugv  # noqa: E402
 from experiments.build import point_params, stack_params, study_batch  # noqa: E402
 from experiments.overrides import Keys  # noqa: E402
-from experiments.runtime import run_job  # noqa: E402
+from experiments.runtime import run_entry_point, run_job  # noqa: E402
 from experiments.tune_config import TuneOptions, validate_tune  # noqa: E402
 from jaxugv import store  # noqa: E402
 from jaxugv.gradients import (  # noqa: E402
@@ -387,4 +387,4 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    run_entry_point(main)

@@ -47,7 +47,7 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
-from experiments.runtime import use_host_cores
+from experiments.runtime import run_entry_point, use_host_cores
 
 if __name__ == "__main__":  # as a script, before JAX starts: every CPU core is a device
     use_host_cores()
@@ -646,4 +646,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_entry_point(main)

@@ -13,16 +13,20 @@ of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fol
 - ``min_distance`` to any other agent over the run (``inf`` for a single agent) and
   ``close_samples``, the samples at which an agent is closer than ``safety_radius``;
 - ``discrepancy`` (thesis Table 3.1): max minus min over time of the master-follower distance;
-- solver health: ``newton_iters_max / _mean``, ``residual_max``, worst ``status``;
+- solver health: ``newton_iters_max / _mean``, ``residual_max``;
 - ``saturated``: a control component sat at its bound at every one of the last
-  ``saturation_tail`` samples (runs shorter than two tails are all transient and never count).
-  A saturated agent whose error norm ``|r - s|`` did not shrink over that tail is reported
-  ``DIVERGED`` (SPEC §3: pinned at saturation); one whose error still shrinks keeps its
-  solver status: it is saturating on its way in, not failing;
+  ``saturation_tail`` samples (runs shorter than two tails are all transient and never count),
+  or the agent's own failure at the sample the loop froze its scenario was ``saturated_game``
+  (its control sat at its bound when the game's solve failed; a frozen scenario applies no
+  control after that sample, so its tail cannot tell). A tail-saturated agent whose error norm
+  ``|r - s|`` did not shrink over that tail is stuck: its scenario diverged by ``saturation``
+  (SPEC §3: pinned at saturation); one whose error still shrinks is saturating on its way in,
+  not failing;
 - ``failed_agent`` / ``failed_at``: for a diverged scenario the agent that made it diverge
   first and the time (s) it did (lowest index on ties; ``-1`` for both when none), the same
-  for every agent of the scenario; a scenario diverged by saturation alone reports its first
-  stuck agent and the start of its saturated tail;
+  for every agent of the scenario; a scenario the loop froze reports the sample it froze at (a
+  solver, plant or ``saturated_game`` failure), one diverged by saturation alone (never
+  frozen: it ran to the end) its first stuck agent and the start of its saturated tail;
 - ``failure``: why, the same for every agent of the scenario (``jaxugv.FAILURE_NAMES``:
   ``costate_escape``, ``not_converged``, ``plant``, ``saturated_game``, ``saturation``;
   ``none`` when it did not diverge; a code here, its name in ``metrics.csv``);
@@ -31,6 +35,13 @@ of :mod:`jaxugv.online`, memory ``O(N)``), and :func:`summarise` is the same fol
   an agent; always 0 with the dense geometry). With ``Problem.max_neighbors`` the closest
   approach is searched within the search radius (:func:`jaxugv.rollout.search_radius`):
   ``min_distance = inf`` says no agent came that close.
+- ``status`` (``jaxugv.STATUS_NAMES``), the same rule for the whole scenario, whose agents
+  interact (references, APF): ``DIVERGED`` on every agent of a diverged scenario (``failure``
+  not ``none``: frozen by the loop, or an agent stuck at saturation), else ``NOT_CONVERGED``
+  on every agent when some agent's neighbour search overflowed (``neighbor_overflow > 0``: the
+  APF forces were truncated, so no row is the model's answer) and otherwise on the agents with
+  a sample that hit the Newton cap and recovered, else ``CONVERGED``. A row is ``CONVERGED``
+  only when its numbers are the model's answer to the solver's tolerance.
 
 The fold sees the samples it is given: :func:`summarise` of a trajectory recorded every ``k``
 samples counts tails and times in recorded samples (use ``k = 1`` for the metrics, as the
@@ -44,7 +55,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
-from jaxugv._types import DIVERGED, FAILURE_CODES, Array
+from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
 from jaxugv.dynamics import THESIS
 from jaxugv.geometry import distance_to, distances_to_others
 from jaxugv.model import Model
@@ -101,6 +112,7 @@ class RunningMetrics(NamedTuple):
     failed_k: Array  # [] sample at which the scenario diverged (-1: never)
     failed_agent: Array  # [] the agent that made it diverge (-1: none)
     failure: Array  # [] why (a jaxugv.FAILURE_NAMES code, 0: none)
+    failed_causes: Array  # [N] each agent's failure code at the sample the scenario diverged
     overflow_samples: Array  # samples whose neighbour search missed agents (limited geometry)
 
 
@@ -139,6 +151,7 @@ def init(n_agents: int, nu: int = 2, nx: int = 3, dtype=jnp.float64) -> RunningM
         failed_k=jnp.int32(-1),
         failed_agent=jnp.int32(-1),
         failure=jnp.int32(0),
+        failed_causes=zi,
         overflow_samples=zi,
     )
 
@@ -193,6 +206,7 @@ def update(
         failed_k=jnp.where(first_failure, m.count, m.failed_k),
         failed_agent=jnp.where(first_failure, jnp.argmax(failed), m.failed_agent).astype(jnp.int32),
         failure=jnp.where(first_failure, cause[jnp.argmax(failed)], m.failure).astype(jnp.int32),
+        failed_causes=jnp.where(first_failure, cause, m.failed_causes).astype(jnp.int32),
         overflow_samples=m.overflow_samples + (0 if log.overflow is None else log.overflow),
     )
 
@@ -211,19 +225,9 @@ def finalize(
     """The metrics ``{name: [N]}`` of a finished carry (``params``: the scenario's
     :class:`jaxugv.ScenarioParams`, for ``Ts``)."""
     n = m.err_last.shape[0]
-    tail = options.saturation_tail
     consumption = m.abs_u_sum - 0.5 * (m.abs_u_first + m.abs_u_last)
-    saturated = jnp.any(m.sat_streak >= tail, axis=-1) & (m.count >= 2 * tail)
-    shrinking = _norm(m.err_last) < m.err_tail
-    stuck = saturated & ~shrinking  # pinned at saturation for good: diverged (SPEC §3)
-    # a lane the loop never froze but that diverged by saturation: its first stuck agent, from
-    # the start of its saturated tail
-    by_saturation = (m.failed_k < 0) & jnp.any(stuck)
-    agent = jnp.argmax(stuck)
-    tail_start = m.count - jnp.max(m.sat_streak[agent])
-    failed_k = jnp.where(by_saturation, tail_start, m.failed_k)
-    failed_agent = jnp.where(by_saturation, agent, m.failed_agent)
-    failure = jnp.where(by_saturation, FAILURE_CODES["saturation"], m.failure)
+    failed_k, failed_agent, failure, tail_saturated = _failure(m, options)
+    game = m.failed_causes == FAILURE_CODES["saturated_game"]  # at its bound when it froze
     per_lane = lambda a: jnp.broadcast_to(a, (n,))
     errors = {name: m.err_last[:, i] for i, name in enumerate(model.error_names)}
     return {
@@ -236,13 +240,39 @@ def finalize(
         "newton_iters_max": m.iters_max,
         "newton_iters_mean": m.iters_sum.astype(m.abs_u_sum.dtype) / m.count,
         "residual_max": m.residual_max,
-        "saturated": saturated,
+        "saturated": tail_saturated | game,
         "failed_agent": per_lane(failed_agent),
         "failed_at": per_lane(jnp.where(failed_k >= 0, failed_k * params.ts, -1.0)),
         "failure": per_lane(failure),
         "neighbor_overflow": m.overflow_samples,
-        "status": jnp.where(stuck, DIVERGED, m.status_max),
+        "status": lane_status(m.status_max, failed_k >= 0, m.overflow_samples),
     }
+
+
+def _failure(m: RunningMetrics, options: MetricOptions):
+    """``(failed_k, failed_agent, failure, tail_saturated [N])``: the loop's first failure, or,
+    for a scenario it never froze, the first agent stuck at saturation (SPEC §3) from the start
+    of its saturated tail."""
+    tail = options.saturation_tail
+    saturated = jnp.any(m.sat_streak >= tail, axis=-1) & (m.count >= 2 * tail)
+    shrinking = _norm(m.err_last) < m.err_tail
+    stuck = saturated & ~shrinking  # pinned at saturation for good: diverged
+    by_saturation = (m.failed_k < 0) & jnp.any(stuck)
+    agent = jnp.argmax(stuck)
+    tail_start = m.count - jnp.max(m.sat_streak[agent])
+    failed_k = jnp.where(by_saturation, tail_start, m.failed_k)
+    failed_agent = jnp.where(by_saturation, agent, m.failed_agent)
+    failure = jnp.where(by_saturation, FAILURE_CODES["saturation"], m.failure)
+    return failed_k, failed_agent, failure, saturated
+
+
+def lane_status(status_max: Array, diverged: Array, overflow: Array) -> Array:
+    """``status [N]`` of a scenario (the rule of the module docstring): ``DIVERGED`` on every
+    agent when it ``diverged`` ([]), else at least ``NOT_CONVERGED`` on every agent when any
+    agent's ``overflow [N]`` (samples of incomplete neighbour search) is positive, else the
+    agents' own worst solver status ``status_max [N]``."""
+    floor = jnp.where(jnp.any(overflow > 0), NOT_CONVERGED, CONVERGED)
+    return jnp.where(diverged, DIVERGED, jnp.maximum(status_max, floor)).astype(jnp.int32)
 
 
 def summarise(traj, params, *, model: Model = THESIS, **options) -> dict[str, Array]:

@@ -59,10 +59,16 @@ def test_saturation_is_its_own_flag_unless_the_error_is_stuck():
     u[-150:, :, 0] = 20.0  # both pinned at u_max over the last 150 samples
     m = metrics.summarise(_trajectory(s, u), scenario(2), saturation_tail=tail)
     assert np.asarray(m["saturated"]).tolist() == [True, True]
-    assert np.asarray(m["status"]).tolist() == [jaxugv.CONVERGED, jaxugv.DIVERGED]
+    # the stuck agent makes the scenario diverge: every agent of it is diverged (issue 21)
+    assert np.asarray(m["status"]).tolist() == [jaxugv.DIVERGED, jaxugv.DIVERGED]
     # diverged by saturation alone: the stuck agent, from the start of its pinned tail
     assert np.asarray(m["failed_agent"]).tolist() == [1, 1]
     np.testing.assert_allclose(np.asarray(m["failed_at"]), 0.01 * (T - 150))
+    # alone, the agent still closing in is saturated and converged: saturation is no failure
+    alone = metrics.summarise(_trajectory(s[:, :1], u[:, :1]), scenario(1), saturation_tail=tail)
+    assert np.asarray(alone["saturated"]).tolist() == [True]
+    assert np.asarray(alone["status"]).tolist() == [jaxugv.CONVERGED]
+    assert np.asarray(alone["failure"]).tolist() == [0]
 
 
 @pytest.fixture(scope="module")

@@ -66,7 +66,9 @@ def test_saturated_tail_with_a_stuck_error_flags_divergence():
     u[-150:-1, 1, 1] = -20.0  # agent 1: saturated, but released at the very last sample
     m = metrics.summarise(_trajectory(np.zeros((T, 2, 3)), u), scenario(2))
     assert np.asarray(m["saturated"]).tolist() == [True, False]  # error 0 throughout: stuck
-    assert np.asarray(m["status"]).tolist() == [jaxugv.DIVERGED, jaxugv.CONVERGED]
+    # the scenario diverged (agent 0 stuck): every agent's row says so (tests/test_status.py)
+    assert np.asarray(m["status"]).tolist() == [jaxugv.DIVERGED, jaxugv.DIVERGED]
+    assert np.asarray(m["failed_agent"]).tolist() == [0, 0]
     # a run shorter than two tails is all transient: never pinned
     short = metrics.summarise(_trajectory(np.zeros((150, 2, 3)), u[-150:]), scenario(2))
     assert not np.any(np.asarray(short["saturated"]))

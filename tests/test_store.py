@@ -1,14 +1,32 @@
-"""Results store: resume after an interruption, fingerprint guard, reload, merge, de-duplication.
+"""Results store: resume after an interruption, fingerprint guard, reload, merge, de-duplication;
+the store guarding itself (edited manifests, one writer, temp files, full or read-only dirs).
 
 Tiny problems (1-2 agents, 20 steps); every run here uses chunks of 2 lanes so that the compiled
 shapes are shared between tests (a lane's result does not depend on its chunk's other lanes).
 """
+
+import csv
+import errno
+import fcntl
+import gc
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from tests_support import base_config
 
 import jaxugv
+from experiments import runtime
 from experiments.build import (
     make_problem,
     point_params,
@@ -251,3 +269,274 @@ def test_merge_of_jobs_that_set_an_axis_differently_records_it(tmp_path):
     assert merged.select(Tp=0.12, gamma=25.0).n_points == 1
     assert {"Tp", "run"} <= set(merged.columns)
     assert merged.select(gamma=None).n_points == 0  # None is gamma's missing value: inf
+
+
+# ------------------------------------------------------------------ the store guards itself
+# (numpy only: no JAX compile)
+def _manifest(gammas=(2.0, 4.0, 10.0), chunk=2) -> dict:
+    """A small manifest shaped like ``experiments.run._manifest``'s."""
+    return {
+        "config": {"study": {"axes": {"gamma": list(gammas)}}, "chunk_size": chunk},
+        "n_lanes": len(gammas),
+        "chunk_size": chunk,
+        "axes": {"gamma": list(gammas)},
+        "points": [{"gamma": g, "lane": i} for i, g in enumerate(gammas)],
+    }
+
+
+def _metrics(lanes) -> dict:
+    return {"err_x": np.asarray(lanes, dtype=float)[:, None]}
+
+
+def _held(run_dir) -> bool:
+    """Whether this process holds the lock of ``run_dir``."""
+    return os.path.realpath(run_dir / store.LOCK) in store._HELD
+
+
+def _edit_manifest(run_dir, edit) -> None:
+    path = run_dir / store.MANIFEST
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def _refit(data):  # a consistent forgery: the fingerprint recomputed from the edited config
+    data["fingerprint"] = store.fingerprint(data["config"])
+
+
+@pytest.mark.parametrize(
+    "edit, refused",
+    [
+        (
+            lambda d: d["points"][1].update(gamma=99.0),
+            r"not what this run writes.*points\.1\.gamma",
+        ),
+        (lambda d: d["axes"].update(gamma=[99.0]), r"differing: axes\.gamma"),
+        (lambda d: d.update(n_lanes=2), r"differing: n_lanes"),
+        (lambda d: d.update(version=0), r"differing: version"),
+        (
+            lambda d: d["config"]["study"]["axes"]["gamma"].__setitem__(0, 99.0),
+            r"was edited: its fingerprint \w+ is not that of its config.*study\.axes\.gamma\.0",
+        ),
+        (lambda d: d.update(fingerprint="0" * 64), r"was edited.*differing from this run's: none"),
+        (
+            lambda d: (d["config"].update(chunk_size=3), _refit(d)),
+            r"holds another study.*differing: chunk_size",
+        ),
+    ],
+    ids=["point", "axes", "n_lanes", "version", "config", "fingerprint", "forged"],
+)
+def test_an_edited_manifest_is_refused_naming_what_differs(tmp_path, edit, refused):
+    with store.RunStore(tmp_path, _manifest()) as first:
+        first.save(0, first.lanes(0), _metrics(first.lanes(0)))
+    with store.RunStore(tmp_path, _manifest()) as again:  # unedited: resumed
+        assert again.skip(0) is not None
+    _edit_manifest(tmp_path, edit)
+    with pytest.raises(store.StoreError, match=refused) as raised:
+        store.RunStore(tmp_path, _manifest())
+    assert not _held(tmp_path) and raised.tb  # a refused store releases the lock at once
+    with store.RunStore(tmp_path, _manifest(), resume=False) as fresh:  # discards it
+        assert fresh.skip(0) is None and fresh.finished() == []
+    with store.RunStore(tmp_path, _manifest()):
+        pass  # the rewritten manifest resumes again
+
+
+def test_a_chunk_of_another_study_is_recomputed(tmp_path):
+    with store.RunStore(tmp_path / "a", _manifest()) as a:
+        a.save(0, a.lanes(0), _metrics(a.lanes(0)))
+        assert a.skip(0) is not None
+    with store.RunStore(tmp_path / "b", _manifest(gammas=(3.0, 4.0, 10.0))) as b:
+        shutil.copy(a.chunk_path(0), b.chunk_path(0))  # the same lanes, another study
+        assert b.skip(0) is None and b.resumed == []
+
+
+_HOLDER = """
+import json, sys, time
+from jaxugv import store
+held = store.RunStore(sys.argv[1], json.loads(sys.argv[2]))
+print("locked", flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_second_writer_waits_then_is_refused_naming_the_holder(tmp_path, caplog):
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(tmp_path), json.dumps(_manifest())],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        t0 = time.monotonic()
+        who = rf"another process \(pid {holder.pid} on {re.escape(socket.gethostname())} since"
+        with pytest.raises(store.StoreError, match=who + r".*rerun the same command.*hydra\.run"):
+            store.RunStore(tmp_path, _manifest(), lock_timeout=0.3)
+        assert time.monotonic() - t0 >= 0.3  # it waited
+        assert "waiting up to" in caplog.text
+        # the holder is killed while we wait: the kernel drops its lock, none stays stale
+        threading.Timer(0.5, holder.kill).start()
+        with store.RunStore(tmp_path, _manifest(), lock_timeout=60) as resumed:
+            assert holder.poll() is not None  # it got the lock only once the holder died
+            assert resumed.finished() == []  # ... and resumed the holder's manifest
+        assert f"pid {os.getpid()} on" in (tmp_path / store.LOCK).read_text()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def _locked_elsewhere(run_dir) -> bool:
+    """Whether another open file description (as another process has) cannot take the lock."""
+    fd = os.open(run_dir / store.LOCK, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def test_stores_of_one_process_share_its_lock_until_the_last_is_closed(tmp_path):
+    first = store.RunStore(tmp_path, _manifest())
+    second = store.RunStore(tmp_path, _manifest(), lock_timeout=0)  # re-entered, no wait
+    assert _locked_elsewhere(tmp_path)
+    second.close()
+    second.close()  # once only
+    assert _locked_elsewhere(tmp_path)
+    with pytest.raises(store.StoreError, match="closed"):
+        second.save(0, second.lanes(0), _metrics(second.lanes(0)))
+    first.save(0, first.lanes(0), _metrics(first.lanes(0)))
+    del first
+    gc.collect()  # a store dropped without close() releases its share too
+    assert not _locked_elsewhere(tmp_path) and not _held(tmp_path)
+
+
+def test_only_own_or_old_temporary_files_are_removed(tmp_path, monkeypatch):
+    written = []
+    replace = os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: (written.append(src), replace(src, dst)))
+    store.RunStore(tmp_path, _manifest()).close()
+    mine = f".{os.getpid()}@{socket.gethostname()}."
+    assert mine in Path(written[0]).name and Path(written[0]).name.startswith(".study.json.")
+    old = time.time() - store.STALE_TMP_S - 60
+    files = {}
+    for folder in (tmp_path, tmp_path / store.CHUNKS):
+        for kind, owner in (("mine", mine), ("other", ".1@elsewhere."), ("old", ".1@elsewhere.")):
+            files[folder, kind] = folder / f".chunk_00000.npz{owner}{kind}.tmp"
+            files[folder, kind].write_bytes(b"partial")
+        os.utime(files[folder, "old"], (old, old))
+    store.RunStore(tmp_path, _manifest()).close()
+    left = {key for key, path in files.items() if path.exists()}
+    assert left == {(tmp_path, "other"), (tmp_path / store.CHUNKS, "other")}
+
+
+def _no_space(fh, *args, **kwargs):
+    if fh is not None:
+        fh.write(b"half a file")
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def _temp_files(run_dir) -> list:
+    return sorted(run_dir.rglob("*.tmp"))
+
+
+def test_a_full_disk_is_a_store_error_and_leaves_nothing_half_written(tmp_path, monkeypatch):
+    health = ("status", "newton_iters_max", "newton_iters_mean", "residual_max")
+    results = store.StudyResults({"point": np.arange(1)}, {k: np.zeros((1, 1)) for k in health})
+    advice = r"No space left on device: free space .* hydra\.run\.dir=DIR.*resume"
+    with store.RunStore(tmp_path, _manifest()) as run_store:
+        monkeypatch.setattr(np, "savez", _no_space)
+        with pytest.raises(store.StoreError, match=r"chunk_00000\.npz: " + advice):
+            run_store.save(0, run_store.lanes(0), _metrics(run_store.lanes(0)))
+        with pytest.raises(store.StoreError, match=r"results\.npz: " + advice):
+            store.write_results(tmp_path, results)
+        monkeypatch.setattr(csv.DictWriter, "writeheader", lambda self: _no_space(None))
+        with pytest.raises(store.StoreError, match=r"metrics\.csv: " + advice):
+            store.write_csv(tmp_path / "metrics.csv", [], ["a"])
+        assert _temp_files(tmp_path) == [] and run_store.finished() == []
+    assert not (tmp_path / store.RESULTS).exists() and not (tmp_path / "metrics.csv").exists()
+
+
+@pytest.mark.parametrize("code", [errno.EROFS, errno.EACCES])
+def test_a_read_only_run_dir_is_a_store_error(tmp_path, monkeypatch, code):
+    def read_only(src, dst):
+        raise OSError(code, os.strerror(code), str(dst))
+
+    monkeypatch.setattr(os, "replace", read_only)
+    with pytest.raises(store.StoreError, match=r"cannot write .*study\.json: .*make it writable"):
+        store.RunStore(tmp_path, _manifest())
+    assert _temp_files(tmp_path) == [] and not _held(tmp_path)
+    opened = os.open
+
+    def no_lock_file(path, *args, **kwargs):  # the lock file is the first write of a store
+        if str(path).endswith(store.LOCK):
+            raise OSError(code, os.strerror(code), str(path))
+        return opened(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", no_lock_file)
+    with pytest.raises(store.StoreError, match=r"\.store\.lock: .*hydra\.run\.dir=DIR"):
+        store.RunStore(tmp_path / "new", _manifest())
+
+
+def test_other_os_errors_are_raised_as_they_are(tmp_path, monkeypatch):
+    def broken(fh, *args, **kwargs):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(np, "savez", broken)
+    with store.RunStore(tmp_path, _manifest()) as run_store:
+        with pytest.raises(OSError, match="Input/output") as raised:
+            run_store.save(0, run_store.lanes(0), _metrics(run_store.lanes(0)))
+        assert not isinstance(raised.value, store.StoreError)
+    assert store.unwritable(raised.value) is None
+    assert _temp_files(tmp_path) == []
+
+
+def test_entry_points_turn_unwritable_errors_into_one_line(tmp_path, caplog):
+    log = logging.getLogger("test_store")
+    with pytest.raises(SystemExit, match=r"^cannot write /x/y: No space left on device: free"):
+        with runtime.reported_errors(log, tmp_path):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/x/y")
+    with pytest.raises(OSError, match="Input/output"):
+        with runtime.reported_errors(log, tmp_path):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+
+_HYDRA_APP = """
+import errno, logging, sys
+import hydra
+from experiments.runtime import run_entry_point
+
+def read_only(self):  # hydra's log file in a read-only run directory
+    raise OSError(errno.EROFS, "Read-only file system", self.baseFilename)
+
+if sys.argv.pop(1) == "read-only":
+    logging.FileHandler._open = read_only
+
+@hydra.main(config_path=None, config_name=None, version_base="1.3")
+def main(cfg):
+    print("task ran")
+
+run_entry_point(main)
+"""
+
+
+def test_a_run_dir_hydra_cannot_write_is_one_line_naming_it(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+
+    def app(*args):
+        cmd = [sys.executable, "-c", _HYDRA_APP, *args, f"hydra.run.dir={tmp_path / 'run'}"]
+        return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+
+    proc = app("read-only")
+    assert proc.returncode == 1 and "task ran" not in proc.stdout
+    [line] = proc.stderr.strip().splitlines()
+    assert re.fullmatch(
+        f"run directory: cannot write {re.escape(str(tmp_path / 'run'))}/[^/]+\\.log: Read-only"
+        r" file system: make it writable, or write elsewhere \(entry points: hydra\.run\.dir=DIR,"
+        r" hydra\.sweep\.dir=DIR with -m\)",
+        line,
+    ), line
+    assert app("writable").stdout.strip() == "task ran"
+    other = app("writable", "nosuch=1")  # any other error: reported by hydra, as before
+    assert other.returncode == 1 and "Traceback" not in other.stderr
+    assert "Could not override 'nosuch'" in other.stderr and "HYDRA_FULL_ERROR" in other.stderr
