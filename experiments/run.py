@@ -164,6 +164,9 @@ def run_study(
         point_coords(points, batch.columns), metrics, run_store.manifest["axes"]
     )
     store.write_results(out_dir, results)
+    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
+        call = name or (out_dir.name if out_dir.parent.name == STUDIES else "")
+        log.log(level, "%s%s", f"{call}: " if call else "", line)
     return results, traj, run_store, wall
 
 
@@ -223,8 +226,6 @@ def run(cfg: dict, out_dir: Path) -> dict:
 
 
 def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) -> None:
-    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
-        log.log(level, "%s", line)
     errors = [k for k in results.metrics if k.startswith("err_")]
     for row in rows[:MAX_LOGGED_ROWS]:
         e = ", ".join(f"{row[k]:+.4f}" for k in errors)
