@@ -44,7 +44,9 @@ def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int
 
     This is the game Riccati equation ``dS/dtau = Q + A'S + SA - S G S`` (``tau = T - t``,
     ``S(tau=0) = P``, ``G = B R^-1 B' - D D' / gamma``) written as a linear flow, which stays
-    finite where ``S`` escapes: ``S`` blows up exactly where ``det X`` vanishes.
+    finite where ``S`` escapes: ``S`` blows up exactly where ``det X`` vanishes. Far below the
+    critical gamma (long horizons) the flow itself can overflow: a non-finite ``det X`` is an
+    escape too.
     """
     A, B, D = (np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (A, B, D))
     Q, R, P = (np.diag(np.atleast_1d(np.asarray(m, dtype=np.float64))) for m in (Q, R, P))
@@ -64,7 +66,7 @@ def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int
 def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 400) -> bool:
     """Whether the game Riccati equation escapes to infinity within ``horizon``."""
     flow = _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps)
-    return any(np.linalg.det(X) <= 0.0 for X, _ in flow)
+    return any(not np.linalg.det(X) > 0.0 for X, _ in flow)  # nan: the flow overflowed
 
 
 def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> np.ndarray:
@@ -75,7 +77,7 @@ def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2
     """
     X = Y = None
     for X, Y in _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps):
-        if np.linalg.det(X) <= 0.0:
+        if not np.linalg.det(X) > 0.0:  # escaped (nan: the flow overflowed past it)
             return np.full((X.shape[0],) * 2, np.inf)
     return Y @ np.linalg.inv(X)
 

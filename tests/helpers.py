@@ -239,3 +239,107 @@ def numpy_reference():
     import numpy_reference
 
     return numpy_reference
+
+
+# ---------------------------------------------------------------- critical gamma (SPEC §3, §11)
+# Written from SPEC §1 and §3 alone (numpy / scipy; nothing from jaxugv.robust or .dynamics).
+# The game J - gamma ∫ |w|^2 dt (gamma, not gamma^2, weighs |w|^2) of a linearised channel
+# edot = A e + B u + D w has the value e' S e with, in reversed time tau = Tp - t,
+#     dS/dtau = Q + A'S + SA - S (B R^-1 B' - D D' / gamma) S,      S(tau = 0) = P.
+#: theta channel (SPEC §1: thetadot = u2 + w2): ``(A, B, D)``.
+THETA_CHANNEL = ([[0.0]], [[1.0]], [[1.0]])
+
+
+def xv_channel(theta_ref: float):
+    """``(A, B, D)`` of the x-v channel: SPEC §1 linearised at rest (u1 = 0) about heading
+    ``theta_ref``: ``edot = (v, u1 cos(theta_ref) + w1)`` (the ``u1 sin`` term vanishes at rest)."""
+    return [[0.0, 1.0], [0.0, 0.0]], [[0.0], [np.cos(theta_ref)]], [[0.0], [1.0]]
+
+
+def game_riccati_escape_time(A, B, D, Q, R, P, gamma: float, T: float, rtol: float = 1e-10):
+    """First ``tau`` in ``(0, T]`` at which the game Riccati equation above escapes, ``inf`` if
+    ``S`` stays finite on ``[0, T]``. ``Q, R, P`` diagonals (1-D).
+
+    Escape detector: ``S`` is positive definite until it escapes (the game value is at least the
+    ``w = 0`` LQ value, ``P > 0``), so ``W = S^-1`` is finite and smooth through the escape,
+    ``dW/dtau = G - A W - W A' - W Q W`` (``G = B R^-1 B' - D D' / gamma``), and ``S`` escapes
+    exactly where ``det W`` first reaches zero: a terminal event of scipy's DOP853 (``rtol``),
+    located without integrating into the pole.
+    """
+    A = np.atleast_2d(np.asarray(A, float))
+    n = A.shape[0]
+    B, D = (np.asarray(m, float).reshape(n, -1) for m in (B, D))
+    Q, R, P = (np.diag(np.atleast_1d(np.asarray(m, float))) for m in (Q, R, P))
+    G = B @ np.linalg.solve(R, B.T) - D @ D.T / float(gamma)
+    W0 = np.linalg.inv(P)
+
+    def rhs(_, w):
+        W = w.reshape(n, n)
+        return (G - A @ W - W @ A.T - W @ Q @ W).ravel()
+
+    def singular(_, w):
+        return np.linalg.det(w.reshape(n, n))
+
+    singular.terminal, singular.direction = True, -1
+    atol = 1e-3 * rtol * np.abs(W0).max()
+    sol = solve_ivp(rhs, (0, T), W0.ravel(), "DOP853", rtol=rtol, atol=atol, events=singular)
+    assert sol.status >= 0, sol.message
+    return float(sol.t_events[0][0]) if sol.status == 1 else np.inf
+
+
+def critical_gamma_reference(A, B, D, Q, R, P, T: float, hi: float, tol: float = 1e-9):
+    """Smallest ``gamma`` whose game Riccati equation stays finite on ``[0, T]``, to relative
+    ``tol``: a certified bracket, ``escapes(g (1 - tol))`` and ``not escapes(g (1 + tol))``.
+
+    ``hi``: a gamma that never escapes (``B R^-1 B' - D D'/hi >= 0``, plain LQ: for the channels
+    here ``R / cos^2(theta_ref)``). The root of the escape time ``tau*(gamma) = T`` is found by
+    scipy's ``brentq`` (a bracketing method with bisection steps) on ``min(tau*, 2T) - T``,
+    continuous and increasing in gamma, over ``[hi 1e-4, hi]``; the boolean escape detector then
+    certifies the bracket, which is what a plain bisection to ``tol`` would return, in about a
+    third of the ODE solves.
+    """
+    from scipy.optimize import brentq
+
+    def excess(g):
+        return min(game_riccati_escape_time(A, B, D, Q, R, P, g, 2 * T), 2 * T) - T
+
+    g = brentq(excess, hi * 1e-4, hi, xtol=1e-3 * tol * hi, rtol=1e-3 * tol)
+    escape = lambda x: game_riccati_escape_time(A, B, D, Q, R, P, x, T) <= T
+    assert escape(g * (1 - tol)) and not escape(g * (1 + tol)), g
+    return float(g)
+
+
+def theta_critical_gamma_closed_form(Q33: float, R22: float, P33: float, T: float) -> float:
+    """The theta channel in closed form (SPEC §3): ``dS/dtau = Q33 + kappa S^2`` with
+    ``kappa = 1/gamma - 1/R22 > 0`` escapes at ``tau* = (pi/2 - atan(P33 sqrt(kappa/Q33))) /
+    sqrt(Q33 kappa)``; the critical gamma solves ``tau* = T`` (brentq to 1e-15); ``R22`` as
+    ``T -> inf``."""
+    from scipy.optimize import brentq
+
+    def excess(g):
+        k = 1.0 / g - 1.0 / R22
+        return (np.pi / 2 - np.arctan(P33 * np.sqrt(k / Q33))) / np.sqrt(Q33 * k) - T
+
+    return float(brentq(excess, 1e-6 * R22, R22 * (1 - 1e-12), xtol=1e-15 * R22, rtol=1e-15))
+
+
+def xv_critical_gammas(Q11, Q22, R11, P11, P22, T: float, headings, tol: float = 1e-9):
+    """x-v critical gammas ``[len(headings)]`` at horizon ``T`` from one reference computation.
+
+    ``B = cos(theta_ref) D``: the game sees gamma and the heading only through
+    ``G = (cos^2(theta_ref) / R11 - 1/gamma) D D'``, so ``1/gamma_c = cos^2(theta_ref) / R11 +
+    kappa(T)`` with ``kappa(T) = 1/gamma_c(0) - 1/R11`` (``-> 0`` as ``T -> inf``: the limit
+    ``R11 / cos^2``). Relative error at most ``tol / cos^2(theta_ref)``."""
+    g0 = critical_gamma_reference(*xv_channel(0.0), [Q11, Q22], [R11], [P11, P22], T, R11, tol)
+    kappa = 1.0 / g0 - 1.0 / R11
+    return 1.0 / (np.cos(np.asarray(headings, float)) ** 2 / R11 + kappa)
+
+
+def spec_formation_headings(master_ref, n_agents: int, radius: float) -> np.ndarray:
+    """Reference headings ``[N]`` of the formed formation (SPEC §5): the master's own, then
+    ``atan(yr / xr)`` of the followers' pentagon slots ``k = 1..N-1`` around it."""
+    x0, th0 = float(master_ref[0]), float(master_ref[2])
+    k = np.arange(1, n_agents)
+    xr = x0 + radius * np.cos(th0 + 2 * np.pi * k / (n_agents - 1))
+    yr = x0 * np.tan(th0) + radius * np.sin(th0 + 2 * np.pi * k / (n_agents - 1))
+    return np.concatenate([[th0], np.arctan(yr / xr)])

@@ -1,4 +1,5 @@
-"""APF forces and potential, topologies, disturbance draws, critical gamma (unit level)."""
+"""APF forces and potential, topologies, disturbance draws (unit level); the critical gamma:
+test_critical_gamma.py."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +9,6 @@ from scenarios import scenario, simulate
 
 import jaxugv
 from jaxugv.apf import ApfParams, repulsive_forces, repulsive_potential
-from jaxugv.robust import critical_gamma
 from jaxugv.topology import radius_adjacency, star_adjacency
 
 APF = ApfParams(radius=jnp.array(2.0), intensity=jnp.array(10.0))
@@ -71,26 +71,6 @@ def test_thesis_disturbance_seed_42():
         jaxugv.thesis_disturbance(42), [-0.050183952461055, 0.180285722563966], rtol=0, atol=1e-14
     )
     assert not np.allclose(jaxugv.thesis_disturbance(43), jaxugv.thesis_disturbance(42))
-
-
-def test_critical_gamma_of_the_theta_channel_matches_the_closed_form():
-    # -Sdot = Q - k S^2 with k = 1/R - 1/gamma < 0 escapes after
-    # tau = (pi/2 - atan(P sqrt(|k|/Q))) / sqrt(Q |k|); critical gamma: tau = Tp.
-    from scipy.optimize import brentq
-
-    Q, R, P, T = 200.0, 15.0, 50.0, 0.1
-
-    def escape(g):
-        k = 1 / g - 1 / R
-        return (np.pi / 2 - np.arctan(P * np.sqrt(k / Q))) / np.sqrt(Q * k) - T
-
-    expected = brentq(escape, 0.5, 14.0, xtol=1e-12)
-    assert abs(critical_gamma("theta", [Q], [R], [P], T) - expected) < 1e-6
-    assert abs(expected - 4.12) < 0.01  # SPEC §3
-    # x-v channel: SPEC §3 quotes about 4.69 at theta_ref = 0 and 5.7 at 0.85 rad
-    xv0 = critical_gamma("xv", [10000.0, 500.0], [15.0], [30.0, 50.0], 0.1, 0.0)
-    xv85 = critical_gamma("xv", [10000.0, 500.0], [15.0], [30.0, 50.0], 0.1, 0.85)
-    assert abs(xv0 - 4.69) < 0.01 and abs(xv85 - 5.7) < 0.02
 
 
 def _approach(placement: str, m: float):

@@ -4,8 +4,8 @@ with the key in a one-line message (issue 21).
 Each case goes the way of a command line: hydra composes the entry point's config with the
 overrides, :func:`experiments.overrides.check` reads the overrides against the config composed
 without them (what :func:`experiments.runtime.run_job` does), then the entry point's ``run``
-validates the rest. XLA's compile entry point is patched to raise, so a case that reached a
-compile fails the test instead of passing it.
+validates the rest. XLA's compile entry point is patched to raise (``no_compile``, conftest), so
+a case that reached a compile fails the test instead of passing it.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import sys
 import pytest
 from conftest import ROOT
 from hydra import compose, initialize_config_dir
-from jax._src import compiler
 from omegaconf import OmegaConf
 
 from experiments import horizon, montecarlo, overrides, run, thesis, tune, worstcase
@@ -67,14 +66,6 @@ def composed(config_name: str, extra: list[str]) -> dict:
     cfg = OmegaConf.to_container(cfg, resolve=True)
     cfg["compilation_cache"] = None
     return cfg
-
-
-@pytest.fixture
-def no_compile(monkeypatch):
-    def boom(*args, **kwargs):
-        raise AssertionError("compiled before the config was refused")
-
-    monkeypatch.setattr(compiler, "compile_or_get_cached", boom)
 
 
 @pytest.mark.parametrize("script, given, key, shown", CASES)

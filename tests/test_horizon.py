@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
 import pytest
 from conftest import ROOT
@@ -79,6 +80,7 @@ def test_analytic_theta_offset_is_an_independent_riccati_integration():
     assert theta_offset(Q, R, P, w2, 2.0)[0] == pytest.approx(math.sqrt(200 * 15), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_report_tables_figures_and_csv_are_written(study):
     cfg, out, res = study
     report = (out / "horizon_report.md").read_text()
@@ -102,22 +104,42 @@ def test_report_tables_figures_and_csv_are_written(study):
         assert f"{np.mean(theta):.5f}" in report
 
 
+@pytest.mark.slow
 def test_analytic_offset_column_and_linearised_gammas(study):
-    _, _, res = study
+    cfg, _, res = study
     w2 = float(jaxugv.thesis_disturbance(42)[1])
     for tp in TPS:
         nominal = res["summary"]["nominal"][tp]
         S_ref = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], tp)[0, 0])
         assert nominal["w2"] == pytest.approx(w2, abs=1e-15)
         assert nominal["analytic"] == pytest.approx(-15.0 * w2 / S_ref, rel=1e-9)
-    lin = res["linear"]  # SPEC §11, Tp = 0.1: headings and the x-v channel per heading
-    np.testing.assert_allclose(lin["headings"][:5], [0.524, 0.748, 0.715, 0.333, 0.299], atol=5e-4)
-    assert lin["theta"][0.1] == pytest.approx(4.12, abs=0.01)
-    np.testing.assert_allclose(lin["xv"][0.1][:5], [5.09, 5.48, 5.42, 4.85, 4.82], atol=0.01)
-    np.testing.assert_allclose(lin["xv_inf"][:5], [20.01, 27.91, 26.31, 16.79, 16.43], atol=0.05)
+    # linearised critical gammas at the formation's headings, against the independent reference
+    # of tests/test_critical_gamma.py (game Riccati escape, certified to 1e-10 relative; x-v:
+    # 1/gamma = cos^2 / R11 + kappa(Tp), so at most 1e-10 / cos^2 = 2e-10 at these headings)
+    from helpers import (
+        THESIS_P,
+        THESIS_Q,
+        THESIS_R,
+        spec_formation_headings,
+        theta_critical_gamma_closed_form,
+        xv_critical_gammas,
+    )
+
+    (Q, R, P), lin = (THESIS_Q, THESIS_R, THESIS_P), res["linear"]
+    fm = cfg["horizon"]["formation"]
+    heads = spec_formation_headings(fm["master_ref"], cfg["n_agents"], cfg["formation_radius"])
+    np.testing.assert_allclose(lin["headings"], heads, rtol=0, atol=1e-12)  # SPEC §5
+    for tp in TPS:
+        theta = theta_critical_gamma_closed_form(Q[2], R[1], P[2], tp)
+        assert lin["theta"][tp] == pytest.approx(theta, rel=1e-10), tp
+        xv = xv_critical_gammas(Q[0], Q[1], R[0], P[0], P[1], tp, heads, tol=1e-10)
+        np.testing.assert_allclose(lin["xv"][tp], xv, rtol=3e-10, err_msg=f"Tp={tp}")
+    assert lin["theta_inf"] == R[1]  # the Tp -> inf limits (SPEC §11)
+    np.testing.assert_allclose(lin["xv_inf"], R[0] / np.cos(heads) ** 2, rtol=1e-14)
     assert lin["theta"][0.2] > lin["theta"][0.1]  # the critical gamma grows with Tp
 
 
+@pytest.mark.slow
 def test_critical_bracket_is_consistent_with_the_diverged_lanes(study):
     _, out, res = study
     rows = read_csv(out / "horizon.csv")
@@ -149,6 +171,7 @@ def test_critical_bracket_is_consistent_with_the_diverged_lanes(study):
     assert 6.0 <= brackets[("unbounded", 0.1)][0] < brackets[("unbounded", 0.1)][1] <= 10.0
 
 
+@pytest.mark.slow
 def test_rerun_reads_every_call_back_from_the_stores(study):
     cfg, out, res = study
     before = read_csv(out / "horizon.csv")
@@ -160,13 +183,19 @@ def test_rerun_reads_every_call_back_from_the_stores(study):
     assert "## 3. Nominal" in (out / "horizon_report.md").read_text()
 
 
-def test_bad_horizon_keys_are_refused_before_compiling(tmp_path):
+@pytest.mark.parametrize(
+    "part, key, value, named",
+    [
+        (None, "Tp", [0.1, 0.1234], "horizon.Tp"),  # 0.1234 s is no whole number of 5 ms steps
+        ("formation", "w_bound", [0.2], "horizon.formation.w_bound"),  # one bound, two channels
+    ],
+)
+def test_bad_horizon_keys_are_refused_before_compiling(
+    no_compile, tmp_path, part, key, value, named
+):
     cfg = tiny_config()
-    cfg["horizon"]["Tp"] = [0.1, 0.1234]
-    with pytest.raises(ConfigError, match="horizon.Tp"):
-        run_horizon(cfg, tmp_path)
-    cfg = tiny_config()
-    cfg["horizon"]["formation"]["w_bound"] = [0.2]
-    with pytest.raises(ConfigError, match="horizon.formation.w_bound"):
-        run_horizon(cfg, tmp_path)
-    assert not (tmp_path / "horizon.csv").exists()
+    (cfg["horizon"] if part is None else cfg["horizon"][part])[key] = value
+    jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
+    with pytest.raises(ConfigError, match=named):  # no_compile: a compile raises instead
+        run_horizon(cfg, tmp_path / "out")
+    assert not any(tmp_path.iterdir()), "a refused config wrote results"

@@ -64,6 +64,7 @@ def _rel(a, b):
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
 
 
+@pytest.mark.slow
 def test_multiple_shooting_at_the_thesis_horizon_is_single_shooting():
     single, multi = short_loop(1), short_loop(4)
     assert np.all(np.asarray(single.status) == jaxugv.CONVERGED)
@@ -74,6 +75,7 @@ def test_multiple_shooting_at_the_thesis_horizon_is_single_shooting():
     assert _rel(multi.s, single.s) < 1e-9
 
 
+@pytest.mark.slow
 def test_ten_and_twenty_segments_give_the_same_closed_loop():
     a, b = long_loop(10), long_loop(20)
     nominal = slice(0, 1)
@@ -85,6 +87,7 @@ def test_ten_and_twenty_segments_give_the_same_closed_loop():
     assert _rel(a.lam[nominal], b.lam[nominal]) < 1e-8
 
 
+@pytest.mark.slow
 def test_steady_offsets_at_one_second_are_the_riccati_ones():
     traj = long_loop(10)
     m = jaxugv.summarise(jax.tree.map(lambda a: a[0], traj), LANES[0])
@@ -99,6 +102,7 @@ def test_steady_offsets_at_one_second_are_the_riccati_ones():
     assert abs(float(m["err_v"][0])) < 1e-6  # xdot = v at rest
 
 
+@pytest.mark.slow
 def test_gamma_below_the_long_horizon_critical_value_is_flagged():
     model = jaxugv.THESIS
     crit = model_critical_gammas(model, model.Q, model.R, model.P, 1.0, heading_ref=np.pi / 6)
@@ -115,6 +119,7 @@ def test_gamma_below_the_long_horizon_critical_value_is_flagged():
     assert max(model_critical_gammas(model, model.Q, model.R, model.P, 0.1, np.pi / 6).values()) < 6
 
 
+@pytest.mark.slow
 def test_saturated_unbounded_game_is_named_and_the_bounded_game_rescues_it():
     """SPEC §11: while u1 sits at its bound the disturbance player's Riccati equation escapes
     within ~0.3 s, so from the thesis' start the unbounded game has no solution over 1 s at
@@ -129,6 +134,7 @@ def test_saturated_unbounded_game_is_named_and_the_bounded_game_rescues_it():
     assert np.all(np.abs(np.asarray(traj.w_star[4])) <= 0.2 + 1e-12)  # the box holds
 
 
+@pytest.mark.slow
 def test_gradient_through_multiple_shooting_matches_central_differences():
     """Tp = 0.5 (single shooting diverges from here on, SPEC §11; 10 ms RK4 steps) with M = 5
     segments: the implicit derivative of the whole multiple-shooting root (lam0 and the nodes)."""
@@ -144,7 +150,10 @@ def test_gradient_through_multiple_shooting_matches_central_differences():
     ("segments", "horizon_steps", "message"),
     [(3, 20, "not a multiple of segments = 3"), (0, 20, "segments = 0"), (2.0, 20, "segments")],
 )
-def test_bad_segments_are_rejected_before_compiling(segments, horizon_steps, message):
+def test_bad_segments_are_rejected_before_compiling(segments, horizon_steps, message, request):
     problem = jaxugv.Problem(n_agents=1, n_steps=2, horizon_steps=horizon_steps, segments=segments)
+    params = scenario(1)  # its arrays are built (compiled) before the check starts
+    jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
+    request.getfixturevalue("no_compile")  # from here on a compile raises AssertionError
     with pytest.raises(ValueError, match=message):
-        jaxugv.simulate(problem, scenario(1))
+        jaxugv.simulate(problem, params)  # not jitted: an op before the check would compile

@@ -1,5 +1,7 @@
-"""Validation of the run and Monte-Carlo keys: a ConfigError naming key and value, no compile."""
+"""Validation of the run and Monte-Carlo keys: a ConfigError naming key and value, no compile
+(``no_compile``, conftest: XLA's compile entry point raises), nothing written."""
 
+import jax
 import pytest
 from tests_support import base_config
 
@@ -60,8 +62,9 @@ def test_seed_count_and_list():
 
 
 @pytest.mark.parametrize("entry", ["run", "montecarlo"])
-def test_bad_keys_stop_before_anything_runs(entry, tmp_path):
+def test_bad_keys_stop_before_anything_runs(entry, no_compile, tmp_path):
     cfg = base_config(seeds=2, n_agents=1, t_stop=0.2, progress="loud")
-    with pytest.raises(ConfigError, match="'progress'"):
+    jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
+    with pytest.raises(ConfigError, match="'progress'"):  # no_compile: a compile raises instead
         (run if entry == "run" else montecarlo.run)(cfg, tmp_path)
-    assert not any(tmp_path.iterdir())  # no manifest, no chunk, nothing compiled
+    assert not any(tmp_path.iterdir()), "a refused config wrote results"  # no manifest, chunk

@@ -178,13 +178,6 @@ def test_newton_without_lapack_equals_newton_with_it():
         assert ("lapack_" in text) == calls
 
 
-@pytest.mark.parametrize("rtol", [-1e-12, 1.0, "1e-12"])
-def test_a_bad_relative_tolerance_is_named_before_compiling(rtol):
-    problem = jaxugv.Problem(n_agents=1, n_steps=2, rtol=rtol)
-    with pytest.raises(ValueError, match="rtol = "):
-        jaxugv.simulate(problem, _scenario(0.0))
-
-
 # ------------------------------------------------------------------ 3./4. direct method
 H_FINE = 100  # PMP horizon steps for the comparisons (h = 1e-3)
 M_DIRECT = 50  # direct intervals, Delta = 2e-3: two PMP steps per interval
@@ -481,3 +474,15 @@ def test_closed_loop_matches_numpy_reference(method, rtol):
         )
     # The robust lane really differs from the nominal one (the comparison is not vacuous).
     assert np.abs(out["u"][:, 1] - out["u"][:, 0]).max() > 1e-3
+
+
+# ------------------------------------------------------------------ bad input (last: it clears
+# the compile caches, which the tests above share)
+@pytest.mark.parametrize("rtol", [-1e-12, 1.0, "1e-12"])
+def test_a_bad_relative_tolerance_is_named_before_compiling(rtol, request):
+    problem = jaxugv.Problem(n_agents=1, n_steps=2, rtol=rtol)
+    params = _scenario(0.0)  # its arrays are built (compiled) before the check starts
+    jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
+    request.getfixturevalue("no_compile")  # from here on a compile raises AssertionError
+    with pytest.raises(ValueError, match="rtol = "):
+        jaxugv.simulate(problem, params)  # not jitted: an op before the check would compile
