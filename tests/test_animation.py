@@ -70,12 +70,67 @@ def test_nan_and_inf_positions_do_not_crash(tmp_path):
     only_gif(tmp_path, "nan.gif")
 
 
-def test_overwrites_and_labels(tmp_path):
+def all_frames(path) -> np.ndarray:
+    """Every frame of a GIF as RGB ``[F, H, W, 3]``."""
+    with Image.open(path) as im:
+        out = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            out.append(np.asarray(im.convert("RGB")))
+    return np.stack(out)
+
+
+def capture_figures(monkeypatch) -> list:
+    """The figures animate_formation draws, kept when it closes them (plt.close wrapped)."""
+    figures, close = [], plt.close
+
+    def keep(fig=None):
+        figures.append(fig)
+        close(fig)
+
+    monkeypatch.setattr(plt, "close", keep)
+    return figures
+
+
+def legend_box(fig) -> tuple[slice, slice]:
+    """The legend's pixel rows and columns in the saved frames (rows counted from the top)."""
+    box = fig.axes[0].get_legend().get_window_extent()
+    height = round(fig.get_size_inches()[1] * fig.dpi)
+    rows = slice(int(height - box.y1), int(np.ceil(height - box.y0)) + 1)
+    return rows, slice(int(box.x0), int(np.ceil(box.x1)) + 1)
+
+
+def test_overwrites_and_labels(tmp_path, monkeypatch):
     path = tmp_path / "a.gif"
     path.write_bytes(b"old")
-    animate_formation(circle(8, 2), str(path), dt=DT, agent_labels=["lead", "wing"], fps=5)
+    pos = circle(8, 2)
+    figures = capture_figures(monkeypatch)
+    animate_formation(pos, str(path), dt=DT, agent_labels=["lead", "wing"], fps=5)
     assert frames_of(path)[0] == 8
     only_gif(tmp_path, "a.gif")
+
+    # The labels are the legend's, in agent order, each on its own agent's marker: the line so
+    # labelled has that agent's colour and shows that agent at the last frame drawn.
+    (fig,) = figures
+    ax, legend = fig.axes[0], fig.axes[0].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["lead", "wing"]
+    for i, name in enumerate(["lead", "wing"]):
+        (line,) = [ln for ln in ax.get_lines() if ln.get_label() == name]
+        np.testing.assert_array_equal(np.ravel(line.get_data()), pos[-1, i])
+        assert line.get_color() == legend.legend_handles[i].get_color() == f"C{i}"
+
+    # ... and they are drawn into every frame: the same animation with other labels differs
+    # strongly (a text pixel against the background, > 96 of 255 after the GIF palette's
+    # quantisation) inside the legend of every frame.
+    other = animate_formation(pos, tmp_path / "b.gif", dt=DT, agent_labels=["a", "b"], fps=5)
+    diff = np.abs(all_frames(path).astype(int) - all_frames(other).astype(int)).max(axis=-1)
+    rows, cols = legend_box(fig)
+    assert np.all(np.sum(diff[:, rows, cols] > 96, axis=(1, 2)) > 50)
+
+    # default labels: the master, then the followers by number
+    animate_formation(circle(4, 3), tmp_path / "c.gif", dt=DT)
+    texts = [t.get_text() for t in figures[-1].axes[0].get_legend().get_texts()]
+    assert texts == ["master", "follower 1", "follower 2"]
 
 
 @pytest.mark.parametrize(

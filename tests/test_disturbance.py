@@ -237,6 +237,83 @@ def test_gauss_markov_initial_state_is_stationary_and_independent_of_innovations
 # ---------------------------------------------------------------- every kind
 
 KIND_CASES = [(k, False) for k in dist.KINDS] + [("piecewise", True), ("gauss_markov", True)]
+EPS = np.finfo(np.float64).eps
+N_KEYS = 201  # interval / sample indices j = 0..200 of the documented keys (T = 200 below)
+
+
+@jax.jit
+def _keyed_draws(seed, agent, j):
+    """``U(-1, 1)`` and ``N(0, 1)`` pairs ``[K, 2]`` of the documented keys
+    ``fold_in(fold_in(PRNGKey(seed), agent), j)``: jax.random only, none of jaxugv's code."""
+    base = jax.random.PRNGKey(seed)
+
+    def one(a, j):
+        key = jax.random.fold_in(jax.random.fold_in(base, a), j)
+        u = jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+        return u, jax.random.normal(key, (2,))
+
+    return jax.vmap(one)(agent, j)
+
+
+@functools.cache
+def documented_draws(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(uniform, normal)`` draws ``[N, N_KEYS, 2]`` of agents ``0..N-1`` (one compile)."""
+    agent, j = np.repeat(np.arange(N), N_KEYS), np.tile(np.arange(N_KEYS), N)
+    u, z = _keyed_draws(jnp.int64(seed), agent, j)
+    return np.asarray(u).reshape(N, N_KEYS, 2), np.asarray(z).reshape(N, N_KEYS, 2)
+
+
+def documented_stream(kind, seed, n_samples, shared, sequence, w_bar=W_BAR):
+    """The path ``(w [T, N, 2], scale)`` built independently from the module's documentation:
+    the host draws of SPEC §4 / §12 (MATLAB's RandomState sequence; ``default_rng([seed, i])``),
+    the keys folded from the seed alone (agent 0 for all when ``shared``; piecewise interval
+    ``j = k // round(period / Ts)`` in integers; gauss_markov ``j = 0`` for ``x_0`` and
+    ``k + 1`` for the innovation of sample ``k``) and the AR(1) recursion in numpy. ``scale``
+    is the largest magnitude the path's arithmetic carries (the rounding tolerance's scale)."""
+    w_bar = np.asarray(w_bar, dtype=np.float64)
+    k = np.arange(n_samples)
+    if kind == "constant":
+        rs = np.random.RandomState(seed)
+        row = w_bar * np.array([-1.0 + 2.0 * rs.random_sample() for _ in range(2)])
+        return np.broadcast_to(row, (n_samples, N, 2)), np.max(w_bar)
+    if kind == "per_agent":
+        rows = [w_bar * np.random.default_rng([seed, i]).uniform(-1.0, 1.0, 2) for i in range(N)]
+        return np.broadcast_to(np.stack(rows), (n_samples, N, 2)), np.max(w_bar)
+    if kind == "sequence":
+        idx = np.minimum(k * K_SEQ // n_samples, K_SEQ - 1)  # n_steps + 1 = n_samples here
+        return sequence[idx], np.max(np.abs(sequence))
+    assert n_samples < N_KEYS
+    uniform, normal = documented_draws(seed)
+    agents = np.zeros(N, dtype=np.int64) if shared else np.arange(N)
+    if kind == "piecewise":
+        per = round(PERIOD / TS)
+        u = uniform[agents]  # [N, J, 2]
+        return w_bar * np.transpose(u, (1, 0, 2))[k // per], np.max(w_bar)
+    # gauss_markov
+    xi = normal[agents]  # [N, J, 2]
+    a = np.exp(-TS / TAU)
+    sigma = w_bar / np.sqrt(3.0)
+    x = np.empty((n_samples, N, 2))
+    x[0] = sigma * xi[:, 0]
+    for i in range(n_samples - 1):
+        x[i + 1] = a * x[i] + sigma * np.sqrt(1.0 - a * a) * xi[:, i + 1]
+    return np.clip(x, -w_bar, w_bar), np.max(np.abs(x))
+
+
+def rounding_tolerance(kind, scale):
+    """``|w - w'|`` bound between two programs computing the same draws (float64 propagation).
+
+    Each operation of the draw (the uniform's affine map, the Gaussian transform, the scalings)
+    may round differently when XLA fuses or vectorises another program (FMA contraction, a
+    polynomial evaluated in another order): at most ``C = 4`` units of ``eps`` relative of the
+    largest magnitude ``scale`` per operation. gauss_markov's recursion
+    ``x' = a x + s xi`` commits at most ``3 C eps scale`` per step (``a x``, ``s xi``, the sum)
+    and carries it with gain ``a``: the sum is bounded by ``3 C eps scale / (1 - a)``.
+    """
+    c = 4.0
+    if kind == "gauss_markov":
+        return 3 * c * EPS * scale / (1.0 - np.exp(-TS / TAU))
+    return c * EPS * scale
 
 
 @pytest.mark.parametrize("kind,shared", KIND_CASES)
@@ -247,8 +324,16 @@ def test_every_kind_reproducible_seeded_and_batch_independent(kind, shared):
     sequence = rng.uniform(-1.0, 1.0, (K_SEQ, N, 2))
     run = functools.partial(path, kind, n_samples=n_samples, shared=shared, sequence=sequence)
     single = [run(s)[0] for s in seeds]
-    np.testing.assert_array_equal(run(seeds[0])[0], single[0])
-    assert np.all(np.isfinite(single[0]))
+    # Reproducible from the seed alone: every path is the stream the module documents, built
+    # independently (host draws, keys folded from the seed, the AR(1) recursion in numpy) in
+    # another program, so equal to rounding (bitwise where the draw is only copied).
+    tols = []
+    for s, w in zip(seeds, single):
+        expected, scale = documented_stream(kind, s, n_samples, shared, sequence)
+        tols.append(rounding_tolerance(kind, scale))
+        np.testing.assert_allclose(w, expected, rtol=0, atol=tols[-1], err_msg=f"seed {s}")
+        if kind in ("constant", "per_agent", "sequence"):
+            np.testing.assert_array_equal(w, expected)
     if kind != "sequence":  # the explicit sequence does not depend on the seed
         assert not np.array_equal(single[0], single[1])
         assert not np.array_equal(single[0], single[2])
@@ -283,10 +368,10 @@ def test_every_kind_reproducible_seeded_and_batch_independent(kind, shared):
     b2 = batch((seeds[2], 5, seeds[0]))
     np.testing.assert_array_equal(b2[0], b1[2])
     np.testing.assert_array_equal(b2[2], b1[0])
-    # ... and equals the unbatched path. The random bits are the same; only rounding may differ,
-    # since XLA may fuse the batched program differently (1-ulp differences in the Gaussian
-    # transform were seen for gauss_markov): rtol 1e-12 is ~4500 ulp, far below any wrong draw.
-    np.testing.assert_allclose(b1, np.stack(single), rtol=1e-12, atol=1e-15)
+    # ... and equals the unbatched path (another program: the same random bits, rounded as that
+    # program's fusion does; 1-ulp differences in the Gaussian transform were seen), to rounding.
+    for i, s in enumerate(seeds):
+        np.testing.assert_allclose(b1[i], single[i], rtol=0, atol=tols[i], err_msg=f"seed {s}")
 
     # Zero bound -> exactly zero disturbance (sequence: the ideal scenario passes zeros).
     zero, _ = path(kind, 3, w_bar=(0.0, 0.0), n_samples=n_samples, shared=shared)

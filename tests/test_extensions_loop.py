@@ -94,16 +94,29 @@ def unicycle_pose():
 
 def test_unicycle_pose_stabilisation_leaves_a_lateral_residual(unicycle_pose):
     # SPEC §10 (Brockett): from (0, 0, 0, 0) to (10, 5, 0, 0) with Tp = 0.1 the unicycle drives
-    # towards the goal but cannot remove the lateral offset; x and theta settle, y does not.
+    # towards the goal but cannot remove the lateral offset: x, theta (and v) converge, y stops
+    # with a residual "of order 0.1-0.5". Why it stays: at rest (v = 0, theta = 0) lam3dot and
+    # lam4dot have no y term (lam2 enters them times v), so u = 0 solves the TPBVP for any y:
+    # every lateral offset is an equilibrium of the closed loop, and y freezes where v dies out.
     traj, params = unicycle_pose
     m = jaxugv.summarise(traj, params, model=UNICYCLE)
     assert int(m["status"][0]) == jaxugv.CONVERGED
-    assert abs(float(m["err_theta"][0])) < 0.05 and abs(float(m["err_v"][0])) < 0.05
     residual = abs(float(m["err_y"][0]))
-    assert 0.05 < residual < 5.0, residual  # a residual, smaller than the initial 5
-    # the vehicle moved: the error norm is far below its initial |(10, 5)|
-    e = np.asarray(traj.ref[-1, 0] - traj.s[-1, 0])
-    assert np.linalg.norm(e[:2]) < 0.5 * np.hypot(10.0, 5.0)
+    assert 0.1 <= residual <= 0.5, residual  # SPEC §10's band
+    # x, theta and v converge: their errors are far below the lateral residual
+    for name in ("err_x", "err_theta", "err_v"):
+        assert abs(float(m[name][0])) < 1e-4 * residual, (name, float(m[name][0]))
+    # y has settled: over the last second it moves by at most int |v sin(theta)| dt (ydot), a
+    # product of two converged errors, and that is negligible against the residual
+    s = np.asarray(traj.s[:, 0])  # [T, (x, y, theta, v)]
+    last = s[-101:]  # the last second (Ts = 0.01)
+    drift = np.ptp(last[:, 1])
+    bound = 0.01 * np.sum(np.abs(last[:, 3] * np.sin(last[:, 2])))
+    assert drift <= 2 * bound + 1e-12 and drift < 1e-6 * residual, (drift, bound)
+    # ... and it had already stopped where it is when x was still far from converged (t = 10 s,
+    # |err_x| ~ 1e-3): it is a frozen offset, not a slow convergence
+    e = np.asarray(traj.ref[:, 0] - traj.s[:, 0])
+    assert abs(abs(e[1000, 1]) - residual) < 1e-5 * residual
 
 
 def test_a_sequence_disturbance_is_applied_interval_by_interval():

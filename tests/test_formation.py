@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -60,14 +61,76 @@ def test_slots_turn_with_the_masters_heading_and_follow_its_position(shape):
     np.testing.assert_allclose(got, expected, atol=1e-12)
 
 
-def test_thesis_polygon_is_spec_section_5_exactly():
-    # SPEC §5, the thesis' arithmetic: bitwise, so the thesis results cannot move
+def _spec_polygon(x0: float, th0: float, k: int, n: int, rho: float) -> tuple[float, float]:
+    """SPEC §5 slot ``k`` of ``n - 1``, in plain Python floats (libm): ``(xr, thr)``."""
+    a = th0 + 2 * math.pi * k / (n - 1)
+    xr = x0 + rho * math.cos(a)
+    yr = x0 * math.tan(th0) + rho * math.sin(a)
+    return xr, math.atan(yr / xr)
+
+
+def _rounding_bound(x0, th0, k, n, rho) -> tuple[float, float]:
+    """A bound on ``|jaxugv - libm|`` for ``(xr, thr)`` from float64 error propagation.
+
+    Both sides round each operation (``+ * /`` correctly, ``sin cos tan atan`` within 1 ulp in
+    libm and XLA alike) and XLA may contract ``a + b c`` into one FMA, so their results differ
+    by at most ``C = 4`` units of ``eps`` relative per operation, carried through the formula:
+    ``d xr <= C eps (|x0| + 2 rho (1 + |a|))`` (the sum, the product and ``cos a`` with its
+    argument's rounding ``eps |a|``), ``d yr`` the same with ``|x0 tan th0| (2 + |th0|)``, and
+    ``d atan(y/x) = (x dy - y dx) / (x^2 + y^2)`` plus the rounding of the quotient and of atan.
+    """
+    eps, c = np.finfo(float).eps, 4.0
+    a = th0 + 2 * math.pi * k / (n - 1)
+    xr = x0 + rho * math.cos(a)
+    yr = x0 * math.tan(th0) + rho * math.sin(a)
+    dx = c * eps * (abs(x0) + 2 * rho * (1 + abs(a)))
+    dy = c * eps * (abs(x0 * math.tan(th0)) * (2 + abs(th0)) + 2 * rho * (1 + abs(a)))
+    q = yr / xr
+    dth = (abs(xr) * dy + abs(yr) * dx) / (xr * xr + yr * yr)
+    dth += c * eps * (abs(q) / (1 + q * q) + abs(math.atan(q)))
+    return dx, dth
+
+
+def test_thesis_polygon_is_spec_section_5_to_rounding():
+    # SPEC §5 (the thesis' arithmetic) against its formula in plain Python, for the pentagon of
+    # six agents at 200 random master states (xr < 0 included: atan, not atan2, as the thesis)
+    # and the square of five at one state. Not bitwise: XLA evaluates sin / cos / atan with its
+    # own kernels, vectorised and fused (FMA) differently in a jitted batch than op by op, so
+    # both differ from libm by rounding (measured: up to ~1e2 ulp in thr where xr nearly
+    # cancels); the bound is the float64 error propagation of _rounding_bound.
+    rng = np.random.default_rng(5)
+    n, rho = 6, 3.0
+    states = np.zeros((200, n, 3))
+    states[:, 0, 0] = rng.uniform(-20.0, 20.0, 200)  # x0
+    states[:, 0, 1] = rng.uniform(-2.0, 2.0, 200)  # v0 (ignored by the slots)
+    states[:, 0, 2] = rng.uniform(-1.4, 1.4, 200)  # theta0
+    states[:, 1:] = rng.uniform(-5.0, 5.0, (200, n - 1, 3))  # followers (ignored)
+    master_ref = jnp.array([10.0, 0.0, 0.5])
+    batched = jax.jit(
+        jax.vmap(lambda s: formation_references(s, master_ref, jnp.asarray(rho), THESIS))
+    )
+    refs = np.asarray(batched(jnp.asarray(states)))
+    got, expected, bound = [], [], []
+    for b in range(len(states)):
+        x0, th0 = states[b, 0, 0], states[b, 0, 2]
+        for k in range(1, n):
+            xr, thr = _spec_polygon(x0, th0, k, n, rho)
+            dx, dth = _rounding_bound(x0, th0, k, n, rho)
+            got.append(refs[b, k])
+            expected.append([xr, 0.0, thr])
+            bound.append([dx, 0.0, dth])
+    got, expected, bound = np.asarray(got), np.asarray(expected), np.asarray(bound)
+    assert np.any(expected[:, 0] < 0) and np.any(expected[:, 0] > 0)
+    excess = np.abs(got - expected) - bound
+    assert np.all(excess <= 0), (np.max(excess), got[np.argmax(excess.max(1))])
+    # the master's row is its reference, copied: bitwise
+    np.testing.assert_array_equal(refs[:, 0], np.broadcast_to(master_ref, (len(states), 3)))
+
+    # eagerly, the thesis' square of five agents
     s = jnp.array([[7.3, 0.4, 0.31], [5.1, 0, 0], [5.2, 0, 0], [5.3, 0, 0], [5.4, 0, 0]])
-    ref = formation_references(s, jnp.array([10.0, 0.0, 0.5]), jnp.asarray(3.0), THESIS)
-    x0, th0 = 7.3, 0.31
+    ref = np.asarray(formation_references(s, master_ref, jnp.asarray(3.0), THESIS))
     for k in range(1, 5):
-        a = th0 + 2 * math.pi * k / 4
-        xr = x0 + 3.0 * math.cos(a)
-        yr = x0 * math.tan(th0) + 3.0 * math.sin(a)
-        np.testing.assert_allclose(np.asarray(ref[k]), [xr, 0.0, math.atan(yr / xr)], rtol=1e-15)
-    np.testing.assert_array_equal(np.asarray(ref[0]), [10.0, 0.0, 0.5])
+        xr, thr = _spec_polygon(7.3, 0.31, k, 5, 3.0)
+        dx, dth = _rounding_bound(7.3, 0.31, k, 5, 3.0)
+        assert abs(ref[k, 0] - xr) <= dx and ref[k, 1] == 0.0 and abs(ref[k, 2] - thr) <= dth
+    np.testing.assert_array_equal(ref[0], [10.0, 0.0, 0.5])

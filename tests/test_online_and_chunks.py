@@ -84,16 +84,34 @@ def test_full_mode_returns_the_trajectories(reference):
 
 
 def test_resume_skips_finished_chunks(reference):
+    # The chunks skip() returns are used as they are, at their own lanes, and only the missing
+    # chunk runs. So that a stored chunk cannot pass for a recomputed one, the stored chunks are
+    # another lane pair's results of a first run (chunk 0 gets lanes 2-3's, chunk 1 lanes 0-1's).
+    # The recomputed lane 4 is the first run's (the same compiled program again: bitwise) and
+    # the single-call reference's (another program: to the rounding tolerance of _assert_same).
     params, expected = reference
     first, _ = run_chunked(PROBLEM, params, chunk_size=2)
-    done = {0: {k: v[:2] for k, v in first.items()}, 1: {k: v[2:4] for k, v in first.items()}}
-    computed = []
+    part = lambda lo, hi: {k: v[lo:hi] for k, v in first.items()}
+    stored = {0: part(2, 4), 1: part(0, 2)}
+    assert not np.array_equal(first["consumption"][:2], first["consumption"][2:4])
+    asked, computed = [], []
+
+    def skip(index):
+        asked.append(index)
+        return stored.get(index)
+
     metrics, _ = run_chunked(
         PROBLEM,
         params,
         chunk_size=2,
-        skip=done.get,
-        on_chunk=lambda i, lanes, m: computed.append(i),
+        skip=skip,
+        on_chunk=lambda i, lanes, m: computed.append((i, list(lanes))),
     )
-    assert computed == [2]  # only the unfinished chunk ran
-    _assert_same(metrics, first)
+    assert asked == [0, 1, 2]
+    assert computed == [(2, [4])]  # only the unfinished chunk ran
+    assert set(metrics) == set(first)
+    for k in first:
+        np.testing.assert_array_equal(metrics[k][:2], first[k][2:4], err_msg=k)
+        np.testing.assert_array_equal(metrics[k][2:4], first[k][:2], err_msg=k)
+        np.testing.assert_array_equal(metrics[k][4], first[k][4], err_msg=k)
+    _assert_same(metrics, expected, lanes=[4], solver_stats=False)
