@@ -98,9 +98,9 @@ def csv_columns(metric_names, coordinate_columns=axes.SPEC_COLUMNS) -> tuple[str
     the study's other coordinate columns (swept axes), identification, the other metrics."""
     errors = [m for m in metric_names if m.startswith("err_")]
     spec = ("consumption", "min_distance", "status")
-    extra = [c for c in coordinate_columns if c not in axes.SPEC_COLUMNS]
-    rest = [m for m in metric_names if m not in errors and m not in spec]
     ids = ("study", "point", *(["run"] if "run" in coordinate_columns else []))
+    extra = [c for c in coordinate_columns if c not in axes.SPEC_COLUMNS and c not in ids]
+    rest = [m for m in metric_names if m not in errors and m not in spec]
     return (*axes.SPEC_COLUMNS, "agent", *errors, *spec, *extra, *ids, *rest)
 
 

@@ -379,11 +379,6 @@ def test_report_analytic_numbers_are_spec_sections_3_and_8(job):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: metrics.csv of the merged job repeats the 'run' column "
-    "(jaxugv.store.csv_columns adds it as a coordinate and as an id)",
-)
 def test_metrics_csv_columns_are_unique(job):
     assert len(job.header) == len(set(job.header)), job.header
 
