@@ -1,9 +1,26 @@
-"""Gradients through the closed loop: implicit shooting derivative, finite differences, failures."""
+"""Gradients through the closed loop: implicit shooting derivative, finite differences, failures.
+
+**Error of a central difference** ``(J(w + eps v) - J(w - eps v)) / 2 eps`` along a unit vector
+``v`` of the log-weights (:func:`fd_error_bound`):
+
+- truncation ``eps^2 |J_vvv| / 6``: the weights enter as ``exp(log w)``, and a unit change of a
+  log-weight (a factor e) changes the objective by of order itself, so ``|J_vvv| <= 6 |J|``
+  along a unit direction (on the lanes below: about 4 |J| along the steepest coordinate):
+  ``eps^2 |J|``;
+- rounding ``delta / eps``: ``J`` is a float64 sum of ``n`` positive terms (lanes x agents x
+  samples), each the end of a stable closed loop, so ``delta <= n u |J|`` (``u = 2^-53``; the
+  Newton tolerance, ``|F| <= 1e-10`` in costate units, moves ``J`` far less).
+
+At ``eps = 1e-5`` on the 3 x 2 x 41 terms below (``J ~ 6e4``): ``6e-6 + 2e-4``, about 4e-5 of
+the smallest coordinate derivative (4.2, the APF intensity's) and 2e-7 of a typical directional
+one.
+"""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
@@ -74,22 +91,51 @@ def test_implicit_shooting_derivative_equals_unrolled_newton():
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(b))))
 
 
+EPS = 1e-5  # near the step that minimises the bound: (n u / 2)^(1/3) = 2.4e-5
+
+
+def fd_error_bound(value: float, eps: float, n_terms: int) -> float:
+    """Bound on the error of a central difference of ``J = value`` along a unit vector of the
+    log-weights (see the module docstring): truncation plus rounding."""
+    return eps**2 * abs(value) + n_terms * np.finfo(np.float64).eps / 2 * abs(value) / eps
+
+
+def _n_terms(params) -> int:
+    return params.s0.shape[0] * PROBLEM.n_agents * (PROBLEM.n_steps + 1)
+
+
 def test_closed_loop_gradient_matches_central_differences(grad_fn, start):
     params = stack([GOOD_1, GOOD_2, GOOD_2])  # the shape of the other tests: no new compile
     check = G.finite_difference_check(
-        PROBLEM, start, params, OBJECTIVE, eps=1e-5, directions=3,
+        PROBLEM, start, params, OBJECTIVE, eps=EPS, directions=3,
         value_and_grad=lambda w: grad_fn(w, params),
     )  # fmt: skip
-    assert check["rel_err"] < 1e-4, check["pairs"]
-    assert all(abs(g) > 1e-3 for g, _ in check["pairs"])  # not a trivially zero gradient
+    bound = fd_error_bound(float(grad_fn(start, params).value), EPS, _n_terms(params))
+    for g, fd in check["pairs"]:
+        assert abs(g - fd) <= bound, (g, fd, bound)
+        assert abs(fd) > 10 * bound, (fd, bound)  # resolved: not a trivially zero gradient
+    assert check["rel_err"] <= bound / min(abs(fd) for _, fd in check["pairs"])
 
 
 def test_every_weight_gets_a_gradient(grad_fn, start):
-    out = grad_fn(start, stack([GOOD_1, GOOD_2, GOOD_2]))
+    """Each coordinate of the gradient (every diagonal entry of Q, R, P, 1/gamma and m) equals the
+    central difference of the objective along it, to the difference's error bound, and that
+    difference is resolved (ten bounds or more): every weight matters, and its gradient says by
+    how much."""
+    params = stack([GOOD_1, GOOD_2, GOOD_2])
+    out = grad_fn(start, params)
     assert not np.any(np.asarray(out.excluded))
-    for name, g in out.grad._asdict().items():
-        assert np.all(np.isfinite(np.asarray(g))), name
-        assert np.all(np.abs(np.asarray(g)) > 0), name  # Q, R, P, 1/gamma and m all matter
+    flat, unravel = ravel_pytree(start)
+    grad, _ = ravel_pytree(out.grad)
+    names = [f"{k}[{i}]" for k, v in start._asdict().items() for i in range(np.size(v))]
+    assert len(names) == flat.size == 10  # Q 3, R 2, P 3, 1/gamma, m
+    bound = fd_error_bound(float(out.value), EPS, _n_terms(params))
+    J = lambda x: float(grad_fn(unravel(x), params).value)
+    for i, name in enumerate(names):
+        e = jnp.zeros(flat.size).at[i].set(EPS)
+        fd = (J(flat + e) - J(flat - e)) / (2 * EPS)
+        assert abs(float(grad[i]) - fd) <= bound, (name, float(grad[i]), fd, bound)
+        assert abs(fd) > 10 * bound, (name, fd, bound)
 
 
 def test_diverged_lane_gives_zero_flagged_gradient(grad_fn, start):

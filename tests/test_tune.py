@@ -1,9 +1,12 @@
 """Tuning experiment (experiments/tune.py): config errors before any compile; a few Adam steps
-lower the training objective; the hydra entry point writes a complete tuning.json.
+lower the training objective; the reported objectives are those of the reported weights on the
+reported seeds; a rejected step restores the last kept weights; the hydra entry point writes a
+complete tuning.json.
 
-One compiled shape only (the subprocess run of the module fixture: 2 agents, 0.3 s, 2 training
-seeds, 1 held-out seed): each shape of the closed-loop gradient takes about a minute to compile
-on a 2-core CPU.
+One compiled gradient shape only (the subprocess run of the module fixture: 2 agents, 0.3 s, 2
+training seeds, 1 held-out seed): each shape of the closed-loop gradient takes about a minute to
+compile on a 2-core CPU. In this process: one forward closed loop (the recomputed objectives)
+and, for the backtracking test, a stand-in step with no closed loop.
 """
 
 import json
@@ -11,14 +14,21 @@ import math
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 import pytest
 from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+import jaxugv
 from experiments import tune
+from experiments.build import stack_params, study_batch
 from experiments.config import ConfigError
 from experiments.tune_config import HELDOUT_START, validate_tune
+from jaxugv.gradients import Weights, with_weights
 
 REQUIRED = (
     "objective_initial",
@@ -88,21 +98,16 @@ def test_bad_keys_fail_before_compiling(monkeypatch, tmp_path, override, key, sh
     assert not (tmp_path / "tuning.json").exists()
 
 
+#: the tuning run of the module fixture (2 agents, 0.3 s, 2 training seeds, 1 held-out seed)
+TUNED = ("iterations=3", "train_seeds=2", "heldout_seeds=1", "t_stop=0.3", "n_agents=2",
+         "grad_check=false")  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     """``experiments/tune.py`` through hydra, 3 Adam iterations on a small problem."""
     out = tmp_path_factory.mktemp("tune")
-    cmd = [
-        sys.executable,
-        str(ROOT / "experiments" / "tune.py"),
-        "iterations=3",
-        "train_seeds=2",
-        "heldout_seeds=1",
-        "t_stop=0.3",
-        "n_agents=2",
-        "grad_check=false",
-        f"hydra.run.dir={out}",
-    ]
+    cmd = [sys.executable, str(ROOT / "experiments" / "tune.py"), *TUNED, f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, json.loads((out / "tuning.json").read_text())
@@ -119,9 +124,15 @@ def test_tune_writes_complete_results(tuned):
         assert len(w["Q"]) == 3 and len(w["R"]) == 2 and len(w["P"]) == 3
         assert all(math.isfinite(v) and v > 0 for v in w["Q"] + w["R"] + w["P"])
     assert result["weights_initial"]["Q"] == pytest.approx([10000.0, 500.0, 200.0])
-    # gamma is not tuned: unchanged; Q, R, P moved
-    assert result["weights_final"]["gamma"] == pytest.approx(10.0)
-    assert result["weights_final"]["Q"] != pytest.approx(result["weights_initial"]["Q"])
+    # gamma and m are not tuned: their gradient is masked, so Adam leaves them exactly
+    for key in ("gamma", "apf_intensity"):
+        assert result["weights_final"][key] == result["weights_initial"][key], key
+    assert result["weights_final"]["gamma"] == 10.0
+    # every iteration was accepted and the objective fell at each: the best is the last
+    assert result["best_iteration"] == result["final_iteration"] == 3
+    assert result["weights_best"] == result["weights_final"]
+    assert result["objective_best"] == result["objective_final"]
+    assert result["heldout_best"] == result["heldout_final"]
     assert [h["iteration"] for h in result["history"]["train"]] == [0, 1, 2, 3]
     assert [h["iteration"] for h in result["history"]["heldout"]] == [0, 3]
     assert result["excluded_train"] == [0, 0, 0, 0]
@@ -141,3 +152,114 @@ def test_adam_iterations_decrease_training_objective(tuned):
     assert all(b < a for a, b in zip(values, values[1:])), values
     assert result["objective_final"] < result["objective_initial"]
     assert result["objective_final"] == values[-1]
+
+
+def _weights(natural_units: dict) -> Weights:
+    """:class:`Weights` of the natural-unit weights of ``tuning.json``."""
+    log = lambda k: jnp.log(jnp.asarray(natural_units[k], jnp.float64))
+    return Weights(log("Q"), log("R"), log("P"), jnp.asarray(1.0 / natural_units["gamma"]),
+                   jnp.asarray(float(natural_units["apf_intensity"])))  # fmt: skip
+
+
+def _objective(traj, ts: float, objective) -> np.ndarray:
+    """The tuning objective of every lane of ``traj`` from its logged samples, in numpy, from
+    the formula of jaxugv.gradients' docstring: ``1/N sum_i [Ts sum_k e' W e + c Ts sum_k
+    sqrt(u1^2 + eps^2) + b Ts sum_k sum_(j != i) relu(d_safe - d_ij)^2]``, thesis position
+    ``(x, x tan(theta))``."""
+    s, e, u = (np.asarray(a) for a in (traj.s, np.asarray(traj.ref) - np.asarray(traj.s), traj.u))
+    tracking = np.sum(np.asarray(objective.state_weight) * e**2, axis=-1)  # [B, T, N]
+    consumption = np.sqrt(u[..., 0] ** 2 + objective.smooth_abs**2)
+    p = np.stack([s[..., 0], s[..., 0] * np.tan(s[..., 2])], axis=-1)  # [B, T, N, 2]
+    d = np.linalg.norm(p[..., :, None, :] - p[..., None, :, :], axis=-1)  # [B, T, N, N]
+    n = d.shape[-1]
+    short = np.where(np.eye(n, dtype=bool), 0.0, np.maximum(objective.safety_radius - d, 0.0))
+    rate = (tracking + objective.consumption_weight * consumption
+            + objective.safety_weight * np.sum(short**2, axis=-1))  # fmt: skip
+    return np.mean(ts * np.sum(rate, axis=1), axis=-1)  # [B]
+
+
+@pytest.fixture(scope="module")
+def recomputed(tuned):
+    """The objective of the initial and the final weights of ``tuning.json`` on the training
+    seeds (0, 1) and the held-out seed (1000), recomputed in this process from trajectories of
+    the plain closed loop (one batch, one compile) by :func:`_objective`."""
+    _, result = tuned
+    study, opts = validate_tune(composed(*TUNED))
+    assert opts.train_seeds == (0, 1) and opts.heldout_seeds == (HELDOUT_START,)
+    batch = study_batch(study)
+    assert [p.seed for p in batch.points] == [0, 1, HELDOUT_START]
+    lanes = [jax.tree.map(lambda a: jnp.asarray(a)[i], batch.params) for i in range(3)]
+    weights = [_weights(result["weights_initial"]), _weights(result["weights_final"])]
+    params = stack_params([with_weights(lane, w) for w in weights for lane in lanes])
+    traj = jaxugv.simulate_batch(batch.problem, params)
+    assert np.all(np.asarray(traj.status) == jaxugv.CONVERGED)
+    J = _objective(traj, study.Ts, opts.objective).reshape(2, 3)  # [initial/final, seed]
+    return {"train": J[:, :2].mean(axis=1), "heldout": J[:, 2]}
+
+
+def test_reported_objectives_are_those_of_the_reported_weights_and_seeds(tuned, recomputed):
+    """Training objective = mean over seeds 0, 1 and held-out = seed 1000, at the initial and
+    the final weights, as recomputed: the same closed loops (the tuner's differentiable loop
+    and the plain one agree to rounding, ~1e-14 relative over 31 samples): rtol 1e-9."""
+    _, result = tuned
+    for i, when in enumerate(("initial", "final")):
+        assert result[f"objective_{when}"] == pytest.approx(recomputed["train"][i], rel=1e-9)
+        assert result[f"heldout_{when}"] == pytest.approx(recomputed["heldout"][i], rel=1e-9)
+    # the training and held-out seeds are distinct runs: their objectives differ
+    assert abs(recomputed["train"][0] - recomputed["heldout"][0]) > 1e-6 * recomputed["train"][0]
+    # the tuned weights lower the training objective, by the independent evaluation
+    assert recomputed["train"][1] < recomputed["train"][0]
+
+
+def test_a_rejected_step_restores_the_last_kept_weights(monkeypatch, tmp_path):
+    """``backtrack=true``: a step whose weights exclude a training lane is rejected; the next
+    evaluation is at the last weights that kept every lane, from their Adam state with the
+    learning rate halved; final and best weights are kept ones. A stand-in for the closed loop
+    (nothing is simulated): ``J = -sum log Q`` (gradient -1: Adam moves every log Q by exactly
+    ``lr`` per step), every lane excluded where ``log Q1`` rose by more than 0.13, and then a
+    lower mean (an excluded lane can lower it, the reason for the rule)."""
+    log_q0 = np.log(10000.0)
+    calls, states = [], []
+
+    def objective(weights):
+        excluded = weights.log_Q[0] > log_q0 + 0.13
+        value = -jnp.sum(weights.log_Q) - jnp.where(excluded, 100.0, 0.0)
+        return value, jnp.full(2, excluded)
+
+    def make_step(problem, obj, optimizer, mask):
+        @jax.jit
+        def adam(weights, opt_state):
+            (value, excluded), grad = jax.value_and_grad(objective, has_aux=True)(weights)
+            grad = jax.tree.map(lambda g, m: g if m else jnp.zeros_like(g), grad, Weights(*mask))
+            updates, new_state = optimizer.update(grad, opt_state, weights)
+            return optax.apply_updates(weights, updates), new_state, value, grad, excluded
+
+        def step(weights, opt_state, params):
+            calls.append(jax.tree.map(np.asarray, weights))
+            states.append(jax.tree.map(np.asarray, opt_state.inner_state))  # Adam's moments
+            return adam(weights, opt_state)
+
+        return step
+
+    monkeypatch.setattr(tune, "make_step", make_step)
+    monkeypatch.setattr(tune, "batch_objective", lambda problem, w, p, obj: objective(w))
+    cfg = composed("iterations=5", "train_seeds=2", "heldout_seeds=1", "t_stop=0.3",
+                   "n_agents=2", "grad_check=false", "plots=false", "tune=[Q]")  # fmt: skip
+    result = tune.run(cfg, tmp_path)
+    rise = [float(c.log_Q[0] - log_q0) for c in calls]  # the weights each iteration evaluated
+    lr = 0.05
+    np.testing.assert_allclose(rise, [0, lr, 2 * lr, 3 * lr, 2 * lr, 2.5 * lr], atol=1e-8)
+    assert result["rejected_iterations"] == [3]
+    train = result["history"]["train"]
+    assert [h["rejected"] for h in train] == [False, False, False, True, False, False]
+    assert [h["learning_rate"] for h in train] == pytest.approx([lr] * 4 + [lr / 2] * 2)
+    np.testing.assert_array_equal(calls[4].log_Q, calls[2].log_Q)  # restored exactly, and
+    for a, b in zip(jax.tree.leaves(states[4]), jax.tree.leaves(states[2])):  # Adam's state
+        np.testing.assert_array_equal(a, b)
+    assert not all(map(np.array_equal, jax.tree.leaves(states[3]), jax.tree.leaves(states[2])))
+    # the final (and best) weights: the last evaluated, kept ones, never the excluded
+    assert result["final_iteration"] == result["best_iteration"] == 5
+    np.testing.assert_allclose(np.log(result["weights_final"]["Q"]), calls[5].log_Q, rtol=1e-14)
+    assert result["excluded_final"] == 0 and result["excluded_train"] == [0, 0, 0, 2, 0, 0]
+    for key in ("R", "P"):  # not tuned
+        assert result["weights_final"][key] == result["weights_initial"][key]

@@ -4,11 +4,15 @@ One small study (2 agents, 0.5 s, K = 4 intervals, 3 restarts x 6 steps, 8 Monte
 over ``scenario x w_scale``: ``w_scale = 1e9`` makes every disturbance blow the plant up (the lane
 that diverges under attack), in the same batch as the ordinary lanes. Every run shares the two
 compiled shapes (chunk_size 1: one point per chunk), so the solo run and the reruns only compute
-(``--dist loadfile`` keeps a file's tests, hence its module fixtures, on one xdist worker).
+(``--dist loadfile`` keeps a file's tests, hence its module fixtures, on one xdist worker); the
+w* replay's independent check compiles one more, the library's plain ``simulate_batch``.
 """
 
 import csv
+import json
+import logging
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +20,7 @@ import numpy as np
 import pytest
 from tests_support import base_config
 
+import jaxugv
 from experiments import worstcase
 from experiments.build import study_batch
 from experiments.config import ConfigError, validate, validate_worstcase
@@ -274,15 +279,50 @@ def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
     assert not any(isinstance(v, float) and math.isnan(v) for r in rows for v in r.values())
 
 
+def _tracking_damage(traj, W, ts) -> np.ndarray:
+    """Per lane and agent ``[B, N]``: ``Ts sum_k (r_k - s_k)' W (r_k - s_k)`` (SPEC §13), numpy."""
+    e = np.asarray(traj.ref) - np.asarray(traj.s)
+    return ts * np.sum(np.asarray(W) * e**2, axis=(1, 3))
+
+
 def test_game_wstar_replay(grid):
-    """Plain NMPC predicts w* = 0 (its replay is the undisturbed run); the game does not."""
-    table = grid[0]["table"]
-    nominal, robust = lane_of(grid[0], "nominal", 1.0), lane_of(grid[0], "robust", 1.0)
-    assert table["point_damage_game_wstar"][nominal] == table["point_damage_undisturbed"][nominal]
-    assert table["point_damage_game_wstar"][robust] != table["point_damage_undisturbed"][robust]
+    """The game's w* replay, recomputed: the seed's run (its draw held over the run, as the
+    study scores it) by the library's plain closed loop gives the costates, SPEC §3's
+    ``w* = (lam2, lam3) / (2 gamma)`` of them clipped to the bounds is the replayed profile (plain
+    NMPC, 1/gamma = 0: exactly zero), and the damage of that profile, in numpy from the replay's
+    own trajectory, is the damage column. Same closed loop as the study's evaluate, another
+    batch (rounding; T N = 102 terms): rtol 1e-9."""
+    result = grid[0]
+    batch, table, raw = result["batch"], result["table"], result["raw"]
+    problem = wc.sequence_problem(batch.problem)
+    T, N, nw = problem.n_steps + 1, problem.n_agents, problem.model.nw
+    lanes = np.array([lane_of(result, s, 1.0) for s in ("nominal", "robust")])
+    params = take_lanes(batch.params, lanes)
+    seed_w = np.broadcast_to(np.asarray(params.w).reshape(2, 1, -1, nw), (2, T, N, nw))
+    seeded = jaxugv.simulate_batch(problem, params._replace(w_sequence=seed_w))
+    assert np.all(np.asarray(seeded.status) == jaxugv.CONVERGED)
+    W, ts = problem.model.Q, float(batch.study.Ts)
+    np.testing.assert_allclose(
+        _tracking_damage(seeded, W, ts), table["damage_thesis_seed"][lanes], rtol=1e-9
+    )
+    inv_gamma = np.asarray(params.inv_gamma).reshape(2, 1, 1, 1)
+    np.testing.assert_array_equal(inv_gamma.ravel(), [0.0, 1 / 10.0])
+    box = worstcase.lane_bounds(batch)[lanes].reshape(2, 1, 1, nw)
+    w_star = np.clip(inv_gamma * np.asarray(seeded.lam)[..., 1:3] / 2, -box, box)  # [2, T, N, nw]
+    np.testing.assert_array_equal(raw["w_game_wstar"][lanes[0]], 0.0)  # plain NMPC
+    np.testing.assert_allclose(raw["w_game_wstar"][lanes], w_star, rtol=1e-9, atol=1e-15)
+    assert np.abs(w_star[1]).max() > 0.5 * box.max()  # non-vacuous: the game's w* reaches the box
+    replayed = jaxugv.simulate_batch(problem, params._replace(w_sequence=w_star))
+    damage = _tracking_damage(replayed, W, ts)
+    np.testing.assert_allclose(damage, table["damage_game_wstar"][lanes], rtol=1e-9)
+    np.testing.assert_allclose(
+        damage.sum(axis=1), table["point_damage_game_wstar"][lanes], rtol=1e-9
+    )
+    # plain NMPC predicts w* = 0: its replay is the undisturbed run, exactly
+    assert table["point_damage_game_wstar"][lanes[0]] == table["point_damage_undisturbed"][lanes[0]]
 
 
-def test_outputs_and_resume(grid):
+def test_outputs_and_resume(grid, monkeypatch, caplog):
     result, out = grid
     batch = result["batch"]
     header = (out / "worstcase.csv").read_text().splitlines()[0].split(",")
@@ -298,10 +338,26 @@ def test_outputs_and_resume(grid):
         ok = np.isfinite(data["point_damage_worst"])
         assert np.all(np.abs(data["worst_sequence"][ok]) <= 0.2 + 1e-12)
         assert np.all(np.abs(data["attack"][ok]) <= 0.2 + 1e-12)
-    resumed = worstcase.run(config(), out)
-    assert resumed["wall_s"] < 5.0
-    np.testing.assert_array_equal(resumed["table"]["point_damage_worst"],
-                                  result["table"]["point_damage_worst"])  # fmt: skip
+    # the rerun resumes every chunk: none is computed (computing one raises), the results and
+    # the tables are bitwise those of the first run
+    table_csv = (out / "worstcase.csv").read_bytes()
+
+    def computed(*args, **kwargs):
+        raise AssertionError("a chunk was computed on the rerun")
+
+    monkeypatch.setattr(worstcase, "attack_chunk", computed)
+    with caplog.at_level(logging.INFO, logger=worstcase.log.name):
+        resumed = worstcase.run(config(), out)
+    n_chunks = len(batch.first)  # chunk_size 1: one point per chunk
+    counts = re.findall(r"\((\d+) chunk\(s\), (\d+) resumed\)", caplog.text)
+    assert counts == [(str(n_chunks), str(n_chunks))], counts
+    assert set(resumed["raw"]) == set(result["raw"])
+    for key, value in result["raw"].items():
+        np.testing.assert_array_equal(resumed["raw"][key], value, err_msg=key)
+    for key, value in result["table"].items():
+        np.testing.assert_array_equal(resumed["table"][key], value, err_msg=key)
+    assert resumed["rows"] == result["rows"]
+    assert (out / "worstcase.csv").read_bytes() == table_csv
 
 
 @pytest.mark.parametrize(
@@ -328,7 +384,9 @@ def test_worst_case_tuning_writes_both_players(grid, tmp_path):
     scored before and after, untuned weights stay."""
     from test_tune import composed
 
-    from experiments import tune
+    from experiments import robust_tuning, tune
+    from experiments.tune_config import validate_tune
+    from jaxugv.gradients import Weights, weights_of
 
     cfg = composed(
         "worst_case=true", "iterations=2", "n_agents=2", "t_stop=0.5", "tune=[Q,R,P]",
@@ -337,12 +395,37 @@ def test_worst_case_tuning_writes_both_players(grid, tmp_path):
     )  # fmt: skip
     result = tune.run(cfg, tmp_path)
     wc_result = result["worst_case"]
-    for key in ("heldout_initial", "heldout_final", "train_initial", "train_final"):
-        assert math.isfinite(wc_result[key]), key
     history = wc_result["history"]
-    assert [h["iteration"] for h in history] == [0, 1, 2]
+    assert [h["iteration"] for h in history] == [0, 1, 2] and wc_result["rejected_iterations"] == []
     for h in history:
         assert h["defended_damage"] == pytest.approx(h["attack_damage"], rel=1e-10)
-    assert result["weights_final"]["gamma"] == pytest.approx(10.0)
-    assert result["weights_final"]["Q"] != pytest.approx(result["weights_initial"]["Q"])
-    assert (tmp_path / "tuning.json").exists()
+    # untuned weights: masked gradient, no Adam update
+    for key in ("gamma", "apf_intensity"):
+        assert result["weights_final"][key] == result["weights_initial"][key], key
+    assert json.loads((tmp_path / "tuning.json").read_text())["worst_case"] == wc_result
+
+    # recomputed with the grid's compiled ascent: the training attack of iteration 0 from seed
+    # worstcase.seed at the initial weights, the held-out attacks from seed + 1000 at the initial
+    # and the final weights (from tuning.json's natural units: rtol 1e-9)
+    study, opts = validate_tune(cfg)
+    batch, R = study_batch(study), ATTACK["restarts"]
+    lanes = worstcase.all_lanes(take_lanes(batch.params, np.zeros(R, int)), R)
+    shape = wc.profile_shape(opts.worst_case.attack, batch.problem)
+    ascend = worstcase.ascender(batch.problem, opts.worst_case.attack, 1)
+    attack = lambda weights, z: ascend(robust_tuning.with_weights_batch(lanes, weights), z)
+    w0 = weights_of(jax.tree.map(lambda a: jnp.asarray(a)[0], batch.params))
+    w_final = Weights(*(jnp.log(jnp.asarray(result["weights_final"][k])) for k in "QRP"),
+                      w0.inv_gamma, w0.apf_intensity)  # fmt: skip
+    seed = opts.worst_case.seed
+    train0 = attack(w0, wc.random_starts(seed, R, shape))
+    assert wc_result["train_initial"] == float(np.max(train0.damage))
+    heldout = lambda w: float(np.max(attack(w, wc.random_starts(seed + 1000, R, shape)).damage))
+    assert wc_result["heldout_initial"] == heldout(w0)
+    # (here both attacks end on the same profile: equal damages, so the value alone cannot tell
+    # the held-out seed from the training one; the recomputation names the seed it used)
+    assert wc_result["heldout_final"] == pytest.approx(heldout(w_final), rel=1e-9)
+    # the defence: the final weights lower the damage of the profiles the attack found at the
+    # initial ones (their own value: the ascent's first iterate, before any step)
+    at_final = attack(w_final, train0.z).history[:, 0]
+    assert np.max(at_final) < history[0]["defended_damage"], (at_final, history[0])
+    assert wc_result["heldout_final"] < wc_result["heldout_initial"], wc_result
