@@ -66,7 +66,8 @@ def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int
 def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 400) -> bool:
     """Whether the game Riccati equation escapes to infinity within ``horizon``."""
     flow = _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps)
-    return any(not np.linalg.det(X) > 0.0 for X, _ in flow)  # nan: the flow overflowed
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing flow: nan, an escape
+        return any(not np.linalg.det(X) > 0.0 for X, _ in flow)
 
 
 def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> np.ndarray:
