@@ -66,7 +66,7 @@ from experiments.build import (  # noqa: E402
     stack_params,
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
-from experiments.overrides import Keys  # noqa: E402
+from experiments.overrides import WORSTCASE_UNREAD, Keys  # noqa: E402
 from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
 from experiments.runtime import enable_compilation_cache, run_job  # noqa: E402
 from jaxugv import store  # noqa: E402
@@ -1196,7 +1196,7 @@ KEYS = Keys(
     "horizon.py",
     unread={
         **dict.fromkeys((*_HORIZON_KEYS, "master_ref", "w_bound"), _HORIZON_OWN),
-        "worstcase": "the worst-case search is experiments/worstcase.py",
+        **WORSTCASE_UNREAD,
     },
 )
 

@@ -23,7 +23,7 @@ from omegaconf import DictConfig  # noqa: E402
 
 from experiments import run as run_study  # noqa: E402
 from experiments.config import validate_montecarlo  # noqa: E402
-from experiments.overrides import Keys  # noqa: E402
+from experiments.overrides import WORSTCASE_UNREAD, Keys  # noqa: E402
 from experiments.runtime import run_job  # noqa: E402
 from jaxugv import DIVERGED, store  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
@@ -97,7 +97,7 @@ KEYS = Keys(
     "montecarlo.py",
     unread={
         "seed": "its seeds are seeds=n (0..n-1) or seed_list=[...]",
-        "worstcase": "the worst-case search is experiments/worstcase.py",
+        **WORSTCASE_UNREAD,
     },
     exclusive=(("seeds", "seed_list"),),
 )

@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 
 from jaxugv.axes import ConfigError
 
+#: The ``worstcase`` section of the shared config, which only the worst-case entry points read.
+WORSTCASE_UNREAD = {"worstcase": "the worst-case search is experiments/worstcase.py"}
+
 
 @dataclass(frozen=True)
 class Keys:

@@ -34,7 +34,7 @@ import jaxugv  # noqa: E402
 from experiments import diagnose  # noqa: E402
 from experiments.build import StudyBatch, point_coords, study_batch  # noqa: E402
 from experiments.config import ConfigError, validate, validate_options  # noqa: E402
-from experiments.overrides import Keys  # noqa: E402
+from experiments.overrides import WORSTCASE_UNREAD, Keys  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.runtime import enable_compilation_cache, export_dir, run_job  # noqa: E402
 from jaxugv import axes as ax  # noqa: E402
@@ -278,7 +278,7 @@ def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int
         log.info("animation: %s", path)
 
 
-KEYS = Keys("run.py", unread={"worstcase": "the worst-case search is experiments/worstcase.py"})
+KEYS = Keys("run.py", unread=WORSTCASE_UNREAD)
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")

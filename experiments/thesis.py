@@ -46,7 +46,7 @@ from experiments.build import (  # noqa: E402
     stack_params,
 )
 from experiments.config import ConfigError, Study, validate, validate_options  # noqa: E402
-from experiments.overrides import Keys  # noqa: E402
+from experiments.overrides import WORSTCASE_UNREAD, Keys  # noqa: E402
 from experiments.report import write_figures, write_report  # noqa: E402
 from experiments.results import write_csv  # noqa: E402
 from experiments.run import STUDIES, check_devices, run_study  # noqa: E402
@@ -331,7 +331,7 @@ KEYS = Keys(
     unread={
         **dict.fromkeys(("scenario", "gamma", "apf.radius", "apf.intensity"), _OWN_AXES),
         "master_ref": "the thesis job sets thesis.single_ref and thesis.robust_ref",
-        "worstcase": "the worst-case search is experiments/worstcase.py",
+        **WORSTCASE_UNREAD,
     },
 )
 
