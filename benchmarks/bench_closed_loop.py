@@ -231,7 +231,7 @@ def main():
     ap.add_argument(
         "--rtols",
         default="0",
-        help="relative tolerances to time (Problem(rtol=...), jaxugv.pmp.tolerance; 0: the "
+        help="relative tolerances to time (Problem(rtol=...), jaxugv.ocp.pmp.tolerance; 0: the "
         "absolute tol = 1e-10 only)",
     )
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")

@@ -7,7 +7,7 @@ Workloads, metrics only, ``t_stop`` 40 s (the thesis; ``--t-stop`` shortens it, 
 - ``grid``: the thesis grid of ``bench_grid.py`` (:data:`bench_grid.GRID`, built by
   ``bench_grid.grid_config``): 144 points = 864 agent rows, 72 distinct lanes x 6 agents computed;
 - ``mc``: the robust thesis problem over seeds, as ``experiments/run.py scenario=robust gamma=10
-  "seed=[0,...,99]"`` builds it (``experiments.config.validate``, ``experiments.build.
+  "seed=[0,...,99]"`` builds it (``jaxugv.studies.config.validate``, ``jaxugv.studies.build.
   study_batch``): 6 agents, gamma = 10, seeds ``0..--seeds-1``, APF off: 100 lanes x 6 agents.
 
 Each (workload, dtype) runs in a fresh worker process, because x64 must be decided before JAX
@@ -169,7 +169,7 @@ def worker(args) -> None:
     import jax
     import numpy as np
 
-    from jaxugv.metrics import metric_names
+    from jaxugv.sim.metrics import metric_names
 
     if jax.config.jax_enable_x64 != (args.dtype == "float64"):
         raise RuntimeError(f"{args.dtype} run with jax_enable_x64={jax.config.jax_enable_x64}")

@@ -1,6 +1,7 @@
 """Cost of one closed-loop gradient against its forward pass (issue 5 item 5).
 
-Workload: the tuning objective of :mod:`jaxugv.gradients` (tracking + consumption + safety) of a
+Workload: the tuning objective of :mod:`jaxugv.analysis.gradients` (tracking + consumption +
+safety) of a
 6-agent robust formation (gamma = 10, thesis weights, master to (10, 0, pi/6)) over 16
 disturbance seeds (0..15), 40 s = 4000 samples. ``forward`` = :func:`batch_objective` (the
 differentiable closed loop, value only), ``gradient`` = :func:`batch_objective_and_grad`
@@ -34,9 +35,9 @@ def worker(mode: str, t_stop: float, seeds: int, agents: int, repeats: int) -> d
     import numpy as np
     from tests_support import base_config
 
-    from experiments.build import study_batch
-    from experiments.config import validate
-    from jaxugv import gradients as G
+    from jaxugv.analysis import gradients as G
+    from jaxugv.studies.build import study_batch
+    from jaxugv.studies.config import validate
 
     cfg = base_config(
         scenario="robust", gamma=10.0, seed=list(range(seeds)), n_agents=agents, t_stop=t_stop
@@ -52,7 +53,7 @@ def worker(mode: str, t_stop: float, seeds: int, agents: int, repeats: int) -> d
         fn = jax.jit(lambda w: G.batch_objective_and_grad(problem, w, params, objective))
         args = (weights,)
     else:  # the plain (non-differentiable) metrics-only closed loop
-        from jaxugv.study import compiled_batch
+        from jaxugv.runtime.chunks import compiled_batch
 
         shared = tuple(isinstance(f, int | float) for f in params)
         fn = compiled_batch(problem, shared, 1)

@@ -17,7 +17,7 @@ the grid (the rows a user gets), ``computed`` the distinct ones. Baselines in th
 
 Per UGV-step ratios compare the grid's us/UGV-step (computed lanes) with the baselines'.
 ``--layouts default,lanes_last`` runs every device count with each residual layout
-(``solver.lanes_last``, :mod:`jaxugv.lanes`), one after the other.
+(``solver.lanes_last``, :mod:`jaxugv.ocp.lanes`), one after the other.
 
 Usage:  python benchmarks/bench_grid.py [--devices 1,2] [--t-stop 40] [--out grid.json]
         python benchmarks/bench_grid.py --devices 2 --layouts default,lanes_last --no-baselines
@@ -54,8 +54,8 @@ def grid_config(t_stop: float) -> dict:
 
 def build_batch(cfg: dict):
     """The entry points' config-to-batch builder: ``study_batch(validate(cfg))``."""
-    from experiments.build import study_batch
-    from experiments.config import validate
+    from jaxugv.studies.build import study_batch
+    from jaxugv.studies.config import validate
 
     return study_batch(validate(cfg))
 

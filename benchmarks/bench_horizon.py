@@ -44,11 +44,11 @@ CasADi's). So theta is checked to 0.1 rad only, and the size of that oscillation
 A diverged JAX row is reported, not compared.
 
 Cost split (on by default; --no-split skips it, --split-only runs only it): one Newton step of
-``jaxugv.multishoot.solve_multiple_shooting`` at Tp = 1, M = each of --split-segments (default
+``jaxugv.ocp.multishoot.solve_multiple_shooting`` at Tp = 1, M = each of --split-segments (default
 10: 57 unknowns; 20: 117), at the thesis first sample (the iterate of a 10-stage continuation
 solve), in its pieces: the Jacobian (``segment_flows``: the vmapped jacfwd over segments, plus
 the dense assembly and the residual), the linear solve of ``[A | -G, e_lam]`` (1 + nx right-hand
-sides, as the solver does) by ``jnp.linalg.solve`` (LAPACK) and by ``jaxugv.linalg.eliminate``
+sides, as the solver does) by ``jnp.linalg.solve`` (LAPACK) and by ``jaxugv.ocp.linalg.eliminate``
 (pure XLA), and one line-search trial (``_full_residual``: a plain integration). Each piece is
 compiled alone, vmapped over B lanes, repeated K times inside one ``lax.fori_loop`` (each
 repetition depends on the last, so nothing is hoisted) and timed best of --repeats; us per call
@@ -70,9 +70,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
-from jaxugv import linalg
-from jaxugv import multishoot as ms
-from jaxugv.dynamics import THESIS
+from jaxugv.models.dynamics import THESIS
+from jaxugv.ocp import linalg
+from jaxugv.ocp import multishoot as ms
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_closed_loop as bc  # noqa: E402

@@ -10,9 +10,10 @@ the followers start on their slots (so the formation
 moves as a whole and the APF acts between neighbours 1.5 apart), APF intensity 10, radius 2,
 ``prediction`` placement, ``radius`` topology (link radius 10), metrics-only. Rows:
 
-- all pairs (``N <= 2000``) on 2 devices: :func:`jaxugv.study.device_plan` keeps a lone
+- all pairs (``N <= 2000``) on 2 devices: :func:`jaxugv.runtime.chunks.device_plan` keeps a lone
   all-pairs lane on one CPU device;
-- neighbour lists (``max_neighbors = k``, a cell list, :mod:`jaxugv.neighbors`) on one device
+- neighbour lists (``max_neighbors = k``, a cell list, :mod:`jaxugv.formation.neighbors`) on one
+  device
   (the baseline) and on two, where ``device_plan`` splits the agents over them
   (``agent_shards`` in the row): speed-up, CPU use, largest difference of the metrics; peak
   resident memory against the all-pairs memory bound.
@@ -46,9 +47,9 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle") ->
     import numpy as np
 
     import jaxugv
-    from jaxugv import memory
-    from jaxugv.formation import formation_references
-    from jaxugv.study import device_plan
+    from jaxugv.formation.shapes import formation_references
+    from jaxugv.runtime import memory
+    from jaxugv.runtime.chunks import device_plan
 
     model = jaxugv.get_model(model_name)
     problem = jaxugv.Problem(
@@ -131,7 +132,9 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--k", type=int, default=8)
     parser.add_argument("--sizes", default="1000,10000")
-    parser.add_argument("--model", default="unicycle", help="a registered model (jaxugv.model)")
+    parser.add_argument(
+        "--model", default="unicycle", help="a registered model (jaxugv.models.model)"
+    )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     import numpy as np

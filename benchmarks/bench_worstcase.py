@@ -4,11 +4,12 @@ Workload: the thesis formation (6 agents, master to (10, 0, pi/6)), ``--scenario
 robust, gamma 10), ``--t-stop`` seconds (default 10: 1001 samples), ``--pairs`` (point,
 restart) lanes batched by vmap on one device, K = 10 intervals.
 
-- ``forward``: :func:`jaxugv.worstcase.evaluate` of the lanes (the plain closed loop with a
+- ``forward``: :func:`jaxugv.analysis.worstcase.evaluate` of the lanes (the plain closed loop with a
   ``sequence`` disturbance folded into the damage, what every comparison of the study runs);
 - ``metrics``: the plain metrics-only closed loop of the study (:func:`jaxugv.run_chunked`'s
   compiled chunk), for reference;
-- ``ascent``: :func:`jaxugv.worstcase.ascend` with ``--iterations`` steps (value and gradient
+- ``ascent``: :func:`jaxugv.analysis.worstcase.ascend` with ``--iterations`` steps (value and
+  gradient
   through the implicit costate and the checkpointed scan, the Adam step, the projection), per
   iteration.
 
@@ -59,10 +60,10 @@ def main(argv=None) -> dict:
     import numpy as np
     from tests_support import base_config
 
-    from experiments.build import study_batch
-    from experiments.config import validate
-    from jaxugv import worstcase as wc
-    from jaxugv.study import compiled_batch, take_lanes
+    from jaxugv.analysis import worstcase as wc
+    from jaxugv.runtime.chunks import compiled_batch, take_lanes
+    from jaxugv.studies.build import study_batch
+    from jaxugv.studies.config import validate
 
     cfg = base_config(
         scenario=args.scenario, gamma=args.gamma, n_agents=args.agents, t_stop=args.t_stop

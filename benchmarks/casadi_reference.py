@@ -5,7 +5,8 @@ Pontryagin costate-shooting NMPC of ``jaxugv`` (issue 4, item 8) and as a loose 
 
 Problem (thesis parameters, one UGV, plain NMPC): state s = (x, v, theta), control u = (F, omega),
     xdot = v,   vdot = F cos(theta) + w1,   thetadot = omega + w2
-(``jaxugv.dynamics.ugv`` with d = 0). The controller predicts with w = 0; only the plant gets the
+(``jaxugv.models.dynamics.ugv`` with d = 0). The controller predicts with w = 0; only the plant
+gets the
 true constant w. At each sample t_k, over [t_k, t_k + Tp],
     min  int (s-r)'Q(s-r) + u'Ru dt + (s(T)-r)'P(s(T)-r)   s.t.  |u_i| <= u_max,
 Q = diag(1e4, 500, 200), R = diag(15, 15), P = diag(30, 50, 50), u_max = 20, Tp = 0.1,

@@ -2,7 +2,7 @@
 
 Shape letters (in docstrings): ``B`` study points (batch), ``N`` agents, ``T`` logged samples
 (``n_steps + 1``), ``H`` horizon steps; ``nx``, ``nu``, ``nw`` the state, control and
-disturbance dimensions of the model (:class:`jaxugv.model.Model`; the thesis UGV: ``nx = 3``
+disturbance dimensions of the model (:class:`jaxugv.models.model.Model`; the thesis UGV: ``nx = 3``
 ``(x, v, theta)``, ``nu = 2`` ``(F, omega)``, ``nw = 2``). Symbols: ``s`` state, ``u``
 control, ``w`` disturbance, ``lam`` costate, ``r`` reference, ``d`` exogenous additive model
 term (e.g. the APF push).

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import jaxugv
-from jaxugv import pmp
+from jaxugv.ocp import pmp
 
 #: Thesis weights and horizon (SPEC §2).
 THESIS_Q = (10000.0, 500.0, 200.0)
@@ -96,7 +96,7 @@ _D0 = jnp.zeros(3)
 @functools.cache
 def newton_fn(horizon_steps: int, lapack: bool = True):
     """``jit((s0, r, lam_guess, cp) -> ShootingSolution)``, Newton path (``lapack``: its linear
-    algebra, see :func:`jaxugv.pmp.solve_shooting`)."""
+    algebra, see :func:`jaxugv.ocp.pmp.solve_shooting`)."""
     return jax.jit(
         lambda s0, r, lam, cp: pmp.solve_shooting(
             s0, r, lam, _D0, cp, horizon_steps=horizon_steps, lapack=lapack
@@ -116,7 +116,7 @@ def broyden_fn(horizon_steps: int):
 
 @functools.cache
 def residual_fn(horizon_steps: int):
-    """``jit((lam0, s0, r, cp) -> F(lam0) [3])`` (:func:`jaxugv.pmp.shooting_residual`)."""
+    """``jit((lam0, s0, r, cp) -> F(lam0) [3])`` (:func:`jaxugv.ocp.pmp.shooting_residual`)."""
     return jax.jit(
         lambda lam, s0, r, cp: pmp.shooting_residual(
             lam, s0, r, _D0, cp, horizon_steps=horizon_steps
@@ -242,7 +242,7 @@ def numpy_reference():
 
 
 # ---------------------------------------------------------------- critical gamma (SPEC §3, §11)
-# Written from SPEC §1 and §3 alone (numpy / scipy; nothing from jaxugv.robust or .dynamics).
+# Written from SPEC §1 and §3 alone (numpy / scipy; nothing from jaxugv.ocp.robust or .dynamics).
 # The game J - gamma ∫ |w|^2 dt (gamma, not gamma^2, weighs |w|^2) of a linearised channel
 # edot = A e + B u + D w has the value e' S e with, in reversed time tau = Tp - t,
 #     dS/dtau = Q + A'S + SA - S (B R^-1 B' - D D' / gamma) S,      S(tau = 0) = P.

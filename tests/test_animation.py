@@ -1,11 +1,12 @@
-"""jaxugv.animation: GIF frame count, moving content, NaN tolerance, input checks, atomic write."""
+"""jaxugv.viz.animation: GIF frame count, moving content, NaN tolerance, input checks, atomic
+write."""
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from PIL import Image
 
-from jaxugv.animation import animate_formation, frame_indices
+from jaxugv.viz.animation import animate_formation, frame_indices
 
 DT = 0.05
 

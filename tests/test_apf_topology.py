@@ -8,8 +8,8 @@ import pytest
 from scenarios import scenario, simulate
 
 import jaxugv
-from jaxugv.apf import ApfParams, repulsive_forces, repulsive_potential
-from jaxugv.topology import radius_adjacency, star_adjacency
+from jaxugv.formation.apf import ApfParams, repulsive_forces, repulsive_potential
+from jaxugv.formation.topology import radius_adjacency, star_adjacency
 
 APF = ApfParams(radius=jnp.array(2.0), intensity=jnp.array(10.0))
 
@@ -97,9 +97,9 @@ def test_larger_intensity_keeps_agents_further_apart(placement):
 def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     # thesis 3.3: the x component of the APF force at t_k enters the x equation of the model
     # inside the BVP; check the first solve of the closed loop against a hand-made solve.
-    from jaxugv.dynamics import planar_position
-    from jaxugv.formation import formation_references
-    from jaxugv.rollout import controller_params
+    from jaxugv.formation.shapes import formation_references
+    from jaxugv.models.dynamics import planar_position
+    from jaxugv.sim.rollout import controller_params
 
     problem = jaxugv.Problem(n_agents=2, n_steps=1, apf_placement="prediction", method="newton")
     params = scenario(2)._replace(

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from tests_support import base_config
 
-from experiments.build import study_batch
-from experiments.config import ConfigError, validate
-from experiments.results import read_csv
-from experiments.run import run
-from jaxugv import axes as ax
-from jaxugv import study as study_module
+from jaxugv.results import axes as ax
+from jaxugv.results.tables import read_csv
+from jaxugv.runtime import chunks as study_module
+from jaxugv.studies.build import study_batch
+from jaxugv.studies.config import ConfigError, validate
+from jaxugv.studies.run import run
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 SWEEP = {  # every axis but the SPEC §9 ones and disturbance.tau, two values each
@@ -129,7 +129,7 @@ def test_link_radius_applies_only_to_the_radius_topology_and_points_are_checked(
     assert len(study_batch(star).first) == 1  # star links: the radius changes nothing
     radius = validate(_cfg(topology_radius=[2.0, 5.0, 10.0]))
     assert len(study_batch(radius).first) == 3
-    from experiments.build import make_point, point_params
+    from jaxugv.studies.build import make_point, point_params
 
     single = validate(_cfg(topology="star"))  # make_point fills the study's single values
     with pytest.raises(ConfigError, match="'gamma' = -2"):

@@ -38,8 +38,8 @@ from helpers import BENCHMARKS
 from scenarios import scenario, simulate
 
 import jaxugv
-from jaxugv.pmp import predict, saddle_point, solve_shooting
-from jaxugv.rollout import controller_params
+from jaxugv.ocp.pmp import predict, saddle_point, solve_shooting
+from jaxugv.sim.rollout import controller_params
 
 sys.path.insert(0, str(BENCHMARKS))
 import casadi_reference  # noqa: E402  (imports without casadi; its functions then raise)

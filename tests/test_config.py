@@ -7,7 +7,7 @@ from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from experiments.config import ConfigError, validate
+from jaxugv.studies.config import ConfigError, validate
 
 
 def composed(*overrides: str) -> dict:
@@ -122,7 +122,7 @@ def test_models_supply_their_defaults_and_lengths():
 
 
 def test_every_axis_of_the_registry_can_be_swept():
-    from jaxugv.axes import AXES
+    from jaxugv.results.axes import AXES
 
     overrides = {
         "scenario": "[ideal,robust]",

@@ -23,7 +23,7 @@ from helpers import (
 )
 
 import jaxugv
-from jaxugv.robust import critical_gamma, model_critical_gammas
+from jaxugv.ocp.robust import critical_gamma, model_critical_gammas
 
 TOL = 1e-10  # relative: the reference's certified bracket (its error: < 4e-12, measured)
 

@@ -17,10 +17,11 @@ from scenarios import ROBUST_REF, scenario, stack
 from tests_support import base_config
 
 import jaxugv
-from experiments import run
-from experiments.runtime import EXPORTED, export_dir
-from jaxugv import exported, study
-from jaxugv.study import run_chunked
+from jaxugv.runtime import chunks as study
+from jaxugv.runtime import exported
+from jaxugv.runtime.chunks import run_chunked
+from jaxugv.runtime.host import EXPORTED, export_dir
+from jaxugv.studies import run
 
 # The smallest closed loop that still solves the min-max game (lane 0) and plain NMPC (lane 1):
 # one agent, three samples, a short Newton (about 2.5 s to compile, 1.3 s to trace).
@@ -109,7 +110,7 @@ def test_d_corrupt_entry_falls_back_and_is_overwritten(tmp_path, caplog):
     _, path, _ = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
     whole = path.read_bytes()
     path.write_bytes(whole[:-100] + bytes(100))  # damaged payload: the checksum fails
-    with caplog.at_level(logging.WARNING, logger="jaxugv.exported"):
+    with caplog.at_level(logging.WARNING, logger="jaxugv.runtime.exported"):
         _, again, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
     assert not hit and again == path and "corrupt" in caplog.text
     assert path.read_bytes() == whole  # rewritten whole
@@ -127,7 +128,7 @@ def test_unexportable_function_or_static_runs_traced(tmp_path, caplog):
     callback = jax.jit(lambda x: jax.pure_callback(host, jax.typeof(x), x) + 1.0)
     double = jax.jit(lambda x: 2.0 * x)
     x = np.arange(3.0)
-    with caplog.at_level(logging.WARNING, logger="jaxugv.exported"):
+    with caplog.at_level(logging.WARNING, logger="jaxugv.runtime.exported"):
         out = exported.cached_export(callback, {"f": "callback"}, tmp_path)(x)
         np.testing.assert_array_equal(out, 2.0 * x + 1.0)  # exact: one multiply, one add
         assert "not exported" in caplog.text
@@ -140,7 +141,7 @@ def test_unexportable_function_or_static_runs_traced(tmp_path, caplog):
 
 def test_describe_is_by_value():
     text = exported.describe(PROBLEM)
-    assert "0x" not in text and "jaxugv.dynamics.ugv" in text  # functions by name
+    assert "0x" not in text and "jaxugv.models.dynamics.ugv" in text  # functions by name
     assert text == exported.describe(jaxugv.Problem(**PROBLEM._asdict()))
     assert text != exported.describe(PROBLEM._replace(tol=1e-9))
     with pytest.raises(exported.Unkeyable):
@@ -166,7 +167,7 @@ SHARDED = r"""
 import json, sys
 sys.path[:0] = [{root!r}, {tests!r}]
 import numpy as np
-from jaxugv.study import run_chunked
+from jaxugv.runtime.chunks import run_chunked
 from test_exported import PARAMS, PROBLEM
 m, _ = run_chunked(PROBLEM, PARAMS, devices=2, export_dir={directory!r})
 print(json.dumps({{k: np.asarray(v, float).tolist() for k, v in m.items()}}))
@@ -212,7 +213,7 @@ def test_entry_points_pass_the_folder_beside_the_compile_cache(monkeypatch, tmp_
 
 
 def test_locations_without_tracebacks_change_no_bit(plain):
-    """The entry points' MLIR locations without Python tracebacks (``experiments/runtime.py``)
+    """The entry points' MLIR locations without Python tracebacks (:func:`jaxugv.runtime.host.lean_locations`)
     shrink the program's metadata only: the results are bitwise those of JAX's default."""
     chunk = study.compiled_batch.__wrapped__(PROBLEM, (False,) * len(PARAMS), 1)
     before = jax.config.jax_traceback_in_locations_limit
@@ -231,14 +232,18 @@ def test_locations_without_tracebacks_change_no_bit(plain):
         np.testing.assert_array_equal(outs[1][key][:2], plain[key], err_msg=key)
 
 
-def test_runtime_keeps_a_locations_limit_set_in_the_environment(monkeypatch):
-    import importlib
+def test_lean_locations_keeps_a_limit_set_in_the_environment(monkeypatch):
+    """:func:`jaxugv.runtime.host.lean_locations`: 0 by default, the environment's value wins."""
+    from jaxugv.runtime import host
 
-    from experiments import runtime
-
-    monkeypatch.setenv("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "7")
-    importlib.reload(runtime)
-    assert os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"] == "7"
-    monkeypatch.delenv("JAX_TRACEBACK_IN_LOCATIONS_LIMIT")
-    importlib.reload(runtime)
-    assert os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"] == "0"
+    before = jax.config.jax_traceback_in_locations_limit
+    try:
+        jax.config.update("jax_traceback_in_locations_limit", 7)
+        monkeypatch.setenv(host.LOCATIONS_ENV, "7")
+        host.lean_locations()
+        assert jax.config.jax_traceback_in_locations_limit == 7
+        monkeypatch.delenv(host.LOCATIONS_ENV)
+        host.lean_locations()
+        assert jax.config.jax_traceback_in_locations_limit == 0
+    finally:
+        jax.config.update("jax_traceback_in_locations_limit", before)

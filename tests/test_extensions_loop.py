@@ -11,9 +11,9 @@ from scenarios import ROBUST_REF, scenario, simulate, stack
 from test_metrics import _trajectory
 
 import jaxugv
-from jaxugv import metrics
-from jaxugv.disturbance import constant_draw
-from jaxugv.unicycle import UNICYCLE
+from jaxugv.models.unicycle import UNICYCLE
+from jaxugv.sim import metrics
+from jaxugv.sim.disturbance import constant_draw
 
 
 def test_per_agent_disturbance_gives_each_agent_its_own_analytic_offset():

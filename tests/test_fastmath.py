@@ -1,4 +1,4 @@
-"""jaxugv.fastmath: polynomial float64 sin / cos against numpy (libm) and their derivatives."""
+"""jaxugv.ocp.fastmath: polynomial float64 sin / cos against numpy (libm) and their derivatives."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxugv  # noqa: F401  (enables float64)
-from jaxugv import fastmath
+from jaxugv.ocp import fastmath
 
 _sin = jax.jit(fastmath.sin)
 _cos = jax.jit(fastmath.cos)

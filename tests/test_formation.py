@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxugv.dynamics import THESIS
-from jaxugv.formation import SHAPES, formation_references, slot_offsets, slot_positions
-from jaxugv.unicycle import UNICYCLE
+from jaxugv.formation.shapes import SHAPES, formation_references, slot_offsets, slot_positions
+from jaxugv.models.dynamics import THESIS
+from jaxugv.models.unicycle import UNICYCLE
 
 
 def _expected_offsets(shape: str, n: int) -> np.ndarray:

@@ -2,8 +2,8 @@
 with the key in a one-line message (issue 21).
 
 Each case goes the way of a command line: hydra composes the entry point's config with the
-overrides, :func:`experiments.overrides.check` reads the overrides against the config composed
-without them (what :func:`experiments.runtime.run_job` does), then the entry point's ``run``
+overrides, :func:`jaxugv.studies.overrides.check` reads the overrides against the config composed
+without them (what :func:`jaxugv.runtime.host.run_job` does), then the entry point's ``run``
 validates the rest. XLA's compile entry point is patched to raise (``no_compile``, conftest), so
 a case that reached a compile fails the test instead of passing it.
 """
@@ -18,8 +18,8 @@ from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from experiments import horizon, montecarlo, overrides, run, thesis, tune, worstcase
-from experiments.config import ConfigError
+from jaxugv.studies import horizon, montecarlo, overrides, run, thesis, tune, worstcase
+from jaxugv.studies.config import ConfigError
 
 ENTRIES = {  # script: (config name, module, its run function)
     "run.py": ("config", run, run.run),
@@ -100,7 +100,7 @@ def test_the_command_line_reports_one_line_and_no_traceback(tmp_path):
 
 
 def test_single_shooting_at_a_long_horizon_is_warned_before_compiling(no_compile, caplog):
-    from experiments.config import SINGLE_SHOOTING_MAX_TP, validate
+    from jaxugv.studies.config import SINGLE_SHOOTING_MAX_TP, validate
 
     validate(composed("config", ["Tp=[0.1,0.4]", "t_stop=0.5"]))
     assert "solver.segments" not in caplog.text

@@ -24,8 +24,8 @@ from jax.flatten_util import ravel_pytree
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
-from jaxugv import gradients as G
-from jaxugv.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
+from jaxugv.analysis import gradients as G
+from jaxugv.ocp.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
 
 APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
 PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf_placement="prediction")

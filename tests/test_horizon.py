@@ -20,9 +20,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import jaxugv
-from experiments.config import ConfigError
-from experiments.horizon import PLAYERS, discretise, grids, run_horizon, theta_offset
-from experiments.results import read_csv
+from jaxugv.results.tables import read_csv
+from jaxugv.studies.config import ConfigError
+from jaxugv.studies.horizon import PLAYERS, discretise, grids, run_horizon, theta_offset
 
 TPS = (0.1, 0.2)
 GAMMAS = (6.0, 10.0)  # at Tp = 0.1 the unbounded game diverges at 6 and survives at 10
@@ -68,7 +68,7 @@ def test_discretisation_keeps_5ms_steps_and_segments_of_at_most_0p1s():
 
 def test_analytic_theta_offset_is_an_independent_riccati_integration():
     # SPEC §8, §11: err_theta = -R22 w2 / S(0), -Sdot = Q33 - S^2 / R22, S(Tp) = P33; scipy's
-    # DOP853 at 1e-12 against jaxugv.robust's RK4 flow (2000 steps): agreement to ~1e-10
+    # DOP853 at 1e-12 against jaxugv.ocp.robust's RK4 flow (2000 steps): agreement to ~1e-10
     Q, R, P = (10000.0, 500.0, 200.0), (15.0, 15.0), (30.0, 50.0, 50.0)
     w2 = float(jaxugv.thesis_disturbance(42)[1])
     for tp in (0.1, 0.5, 1.0, 2.0):

@@ -1,4 +1,4 @@
-"""Lanes-last batching (:mod:`jaxugv.lanes`): the same values as ``vmap`` of the per-lane code.
+"""Lanes-last batching (:mod:`jaxugv.ocp.lanes`): the same values as ``vmap`` of the per-lane code.
 
 Expected values come from plain ``jax.vmap`` of the per-lane functions (the layout jaxugv used
 before), never from the lanes-last code itself.
@@ -14,9 +14,9 @@ import pytest
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
-from jaxugv import pmp
-from jaxugv.lanes import lanes_last
-from jaxugv.model import get_model, model_names
+from jaxugv.models.model import get_model, model_names
+from jaxugv.ocp import pmp
+from jaxugv.ocp.lanes import lanes_last
 
 BUILT_IN = [name for name in model_names() if get_model(name).lanes_last]
 

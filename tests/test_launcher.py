@@ -6,7 +6,7 @@ import sys
 
 from conftest import ROOT
 
-from experiments.results import read_csv
+from jaxugv.results.tables import read_csv
 
 
 def test_submitit_local_two_job_sweep_and_merge(tmp_path):
@@ -42,7 +42,7 @@ def test_submitit_local_two_job_sweep_and_merge(tmp_path):
 
     merged = tmp_path / "merged"
     proc = subprocess.run(
-        [sys.executable, "-m", "jaxugv.store", "merge", str(merged), *map(str, jobs)],
+        [sys.executable, "-m", "jaxugv.results.store", "merge", str(merged), *map(str, jobs)],
         cwd=tmp_path,
         env=env,
         capture_output=True,

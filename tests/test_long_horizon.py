@@ -2,7 +2,7 @@
 against M, the Riccati offsets, the critical gamma of the game, gradients, bad input.
 
 Expected values come from single shooting (same discretisation), from scipy's Riccati
-integration (``riccati_S0``), from the linearised critical gamma (``jaxugv.robust``, a separate
+integration (``riccati_S0``), from the linearised critical gamma (``jaxugv.ocp.robust``, a separate
 numpy Riccati analysis) and from central differences, never from multiple shooting itself.
 Compiled shapes: three closed loops (Tp = 0.1 with M = 1 / 4, Tp = 1 with M = 10 / 20 as one
 batch each) and one gradient, shared by the tests through module-level caches.
@@ -21,8 +21,8 @@ from scenarios import scenario, stack
 
 import jaxugv
 from jaxugv import FAILURE_NAMES
-from jaxugv import gradients as G
-from jaxugv.robust import model_critical_gammas
+from jaxugv.analysis import gradients as G
+from jaxugv.ocp.robust import model_critical_gammas
 
 STEADY_REF = (5.5, 0.0, np.pi / 6)  # reached from (5, 0, 0) without saturating (SPEC §11)
 W = (0.08, -0.1)  # nominal constant disturbance

@@ -1,4 +1,5 @@
-"""Memory estimate before compiling (jaxugv.memory, issue 12): a lower bound that refuses a study
+"""Memory estimate before compiling (jaxugv.runtime.memory, issue 12): a lower bound that refuses a
+study
 whose chunk cannot fit, with the keys that size it, and lets ordinary studies through."""
 
 import math
@@ -7,10 +8,10 @@ import pytest
 from tests_support import base_config
 
 import jaxugv
-from experiments import run
-from experiments.build import make_problem
-from experiments.config import ConfigError, validate
-from jaxugv import memory
+from jaxugv.runtime import memory
+from jaxugv.studies import run
+from jaxugv.studies.build import make_problem
+from jaxugv.studies.config import ConfigError, validate
 
 
 def test_pairwise_bound_matches_xla_allocation_for_100000_agents():

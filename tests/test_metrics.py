@@ -5,7 +5,7 @@ import numpy as np
 from scenarios import scenario
 
 import jaxugv
-from jaxugv import metrics
+from jaxugv.sim import metrics
 
 
 def _trajectory(s, u):

@@ -16,11 +16,11 @@ from scipy.optimize import minimize
 from tests_support import base_config
 
 import jaxugv
-from experiments.results import read_csv
-from experiments.run import run
-from jaxugv import pmp
-from jaxugv.model import PLUGIN_GROUP, Model, get_model, model_names, register
-from jaxugv.unicycle import UNICYCLE
+from jaxugv.models.model import PLUGIN_GROUP, Model, get_model, model_names, register
+from jaxugv.models.unicycle import UNICYCLE
+from jaxugv.ocp import pmp
+from jaxugv.results.tables import read_csv
+from jaxugv.studies.run import run
 
 
 def _controller(model: Model, **overrides) -> jaxugv.ControllerParams:
@@ -128,7 +128,7 @@ def test_unicycle_pmp_matches_a_direct_optimisation():
 
 
 def test_unicycle_formation_tracks_slots_with_the_masters_heading():
-    from jaxugv.formation import formation_references
+    from jaxugv.formation.shapes import formation_references
 
     s = jnp.array([[2.0, 1.0, 0.5, 0.3], [0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0]])
     ref = formation_references(s, jnp.array([10.0, 5.0, 0.0, 0.0]), 3.0, UNICYCLE)
@@ -224,7 +224,7 @@ def test_a_users_model_is_a_plugin_loaded_only_when_selected(tmp_path, monkeypat
     _plugin_package(
         tmp_path,
         "import dataclasses\n"
-        "from jaxugv.unicycle import UNICYCLE\n"
+        "from jaxugv.models.unicycle import UNICYCLE\n"
         "LOADED = True\n"
         "MODEL = dataclasses.replace(UNICYCLE, name='my_vehicle')\n"
         "def other():\n"
@@ -234,7 +234,7 @@ def test_a_users_model_is_a_plugin_loaded_only_when_selected(tmp_path, monkeypat
     )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.delitem(sys.modules, "my_vehicle", raising=False)
-    from experiments.config import ConfigError, validate
+    from jaxugv.studies.config import ConfigError, validate
 
     assert {"my_vehicle", "my_other", "broken"} <= set(model_names())
     assert "my_vehicle" not in sys.modules  # listed, not imported
@@ -246,7 +246,7 @@ def test_a_users_model_is_a_plugin_loaded_only_when_selected(tmp_path, monkeypat
     with pytest.raises(ConfigError, match="'model' = 'broken'.*no_such_module"):
         validate(base_config(model="broken"))
     # hydra's model group offers every plugin, as conf/model/<name>.yaml does the built-ins
-    from experiments.config import register_model_configs
+    from jaxugv.studies.config import register_model_configs
 
     register_model_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
@@ -255,7 +255,7 @@ def test_a_users_model_is_a_plugin_loaded_only_when_selected(tmp_path, monkeypat
 
 def test_no_module_is_imported_because_the_config_names_it(monkeypatch):
     monkeypatch.delitem(sys.modules, "this", raising=False)
-    from experiments.config import ConfigError, validate
+    from jaxugv.studies.config import ConfigError, validate
 
     with pytest.raises(ConfigError, match="'model_module' = 'this': removed.*jaxugv.models"):
         validate(base_config(model_module="this"))

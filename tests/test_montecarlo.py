@@ -8,11 +8,11 @@ import scipy.stats
 from tests_support import base_config
 
 import jaxugv
-from experiments import montecarlo
-from experiments.results import read_csv
-from jaxugv import store
-from jaxugv.montecarlo import STAT_METRICS, group_points, statistics_table
-from jaxugv.store import StudyResults
+from jaxugv.analysis.montecarlo import STAT_METRICS, group_points, statistics_table
+from jaxugv.results import store
+from jaxugv.results.store import StudyResults
+from jaxugv.results.tables import read_csv
+from jaxugv.studies import montecarlo
 
 S = 8  # seeds per group
 

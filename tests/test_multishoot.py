@@ -1,6 +1,8 @@
-"""Multiple shooting (jaxugv.multishoot, SPEC §11) against single shooting and a Riccati solution.
+"""Multiple shooting (jaxugv.ocp.multishoot, SPEC §11) against single shooting and a Riccati
+solution.
 
-Reference values come from :func:`jaxugv.pmp.solve_shooting` / :func:`jaxugv.pmp.predict` (the
+Reference values come from :func:`jaxugv.ocp.pmp.solve_shooting` / :func:`jaxugv.ocp.pmp.predict`
+(the
 same discretisation: identical RK4 steps, so agreement is to rounding, not to discretisation
 error) and from scipy's Riccati integration (``riccati_S0``), never from multishoot itself.
 """
@@ -17,9 +19,9 @@ import numpy as np
 import pytest
 
 import jaxugv
-from jaxugv import multishoot as ms
-from jaxugv import pmp
-from jaxugv.dynamics import THESIS, rk4_step
+from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.ocp import multishoot as ms
+from jaxugv.ocp import pmp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import (  # noqa: E402

@@ -1,4 +1,5 @@
-"""Neighbour-limited geometry (jaxugv.neighbors, issue 12): the cell list finds exactly the agents
+"""Neighbour-limited geometry (jaxugv.formation.neighbors, issue 12): the cell list finds exactly
+the agents
 within its radius (brute force in numpy is the reference), counts a full cell instead of hiding
 it, the topologies on candidate lists are the dense graphs, the k-nearest APF force is the sum
 over the k nearest linked agents, and with k >= N - 1 the closed loop is the dense one."""
@@ -9,11 +10,11 @@ import pytest
 from scenarios import scenario
 
 import jaxugv
-from jaxugv import memory
-from jaxugv import neighbors as nb
-from jaxugv.apf import ApfParams, neighbor_forces, repulsive_forces
-from jaxugv.rollout import ScenarioParams, geometry, simulate
-from jaxugv.topology import radius_adjacency, radius_links, star_adjacency, star_links
+from jaxugv.formation import neighbors as nb
+from jaxugv.formation.apf import ApfParams, neighbor_forces, repulsive_forces
+from jaxugv.formation.topology import radius_adjacency, radius_links, star_adjacency, star_links
+from jaxugv.runtime import memory
+from jaxugv.sim.rollout import ScenarioParams, geometry, simulate
 
 
 def _cloud(n: int, spread: float, seed: int = 0) -> np.ndarray:
@@ -161,8 +162,8 @@ def test_memory_of_10000_agents_with_neighbour_lists_is_below_4_gib():
 def test_config_keys_reach_the_problem():
     from tests_support import base_config
 
-    from experiments.build import make_problem
-    from experiments.config import validate
+    from jaxugv.studies.build import make_problem
+    from jaxugv.studies.config import validate
 
     cfg = base_config(topology_max_neighbors=8, topology_cell_capacity=24, safety_radius=0.7)
     problem = make_problem(validate(cfg))

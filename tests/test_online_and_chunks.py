@@ -7,7 +7,7 @@ import pytest
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
-from jaxugv.study import run_chunked
+from jaxugv.runtime.chunks import run_chunked
 
 W = jaxugv.thesis_disturbance(42)
 PROBLEM = jaxugv.Problem(n_agents=3, n_steps=250, apf_placement="prediction")

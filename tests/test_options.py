@@ -5,9 +5,9 @@ import jax
 import pytest
 from tests_support import base_config
 
-from experiments import montecarlo
-from experiments.config import ConfigError, validate_montecarlo, validate_options
-from experiments.run import run
+from jaxugv.studies import montecarlo
+from jaxugv.studies.config import ConfigError, validate_montecarlo, validate_options
+from jaxugv.studies.run import run
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
-"""Pontryagin shooting (jaxugv.pmp, jaxugv.robust) against closed forms and independent solutions.
+"""Pontryagin shooting (jaxugv.ocp.pmp, jaxugv.ocp.robust) against closed forms and independent
+solutions.
 
 Expected values come from SPEC §2-§3 closed forms, scipy Riccati integration, a direct
 transcription optimised by L-BFGS-B, and the independent numpy implementation in
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 
 import jaxugv
-from jaxugv import pmp
+from jaxugv.ocp import pmp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import (  # noqa: E402
@@ -161,7 +162,7 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
 
 
 def test_newton_without_lapack_equals_newton_with_it():
-    """The elimination path of split agents (no LAPACK, jaxugv.linalg) is the same Newton."""
+    """The elimination path of split agents (no LAPACK, jaxugv.ocp.linalg) is the same Newton."""
     cp = thesis_controller()
     ref = newton_fn(20)(S_FIRST, R_REF, ZERO3, cp)
     sol = newton_fn(20, lapack=False)(S_FIRST, R_REF, ZERO3, cp)

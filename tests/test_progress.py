@@ -5,7 +5,7 @@ import logging
 
 import pytest
 
-from jaxugv.progress import Progress, format_duration
+from jaxugv.runtime.progress import Progress, format_duration
 
 
 class FakeClock:
@@ -75,7 +75,7 @@ def test_terminal_line_only_on_a_tty_and_quiet_when_disabled(caplog):
             clock.t += 1.0
             p(1, [1])
     assert pipe.getvalue() == "" and off.stream is None
-    assert not [r for r in caplog.records if r.name == "jaxugv.progress"]
+    assert not [r for r in caplog.records if r.name == "jaxugv.runtime.progress"]
     text = tty.getvalue()
     assert text.count("\r") == 2 and text.endswith("\n") and text.count("\n") == 1  # redrawn
     assert "chunk 2/2 (100%)" in text.split("\r")[-1]

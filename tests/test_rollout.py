@@ -8,7 +8,7 @@ from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
-from jaxugv import rollout
+from jaxugv.sim import rollout
 
 W42 = jaxugv.thesis_disturbance(42)
 

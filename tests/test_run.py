@@ -10,9 +10,9 @@ from conftest import ROOT
 from tests_support import base_config
 
 import jaxugv
-from experiments.config import ConfigError
-from experiments.results import COLUMNS, read_csv
-from experiments.run import run
+from jaxugv.results.tables import COLUMNS, read_csv
+from jaxugv.studies.config import ConfigError
+from jaxugv.studies.run import run
 
 SPEC_COLUMNS = (
     "scenario,gamma,apf_radius,apf_intensity,seed,agent,err_x,err_v,err_theta,consumption,"

@@ -12,7 +12,7 @@ from conftest import ROOT
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
-from jaxugv.study import chunk_plan, device_count, device_plan, run_chunked
+from jaxugv.runtime.chunks import chunk_plan, device_count, device_plan, run_chunked
 
 W = jaxugv.thesis_disturbance(42)
 
@@ -22,7 +22,7 @@ import json, sys
 sys.path[:0] = [{root!r}, {tests!r}]
 import jax, numpy as np
 import jaxugv
-from jaxugv.study import run_chunked
+from jaxugv.runtime.chunks import run_chunked
 from scenarios import ROBUST_REF, scenario, stack
 W = jaxugv.thesis_disturbance(42)
 lanes = [
@@ -46,10 +46,10 @@ for name, shards in [("whole", 1), ("split", 2)]:
     m, traj = run_chunked(problem._replace(agent_shards=shards), seven, metrics_only=False)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
     out[name + "_s"] = np.asarray(traj.s).tolist()
-    # LAPACK kernels in the program (the split one must have none: jaxugv.linalg's deadlock)
+    # LAPACK kernels in the program (the split one must have none: jaxugv.ocp.linalg's deadlock)
     shared = tuple(isinstance(f, int | float) for f in seven)
     planned = problem._replace(agent_shards=shards)
-    lowered = jaxugv.rollout._simulate_batch.lower(planned, seven, shared)
+    lowered = jaxugv.sim.rollout._simulate_batch.lower(planned, seven, shared)
     out[name + "_lapack"] = "lapack_" in lowered.as_text()
 print(json.dumps(out))
 """

@@ -11,15 +11,16 @@ from scenarios import ROBUST_REF, scenario
 from tests_support import base_config
 
 import jaxugv
-from experiments.build import study_batch
-from experiments.config import validate
-from experiments.diagnose import lane_diagnoses
-from experiments.run import run
-from jaxugv import metrics, store
 from jaxugv._types import FAILURE_CODES
-from jaxugv.metrics import MetricOptions
-from jaxugv.online import simulate_metrics, simulate_recorded
-from jaxugv.robust import model_critical_gammas
+from jaxugv.ocp.robust import model_critical_gammas
+from jaxugv.results import store
+from jaxugv.sim import metrics
+from jaxugv.sim.metrics import MetricOptions
+from jaxugv.sim.online import simulate_metrics, simulate_recorded
+from jaxugv.studies.build import study_batch
+from jaxugv.studies.config import validate
+from jaxugv.studies.diagnose import lane_diagnoses
+from jaxugv.studies.run import run
 
 C, NC, D = jaxugv.CONVERGED, jaxugv.NOT_CONVERGED, jaxugv.DIVERGED
 CODE = FAILURE_CODES
@@ -252,7 +253,7 @@ def test_run_logs_and_flags_an_overflowing_study(tmp_path, caplog):
     cfg = base_config(
         topology_cell_capacity=1, topology_max_neighbors=2, n_agents=4, t_stop=0.03, plots=False
     )
-    with caplog.at_level(logging.WARNING, logger="experiments.run"):
+    with caplog.at_level(logging.WARNING, logger="jaxugv.studies.run"):
         result = run(cfg, tmp_path)
     assert {row["status"] for row in result["rows"]} == {"not_converged"}
     assert any(float(row["neighbor_overflow"]) > 0 for row in result["rows"])

@@ -26,20 +26,21 @@ import pytest
 from tests_support import base_config
 
 import jaxugv
-from experiments import runtime
-from experiments.build import (
+from jaxugv.results import store
+from jaxugv.results.tables import COLUMNS, read_csv
+from jaxugv.runtime import chunks as study
+from jaxugv.runtime import host as runtime
+from jaxugv.runtime.chunks import run_chunked
+from jaxugv.sim.metrics import MetricOptions
+from jaxugv.studies.build import (
     make_problem,
     point_params,
     stack_params,
     study_points,
     unique_points,
 )
-from experiments.config import validate
-from experiments.results import COLUMNS, read_csv
-from experiments.run import run
-from jaxugv import store, study
-from jaxugv.metrics import MetricOptions
-from jaxugv.study import run_chunked
+from jaxugv.studies.config import validate
+from jaxugv.studies.run import run
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 
@@ -274,7 +275,7 @@ def test_merge_of_jobs_that_set_an_axis_differently_records_it(tmp_path):
 # ------------------------------------------------------------------ the store guards itself
 # (numpy only: no JAX compile)
 def _manifest(gammas=(2.0, 4.0, 10.0), chunk=2) -> dict:
-    """A small manifest shaped like ``experiments.run._manifest``'s."""
+    """A small manifest shaped like ``jaxugv.studies.run._manifest``'s."""
     return {
         "config": {"study": {"axes": {"gamma": list(gammas)}}, "chunk_size": chunk},
         "n_lanes": len(gammas),
@@ -352,7 +353,7 @@ def test_a_chunk_of_another_study_is_recomputed(tmp_path):
 
 _HOLDER = """
 import json, sys, time
-from jaxugv import store
+from jaxugv.results import store
 held = store.RunStore(sys.argv[1], json.loads(sys.argv[2]))
 print("locked", flush=True)
 time.sleep(120)
@@ -504,7 +505,7 @@ def test_entry_points_turn_unwritable_errors_into_one_line(tmp_path, caplog):
 _HYDRA_APP = """
 import errno, logging, sys
 import hydra
-from experiments.runtime import run_entry_point
+from jaxugv.runtime.host import run_entry_point
 
 def read_only(self):  # hydra's log file in a read-only run directory
     raise OSError(errno.EROFS, "Read-only file system", self.baseFilename)

@@ -7,8 +7,8 @@ from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
-from jaxugv.metrics import master_distance
-from jaxugv.rollout import reformation_tolerance_met, restart_params
+from jaxugv.sim.metrics import master_distance
+from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
 
 W42 = jaxugv.thesis_disturbance(42)
 GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0, "robust7": 7.0, "robust8": 8.0}

@@ -25,8 +25,8 @@ from omegaconf import OmegaConf
 from PIL import Image
 
 import jaxugv
-from experiments.results import read_csv
-from experiments.thesis import run_thesis
+from jaxugv.results.tables import read_csv
+from jaxugv.studies.thesis import run_thesis
 
 THESIS_MD = ROOT.parent / "shared" / "thesis.md"
 STATUS_ORDER = ("converged", "not_converged", "diverged")  # jaxugv.STATUS_NAMES, worst last
@@ -362,7 +362,7 @@ def test_report_analytic_numbers_are_spec_sections_3_and_8(job):
     assert abs(float(printed.group(2)) - s0) <= 0.05 + 1e-9
 
     # SPEC §3: the critical gammas, the theta channel's in closed form, the x-v channel's from
-    # the escape of S^-1's Riccati equation (tests/helpers.py, independent of jaxugv.robust)
+    # the escape of S^-1's Riccati equation (tests/helpers.py, independent of jaxugv.ocp.robust)
     analytic = job.res["analytic"]
     theta_crit = theta_critical_gamma_closed_form(Q[2], R[1], P[2], tp)
     assert analytic["theta"] == pytest.approx(theta_crit, rel=1e-9)

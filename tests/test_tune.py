@@ -24,11 +24,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import jaxugv
-from experiments import tune
-from experiments.build import stack_params, study_batch
-from experiments.config import ConfigError
-from experiments.tune_config import HELDOUT_START, validate_tune
-from jaxugv.gradients import Weights, with_weights
+from jaxugv.analysis.gradients import Weights, with_weights
+from jaxugv.studies import tune
+from jaxugv.studies.build import stack_params, study_batch
+from jaxugv.studies.config import ConfigError
+from jaxugv.studies.tune_config import HELDOUT_START, validate_tune
 
 REQUIRED = (
     "objective_initial",
@@ -81,7 +81,7 @@ def test_default_tune_config():
         ("objective.safety_weight=-1", "objective.safety_weight", "-1"),
         ("grad_check_t_stop=0.005", "grad_check_t_stop", "0.005"),
         ("backtrack=maybe", "backtrack", "maybe"),
-        ("t_stop=-1", "t_stop", "-1"),  # a base key, through experiments.config.validate
+        ("t_stop=-1", "t_stop", "-1"),  # a base key, through jaxugv.studies.config.validate
     ],
 )
 def test_bad_keys_fail_before_compiling(monkeypatch, tmp_path, override, key, shown):
@@ -163,7 +163,7 @@ def _weights(natural_units: dict) -> Weights:
 
 def _objective(traj, ts: float, objective) -> np.ndarray:
     """The tuning objective of every lane of ``traj`` from its logged samples, in numpy, from
-    the formula of jaxugv.gradients' docstring: ``1/N sum_i [Ts sum_k e' W e + c Ts sum_k
+    the formula of jaxugv.analysis.gradients' docstring: ``1/N sum_i [Ts sum_k e' W e + c Ts sum_k
     sqrt(u1^2 + eps^2) + b Ts sum_k sum_(j != i) relu(d_safe - d_ij)^2]``, thesis position
     ``(x, x tan(theta))``."""
     s, e, u = (np.asarray(a) for a in (traj.s, np.asarray(traj.ref) - np.asarray(traj.s), traj.u))

@@ -1,4 +1,4 @@
-"""Worst-case disturbance search (jaxugv.worstcase, experiments/worstcase.py, SPEC §13).
+"""Worst-case disturbance search (jaxugv.analysis.worstcase, experiments/worstcase.py, SPEC §13).
 
 One small study (2 agents, 0.5 s, K = 4 intervals, 3 restarts x 6 steps, 8 Monte-Carlo draws)
 over ``scenario x w_scale``: ``w_scale = 1e9`` makes every disturbance blow the plant up (the lane
@@ -21,11 +21,11 @@ import pytest
 from tests_support import base_config
 
 import jaxugv
-from experiments import worstcase
-from experiments.build import study_batch
-from experiments.config import ConfigError, validate, validate_worstcase
-from jaxugv import worstcase as wc
-from jaxugv.study import take_lanes
+from jaxugv.analysis import worstcase as wc
+from jaxugv.runtime.chunks import take_lanes
+from jaxugv.studies import worstcase
+from jaxugv.studies.build import study_batch
+from jaxugv.studies.config import ConfigError, validate, validate_worstcase
 
 ATTACK = dict(
     intervals=4, restarts=3, iterations=6, learning_rate=0.5, mc_samples=8, init_from_mc=False,
@@ -384,9 +384,9 @@ def test_worst_case_tuning_writes_both_players(grid, tmp_path):
     scored before and after, untuned weights stay."""
     from test_tune import composed
 
-    from experiments import robust_tuning, tune
-    from experiments.tune_config import validate_tune
-    from jaxugv.gradients import Weights, weights_of
+    from jaxugv.analysis.gradients import Weights, weights_of
+    from jaxugv.studies import robust_tuning, tune
+    from jaxugv.studies.tune_config import validate_tune
 
     cfg = composed(
         "worst_case=true", "iterations=2", "n_agents=2", "t_stop=0.5", "tune=[Q,R,P]",

@@ -1,0 +1,379 @@
+"""Multiple shooting for the PMP two-point boundary value problem (SPEC §11).
+
+The TPBVP is the one of :mod:`jaxugv.ocp.pmp`: ``zdot = Z(z)`` for ``z = (s, lam) [2 nx]``
+(:func:`jaxugv.ocp.pmp.augmented_field`, with ``(u*, w*)`` at every stage), ``s(0) = s0`` and
+``lam(T) = 2 P (s(T) - r)``. The horizon ``[0, Tp]`` is split into ``M`` equal segments of
+``horizon_steps // M`` RK4 steps of ``Tp / horizon_steps`` (the same steps as single shooting);
+``Phi_j`` is the RK4 flow over segment ``j``.
+
+Unknowns, one vector ``X = (lam0, z_1, ..., z_{M-1})`` of length ``nx + (M - 1) 2 nx``: the
+initial costate and the interior nodes ``z_j = (s_j, lam_j)``. Residuals ``G(X)``, same length:
+
+    G_j = z_j - Phi_j(z_{j-1}),  j = 1..M-1,  z_0 = (s0, lam0)     (continuity, 2 nx each)
+    G_M = lam_M - 2 P (s_M - r),  z_M = Phi_M(z_{M-1})              (terminal, nx)
+
+``M = 1`` is exactly :func:`jaxugv.ocp.pmp.shooting_residual`. Newton on ``G``: all segments'
+end points and state-transition Jacobians ``J_j = dPhi_j/dz`` come from one forward-mode pass
+vmapped over segments (:func:`segment_flows`), so a Newton step costs about one horizon
+integration with its ``2 nx`` tangents, plus one plain integration per trial step. ``dG/dX`` is
+block-bidiagonal (identity on ``z_j``, ``-J_j`` on ``z_{j-1}``, only the ``lam`` columns of the
+first block since ``s0`` is fixed; the terminal row is ``dG_M/dz_M J_M``); it is assembled
+densely and solved by :func:`jaxugv.ocp.linalg.solve` (pivoted elimination in XLA operations: see
+there why not LAPACK): at ``M 2 nx <= ~100`` this is cheaper than anything
+clever. For large ``M`` the alternative is block elimination (condensing: eliminate the nodes
+segment by segment, ``O(M nx^3)``). The short segments are what helps at long horizons: each
+``J_j`` is well conditioned where the single-shooting Jacobian (their product) is not. Measured
+on the thesis first sample at Tp = 1 (200 steps, :func:`continuation_solve`, 10 stages): M = 20
+converges (4 Newton steps per stage), M = 10 stalls from Tp = 0.8 on: with ``u1`` saturated,
+``lam2 u1 cos(theta)`` makes theta a stiff mode (rate ``sqrt(|lam2 u1| / (2 R22))``, up to
+~250/s) and 0.08 s segments are too long.
+
+Safeguard: backtracking on ``|G|_2`` (the step is halved up to ``line_search`` times, the last
+trial taken regardless). The loop is a ``lax.while_loop``; it never raises on numerics, status
+as :class:`jaxugv.ocp.pmp.ShootingSolution`. Warm start across samples: :func:`shift_nodes`; cold
+start at long horizons: :func:`continuation_solve` (continuation in ``Tp``).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxugv._types import Array
+from jaxugv.formation.apf import RepulsiveField
+from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.models.model import Model
+from jaxugv.ocp import linalg
+from jaxugv.ocp.costs import terminal_cost
+from jaxugv.ocp.pmp import (
+    ControllerParams,
+    augmented_field,
+    predict,
+    saddle_point,
+    solve_status,
+    tolerance,
+)
+
+
+class MultipleShootingSolution(NamedTuple):
+    """Result of one multiple-shooting solve: the fields of ``ShootingSolution`` plus nodes."""
+
+    lam0: Array  # [nx] costate lam(t_k)
+    u0: Array  # [nu] optimal control u*(t_k)
+    w0: Array  # [nw] worst-case disturbance w*(t_k)
+    residual: Array  # [] max |G(X)| (continuity and terminal)
+    iterations: Array  # [] Newton steps taken (summed over stages in continuation_solve)
+    status: Array  # [] CONVERGED | NOT_CONVERGED | DIVERGED
+    jac_inv: Array  # [nx, nx] inverse of the lam0 Schur complement of dG/dX (see solve_...)
+    nodes: Array  # [M - 1, 2 nx] interior nodes z_j = (s_j, lam_j)
+
+
+def _segment_steps(horizon_steps: int, segments: int) -> int:
+    if segments < 1 or horizon_steps % segments != 0:
+        raise ValueError(
+            f"horizon_steps = {horizon_steps} is not a multiple of segments = {segments}"
+        )
+    return horizon_steps // segments
+
+
+def segment_flows(
+    Z0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> tuple[Array, Array]:
+    """End points ``Z_end [M, 2nx]`` and Jacobians ``J [M, 2nx, 2nx]`` of all segment flows.
+
+    ``Z0 [M, 2nx]`` are the segment starts; each segment is ``horizon_steps // M`` RK4 steps of
+    ``cp.tp / horizon_steps``. One ``jax.jacfwd`` (forward mode, ``2 nx`` tangents carried with
+    the primal) vmapped over segments.
+    """
+    flow = _segment_flow(Z0.shape[0], r, d, cp, horizon_steps, model, field)
+    J, Z_end = jax.vmap(jax.jacfwd(lambda z: (flow(z),) * 2, has_aux=True))(Z0)
+    return Z_end, J
+
+
+def _segment_flow(segments, r, d, cp, horizon_steps, model, field):
+    """``z -> Phi(z)``: one segment, ``horizon_steps // segments`` RK4 steps of the TPBVP."""
+    steps = _segment_steps(horizon_steps, segments)
+    dt = cp.tp / horizon_steps
+
+    def flow(z):
+        step = lambda z, _: (rk4_step(augmented_field, z, dt, r, d, cp, model, field), None)
+        return lax.scan(step, z, None, length=steps)[0]
+
+    return flow
+
+
+def _terminal(zM: Array, r: Array, cp: ControllerParams) -> Array:
+    nx = r.shape[-1]
+    return zM[nx:] - jax.grad(terminal_cost)(zM[:nx], r, cp.P)
+
+
+def _unpack(X: Array, s0: Array, segments: int) -> Array:
+    """``X -> Z0 [M, 2nx]`` (segment starts, ``z_0 = (s0, lam0)``)."""
+    nx = s0.shape[-1]
+    nodes = X[nx:].reshape(segments - 1, 2 * nx)
+    return jnp.concatenate([jnp.concatenate([s0, X[:nx]])[None], nodes])
+
+
+def _residual(Z0: Array, Z_end: Array, r: Array, cp: ControllerParams) -> Array:
+    continuity = Z0[1:] - Z_end[:-1]
+    return jnp.concatenate([continuity.ravel(), _terminal(Z_end[-1], r, cp)])
+
+
+def _full_residual(X, *, s0, r, d, cp, segments, horizon_steps, model, field) -> Array:
+    """``G(X)`` [n] of the module docstring: every segment integrated (vmapped), no tangents."""
+    Z0 = _unpack(X, s0, segments)
+    flow = _segment_flow(segments, r, d, cp, horizon_steps, model, field)
+    return _residual(Z0, jax.vmap(flow)(Z0), r, cp)
+
+
+#: :func:`_full_residual` behind a ``jit`` boundary, traced once per signature and reused by
+#: every call site of a solve (see ``jaxugv.ocp.pmp._traced_residual``).
+_traced_full_residual = jax.jit(
+    _full_residual, static_argnames=("segments", "horizon_steps", "model")
+)
+
+
+def _jacobian(Z_end: Array, J: Array, r: Array, cp: ControllerParams) -> Array:
+    """Dense ``dG/dX`` from the segment Jacobians (rows as ``G``, columns as ``X``)."""
+    M, n2, _ = J.shape
+    nx = n2 // 2
+    m = (M - 1) * n2
+    eye = jnp.eye(M - 1, dtype=J.dtype)
+    sub = jnp.einsum("ij,iab->iajb", eye, -J[:-1]).reshape(m, m)  # -J_j on z_{j-1}
+    cont = jnp.concatenate([sub, jnp.zeros((m, n2), J.dtype)], 1)
+    cont = cont + jnp.concatenate([jnp.zeros((m, n2), J.dtype), jnp.eye(m, dtype=J.dtype)], 1)
+    C = jax.jacfwd(_terminal)(Z_end[-1], r, cp)  # dG_M / dz_M  [nx, 2nx]
+    term = jnp.concatenate([jnp.zeros((nx, m), J.dtype), C @ J[-1]], 1)
+    return jnp.concatenate([cont, term])[:, nx:]  # s0 is fixed: drop its columns
+
+
+def initial_nodes(
+    s0: Array,
+    lam0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    segments: int,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """Nodes ``[M-1, 2nx]`` of the single-shooting path from ``(s0, lam0)`` at the segment starts
+    (continuity residuals then vanish: the guess is single shooting's)."""
+    steps = _segment_steps(horizon_steps, segments)
+    path = predict(
+        lam0, s0, r, d, cp, horizon_steps=horizon_steps, model=model, keep_path=True, field=field
+    )
+    return path[steps:horizon_steps:steps]
+
+
+class _State(NamedTuple):
+    X: Array  # [n] unknowns
+    G: Array  # [n] residual at X
+    jac_inv: Array  # [nx, nx]
+    iterations: Array  # []
+
+
+def solve_multiple_shooting(
+    s0: Array,
+    r: Array,
+    lam_guess: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    segments: int,
+    nodes_guess: Array | None = None,
+    horizon_steps: int = 20,
+    max_iter: int = 20,
+    tol: float = 1e-10,
+    rtol: float = 0.0,
+    lam_max: float = 1e8,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+    active: Array | bool = True,
+    line_search: int = 8,
+) -> MultipleShootingSolution:
+    """Newton on ``G(X) = 0`` (module docstring) from ``(lam_guess, nodes_guess)``.
+
+    ``nodes_guess = None`` takes :func:`initial_nodes` of ``lam_guess``. Stopping rule, status
+    and ``active`` as :func:`jaxugv.ocp.pmp.solve_shooting` (``rtol`` scales with the largest
+    costate, ``lam0``'s or a node's; ``DIVERGED``: non-finite ``G`` or such a costate beyond
+    ``lam_max``). ``jac_inv`` is the ``lam0``-rows / terminal-columns block of
+    ``(dG/dX)^-1`` at the last Newton iterate, i.e. the inverse of
+    the condensed (nodes eliminated) Jacobian ``dG_M/dlam0``: at a continuous path it equals
+    single shooting's inverse Jacobian, so it can seed :func:`jaxugv.ocp.pmp.solve_shooting`'s
+    Broyden path (identity if no step was taken).
+    """
+    nx = s0.shape[-1]
+    _segment_steps(horizon_steps, segments)
+    if nodes_guess is None:
+        nodes_guess = initial_nodes(
+            s0, lam_guess, r, d, cp, segments=segments, horizon_steps=horizon_steps,
+            model=model, field=field,
+        )  # fmt: skip
+    kw = dict(horizon_steps=horizon_steps, model=model, field=field)
+
+    residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
+
+    def costates(X):
+        return jnp.concatenate([X[:nx], _unpack(X, s0, segments)[1:, nx:].ravel()])
+
+    def healthy(state):
+        return jnp.all(jnp.isfinite(state.G)) & (jnp.max(jnp.abs(costates(state.X))) <= lam_max)
+
+    def cond(state):
+        unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, costates(state.X))
+        return active & (state.iterations < max_iter) & unconverged & healthy(state)
+
+    norm = lambda G: jnp.sqrt(jnp.sum(G * G))
+
+    def newton_step(state):
+        Z0 = _unpack(state.X, s0, segments)
+        Z_end, J = segment_flows(Z0, r, d, cp, **kw)
+        A = _jacobian(Z_end, J, r, cp)
+        G = _residual(Z0, Z_end, r, cp)
+        rhs = jnp.concatenate([-G[:, None], jnp.eye(G.shape[0], nx, -G.shape[0] + nx)], 1)
+        sol = linalg.solve(A, rhs)
+        dX, jac_inv = sol[:, 0], sol[:nx, 1:]
+
+        def trial(c):  # X + t dX, t = 1, 1/2, ..., 1/2^line_search
+            t, _, _, k = c
+            X = state.X + t * dX
+            return 0.5 * t, X, residual(X), k + 1
+
+        def retry(c):
+            _, _, G_new, k = c
+            worse = ~(jnp.all(jnp.isfinite(G_new)) & (norm(G_new) < norm(G)))
+            return (k == 0) | ((k <= line_search) & worse)
+
+        c = lax.while_loop(retry, trial, (jnp.ones((), G.dtype), state.X, G, 0))
+        return _State(c[1], c[2], jac_inv, state.iterations + 1)
+
+    X0 = pack(lam_guess, nodes_guess)
+    state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
+    state = lax.while_loop(cond, newton_step, state)
+    res = jnp.max(jnp.abs(state.G))
+    status = solve_status(healthy(state), res <= tolerance(tol, rtol, costates(state.X)))
+    lam0 = state.X[:nx]
+    u0, w0 = saddle_point(s0, lam0, d, cp, model)
+    nodes = _unpack(state.X, s0, segments)[1:]
+    its, jac_inv = state.iterations, state.jac_inv
+    return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes)
+
+
+def implicit_root(
+    X_solved: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    segments: int,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """The root ``X* = (lam0, nodes)`` of ``G`` as a differentiable function of
+    ``(s0, r, d, cp, field)``, as :func:`jaxugv.ocp.pmp.implicit_root` for single shooting.
+
+    ``X_solved`` is :func:`solve_multiple_shooting`'s root on stopped inputs (its value is
+    returned unchanged); the derivatives are the implicit function theorem's, ``dX*/dtheta =
+    -(dG/dX)^-1 dG/dtheta`` (``lax.custom_root``, dense ``dG/dX`` by forward mode): the Newton
+    iterations are never differentiated. ``X*[:nx]`` is ``lam*(t_k)``.
+    """
+
+    residual = partial(
+        _traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments,
+        horizon_steps=horizon_steps, model=model, field=field,
+    )  # fmt: skip
+
+    def tangent_solve(g, y):
+        return linalg.solve_linear(jax.jacfwd(g)(y), y)
+
+    return lax.custom_root(residual, lax.stop_gradient(X_solved), lambda f, x0: x0, tangent_solve)
+
+
+def pack(lam0: Array, nodes: Array) -> Array:
+    """``X = (lam0, z_1, ..., z_{M-1})`` [nx + (M-1) 2nx] from ``lam0 [nx]`` and ``nodes``."""
+    return jnp.concatenate([lam0, nodes.ravel()])
+
+
+def shift_nodes(
+    nodes: Array,
+    lam0: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    ts: float | Array,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> tuple[Array, Array]:
+    """Warm start ``(lam0_guess [nx], nodes_guess [M-1, 2nx])`` for the next sample ``t_k + ts``.
+
+    The horizon recedes by ``ts``: node ``j`` of the next problem sits at ``t_k + ts + j Tp/M``,
+    i.e. ``ts`` further along the current solution than the current node. So every node, and
+    ``z_0 = (s0, lam0)`` of the solve just done (``s0`` is the state *it* used), is advanced by
+    one RK4 step of length ``ts`` of the augmented field; the new ``lam0`` guess is the costate
+    part of the advanced ``z_0`` (its state part is replaced by the measured next state).
+    """
+    step = lambda z: rk4_step(augmented_field, z, ts, r, d, cp, model, field)
+    z0 = step(jnp.concatenate([s0, lam0]))
+    return z0[s0.shape[-1] :], jax.vmap(step)(nodes)
+
+
+def continuation_solve(
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    segments: int,
+    tp_steps: int,
+    lam_guess: Array | None = None,
+    horizon_steps: int = 20,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+    **solver_kw,
+) -> MultipleShootingSolution:
+    """Cold start by continuation in the horizon (SPEC §11).
+
+    Solves at ``Tp_i = cp.tp i / tp_steps``, ``i = 1..tp_steps`` (a ``lax.scan``: one compiled
+    stage), with the same ``horizon_steps`` at every stage (the RK4 step scales with ``Tp_i``).
+    Stage 1 starts from ``lam_guess`` (zeros by default) and its integrated nodes
+    (:func:`initial_nodes`); every later stage from the previous stage's ``lam0`` and nodes,
+    re-used in normalised time (node ``j`` stays at ``j Tp_i / M``). Restarting the nodes by
+    integrating from the previous ``lam0`` instead fails on the thesis transient (measured: from
+    the Tp = 0.4 root, Tp = 0.5 does not converge with M = 10, 20 or 40): once ``u1`` saturates,
+    ``lam2 u1 cos(theta)`` acts on theta as a stiff quadratic weight and the integrated tail
+    explodes, which is what the nodes are there to prevent. ``solver_kw`` go to
+    :func:`solve_multiple_shooting`. Returns the last stage's solution with ``iterations``
+    summed over the stages (its ``status`` is the last stage's).
+    """
+    kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, field=field)
+    lam = jnp.zeros_like(s0) if lam_guess is None else lam_guess
+    cp1 = cp._replace(tp=cp.tp / tp_steps)
+    nodes = initial_nodes(s0, lam, r, d, cp1, **kw)
+
+    def stage(carry, frac):
+        lam, nodes, its = carry
+        cpi = cp._replace(tp=cp.tp * frac)
+        sol = solve_multiple_shooting(s0, r, lam, d, cpi, nodes_guess=nodes, **kw, **solver_kw)
+        return (sol.lam0, sol.nodes, its + sol.iterations), sol
+
+    fracs = jnp.arange(1, tp_steps + 1, dtype=cp.tp.dtype) / tp_steps
+    (_, _, its), sols = lax.scan(stage, (lam, nodes, jnp.int32(0)), fracs)
+    return jax.tree.map(lambda a: a[-1], sols)._replace(iterations=its)

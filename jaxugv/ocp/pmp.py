@@ -1,0 +1,414 @@
+"""Pontryagin NMPC: Hamiltonian, costate equation, shooting on the initial costate (SPEC §2).
+
+Over the horizon ``[t_k, t_k + Tp]`` the necessary conditions of thesis 2.2.1/2.2.3 are
+
+    H      = (s - r)' Q (s - r) + u' R u + lam' f(s, u, w, d)
+    u*     = clip(-R^-1 B(s)' lam / 2, -u_max, u_max),   B = df/du
+    sdot   = f(s, u*, w*, d),     lamdot = -dH/ds (s, u*, w*, lam)
+    lam(T) = 2 P (s(T) - r)
+
+``u*`` is exact under saturation because ``R`` is diagonal and ``H`` quadratic in ``u`` (separable
+box-constrained minimisation). ``w*`` is the disturbance player of :mod:`jaxugv.ocp.robust` (zero
+for
+plain NMPC). The costate right-hand side is ``jax.grad`` of ``H`` with ``u, w`` held (envelope
+theorem), so any running cost added to ``H`` enters the costate equation automatically.
+
+Shooting: guess ``lam(t_k)``, integrate ``z = (s, lam)`` forward with ``horizon_steps`` RK4
+steps of ``Tp / horizon_steps``, and drive the boundary residual ``F = lam(T) - 2P(s(T) - r)``
+to zero: Newton with the ``nx x nx`` Jacobian from forward-mode autodiff, optionally preceded by
+Broyden steps on an inverse Jacobian carried from the previous sample (see
+:func:`solve_shooting`). The loops are ``lax.while_loop`` capped at ``max_iter``; they never
+raise: failure is reported in :class:`ShootingSolution.status`.
+
+Precision: float64 throughout (enabled on import of :mod:`jaxugv`); the costate reaches ~3e4 in
+the thesis transient, so float32 would floor the residual near 1e-3, far above the 1e-10
+tolerance.
+"""
+
+from __future__ import annotations
+
+from functools import cache, partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv.formation.apf import RepulsiveField, repulsive_potential
+from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.models.model import Model
+from jaxugv.ocp import lanes, linalg
+from jaxugv.ocp.costs import running_cost, terminal_cost
+from jaxugv.ocp.robust import worst_case_disturbance
+
+
+class ControllerParams(NamedTuple):
+    """Dynamic controller parameters of one agent (weights as diagonals)."""
+
+    Q: Array  # [nx] running state weight
+    R: Array  # [nu] control weight
+    P: Array  # [nx] terminal weight
+    u_max: Array  # [] control saturation |u_i| <= u_max
+    inv_gamma: Array  # [] 1/gamma of the min-max game; 0 = plain NMPC
+    w_bound: Array  # [nw] box on the predicted disturbance; inf = unbounded
+    tp: Array  # [] prediction horizon Tp (s)
+
+
+class ShootingSolution(NamedTuple):
+    """Result of one shooting solve at a sample ``t_k``."""
+
+    lam0: Array  # [nx] costate lam(t_k)
+    u0: Array  # [nu] optimal control u*(t_k), the one applied
+    w0: Array  # [nw] worst-case disturbance w*(t_k) of the game
+    residual: Array  # [] max |F(lam0)|
+    iterations: Array  # [] Newton steps taken
+    status: Array  # [] CONVERGED | NOT_CONVERGED | DIVERGED
+    jac_inv: Array  # [nx, nx] inverse shooting Jacobian (estimate) at lam0, seeds the next solve
+
+
+def hamiltonian(
+    s: Array,
+    u: Array,
+    w: Array,
+    lam: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """``H = L(s, u) [+ U_apf(p(s))] + lam' f(s, u, w, d)``.
+
+    The ``-gamma|w|^2`` term of the game is constant in ``s`` and ``u`` and left out. ``field``
+    (optional) adds the APF repulsive potential of the predicted planar position against
+    neighbours held at ``t_k`` (the ``cost`` placement of :mod:`jaxugv.formation.apf`).
+    """
+    L = running_cost(s, u, r, cp.Q, cp.R)
+    if field is not None:
+        L = L + repulsive_potential(model.position(s), field.points, field.mask, field.apf)
+    return L + jnp.sum(lam * model(s, u, w, d))
+
+
+def _costate_projections(model: Model, s, u, w, lam, d):
+    """``(f_s' lam, f_u' lam, f_w' lam)`` by one reverse pass through ``lam' f`` (elementwise)."""
+    return jax.grad(lambda s, u, w: jnp.sum(lam * model(s, u, w, d)), argnums=(0, 1, 2))(s, u, w)
+
+
+def saddle_point(
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
+) -> tuple[Array, Array]:
+    """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
+
+    ``u* = clip(-B' lam / (2 R), -u_max, u_max)`` with ``B' lam = d(lam' f)/du``, and ``w*`` as in
+    :func:`jaxugv.ocp.robust.worst_case_disturbance`; exact because ``f`` is affine in ``u`` and
+    ``w``.
+    """
+    u0 = jnp.zeros_like(cp.R)
+    w0 = jnp.zeros_like(cp.w_bound)
+    _, b_lam, d_lam = _costate_projections(model, s, u0, w0, lam, d)
+    u = jnp.clip(-0.5 * b_lam / cp.R, -cp.u_max, cp.u_max)
+    return u, worst_case_disturbance(d_lam, cp.inv_gamma, cp.w_bound)
+
+
+def optimal_control(
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
+) -> Array:
+    """``u* = argmin_{|u_i| <= u_max} H`` (see :func:`saddle_point`)."""
+    return saddle_point(s, lam, d, cp, model)[0]
+
+
+def costate_rhs(
+    s: Array,
+    u: Array,
+    w: Array,
+    lam: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
+    return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model, field)
+
+
+def augmented_field(
+    z: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage.
+
+    Components on axis 0, so it broadcasts over trailing lanes (:mod:`jaxugv.ocp.lanes`)."""
+    nx = r.shape[0]
+    s, lam = z[:nx], z[nx:]
+    u, w = saddle_point(s, lam, d, cp, model)
+    lamdot = costate_rhs(s, u, w, lam, r, d, cp, model, field)
+    return jnp.concatenate([model(s, u, w, d), lamdot])
+
+
+def predict(
+    lam0: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: Model = THESIS,
+    keep_path: bool = False,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """Integrate ``z = (s, lam)`` from ``(s0, lam0)`` over ``Tp`` with ``horizon_steps`` RK4 steps.
+
+    Returns ``z(T) [2 nx]``, or the whole path ``[H + 1, 2 nx]`` when ``keep_path``.
+    """
+    dt = cp.tp / horizon_steps
+    z0 = jnp.concatenate([s0, lam0])
+
+    def step(z, _):
+        z = rk4_step(augmented_field, z, dt, r, d, cp, model, field)
+        return z, (z if keep_path else None)
+
+    zT, path = lax.scan(step, z0, None, length=horizon_steps)
+    return jnp.concatenate([z0[None], path]) if keep_path else zT
+
+
+def shooting_residual(
+    lam0: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
+    nx = s0.shape[0]
+    zT = predict(lam0, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field)
+    return zT[nx:] - jax.grad(terminal_cost)(zT[:nx], r, cp.P)
+
+
+#: :func:`shooting_residual` behind a ``jit`` boundary: a solve evaluates ``F`` at several places
+#: (first guess, Broyden, Newton's Jacobian and step, line search); JAX traces a jitted function
+#: once per argument signature and reuses the jaxpr, so the RK4 horizon is traced once per solve
+#: instead of once per call site (tracing time; XLA inlines the calls, the program is unchanged).
+_traced_residual = jax.jit(shooting_residual, static_argnames=("horizon_steps", "model"))
+
+
+@cache
+def _lanes_last_residual(horizon_steps: int, model: Model):
+    """``(lam0, s0, r, d, cp) -> F`` of one lane, evaluated lanes-last under ``vmap``
+    (:func:`jaxugv.ocp.lanes.lanes_last`): for a model whose vector field broadcasts over trailing
+    lanes (``Model.lanes_last``) and no APF cost term. The same values to rounding, faster on
+    the CPU."""
+    return lanes.lanes_last(partial(shooting_residual, horizon_steps=horizon_steps, model=model))
+
+
+def implicit_root(
+    lam_solved: Array,
+    s0: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    horizon_steps: int,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """``lam*`` as a differentiable function of ``(s0, r, d, cp, field)``.
+
+    ``lam_solved`` is the iterative solver's root of ``F(., s0, r, d, cp) = 0``
+    (:func:`solve_shooting` on stopped inputs); its value is returned unchanged, its derivatives
+    are those of the implicit function theorem, ``dlam*/dtheta = -(dF/dlam)^-1 dF/dtheta``
+    (``jax.lax.custom_root``, 3x3 Jacobian by forward mode): the iterations are never
+    differentiated.
+    """
+
+    def residual(lam):
+        return _traced_residual(
+            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
+        )
+
+    def tangent_solve(g, y):
+        return linalg.solve_linear(jax.jacfwd(g)(y), y)  # safe in sharded CPU programs
+
+    return lax.custom_root(residual, lax.stop_gradient(lam_solved), lambda f, x0: x0, tangent_solve)
+
+
+def tolerance(tol: float, rtol: float, costate: Array) -> Array | float:
+    """The stopping threshold on ``max |F|``: ``tol + rtol max |lam|`` (``rtol = 0``: ``tol``).
+
+    ``F`` is in costate units, so an absolute ``tol`` asks for ever more relative digits as the
+    costate grows (thesis transient: ``|lam| ~ 3e4``, so ``tol = 1e-10`` is ``3e-15`` relative,
+    at the rounding floor, and costs Broyden steps). With ``rtol`` the costate error is bounded
+    by ``|J^-1| (tol + rtol |lam|)`` and the control's by ``|B| / (2 R)`` times that."""
+    return tol + rtol * jnp.max(jnp.abs(costate)) if rtol else tol
+
+
+def reachable_tolerance(P, error) -> float:
+    """The smallest ``tol`` float64 can meet for a start at state error ``error``: one rounding
+    unit of the terminal costate ``2 P (s(T) - r)`` the residual compares with,
+    ``eps max|2 P error|`` (a lower bound: the running cost only adds to ``|lam|``)."""
+    scale = 2.0 * np.max(np.abs(np.asarray(P, np.float64) * np.asarray(error, np.float64)))
+    return float(np.finfo(np.float64).eps * scale)
+
+
+def solve_status(healthy: Array, met: Array) -> Array:
+    """A solve's status: ``DIVERGED`` unless ``healthy`` (finite, costate within ``lam_max``),
+    else ``CONVERGED`` where the stopping threshold is ``met``, else ``NOT_CONVERGED``."""
+    return jnp.where(~healthy, DIVERGED, jnp.where(met, CONVERGED, NOT_CONVERGED)).astype(jnp.int32)
+
+
+class _SolverState(NamedTuple):
+    lam: Array  # [nx] current iterate
+    F: Array  # [nx] residual at lam
+    M: Array  # [nx, nx] inverse-Jacobian (estimate)
+    iterations: Array  # [] steps taken
+    broyden_ok: Array  # [] False once a Broyden step was rejected (hand over to Newton)
+
+
+def solve_shooting(
+    s0: Array,
+    r: Array,
+    lam_guess: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    jac_inv_guess: Array | None = None,
+    horizon_steps: int = 20,
+    max_iter: int = 20,
+    tol: float = 1e-10,
+    rtol: float = 0.0,
+    lam_max: float = 1e8,
+    model: Model = THESIS,
+    field: RepulsiveField | None = None,
+    active: Array | bool = True,
+    line_search: int = 0,
+    lanes_last: bool = False,
+    lapack: bool = True,
+) -> ShootingSolution:
+    """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
+
+    Stopping rule: ``max |F| <= tol`` (absolute, on the true residual; plus ``rtol max |lam|``
+    when ``rtol > 0``, :func:`tolerance`) or ``max_iter`` steps.
+
+    - **Newton** (``jac_inv_guess is None``): ``lam <- lam - J^-1 F`` with ``J = dF/dlam`` from
+      forward-mode autodiff at every iterate (quadratic convergence; the reference method).
+    - **Broyden, then Newton** (``jac_inv_guess`` given, e.g. the previous sample's): at most
+      ``max_iter // 2`` "good" Broyden steps update the inverse Jacobian by Sherman-Morrison,
+      ``M <- M + (dl - M dF) dl' M / (dl' M dF)``, one residual and no derivative each. The
+      receding horizon moves the solution little between samples, so the carried ``M`` is
+      accurate and convergence superlinear. A lane Broyden leaves unconverged continues with
+      exact Newton steps up to ``max_iter`` in all, so the status is Newton's verdict; when
+      every lane converges the Newton loop costs nothing.
+    - **Safeguards** (``line_search > 0``; off by default, the thesis/SPEC behaviour): a Broyden
+      step that does not reduce ``|F|_2`` is rejected (iterate and ``M`` kept) and hands over to
+      Newton, and a Newton step that does not reduce it is halved up to ``line_search`` times
+      (backtracking; the last trial is taken regardless; trials are not counted in
+      ``iterations``). Under saturation ``F`` is only piecewise smooth (``u*`` is clipped) and a
+      full step across a kink can throw the costate far off: tuned, often-saturated formations
+      that the plain iteration flags ``DIVERGED`` are solved with ``line_search = 4``. It also
+      moves the closed-loop stability edge of the game: from the thesis' initial states gamma =
+      7 then survives, where SPEC §3's reference (and the default) diverge.
+
+    Status: ``CONVERGED`` when the tolerance is met; ``DIVERGED`` when a value is non-finite or
+    ``|lam| > lam_max`` (a costate escaping, e.g. a min-max game below its critical gamma); else
+    ``NOT_CONVERGED`` (the last iterate is still returned, as a real-time NMPC would apply it).
+    The returned ``jac_inv`` seeds the next sample's Broyden solve. ``active = False`` takes no
+    step at all (a frozen lane of a batch must not keep the vmapped loop iterating).
+
+    ``lanes_last`` (batched by ``vmap``): the residual evaluations outside the Jacobian run on
+    ``[nx, B]`` arrays (:func:`_lanes_last_residual`) when the model declares ``lanes_last``
+    and no APF cost term is given; faster on the CPU, the same values to rounding.
+
+    ``lapack = False``: Newton's ``J^-1 F`` and ``J^-1`` come from one pivoted elimination in
+    XLA operations (:func:`jaxugv.ocp.linalg.eliminate` on ``[J | F, I]``) instead of LAPACK, for
+    programs whose agents are split over several CPU devices, where jaxlib's batched LU can
+    deadlock on the shared thread pool (see :mod:`jaxugv.ocp.linalg`). Equal to rounding.
+    """
+
+    def residual(lam):  # the one the Jacobian differentiates
+        return _traced_residual(
+            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
+        )
+
+    if lanes_last and field is None and model.lanes_last:  # plain evaluations, lanes last
+        lanes_residual = _lanes_last_residual(horizon_steps, model)
+        evaluate = lambda lam: lanes_residual(lam, s0, r, d, cp)
+    else:
+        evaluate = residual
+
+    def healthy(state):
+        return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
+
+    def keep_going(limit, broyden=False):
+        def cond(state):
+            unconverged = jnp.max(jnp.abs(state.F)) > tolerance(tol, rtol, state.lam)
+            go = active & (state.iterations < limit) & unconverged & healthy(state)
+            return go & state.broyden_ok if broyden else go
+
+        return cond
+
+    norm = lambda F: jnp.sqrt(jnp.sum(F * F))
+    decreased = lambda F, F0: jnp.all(jnp.isfinite(F)) & (norm(F) < norm(F0))
+
+    def newton_step(state):
+        J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
+        if lapack:
+            dl, J_inv = -jnp.linalg.solve(J, F), jnp.linalg.inv(J)
+        else:  # both from one elimination on [F | I]
+            eye = jnp.eye(F.shape[0], dtype=F.dtype)
+            X = linalg.eliminate(J, jnp.concatenate([F[:, None], eye], axis=1))
+            dl, J_inv = -X[:, 0], X[:, 1:]
+
+        def halve(c):  # backtracking: lam + t dl, t = 1, 1/2, ..., 1/2^line_search
+            t, _, _, k = c
+            lam = state.lam + 0.5 * t * dl
+            return 0.5 * t, lam, evaluate(lam), k + 1
+
+        def no_decrease(c):
+            return (c[3] < line_search) & ~decreased(c[2], F)
+
+        lam = state.lam + dl
+        F_new = evaluate(lam)
+        if line_search:
+            _, lam, F_new, _ = lax.while_loop(
+                no_decrease, halve, (jnp.ones((), F.dtype), lam, F_new, 0)
+            )
+        return _SolverState(lam, F_new, J_inv, state.iterations + 1, state.broyden_ok)
+
+    def broyden_step(state):
+        dl = -state.M @ state.F
+        lam = state.lam + dl
+        F = evaluate(lam)
+        m_df = state.M @ (F - state.F)
+        denom = dl @ m_df
+        safe = jnp.abs(denom) > 1e-300
+        M = state.M + jnp.where(
+            safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0
+        )
+        # safeguarded: a step that does not reduce the residual is rejected, Newton takes over
+        ok = decreased(F, state.F) if line_search else jnp.array(True)
+        keep = lambda new, old: jnp.where(ok, new, old)
+        return _SolverState(
+            keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok
+        )
+
+    nx = lam_guess.shape[-1]
+    M0 = jnp.eye(nx, dtype=lam_guess.dtype) if jac_inv_guess is None else jac_inv_guess
+    state = _SolverState(lam_guess, evaluate(lam_guess), M0, jnp.int32(0), jnp.array(True))
+    if jac_inv_guess is not None:
+        state = lax.while_loop(keep_going(max_iter // 2, broyden=True), broyden_step, state)
+    state = lax.while_loop(keep_going(max_iter), newton_step, state)
+    res = jnp.max(jnp.abs(state.F))
+    status = solve_status(healthy(state), res <= tolerance(tol, rtol, state.lam))
+    u0, w0 = saddle_point(s0, state.lam, d, cp, model)
+    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)

@@ -1,0 +1,111 @@
+"""Progress of a chunked study: chunks done / total, UGV-steps per second, ETA.
+
+:class:`Progress` is an ``on_chunk`` callback of :func:`jaxugv.runtime.chunks.run_chunked`. Each
+finished
+chunk gives one line, e.g. ``chunk 3/47 (6%) | 1.2e+05 UGV-steps/s | elapsed 1m02s | ETA 14m20s``:
+written to ``logging`` (so it lands in the hydra log) and, only if ``stream`` is a terminal, as a
+single line redrawn in place. ``enabled=False`` silences both. The rate counts computed lanes only
+(``lanes x steps_per_lane`` over the elapsed time); the ETA multiplies the chunks left by the mean
+time of the computed chunks after the first, whose time includes the compile.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import TextIO
+
+_log = logging.getLogger(__name__)
+
+
+def format_duration(seconds: float) -> str:
+    """``12s``, ``3m05s``, ``1h02m`` (``?`` when unknown)."""
+    if seconds != seconds or seconds < 0 or seconds == float("inf"):
+        return "?"
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+
+
+class Progress:
+    """Reporter for ``total`` chunks of lanes worth ``steps_per_lane`` UGV-steps each.
+
+    ``done`` chunks were finished before (resumed); they count as done but not in the rate.
+    """
+
+    def __init__(
+        self,
+        total: int,
+        steps_per_lane: int,
+        *,
+        done: int = 0,
+        stream: TextIO | None = None,
+        log: logging.Logger | None = _log,
+        enabled: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.total, self.steps_per_lane, self.done = int(total), int(steps_per_lane), int(done)
+        self.resumed = int(done)
+        self.stream = stream if enabled and stream is not None and _isatty(stream) else None
+        self.log = log if enabled else None
+        self.clock = clock
+        self.start = clock()
+        self.lanes = 0
+        self.stamps: list[float] = []  # clock at the end of each computed chunk
+
+    def __call__(self, index: int, lanes, metrics=None) -> None:
+        """``on_chunk(index, lanes, metrics)``: one more finished chunk."""
+        self.done += 1
+        self.lanes += len(lanes)
+        self.stamps.append(self.clock())
+        line = self.line()
+        if self.log is not None:
+            self.log.info("%s", line)
+        if self.stream is not None:
+            self.stream.write("\r" + line + "\x1b[K" + ("\n" if self.done >= self.total else ""))
+            self.stream.flush()
+
+    def skipped(self, index: int) -> None:
+        """A chunk finished by an earlier run (resumed): done, but not in the rate."""
+        self.done += 1
+        self.resumed += 1
+
+    @property
+    def elapsed(self) -> float:
+        return (self.stamps[-1] if self.stamps else self.clock()) - self.start
+
+    @property
+    def rate(self) -> float:
+        """UGV-steps per second over the computed chunks (compile included)."""
+        return self.lanes * self.steps_per_lane / self.elapsed if self.elapsed > 0 else 0.0
+
+    @property
+    def eta(self) -> float:
+        """Seconds left: chunks left x mean time per chunk (the first excluded once possible)."""
+        left = self.total - self.done
+        if left <= 0:
+            return 0.0
+        if not self.stamps:
+            return float("nan")
+        times = [b - a for a, b in zip([self.start, *self.stamps], self.stamps)]
+        steady = times[1:] or times
+        return left * sum(steady) / len(steady)
+
+    def line(self) -> str:
+        pct = 100.0 * self.done / self.total if self.total else 100.0
+        resumed = f" ({self.resumed} resumed)" if self.resumed else ""
+        return (
+            f"chunk {self.done}/{self.total} ({pct:.0f}%){resumed} | {self.rate:.3g} UGV-steps/s"
+            f" | elapsed {format_duration(self.elapsed)} | ETA {format_duration(self.eta)}"
+        )
+
+
+def _isatty(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False

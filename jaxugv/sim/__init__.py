@@ -1,0 +1,2 @@
+"""The closed loop: the receding-horizon rollout (``rollout``), metrics folded over samples
+(``metrics``, ``online``) and the plant disturbance models (``disturbance``)."""

@@ -1,0 +1,631 @@
+"""Closed-loop receding-horizon simulation: one ``lax.scan`` over samples (SPEC §1-§2, §5).
+
+At every sample ``t_k`` all ``N`` agents of a scenario are solved as one ``vmap`` batch (the
+followers' references come from the master's current state), the first optimal control is
+applied to the plant for one sample ``Ts`` (zero-order hold, one RK4 step, true disturbance),
+and the costate warm-starts the next solve. :func:`simulate` is written for one scenario;
+batch it with ``jax.vmap(simulate, in_axes=(None, 0))`` over stacked :class:`ScenarioParams`
+(see :func:`simulate_batch`). Only :class:`Problem` is static: new values never recompile.
+
+Failure handling (SPEC §3): a scenario diverges at the first sample where any agent's solve is
+non-finite or its costate exceeds ``lam_max``, where a solve has failed to converge for
+``patience`` consecutive samples (a TPBVP without solution, e.g. a min-max game below its
+critical gamma), or where the plant state is non-finite or exceeds ``state_max``. From then on
+the scenario is frozen (state and costate held, zero control) and every sample is logged
+``DIVERGED``, so the lane stays finite and cannot disturb the other lanes of the batch. Isolated
+non-converged samples are logged ``NOT_CONVERGED`` and the last iterate's control is applied,
+as a real-time NMPC would.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.ad_checkpoint import checkpoint_name
+
+from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
+from jaxugv.formation import neighbors as nb
+from jaxugv.formation.apf import PLACEMENTS, ApfParams, RepulsiveField, neighbor_forces
+from jaxugv.formation.geometry import pairwise
+from jaxugv.formation.shapes import SHAPES, formation_references
+from jaxugv.formation.topology import (
+    TOPOLOGIES,
+    radius_adjacency,
+    radius_links,
+    star_adjacency,
+    star_links,
+)
+from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.models.model import Model
+from jaxugv.ocp import multishoot as ms
+from jaxugv.ocp.pmp import (
+    ControllerParams,
+    implicit_root,
+    optimal_control,
+    saddle_point,
+    solve_shooting,
+)
+from jaxugv.runtime.sharding import over_agents
+from jaxugv.sim import disturbance as dist
+from jaxugv.sim.metrics import MetricOptions
+
+SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
+
+
+class Problem(NamedTuple):
+    """Static structure of a study (hashable; changing it recompiles)."""
+
+    n_agents: int
+    n_steps: int  # samples simulated; t_stop = n_steps * Ts
+    horizon_steps: int = 20  # RK4 steps over Tp in the prediction
+    max_iter: int = 20  # Newton iteration cap per sample
+    tol: float = 1e-10  # Newton tolerance on max |F|
+    rtol: float = 0.0  # plus rtol max |lam| (pmp.tolerance); 0: absolute, the reference
+    lam_max: float = 1e8  # costate magnitude flagged as divergence
+    state_max: float = 1e6  # plant state magnitude flagged as divergence
+    patience: int = 10  # consecutive non-converged samples flagged as divergence
+    apf_placement: str | None = None  # None (off) | "prediction" | "plant" | "cost"
+    topology: str = "star"  # APF links: "star" (thesis eq. 3.1) | "radius" (time-varying)
+    method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
+    warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
+    line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
+    model: Model = THESIS  # the vehicle (jaxugv.models.model): dynamics, position, references, APF
+    formation_shape: str = "polygon"  # jaxugv.formation.shapes.SHAPES
+    disturbance: str = "constant"  # plant disturbance model, jaxugv.sim.disturbance.KINDS
+    disturbance_shared: bool = True  # piecewise / gauss_markov: one draw for all agents
+    segments: int = 1  # multiple shooting (jaxugv.ocp.multishoot, SPEC §11): M segments; 1 = single
+    continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
+    # neighbour-limited geometry (jaxugv.formation.neighbors): None = all N^2 pairs (the thesis'
+    # way)
+    max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
+    cell_capacity: int = 16  # agents per cell of the neighbour search (more are counted)
+    # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
+    min_search_radius: float = MetricOptions().safety_radius
+    # devices the agents' solves of a sample are split over (jaxugv.runtime.sharding;
+    # study.device_plan
+    # sets it for a lone big formation with neighbour lists)
+    agent_shards: int = 1
+    # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes; the model must declare
+    # lanes_last): 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which
+    # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
+    lanes_last: bool = False
+
+
+class ScenarioParams(NamedTuple):
+    """Dynamic values of one scenario (stack a leading axis to batch)."""
+
+    s0: Array  # [N, nx] initial states
+    master_ref: Array  # [nx] master reference
+    Q: Array  # [N, nx]
+    R: Array  # [N, nu]
+    P: Array  # [N, nx]
+    w: Array  # [nw] or [N, nw] constant plant disturbance draw (zeros in the ideal scenario)
+    inv_gamma: Array  # [] 1/gamma of the prediction game (0 = plain NMPC)
+    w_bound: Array  # [nw] box on the predicted disturbance (inf = none)
+    u_max: Array  # [] control saturation
+    tp: Array  # [] prediction horizon
+    ts: Array  # [] sample time
+    formation_radius: Array  # [] scale of the formation shape (polygon radius, spacing)
+    apf_radius: Array = 1.0  # [] APF influence radius r
+    apf_intensity: Array = 0.0  # [] APF intensity m (0 = no force)
+    topology_radius: Array = 10.0  # [] link radius of the time-varying topology
+    # time-varying plant disturbances (Problem.disturbance, jaxugv.sim.disturbance; SPEC §12)
+    w_bar: Array = 0.0  # [nw] bound of the drawn disturbance (0 in the ideal scenario)
+    dist_seed: Array = 0  # [] seed of the in-loop draws (piecewise, gauss_markov)
+    dist_period: Array = 1.0  # [] piecewise: seconds between draws
+    dist_tau: Array = 1.0  # [] gauss_markov: time constant (s)
+    w_sequence: Array = 0.0  # [K, N, nw] sequence: values over K equal intervals of the run
+
+
+class Trajectory(NamedTuple):
+    """Logged closed loop, ``T = n_steps + 1`` samples (the last one solved, not applied)."""
+
+    s: Array  # [T, N, nx] state at t_k
+    u: Array  # [T, N, nu] control u*(t_k)
+    ref: Array  # [T, N, nx] reference held over the horizon at t_k
+    lam: Array  # [T, N, nx] costate lam(t_k)
+    w_star: Array  # [T, N, nw] worst-case disturbance w*(t_k) predicted by the game
+    iterations: Array  # [T, N] Newton steps
+    residual: Array  # [T, N] final boundary residual max |F|
+    status: Array  # [T, N] solve status (DIVERGED once the scenario froze)
+    apf_force: Array  # [T, N, 2] APF force on each agent at t_k (zeros when off)
+    failed: Array | None = None  # [T, N] int: why agent i made the scenario diverge at t_k
+    # (a jaxugv.FAILURE_NAMES code; 0: it did not)
+    w: Array | None = None  # [T, N, nw] true plant disturbance held over [t_k, t_k+1)
+    # neighbour-limited geometry only (Problem.max_neighbors; None otherwise):
+    nearest: Array | None = None  # [T, N] distance to the closest agent (inf: none in range)
+    overflow: Array | None = None  # [T, N] bool: the agent's neighbour search missed agents
+
+
+class _LoopState(NamedTuple):
+    s: Array  # [N, nx]
+    lam: Array  # [N, nx]
+    lam_history: Array  # [2, N, nx] costates at t_{k-2}, t_{k-3} (extrapolated warm start)
+    history: Array  # [] how many of lam, lam_history are solutions (0..3)
+    jac_inv: Array  # [N, nx, nx] inverse shooting Jacobian carried for Broyden
+    fail_streak: Array  # [N] consecutive non-converged samples
+    alive: Array  # [] bool
+    k: Array  # [] sample index
+    w_state: Array  # [N, nw] state of the disturbance process (gauss_markov)
+    lam_shifted: Array  # [N, nx] multiple shooting: lam(t_k) guess, the last solution shifted
+    nodes: Array  # [N, M-1, 2nx] multiple shooting: interior nodes guess, shifted by Ts
+
+
+def controller_params(params: ScenarioParams) -> ControllerParams:
+    """Per-agent :class:`ControllerParams` (leading axis N) of a scenario."""
+    n = params.Q.shape[0]
+    per_agent = lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a)))
+    return ControllerParams(
+        Q=params.Q,
+        R=params.R,
+        P=params.P,
+        u_max=per_agent(params.u_max),
+        inv_gamma=per_agent(params.inv_gamma),
+        w_bound=per_agent(params.w_bound),
+        tp=per_agent(params.tp),
+    )
+
+
+WARM_STARTS = ("previous", "linear", "quadratic")
+_ORDER = {"previous": 0, "linear": 1, "quadratic": 2}
+
+
+def warm_start_guess(lam: Array, lam_history: Array, history: Array, problem: Problem) -> Array:
+    """Guess of ``lam(t_k)`` by polynomial extrapolation of the last solutions (samples equally
+    spaced): ``lam_{k-1}`` (previous), ``2 lam_{k-1} - lam_{k-2}`` (linear), ``3 lam_{k-1} -
+    3 lam_{k-2} + lam_{k-3}`` (quadratic). The order drops to what the history holds (the
+    initial costate is a guess, not a solution, so it is never extrapolated from).
+
+    The closed loop is smooth in time, so the extrapolation error is ``O(Ts^(order+1))``; with
+    the carried Broyden Jacobian (linear convergence, ~1e-2 per step) this saves one to two
+    residual evaluations per sample over the plain previous-costate guess.
+    """
+    l1, l2 = lam_history[0], lam_history[1]
+    order = jnp.minimum(_ORDER[problem.warm_start], jnp.maximum(history - 1, 0))
+    return jnp.select(
+        [order == 2, order == 1], [3.0 * lam - 3.0 * l1 + l2, 2.0 * lam - l1], default=lam
+    )
+
+
+def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
+    """APF adjacency ``[N, N]`` at the current positions ``p [N, 2]``."""
+    if problem.topology == "radius":
+        return radius_adjacency(p, params.topology_radius)
+    return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
+
+
+def search_radius(problem: Problem, params: ScenarioParams) -> Array:
+    """Side ``h`` of the neighbour search's cells: ``max(apf_radius, min_search_radius)`` (the
+    APF on), else ``min_search_radius`` (the metrics' closest approach).
+
+    The link radius ``R`` needs no cover (given enough ``cell_capacity`` and no exact ties):
+    the APF acts below ``r <= h`` only, and the linked agents closer than ``r`` rank first
+    among the ``k`` nearest linked ones. With ``R <= h`` every agent within ``R`` is a
+    candidate, so isolation and the repair are exact. With ``R > h`` an agent may have no
+    candidate within ``R`` though it has a neighbour there: taken as isolated, it is repaired
+    to a candidate at least ``R > r`` away, a link without force (the links then differ from
+    the full graph's beyond ``h``; the forces do not)."""
+    h = jnp.asarray(problem.min_search_radius, jnp.result_type(float))
+    if problem.apf_placement is not None:
+        h = jnp.maximum(h, params.apf_radius)
+    return h
+
+
+class Geometry(NamedTuple):
+    """Pairs of one sample: ``diff [N, K, 2]``, ``dist [N, K]``, APF ``links [N, K]`` and the
+    ``K`` neighbours' ``index [N, K]`` (None: all ``N``, dense; all four None when nothing asks
+    for them); with neighbour lists also ``nearest [N]`` and ``overflow [N]`` (logged)."""
+
+    diff: Array | None = None
+    dist: Array | None = None
+    links: Array | None = None
+    index: Array | None = None
+    nearest: Array | None = None
+    overflow: Array | None = None
+
+
+def geometry(problem: Problem, params: ScenarioParams, p: Array) -> Geometry:
+    """Dense: all pairs (only with the APF on; the metrics form their own). Neighbour-limited
+    (``max_neighbors = k``): the cell search (:mod:`jaxugv.formation.neighbors`), the topology's
+    links on
+    the candidates, then the ``k`` nearest linked ones (SPEC §5-§6 with a cap of ``k``)."""
+    apf_on = problem.apf_placement is not None
+    if problem.max_neighbors is None:
+        if not apf_on:
+            return Geometry()
+        return Geometry(*pairwise(p), _links(problem, params, p))  # index None: all agents
+    h = search_radius(problem, params)
+    c = nb.cell_candidates(p, h, problem.cell_capacity)
+    found = dict(nearest=nb.nearest_distance(c, h), overflow=c.overflow)
+    if not apf_on:
+        return Geometry(**found)
+    if problem.topology == "radius":
+        linked = radius_links(c.index, c.dist, c.valid, params.topology_radius)
+    else:
+        linked = star_links(c.index) & c.valid
+    c, linked = nb.nearest_linked(c, linked, problem.max_neighbors)
+    return Geometry(c.diff, c.dist, linked.astype(p.dtype), c.index, **found)
+
+
+def continuation_stages(problem: Problem) -> int:
+    """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.ocp.multishoot.
+    continuation_solve`): ``problem.continuation``, or by default 1 (none: the thesis' cold
+    start) for single shooting and 10 for multiple shooting (SPEC §11: from zero costates
+    Newton stalls at Tp = 1; 10 stages solve Tp/10, 2Tp/10, ... each from the last)."""
+    if problem.continuation is not None:
+        return problem.continuation
+    return 1 if problem.segments == 1 else 10
+
+
+def validate_problem(problem: Problem) -> None:
+    """Check the options of ``problem`` (ValueError naming the bad value)."""
+    for key, value, allowed in (
+        ("apf_placement", problem.apf_placement, (None, *PLACEMENTS)),
+        ("topology", problem.topology, TOPOLOGIES),
+        ("method", problem.method, ("broyden", "newton")),
+        ("warm_start", problem.warm_start, WARM_STARTS),
+        ("formation_shape", problem.formation_shape, SHAPES),
+        ("disturbance", problem.disturbance, dist.KINDS),
+    ):
+        if value not in allowed:
+            raise ValueError(f"{key} = {value!r}: expected one of {allowed}")
+    if not isinstance(problem.model, Model):
+        raise ValueError(f"model = {problem.model!r}: expected a jaxugv.models.model.Model")
+    if problem.lanes_last and not problem.model.lanes_last:
+        raise ValueError(
+            f"lanes_last = True: model {problem.model.name!r} does not declare lanes_last "
+            "(a vector field that broadcasts over trailing lanes, jaxugv.models.model.Model)"
+        )
+    segments = problem.segments
+    if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
+        raise ValueError(f"segments = {segments!r}: expected an integer >= 1")
+    if problem.horizon_steps % segments:
+        raise ValueError(
+            f"horizon_steps = {problem.horizon_steps} is not a multiple of segments = {segments}"
+        )
+    for key, value in (
+        ("max_neighbors", problem.max_neighbors),
+        ("cell_capacity", problem.cell_capacity),
+        ("agent_shards", problem.agent_shards),
+    ):
+        bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
+        if bad and not (key == "max_neighbors" and value is None):
+            raise ValueError(f"{key} = {value!r}: expected an integer >= 1")
+    if problem.agent_shards > jax.local_device_count():
+        raise ValueError(
+            f"agent_shards = {problem.agent_shards}: only {jax.local_device_count()} local devices"
+        )
+    if not (isinstance(problem.rtol, int | float) and 0 <= problem.rtol < 1):
+        raise ValueError(f"rtol = {problem.rtol!r}: expected a number in [0, 1)")
+    if not problem.min_search_radius > 0:
+        raise ValueError(
+            f"min_search_radius = {problem.min_search_radius!r}: expected a radius > 0"
+        )
+    stages = problem.continuation
+    bad_stages = not isinstance(stages, int) or isinstance(stages, bool) or stages < 1
+    if stages is not None and bad_stages:
+        raise ValueError(f"continuation = {stages!r}: expected an integer >= 1 (or None: auto)")
+
+
+def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
+    """APF force at ``t_k`` and where it enters: ``(force [N, 2], d_prediction [N, nx],
+    d_plant [N, nx], fields, geometry)`` (``fields``: the neighbours of the ``cost``
+    placement; ``geometry``: :func:`geometry`, whose ``nearest`` and ``overflow`` are logged)."""
+    model = problem.model
+    zeros = jnp.zeros_like(s)
+    p = model.position(s)
+    geo = geometry(problem, params, p)
+    if problem.apf_placement is None:
+        return jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None, geo
+    apf = ApfParams(params.apf_radius, params.apf_intensity)
+    force = neighbor_forces(geo.diff, geo.dist, geo.links, apf)
+    if problem.apf_placement == "prediction":
+        return force, model.apf_push(force), zeros, None, geo
+    if problem.apf_placement == "plant":
+        return force, zeros, model.apf_push(force), None, geo
+    n = s.shape[0]
+    fields = RepulsiveField(
+        points=jnp.broadcast_to(p, (n, *p.shape)) if geo.index is None else p[geo.index],
+        mask=geo.links,
+        apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
+    )
+    return force, zeros, zeros, fields, geo
+
+
+def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_state: Array):
+    """``(w [N, nw], next disturbance state)`` held over sample ``k`` (SPEC §4, §12)."""
+    n, nw = problem.n_agents, problem.model.nw
+    w_const = jnp.broadcast_to(jnp.asarray(params.w), (n, nw))
+    if problem.disturbance in ("constant", "per_agent"):
+        return w_const, w_state
+    if problem.disturbance == "sequence" and jnp.ndim(params.w_sequence) != 3:
+        raise ValueError(
+            f"w_sequence of shape {jnp.shape(params.w_sequence)}: disturbance='sequence' needs "
+            f"values [K, N, nw] = [K, {n}, {nw}] over K equal intervals of the run"
+        )
+    return dist.sample(
+        problem.disturbance,
+        k,
+        w_state,
+        w_const=w_const,
+        seed=params.dist_seed,
+        w_bar=jnp.broadcast_to(jnp.asarray(params.w_bar, w_const.dtype), (nw,)),
+        period=params.dist_period,
+        tau=params.dist_tau,
+        sequence=params.w_sequence,
+        ts=params.ts,
+        n_steps=problem.n_steps,
+        shared=problem.disturbance_shared,
+    )
+
+
+def _initial_disturbance_state(problem: Problem, params: ScenarioParams, dtype) -> Array:
+    n, nw = problem.n_agents, problem.model.nw
+    if problem.disturbance != "gauss_markov":
+        return jnp.zeros((n, nw), dtype)
+    w_bar = jnp.broadcast_to(jnp.asarray(params.w_bar, dtype), (nw,))
+    return dist.initial_state(
+        problem.disturbance, params.dist_seed, w_bar, n, shared=problem.disturbance_shared
+    )
+
+
+def closed_loop(
+    problem: Problem,
+    params: ScenarioParams,
+    lam_init: Array | None = None,
+    differentiable: bool = False,
+):
+    """The closed loop of one scenario as ``(step, init)`` for ``lax.scan``.
+
+    ``step(state, _) -> (state, log)`` advances one sample and returns its :class:`Trajectory`
+    entry (fields without the time axis); :func:`simulate` stacks the logs,
+    :func:`jaxugv.sim.online.simulate_metrics` folds them into running metrics instead.
+
+    The per-sample solver: single shooting (:func:`jaxugv.ocp.pmp.solve_shooting`, warm-started by
+    extrapolated costates) for ``problem.segments == 1``; multiple shooting
+    (:func:`jaxugv.ocp.multishoot.solve_multiple_shooting`) otherwise, warm-started by the previous
+    sample's solution shifted by ``Ts`` (:func:`jaxugv.ocp.multishoot.shift_nodes`), with exact
+    Newton steps (``method`` applies to single shooting only) and backtracking always on (at
+    least 8 halvings: the safeguard is part of the method). The first solve starts from the
+    continuation in ``Tp`` of :func:`continuation_stages` (1 stage: none).
+
+    ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
+    re-attached by the implicit function theorem at the solution (:func:`jaxugv.ocp.pmp.
+    implicit_root`, or :func:`jaxugv.ocp.multishoot.implicit_root` on the whole multiple-shooting
+    root), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*`` without
+    differentiating the Newton/Broyden iterations. At a sample whose solve did not converge the
+    theorem does not apply: its costate is held constant for the derivative.
+    """
+    validate_problem(problem)
+    model = problem.model
+    cps = controller_params(params)
+    segments = problem.segments
+    options = dict(
+        horizon_steps=problem.horizon_steps,
+        max_iter=problem.max_iter,
+        tol=problem.tol,
+        rtol=problem.rtol,
+        lam_max=problem.lam_max,
+        model=model,
+    )
+    ms_options = dict(options, segments=segments, line_search=max(problem.line_search, 8))
+
+    def solve(s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None):
+        def one(s, r, lam, nodes, d, cp, field, jac_inv, active):
+            if segments > 1:
+                return ms.solve_multiple_shooting(
+                    s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **ms_options
+                )
+            return solve_shooting(
+                s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
+                line_search=problem.line_search, lanes_last=problem.lanes_last,
+                lapack=problem.agent_shards == 1, **options,
+            )  # fmt: skip
+
+        controller = cps if controller is None else controller
+        per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
+        every = lambda args, active: jax.vmap(partial(one, active=active))(*args)
+        return over_agents(every, problem.agent_shards)(per_agent, jnp.asarray(active))
+
+    def differentiable_solve(state, ref, lam_guess, d_pred, fields, guess):
+        """Solve on stopped inputs, then re-attach lam* by the implicit function theorem."""
+        sg = lax.stop_gradient
+        inputs = map(sg, (state.s, ref, lam_guess, state.nodes, d_pred, fields, guess))
+        sol = solve(*inputs, state.alive, sg(cps))
+        # saved for the backward pass, so its rematerialisation never re-runs the solver
+        sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
+        if segments > 1:
+            root = partial(ms.implicit_root, segments=segments, horizon_steps=problem.horizon_steps)
+            X = jax.vmap(ms.pack)(sol.lam0, sol.nodes)
+        else:
+            root = partial(implicit_root, horizon_steps=problem.horizon_steps)
+            X = sol.lam0
+        X_star = jax.vmap(lambda X, s, r, d, cp, f: root(X, s, r, d, cp, model=model, field=f))(
+            X, state.s, ref, d_pred, cps, fields
+        )
+        lam_star = checkpoint_name(X_star[:, : model.nx], SOLVER_OUTPUT)
+        # the implicit derivative holds at a root only: an unconverged sample passes none
+        converged = (sol.status == CONVERGED)[:, None]
+        lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
+        u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
+            state.s, lam_star, d_pred, cps
+        )
+        return sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+
+    def shifted(sol, s, ref, d_pred, fields):
+        """Next sample's multiple-shooting guess: this solution advanced by ``Ts``."""
+        if segments == 1:
+            return sol.lam0, sol.nodes
+        shift = partial(ms.shift_nodes, ts=params.ts, model=model)
+        args = map(lax.stop_gradient, (sol.nodes, sol.lam0, s, ref, d_pred, cps, fields))
+        return jax.vmap(lambda *a: shift(*a[:-1], field=a[-1]))(*args)
+
+    def _saturated(s, lam, d):
+        """[N] whether a control component of ``u*(s, lam)`` sits at its bound."""
+        u = jax.vmap(partial(optimal_control, model=model))(s, lam, d, cps)
+        return jnp.any(jnp.abs(u) >= cps.u_max[:, None] * (1.0 - 1e-9), axis=-1)
+
+    def plant(s, u, w, d):
+        return jax.vmap(lambda s, u, w, d: rk4_step(model, s, params.ts, u, w, d))(s, u, w, d)
+
+    def references(s):
+        return formation_references(
+            s, params.master_ref, params.formation_radius, model, problem.formation_shape
+        )
+
+    def step(state: _LoopState, _):
+        ref = references(state.s)
+        force, d_pred, d_plant, fields, geo = _exogenous(problem, params, state.s)
+        guess = state.jac_inv if problem.method == "broyden" else None
+        if segments > 1:
+            lam_guess = state.lam_shifted
+        else:
+            lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
+        if differentiable:
+            sol = differentiable_solve(state, ref, lam_guess, d_pred, fields, guess)
+        else:
+            sol = solve(state.s, ref, lam_guess, state.nodes, d_pred, fields, guess, state.alive)
+        if segments == 1:
+            sol = sol_with_nodes(sol, state.nodes)
+        valid = (state.alive & (sol.status != DIVERGED))[:, None]
+        u = jnp.where(valid, sol.u0, 0.0)
+        w, w_state = _plant_disturbance(problem, params, state.k, state.w_state)
+        s_next = plant(state.s, u, w, d_plant)
+        fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
+        cause = failure_cause(
+            sol.status == DIVERGED,
+            fail_streak >= problem.patience,
+            ~jnp.all(jnp.isfinite(s_next), axis=-1)
+            | (jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max),
+            saturated_game=_unbounded_game(cps) & _saturated(state.s, lam_guess, d_pred),
+        )
+        bad = cause != 0  # [N] what makes the scenario diverge, per agent (SPEC §3)
+        alive_next = state.alive & ~jnp.any(bad)
+        log = Trajectory(
+            s=state.s,
+            u=u,
+            ref=ref,
+            lam=jnp.where(valid, sol.lam0, state.lam),
+            w_star=jnp.where(valid, sol.w0, 0.0),
+            iterations=sol.iterations,
+            residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
+            status=jnp.where(state.alive, sol.status, DIVERGED),
+            apf_force=force,
+            failed=jnp.where(state.alive, cause, 0),
+            w=w,
+            nearest=geo.nearest,
+            overflow=geo.overflow,
+        )
+        lam_shifted, nodes = shifted(sol, state.s, ref, d_pred, fields)
+        keep = lambda new, old: jnp.where(alive_next, new, old)
+        next_state = _LoopState(
+            s=keep(s_next, state.s),
+            lam=keep(sol.lam0, state.lam),
+            lam_history=jnp.stack([state.lam, state.lam_history[0]]),
+            history=jnp.minimum(state.history + 1, 3),
+            jac_inv=keep(sol.jac_inv, state.jac_inv),
+            fail_streak=fail_streak,
+            alive=alive_next,
+            k=state.k + 1,
+            w_state=w_state,
+            lam_shifted=keep(lam_shifted, state.lam_shifted),
+            nodes=keep(nodes, state.nodes),
+        )
+        return next_state, log
+
+    s0 = params.s0
+    nx = s0.shape[-1]
+    lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
+    nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
+    stages = continuation_stages(problem)
+    ref0 = references(s0)
+    _, d_pred0, _, fields0, _ = _exogenous(problem, params, s0)
+    if stages > 1 or segments > 1:  # cold start: continuation in Tp (or the integrated nodes)
+        cold = partial(ms.continuation_solve, tp_steps=stages, **ms_options)
+        first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
+            s0, ref0, lam0, d_pred0, cps, fields0
+        )
+        first = jax.tree.map(lax.stop_gradient, first)
+        lam0 = first.lam0
+        if segments > 1:
+            nodes0 = first.nodes
+    if problem.method == "broyden" and segments == 1:  # one exact Jacobian seeds Broyden
+        jac_inv0 = solve(s0, ref0, lam0, nodes0, d_pred0, fields0, None).jac_inv
+    else:
+        jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
+    init = _LoopState(
+        s=s0,
+        lam=lam0,
+        lam_history=jnp.stack([lam0, lam0]),
+        history=jnp.int32(0),  # lam0 is a guess, not a solution
+        jac_inv=jac_inv0,
+        fail_streak=jnp.zeros(s0.shape[0], jnp.int32),
+        alive=jnp.array(True),
+        k=jnp.int32(0),
+        w_state=_initial_disturbance_state(problem, params, s0.dtype),
+        lam_shifted=lam0,
+        nodes=nodes0,
+    )
+    return step, init
+
+
+def _unbounded_game(cps: ControllerParams) -> Array:
+    """[N] whether the agent plays a min-max game whose disturbance player is unbounded."""
+    return (cps.inv_gamma > 0) & jnp.any(jnp.isinf(cps.w_bound), axis=-1)
+
+
+def failure_cause(diverged, stalled, plant_bad, *, saturated_game) -> Array:
+    """Per-agent failure code (:data:`jaxugv.FAILURE_NAMES`, 0: none) of one sample: the solve
+    ``diverged`` (costate escape), ``stalled`` (``patience`` samples unconverged), the plant
+    state is bad; a solver failure of an agent with ``saturated_game`` is named as such."""
+    solver = diverged | stalled
+    return jnp.select(
+        [solver & saturated_game, diverged, stalled, plant_bad],
+        [FAILURE_CODES[c] for c in ("saturated_game", "costate_escape", "not_converged", "plant")],
+        0,
+    ).astype(jnp.int32)
+
+
+def sol_with_nodes(sol, nodes: Array) -> ms.MultipleShootingSolution:
+    """A single-shooting solution as a multiple-shooting one (its empty ``[N, 0, 2nx]`` nodes)."""
+    return ms.MultipleShootingSolution(*sol, nodes=nodes)
+
+
+def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
+    """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
+    step, init = closed_loop(problem, params, lam_init)
+    _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
+    return traj
+
+
+def reformation_tolerance_met(traj: Trajectory, tol: float = 0.02) -> Array:
+    """Whether every error component of every agent is below ``tol`` at the end (thesis 3.2.1)."""
+    return jnp.all(jnp.abs(traj.ref[-1] - traj.s[-1]) < tol)
+
+
+def restart_params(params: ScenarioParams, traj: Trajectory, master_ref: Array) -> ScenarioParams:
+    """Re-formation (SPEC §5): restart from the final states towards a new master reference.
+
+    Costates restart from zero (the default of :func:`simulate`), as in the thesis.
+    """
+    return params._replace(s0=traj.s[-1], master_ref=jnp.asarray(master_ref, traj.s.dtype))
+
+
+@partial(jax.jit, static_argnums=(0, 2))
+def _simulate_batch(problem: Problem, params: ScenarioParams, shared: tuple[bool, ...]):
+    axes = ScenarioParams(*(None if is_shared else 0 for is_shared in shared))
+    return jax.vmap(simulate, in_axes=(None, axes))(problem, params)
+
+
+def simulate_batch(problem: Problem, params: ScenarioParams) -> Trajectory:
+    """``jit(vmap(simulate))`` over the leading axis ``B`` of the array fields of ``params``.
+
+    Fields left at their plain-number defaults (e.g. the APF ones) are shared by every lane
+    (decided here, outside ``jit``, where they are still Python numbers).
+    """
+    shared = tuple(isinstance(f, int | float) for f in params)
+    return _simulate_batch(problem, params, shared)

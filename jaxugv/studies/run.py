@@ -1,0 +1,286 @@
+"""``python experiments/run.py KEY=VALUE ...``: one study from config (SPEC §9).
+
+List values of any axis (:data:`jaxugv.results.axes.AXES`: ``scenario``, ``gamma``, ``seed``,
+``apf.radius``, ``apf.intensity``, ``Tp``, ``u_max``, ``formation_radius``, ...) are vectorised
+axes of one compiled ``jit(vmap(simulate))`` shape. Only the distinct points run (plain NMPC
+repeats across ``gamma``, ideal across ``seed``); their metrics are expanded back to every
+point. The lanes run in chunks through the results store (:mod:`jaxugv.results.store`) of the hydra
+run
+directory, so a rerun there (``hydra.run.dir=DIR``) resumes after the last finished chunk.
+Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (reload with
+``jaxugv.load(DIR)``), unless ``plots=false`` trajectory and control figures, and with
+``animate=true`` a GIF of the formation for the first points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import jax
+import numpy as np
+from omegaconf import DictConfig
+
+import jaxugv
+from jaxugv.results import axes as ax
+from jaxugv.results import store
+from jaxugv.results.tables import write_csv
+from jaxugv.runtime import memory
+from jaxugv.runtime.chunks import device_plan, run_chunked
+from jaxugv.runtime.host import enable_compilation_cache, export_dir, run_job
+from jaxugv.runtime.progress import Progress
+from jaxugv.sim.metrics import MetricOptions, metric_names
+from jaxugv.studies import diagnose
+from jaxugv.studies.build import StudyBatch, point_coords, study_batch
+from jaxugv.studies.config import ConfigError, validate, validate_options
+from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
+
+log = logging.getLogger(__name__)
+MAX_LOGGED_ROWS = 60
+STUDIES = "studies"  # sub-directory of a run dir: one results store per compiled call
+
+
+def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
+    """What :class:`jaxugv.results.store.RunStore` records; ``config`` is fingerprinted."""
+    study = batch.study
+    lane = {int(i): k for k, i in enumerate(batch.first)}
+    return {
+        "config": {
+            "study": dataclasses.asdict(study),
+            "chunk_size": chunk,
+            "metrics": options._asdict(),
+            "problem": {  # the static structure (a hand-built one, as the thesis job's, too)
+                k: (v.name if isinstance(v, jaxugv.Model) else v)
+                for k, v in batch.problem._asdict().items()
+            },
+            "params": params_digest(batch.params),  # hand-built batches (thesis) differ here
+            "jaxugv": jaxugv.__version__,
+        },
+        "n_lanes": len(batch.first),
+        "chunk_size": chunk,
+        "n_agents": study.n_agents,
+        "n_steps": study.n_steps,
+        "model": study.model,
+        "axes": {ax.BY_KEY[k].column: list(v) for k, v in study.axes.items()},
+        "points": [
+            {**p.columns, "lane": lane.get(p.index)} for p in batch.points
+        ],  # lane: null for a duplicate (its values are those of the first equal point)
+    }
+
+
+def params_digest(params) -> str:
+    """sha256 of the batched parameter arrays (what the lanes compute from)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{a.dtype}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _progress_log() -> logging.Logger:
+    """``jaxugv.runtime.progress``, sent only to hydra's log file when there is one (not the
+    console:
+    the terminal gets the redrawn line instead, and nothing when it is not a TTY)."""
+    logger = logging.getLogger("jaxugv.runtime.progress")
+    files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+    if files:
+        logger.handlers, logger.propagate = files, False
+    return logger
+
+
+def run_study(
+    batch: StudyBatch, out_dir: Path, opts, *, metrics_only: bool, name: str = ""
+) -> tuple[store.StudyResults, object, store.RunStore, float]:
+    """Run a :class:`StudyBatch` through the results store of ``out_dir`` (finished chunks,
+    with their trajectories unless ``metrics_only``, are resumed); write ``results.npz``.
+
+    Returns ``(results [points], trajectory [lanes] or None, the store, wall seconds)``."""
+    study = batch.study
+    n_devices = jax.local_device_count() if opts.devices is None else opts.devices
+    options = MetricOptions(safety_radius=study.safety_radius)
+    # the devices the lanes get (a lone big formation: its agents split, or one CPU device);
+    # run_chunked plans the same
+    planned, lane_devices = device_plan(batch.problem, len(batch.first), n_devices)
+    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, lane_devices)
+    try:  # before anything compiles: a study whose chunk cannot fit is refused, not crashed
+        memory.check(
+            planned, chunk, lane_devices, metrics_only=metrics_only,
+            record_every=opts.record_every,
+        )  # fmt: skip
+    except MemoryError as err:
+        raise ConfigError(str(err)) from None
+    run_store = store.RunStore(
+        out_dir,
+        _manifest(batch, options, chunk),
+        resume=opts.resume,
+        record_every=opts.record_every,
+    )
+    progress = Progress(
+        run_store.n_chunks,
+        study.n_agents * study.n_steps,
+        stream=sys.stderr,
+        log=_progress_log(),
+        enabled=opts.progress,
+    )
+
+    def skip(index: int):
+        done = run_store.skip(index, None if metrics_only else jaxugv.Trajectory)
+        if done is not None:
+            progress.skipped(index)
+        return done
+
+    def on_chunk(index, lanes, metrics, **traj):  # traj=: with trajectories
+        run_store.save(index, lanes, metrics, **traj)
+        progress(index, lanes, metrics)
+
+    t0 = time.perf_counter()
+    lane_metrics, traj = run_chunked(
+        planned,  # run_chunked keeps a plan (an agent split, or the devices) it is given
+        batch.params,
+        chunk_size=chunk,
+        metrics_only=metrics_only,
+        record_every=opts.record_every,
+        devices=n_devices,
+        metric_options=options,
+        on_chunk=on_chunk,
+        skip=skip,
+        export_dir=export_dir(opts.compilation_cache),
+    )
+    wall = time.perf_counter() - t0
+    points = batch.points
+    if name:
+        points = [dataclasses.replace(p, study=name) for p in points]
+    names = metric_names(batch.problem.model)  # the model's order (jax sorts dict keys)
+    metrics = {k: np.asarray(lane_metrics[k])[batch.inverse] for k in names}
+    results = store.StudyResults(
+        point_coords(points, batch.columns), metrics, run_store.manifest["axes"]
+    )
+    store.write_results(out_dir, results)
+    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
+        call = name or (out_dir.name if out_dir.parent.name == STUDIES else "")
+        log.log(level, "%s%s", f"{call}: " if call else "", line)
+    return results, traj, run_store, wall
+
+
+def check_devices(opts) -> None:
+    if opts.devices is not None and opts.devices > jax.local_device_count():
+        raise ConfigError(
+            f"config key 'devices' = {opts.devices!r}: only {jax.local_device_count()} local"
+            " devices (on a CPU set JAXUGV_CPU_DEVICES or XLA_FLAGS before the run)"
+        )
+
+
+def run(cfg: dict, out_dir: Path) -> dict:
+    """Validate ``cfg``, run its distinct points in chunks through the results store of
+    ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
+    study = validate(cfg)  # before anything is compiled
+    opts = validate_options(cfg)
+    check_devices(opts)
+    enable_compilation_cache(opts.compilation_cache)
+    out_dir = Path(out_dir)
+    batch = study_batch(study)
+    figures = opts.plots or opts.animate
+    results, traj, run_store, wall = run_study(batch, out_dir, opts, metrics_only=not figures)
+    rows = results.to_rows()
+    columns = results.columns
+    write_csv(out_dir / "metrics.csv", rows, columns)
+    log.info(
+        "%d study points (%d distinct lanes computed in %d chunks of %d, %d resumed) x %d agents"
+        " x %d steps in %.2f s (compile included)",
+        len(batch.points),
+        len(batch.first),
+        run_store.n_chunks,
+        run_store.chunk_size,
+        len(run_store.resumed),
+        study.n_agents,
+        study.n_steps,
+        wall,
+    )
+    _log_rows(results, rows, batch)
+    shown = batch.points[: opts.max_plots]
+    if opts.plots:
+        _write_figures(out_dir, shown, batch, traj, study.Ts * opts.record_every)
+    if opts.animate:
+        _write_animations(out_dir, shown[: opts.max_animations], batch, traj, opts.record_every)
+    return {
+        "study": study,
+        "points": batch.points,
+        "lanes": batch.first,
+        "inverse": batch.inverse,
+        "rows": rows,
+        "columns": columns,
+        "results": results,
+        "trajectory": traj,
+        "wall_s": wall,
+        "computed_chunks": run_store.n_chunks - len(run_store.resumed),
+        "resumed_chunks": len(run_store.resumed),
+    }
+
+
+def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) -> None:
+    errors = [k for k in results.metrics if k.startswith("err_")]
+    for row in rows[:MAX_LOGGED_ROWS]:
+        e = ", ".join(f"{row[k]:+.4f}" for k in errors)
+        log.info(
+            "%-8s gamma=%-5s seed=%-4s agent %d: e=(%s) consumption %.2f %s",
+            row["scenario"],
+            row["gamma"],
+            row["seed"],
+            row["agent"],
+            e,
+            row["consumption"],
+            row["status"],
+        )
+    if len(rows) > MAX_LOGGED_ROWS:
+        log.info("... %d more rows in metrics.csv", len(rows) - MAX_LOGGED_ROWS)
+
+
+def _write_figures(out_dir: Path, points, batch: StudyBatch, traj, ts: float) -> None:
+    from jaxugv.viz import plotting
+
+    model = batch.problem.model
+    s, u = np.asarray(traj.s), np.asarray(traj.u)
+    t = ts * np.arange(s.shape[1])
+    for point in points:
+        title = point.label.rsplit("_p", 1)[0].replace("_", " ")
+        lane = batch.inverse[point.index]
+        plotting.save(
+            plotting.plot_trajectories(s[lane], title, model=model),
+            out_dir / f"trajectory_{point.label}.png",
+        )
+        plotting.save(
+            plotting.plot_controls(t, u[lane], title, names=model.controls),
+            out_dir / f"controls_{point.label}.png",
+        )
+
+
+def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int) -> None:
+    from jaxugv.viz.animation import animate_formation
+
+    model = batch.problem.model
+    p = np.asarray(model.position(traj.s))  # [L, T, N, 2]
+    refs = np.asarray(model.position(traj.ref))
+    for point in points:
+        lane = batch.inverse[point.index]
+        path = out_dir / f"formation_{point.label}.gif"
+        title = point.label.rsplit("_p", 1)[0].replace("_", " ")
+        animate_formation(
+            p[lane], path, dt=batch.study.Ts * every, references=refs[lane], title=title
+        )
+        log.info("animation: %s", path)
+
+
+KEYS = Keys("run.py", unread=WORSTCASE_UNREAD)
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    result = run_job(run, cfg, log, KEYS)
+    errors = [k for k in result["columns"] if k.startswith("err_")]
+    return float(max(sum(abs(r[k]) for k in errors) for r in result["rows"]))  # for sweepers

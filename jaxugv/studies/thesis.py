@@ -1,0 +1,336 @@
+"""``python experiments/thesis.py``: the main job, every study of thesis chapter 3 (SPEC §9).
+
+Compiled calls, as few as the shapes allow:
+
+1. one 6-agent batch holding the formation run of 3.2.1 (ideal, master to (20, 0, pi/6)), the
+   ideal / nominal / robust comparison of 3.2.2 (gamma 2, 4, 10, 25, master to (10, 0, pi/6)),
+   the APF grid of 3.3 (gamma 4 and 10 x r x m) and a closed-loop critical-gamma bracket;
+2. one batch with the re-formation (restart from the formed states towards (10, 0, pi/6)) and
+   the gammas refining the critical-gamma bracket (both depend on call 1 only);
+3. the single UGV of 3.2.1 (one agent: another shape).
+
+Each call runs through a results store of its own (``studies/main``, ``studies/second``,
+``studies/single`` in the run dir; finished chunks, trajectories included, are read back when
+the job is rerun with ``hydra.run.dir=`` the same directory after an interruption). Writes
+``metrics.csv`` (every study row, with a ``study`` column), ``results.npz`` (all calls merged,
+``jaxugv.load``), ``report.md`` (Tables 3.1-3.12, thesis beside jaxugv, and the discussion) and
+the figures into the hydra run dir. The points are selected with
+:meth:`jaxugv.results.store.StudyResults.mask`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from pathlib import Path
+
+import hydra
+import jax
+import numpy as np
+from omegaconf import DictConfig
+
+import jaxugv
+from jaxugv.ocp.robust import closed_loop_bracket, model_critical_gammas, refinement_gammas
+from jaxugv.results import store
+from jaxugv.results.axes import SPEC_COLUMNS
+from jaxugv.results.tables import write_csv
+from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
+from jaxugv.studies.build import (
+    StudyBatch,
+    StudyPoint,
+    make_point,
+    make_problem,
+    point_params,
+    stack_params,
+)
+from jaxugv.studies.config import ConfigError, Study, validate, validate_options
+from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
+from jaxugv.studies.report import write_figures, write_report
+from jaxugv.studies.run import STUDIES, check_devices, run_study
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class Batch:
+    """One compiled call of the job: its points, params, trajectories and labeled results."""
+
+    points: list[StudyPoint]
+    params: jaxugv.ScenarioParams
+    traj: jaxugv.Trajectory
+    results: store.StudyResults
+    resumed_chunks: int = 0  # chunks read back from the store instead of computed
+
+    @property
+    def metrics(self) -> dict:
+        return self.results.metrics
+
+    def lane(self, study: str, **coords) -> int:
+        """Index of the single point of ``study`` whose coordinates equal ``coords``."""
+        hits = np.flatnonzero(self.results.mask(study=study, **coords))
+        if len(hits) != 1:
+            raise KeyError(f"{study} {coords}: {len(hits)} matches")
+        return int(hits[0])
+
+
+THESIS_GRID = {  # values the report's Tables 3.2-3.12 set beside the thesis
+    "gammas": (2.0, 4.0, 10.0, 25.0),
+    "apf_gammas": (10.0,),
+    "apf_radii": (1.0, 2.0, 3.5),
+    "apf_intensities": (5.0, 10.0, 17.5, 25.0),
+}
+
+
+def _validate_thesis(cfg: dict, th: dict) -> None:
+    """Check the thesis keys (and the base keys the report relies on) before any compile."""
+
+    def fail(key, value, why):
+        raise ConfigError(f"config key '{key}' = {value!r}: {why}")
+
+    for key in ("scenario", "gamma", "seed"):
+        if isinstance(cfg.get(key), list):
+            fail(key, cfg[key], "the thesis job takes one value (its studies set their own axes)")
+    if cfg.get("model", "thesis") != "thesis":
+        fail("model", cfg.get("model"), "the thesis tables are for the thesis model")
+    thesis_settings = {  # extensions that would change what the tables compare
+        "formation.shape": ("polygon", (cfg.get("formation") or {}).get("shape", "polygon")),
+        "disturbance.kind": ("constant", (cfg.get("disturbance") or {}).get("kind", "constant")),
+        "w_scale": (1.0, cfg.get("w_scale", 1.0)),
+    }
+    for key, (want, got) in thesis_settings.items():
+        if got != want:
+            fail(key, got, f"the thesis tables need {want!r}")
+    if cfg.get("n_agents") != 6:
+        fail("n_agents", cfg.get("n_agents"), "the thesis tables are for 6 agents")
+    for key in ("gammas", "apf_gammas", "apf_radii", "critical_scan", "apf_intensities"):
+        values = th.get(key)
+        if not isinstance(values, list) or not values:
+            fail(f"thesis.{key}", values, "must be a non-empty list of numbers")
+        for v in values:
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or (v < 0 if key == "apf_intensities" else v <= 0):
+                fail(f"thesis.{key}", v, "must be a finite number > 0 (intensities >= 0)")
+        missing = set(THESIS_GRID.get(key, ())) - {float(v) for v in values}
+        if missing:
+            fail(f"thesis.{key}", values, f"must contain the thesis' values {sorted(missing)}")
+    for key in ("single_ref", "robust_ref"):
+        ref = th.get(key)
+        if not isinstance(ref, list) or len(ref) != 3:
+            fail(f"thesis.{key}", ref, "must be a list of 3 numbers")
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in ref):
+            fail(f"thesis.{key}", ref, "must be finite numbers")
+    refine = th.get("critical_refine")
+    if isinstance(refine, bool) or not isinstance(refine, int) or refine < 1:
+        fail("thesis.critical_refine", refine, "must be an integer >= 1")
+    tol = th.get("reform_tol")
+    if isinstance(tol, bool) or not isinstance(tol, int | float) or not tol > 0:
+        fail("thesis.reform_tol", tol, "must be a number > 0")
+
+
+def _point(
+    base: Study, name: str, index: int, scenario: str, gamma=math.inf, seed=None, r=None, m=None
+):
+    return make_point(
+        index, base, name, scenario=scenario, gamma=gamma, seed=seed, apf_radius=r, apf_intensity=m
+    )
+
+
+def run_batch(name: str, problem, study: Study, points, params, out_dir: Path, opts) -> Batch:
+    """Run one call through its results store ``out_dir/studies/name`` (resumed when
+    interrupted: its finished chunks, trajectories included, are read back)."""
+    stacked = stack_params(params)
+    lanes = np.arange(len(points))
+    batch = StudyBatch(study, problem, points, lanes, lanes, stacked, SPEC_COLUMNS)
+    results, traj, run_store, _ = run_study(
+        batch, out_dir / STUDIES / name, opts, metrics_only=False
+    )
+    if run_store.resumed:
+        log.info("%s: %d of %d chunks resumed", name, len(run_store.resumed), run_store.n_chunks)
+    return Batch(points, stacked, traj, results, len(run_store.resumed))
+
+
+def formation_points(base: Study, th: dict) -> tuple[list, list]:
+    """Call 1: formation, robust comparison, APF grid and the critical-gamma scan (6 agents)."""
+    seed, points, refs = base.seed[0], [], []
+
+    def add(ref, *args, **kw):
+        points.append(_point(base, args[0], len(points), *args[1:], **kw))
+        refs.append(ref)
+
+    single, robust = tuple(th["single_ref"]), tuple(th["robust_ref"])
+    add(single, "formation", "ideal")
+    add(robust, "robust", "ideal")
+    add(robust, "robust", "nominal", seed=seed)
+    for g in th["gammas"]:
+        add(robust, "robust", "robust", float(g), seed)
+    for g in th["apf_gammas"]:
+        for r in th["apf_radii"]:
+            for m in th["apf_intensities"]:
+                add(robust, "apf", "robust", float(g), seed, r=float(r), m=float(m))
+    for g in th["critical_scan"]:
+        if g not in th["gammas"]:
+            add(robust, "critical", "robust", float(g), seed)
+    params = [
+        point_params(dataclasses.replace(base, master_ref=ref), p) for p, ref in zip(points, refs)
+    ]
+    return points, params
+
+
+def critical_bracket(batch: Batch, study_names=("robust", "critical")) -> tuple[float, float]:
+    """The closed-loop critical-gamma bracket of the robust points of ``study_names``
+    (:func:`jaxugv.ocp.robust.closed_loop_bracket`)."""
+    res = batch.results
+    robust = np.isin(res.coords["study"], study_names) & (res.coords["scenario"] == "robust")
+    diverged = np.any(res.metrics["status"] == jaxugv.DIVERGED, axis=1)
+    return closed_loop_bracket(res.coords["gamma"][robust], diverged[robust])
+
+
+def _sub(batch: Batch, lanes: list[int]) -> Batch:
+    """The sub-batch of ``lanes`` (points re-indexed from 0)."""
+    take = lambda tree: jax.tree.map(lambda a: a[np.asarray(lanes)], tree)
+    points = [dataclasses.replace(batch.points[i], index=k) for k, i in enumerate(lanes)]
+    results = batch.results.take(np.asarray(lanes))
+    return Batch(points, take(batch.params), take(batch.traj), results)
+
+
+def run_thesis(cfg: dict, out_dir: Path) -> dict:
+    """Run every study of chapter 3; write metrics.csv, results.npz, report.md and figures."""
+    base = validate(cfg)
+    th = cfg["thesis"]
+    _validate_thesis(cfg, th)
+    # every sample recorded: the report reads final states and times off the trajectories
+    opts = dataclasses.replace(validate_options(cfg), progress=False, record_every=1)
+    check_devices(opts)
+    enable_compilation_cache(opts.compilation_cache)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings = {}
+    six = make_problem(base)._replace(apf_placement=base.apf_placement)  # the APF grid's
+
+    t0 = time.perf_counter()
+    main = run_batch("main", six, base, *formation_points(base, th), out_dir, opts)
+    timings["call 1: formation, robust, APF, critical scan"] = time.perf_counter() - t0
+    log.info("call 1: %d study points x %d agents", len(main.points), base.n_agents)
+
+    # Call 2: the re-formation (restart from the formed states towards robust_ref, SPEC §5)
+    # and the refinement of the closed-loop critical-gamma bracket of call 1, in one batch.
+    t0 = time.perf_counter()
+    f_lane = main.lane("formation")
+    traj_f = jax.tree.map(lambda a: a[f_lane], main.traj)
+    formed = bool(reformation_tolerance_met(traj_f, th["reform_tol"]))
+    if not formed:
+        log.warning(
+            "formation not within %g at t_stop: re-formation starts anyway", th["reform_tol"]
+        )
+    params_f = jax.tree.map(lambda a: a[f_lane], main.params)
+    restart = restart_params(params_f, traj_f, np.asarray(th["robust_ref"], dtype=np.float64))
+    points, params = [_point(base, "reformation", 0, "ideal")], [restart]
+    lo, hi = critical_bracket(main)
+    robust = dataclasses.replace(base, master_ref=tuple(th["robust_ref"]))
+    for g in refinement_gammas(lo, hi, int(th["critical_refine"])):
+        points.append(
+            _point(base, "critical_refine", len(points), "robust", float(g), base.seed[0])
+        )
+        params.append(point_params(robust, points[-1]))
+    second = run_batch("second", six, base, points, params, out_dir, opts)
+    reform = _sub(second, [0])
+    refine = _sub(second, list(range(1, len(points)))) if len(points) > 1 else None
+    if refine is not None:
+        lo_r, hi_r = critical_bracket(refine, ("critical_refine",))
+        lo = lo_r if np.isfinite(lo_r) else lo
+        hi = hi_r if np.isfinite(hi_r) else hi
+    timings["call 2: re-formation and critical-gamma refinement"] = time.perf_counter() - t0
+
+    # Call 3: the single UGV of 3.2.1.
+    t0 = time.perf_counter()
+    single_study = dataclasses.replace(base, n_agents=1, master_ref=tuple(th["single_ref"]))
+    single_point = _point(single_study, "single", 0, "ideal")
+    single = run_batch(
+        "single",
+        make_problem(single_study),
+        single_study,
+        [single_point],
+        [point_params(single_study, single_point)],
+        out_dir,
+        opts,
+    )
+    timings["call 3: single UGV"] = time.perf_counter() - t0
+
+    # Analytic (linearised) critical gammas per agent and channel.
+    t0 = time.perf_counter()
+    model = six.model
+    theta_ref = np.asarray(main.traj.ref[main.lane("robust", scenario="ideal"), -1, :, 2])
+    per_agent = [
+        model_critical_gammas(model, base.Q, base.R, base.P, base.Tp, h) for h in theta_ref
+    ]
+    analytic = {
+        "theta": per_agent[0]["theta"],
+        "xv": [g["xv"] for g in per_agent],
+        "theta_ref": theta_ref,
+    }
+    timings["analytic critical gamma"] = time.perf_counter() - t0
+
+    merged = store.merge([out_dir / STUDIES / name for name in ("main", "second", "single")])
+    store.write_results(out_dir, merged)
+    rows = merged.to_rows()
+    write_csv(out_dir / "metrics.csv", rows, merged.columns)
+    results = dict(
+        main=main,
+        reform=reform,
+        single=single,
+        refine=refine,
+        formed=formed,
+        critical_closed_loop=(lo, hi),
+        analytic=analytic,
+        timings=timings,
+        study=base,
+        thesis=th,
+        rows=rows,
+        resumed={
+            "main": main.resumed_chunks,
+            "second": second.resumed_chunks,
+            "single": single.resumed_chunks,
+        },  # fmt: skip
+    )
+    t0 = time.perf_counter()
+    if cfg.get("plots", True):
+        write_figures(out_dir, results)
+    timings["figures"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    write_report(out_dir / "report.md", results)
+    if opts.animate:
+        _animate(
+            out_dir, six.model, base.Ts, {"formation": (main, f_lane), "reformation": (reform, 0)}
+        )
+    log.info("thesis reproduction written to %s in %.1f s", out_dir, timings["total"])
+    return results
+
+
+def _animate(out_dir: Path, model, ts: float, lanes: dict) -> None:
+    """GIFs of the formation and the re-formation in the plane (``animate=true``)."""
+    from jaxugv.viz.animation import animate_formation
+
+    for name, (batch, lane) in lanes.items():
+        p = np.asarray(model.position(batch.traj.s[lane]))
+        refs = np.asarray(model.position(batch.traj.ref[lane]))
+        animate_formation(p, out_dir / f"formation_{name}.gif", dt=ts, references=refs, title=name)
+
+
+_OWN_AXES = "the thesis job sets its own (thesis.gammas, thesis.apf_radii, thesis.apf_intensities)"
+KEYS = Keys(
+    "thesis.py",
+    unread={
+        **dict.fromkeys(("scenario", "gamma", "apf.radius", "apf.intensity"), _OWN_AXES),
+        "master_ref": "the thesis job sets thesis.single_ref and thesis.robust_ref",
+        **WORSTCASE_UNREAD,
+    },
+)
+
+
+@hydra.main(config_path="../conf", config_name="thesis", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run_job(run_thesis, cfg, log, KEYS)

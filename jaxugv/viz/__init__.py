@@ -1,0 +1,2 @@
+"""Figures: numpy in, matplotlib out (``plotting``, ``mc_plots``, ``animation``); no jit,
+no config."""
