@@ -8,6 +8,19 @@ x64 off instead, for float32 experiments such as ``benchmarks/bench_gpu.py``: th
 runs in float32. The default ``solver.tol`` of 1e-10 lies below float32's residual floor (about
 5e-4 on the thesis problem): the first solve iterates on rounding noise until its costate escapes,
 and every lane diverges at t = 0. Use ``solver.tol`` of 1e-3 or more in float32.
+
+The curated API (everything else lives in the subpackages, one idea each: ``models``, ``ocp``,
+``formation``, ``sim``, ``analysis``, ``runtime``, ``results``, ``viz``, ``studies``):
+
+- a study from config keys: :func:`scenario`, :func:`simulate`, :func:`run_study`,
+  :func:`config`, :func:`load` (:mod:`jaxugv.api`);
+- the building blocks: :class:`Problem`, :class:`ScenarioParams`, :class:`Trajectory`,
+  :func:`simulate_batch`, :func:`simulate_metrics`, :func:`run_chunked`, :func:`solve_shooting`,
+  :class:`ControllerParams`, :func:`summarise`, :class:`MetricOptions`;
+- vehicles: :class:`Model`, :func:`register`, :func:`get_model`, ``THESIS``, ``UNICYCLE``,
+  :func:`rk4_step`;
+- status codes: ``CONVERGED``, ``NOT_CONVERGED``, ``DIVERGED``, ``STATUS_NAMES``,
+  ``FAILURE_NAMES``.
 """
 
 import os
@@ -19,31 +32,27 @@ if _X64 not in ("0", "1"):
     raise ValueError(f"JAXUGV_X64 = {_X64!r}: expected 0 (float32) or 1 (float64, the default)")
 jax.config.update("jax_enable_x64", _X64 == "1")
 
-from jaxugv._types import CONVERGED as CONVERGED  # noqa: E402
-from jaxugv._types import DIVERGED as DIVERGED  # noqa: E402
-from jaxugv._types import FAILURE_NAMES as FAILURE_NAMES  # noqa: E402
-from jaxugv._types import NOT_CONVERGED as NOT_CONVERGED  # noqa: E402
-from jaxugv._types import STATUS_NAMES as STATUS_NAMES  # noqa: E402
-from jaxugv.models.dynamics import THESIS as THESIS  # noqa: E402
-from jaxugv.models.dynamics import rk4_step as rk4_step  # noqa: E402
-from jaxugv.models.dynamics import ugv as ugv  # noqa: E402
-from jaxugv.models.model import Model as Model  # noqa: E402
-from jaxugv.models.model import get_model as get_model  # noqa: E402
-from jaxugv.models.model import register as register  # noqa: E402
-from jaxugv.models.unicycle import UNICYCLE as UNICYCLE  # noqa: E402
-from jaxugv.ocp.pmp import ControllerParams as ControllerParams  # noqa: E402
-from jaxugv.ocp.pmp import ShootingSolution as ShootingSolution  # noqa: E402
-from jaxugv.ocp.pmp import solve_shooting as solve_shooting  # noqa: E402
-from jaxugv.results.store import load as load  # noqa: E402
-from jaxugv.runtime.chunks import run_chunked as run_chunked  # noqa: E402
-from jaxugv.sim.disturbance import thesis_disturbance as thesis_disturbance  # noqa: E402
-from jaxugv.sim.metrics import MetricOptions as MetricOptions  # noqa: E402
-from jaxugv.sim.metrics import summarise as summarise  # noqa: E402
-from jaxugv.sim.online import simulate_metrics as simulate_metrics  # noqa: E402
-from jaxugv.sim.rollout import Problem as Problem  # noqa: E402
-from jaxugv.sim.rollout import ScenarioParams as ScenarioParams  # noqa: E402
-from jaxugv.sim.rollout import Trajectory as Trajectory  # noqa: E402
-from jaxugv.sim.rollout import simulate as simulate  # noqa: E402
-from jaxugv.sim.rollout import simulate_batch as simulate_batch  # noqa: E402
+# ruff: noqa: E402  (x64 is set above, before any module creates an array)
+from jaxugv._types import CONVERGED, DIVERGED, FAILURE_NAMES, NOT_CONVERGED, STATUS_NAMES
+from jaxugv.api import config, run_study, scenario, simulate
+from jaxugv.models.dynamics import THESIS, rk4_step, ugv
+from jaxugv.models.model import Model, get_model, register
+from jaxugv.models.unicycle import UNICYCLE
+from jaxugv.ocp.pmp import ControllerParams, ShootingSolution, solve_shooting
+from jaxugv.results.store import StudyResults, load
+from jaxugv.runtime.chunks import run_chunked
+from jaxugv.sim.disturbance import thesis_disturbance
+from jaxugv.sim.metrics import MetricOptions, summarise
+from jaxugv.sim.online import simulate_metrics
+from jaxugv.sim.rollout import Problem, ScenarioParams, Trajectory, simulate_batch
+
+__all__ = [
+    "CONVERGED", "DIVERGED", "FAILURE_NAMES", "NOT_CONVERGED", "STATUS_NAMES",
+    "config", "run_study", "scenario", "simulate", "load", "StudyResults",
+    "THESIS", "UNICYCLE", "Model", "get_model", "register", "rk4_step", "ugv",
+    "ControllerParams", "ShootingSolution", "solve_shooting",
+    "Problem", "ScenarioParams", "Trajectory", "simulate_batch", "simulate_metrics",
+    "run_chunked", "MetricOptions", "summarise", "thesis_disturbance",
+]  # fmt: skip
 
 __version__ = "0.1.0"

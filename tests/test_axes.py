@@ -6,7 +6,7 @@ import pytest
 from tests_support import base_config
 
 from jaxugv.results import axes as ax
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import read_csv
 from jaxugv.runtime import chunks as study_module
 from jaxugv.studies.build import study_batch
 from jaxugv.studies.config import ConfigError, validate

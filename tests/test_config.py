@@ -137,3 +137,39 @@ def test_every_axis_of_the_registry_can_be_swept():
     study = validate(composed(*args))
     assert set(study.swept) == {a.key for a in AXES}
     assert all(len(study.values(a.key)) == 2 for a in AXES)
+
+
+def test_the_shared_checks_name_key_and_value():
+    # the helpers every study module checks its keys with (jaxugv.studies.config)
+    from jaxugv.studies import config as c
+
+    assert c.multiple_of("t_stop", 40.0, 0.01, "Ts") == 4000
+    assert c.multiple_of("horizon.Tp", 0.25, 0.005, "horizon.rk4_step") == 50
+    assert c.segments_of(20, 4) == 4 and c.segments_of(20, 20.0) == 20
+    assert c.numbers("k", [3, 0.5], positive=True) == [3.0, 0.5]
+    assert c.numbers("k", [0, -1]) == [0.0, -1.0]
+    assert c.flag({}, "plots", True) is True
+    c.one_value({"gamma": 4.0, "apf": {"radius": 1.0}}, ("gamma", "seed", "apf.radius"), "why")
+    c.fixed_value({}, "formation.shape", "polygon", "why", default="polygon")
+    c.fixed_value({"n_agents": 6}, "n_agents", 6, "why")
+    refused = [
+        (lambda: c.multiple_of("t_stop", 40.005, 0.01, "Ts"), "'t_stop' = 40.005", "Ts = 0.01"),
+        (lambda: c.multiple_of("t", 1e-12, 0.01, "Ts"), "'t' = 1e-12", "multiple of Ts"),
+        (lambda: c.segments_of(20, 3), "'solver.segments' = 3", "horizon_steps = 20"),
+        (lambda: c.segments_of(20, 0, "horizon.M"), "'horizon.M' = 0", ">= 1"),
+        (lambda: c.numbers("k", []), "'k' = []", "non-empty"),
+        (lambda: c.numbers("k", [1, 2], length=3), "'k' = [1, 2]", "list of 3"),
+        (lambda: c.numbers("k", [1, 0], positive=True), "'k' = [1, 0]", "numbers > 0"),
+        (lambda: c.numbers("k", [1, -1], nonneg=True), "'k' = [1, -1]", "numbers >= 0"),
+        (lambda: c.numbers("k", [1, True]), "'k' = [1, True]", "finite numbers"),
+        (lambda: c.flag({"a": 1}, "a", False, "s.a"), "'s.a' = 1", "true or false"),
+        (lambda: c.choice("k", "x", ("a", "b")), "'k' = 'x'", "one of a, b"),
+        (lambda: c.one_value({"seed": [1]}, ("seed",), "why"), "'seed' = [1]", "why"),
+        (lambda: c.one_value({"apf": {"radius": [1]}}, ["apf.radius"], "y"), "'apf.radius'", "y"),
+        (lambda: c.fixed_value({"n_agents": 5}, "n_agents", 6, "six"), "'n_agents' = 5", "six"),
+        (lambda: c.fixed_value({}, "n_agents", 6, "six"), "'n_agents' = None", "six"),
+    ]
+    for check, named, why in refused:
+        with pytest.raises(ConfigError) as info:
+            check()
+        assert named in str(info.value) and why in str(info.value), str(info.value)

@@ -213,8 +213,9 @@ def test_entry_points_pass_the_folder_beside_the_compile_cache(monkeypatch, tmp_
 
 
 def test_locations_without_tracebacks_change_no_bit(plain):
-    """The entry points' MLIR locations without Python tracebacks (:func:`jaxugv.runtime.host.lean_locations`)
-    shrink the program's metadata only: the results are bitwise those of JAX's default."""
+    """The entry points' MLIR locations without Python tracebacks
+    (:func:`jaxugv.runtime.host.lean_locations`) shrink the program's metadata only: the
+    results are bitwise those of JAX's default."""
     chunk = study.compiled_batch.__wrapped__(PROBLEM, (False,) * len(PARAMS), 1)
     before = jax.config.jax_traceback_in_locations_limit
     texts, outs = [], []

@@ -20,7 +20,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import jaxugv
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import read_csv
 from jaxugv.studies.config import ConfigError
 from jaxugv.studies.horizon import PLAYERS, discretise, grids, run_horizon, theta_offset
 

@@ -6,7 +6,7 @@ import sys
 
 from conftest import ROOT
 
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import read_csv
 
 
 def test_submitit_local_two_job_sweep_and_merge(tmp_path):

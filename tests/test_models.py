@@ -19,7 +19,7 @@ import jaxugv
 from jaxugv.models.model import PLUGIN_GROUP, Model, get_model, model_names, register
 from jaxugv.models.unicycle import UNICYCLE
 from jaxugv.ocp import pmp
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import read_csv
 from jaxugv.studies.run import run
 
 

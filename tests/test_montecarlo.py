@@ -9,10 +9,13 @@ from tests_support import base_config
 
 import jaxugv
 from jaxugv.analysis.montecarlo import STAT_METRICS, group_points, statistics_table
+from jaxugv.models.dynamics import THESIS
 from jaxugv.results import store
-from jaxugv.results.store import StudyResults
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import StudyResults, read_csv
 from jaxugv.studies import montecarlo
+
+# what statistics_table summarises of thesis-model results: the errors, then the others
+SUMMARISED = (*THESIS.error_names, *STAT_METRICS)
 
 S = 8  # seeds per group
 
@@ -32,7 +35,7 @@ def _known_case():
         "study": np.array([""] * n),
         "point": np.arange(n),
     }
-    metrics = {m: rng.normal(loc=3.0, scale=2.0, size=(n, 2)) for m in STAT_METRICS}
+    metrics = {m: rng.normal(loc=3.0, scale=2.0, size=(n, 2)) for m in SUMMARISED}
     metrics["err_x"][3 * S :] = metrics["err_x"][3 * S]  # the ideal copies are equal
     status = np.zeros((n, 2), np.int32)
     status[:S] = jaxugv.DIVERGED
@@ -57,7 +60,7 @@ def test_groups_collapse_seeds_and_repeated_points():
 def test_statistics_equal_an_independent_computation():
     results = _known_case()
     table = statistics_table(results, n_boot=20000, boot_seed=3)
-    assert len(table) == 4 * len(STAT_METRICS) * 2
+    assert len(table) == 4 * len(SUMMARISED) * 2
     by = {(r["gamma"], r["agent"], r["metric"]): r for r in table}
     for (gamma, agent, metric), row in by.items():
         points = [
@@ -165,7 +168,7 @@ def test_montecarlo_run_counts_and_excludes_diverged_runs(mc_run):
         (r["n_total"], r["n_diverged"], r["n_used"], r["mean"]) == ("3", "3", "0", "nan")
         for r in diverged
     )
-    for metric in STAT_METRICS:
+    for metric in SUMMARISED:
         row = next(r for r in rows if r["gamma"] == "10.0" and r["metric"] == metric)
         vals = [float(m[metric]) for m in metrics if m["gamma"] == "10.0"]
         assert [m["status"] for m in metrics if m["gamma"] == "10.0"] == ["converged"] * 3

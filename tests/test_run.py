@@ -10,7 +10,9 @@ from conftest import ROOT
 from tests_support import base_config
 
 import jaxugv
-from jaxugv.results.tables import COLUMNS, read_csv
+from jaxugv.models.dynamics import THESIS
+from jaxugv.results.store import csv_columns, read_csv
+from jaxugv.sim.metrics import metric_names
 from jaxugv.studies.config import ConfigError
 from jaxugv.studies.run import run
 
@@ -33,7 +35,7 @@ def test_list_axes_are_one_batch_with_one_row_per_point_and_agent(tmp_path):
     result = run(cfg, tmp_path)
     rows = read_csv(tmp_path / "metrics.csv")
     assert list(rows[0].keys())[: len(SPEC_COLUMNS)] == SPEC_COLUMNS
-    assert set(COLUMNS) == set(rows[0].keys())
+    assert set(csv_columns(metric_names(THESIS))) == set(rows[0].keys())  # the thesis model's
     assert len(rows) == 3 * 2 * 2 * 2  # scenario x gamma x seed x agents
     for row in rows:
         if row["scenario"] == "robust":

@@ -27,7 +27,7 @@ from tests_support import base_config
 
 import jaxugv
 from jaxugv.results import store
-from jaxugv.results.tables import COLUMNS, read_csv
+from jaxugv.results.store import read_csv
 from jaxugv.runtime import chunks as study
 from jaxugv.runtime import host as runtime
 from jaxugv.runtime.chunks import run_chunked
@@ -135,8 +135,9 @@ def test_reload_round_trips(reference):
     loaded = jaxugv.load(ref_dir)
     assert loaded.n_points == 6 and loaded.n_agents == 1
     assert loaded.axes["gamma"] == SIX_GAMMAS
-    assert [{k: r[k] for k in COLUMNS} for r in loaded.to_rows()] == [
-        {k: r[k] for k in COLUMNS} for r in ref["rows"]
+    columns = ref["columns"]  # the metrics.csv columns of the run
+    assert [{k: r[k] for k in columns} for r in loaded.to_rows()] == [
+        {k: r[k] for k in columns} for r in ref["rows"]
     ]
     for k, v in ref["results"].metrics.items():
         np.testing.assert_array_equal(loaded.metrics[k], v, err_msg=k)

@@ -25,7 +25,7 @@ from omegaconf import OmegaConf
 from PIL import Image
 
 import jaxugv
-from jaxugv.results.tables import read_csv
+from jaxugv.results.store import read_csv
 from jaxugv.studies.thesis import run_thesis
 
 THESIS_MD = ROOT.parent / "shared" / "thesis.md"

@@ -1,18 +1,19 @@
 """Tuning experiment (experiments/tune.py): config errors before any compile; a few Adam steps
 lower the training objective; the reported objectives are those of the reported weights on the
-reported seeds; a rejected step restores the last kept weights; the hydra entry point writes a
-complete tuning.json.
+reported seeds; a rejected step restores the last kept weights (the shared loop alone, and
+through the pipeline); the hydra entry point writes a complete tuning.json.
 
 One compiled gradient shape only (the subprocess run of the module fixture: 2 agents, 0.3 s, 2
-training seeds, 1 held-out seed): each shape of the closed-loop gradient takes about a minute to
-compile on a 2-core CPU. In this process: one forward closed loop (the recomputed objectives)
-and, for the backtracking test, a stand-in step with no closed loop.
+training seeds, 1 held-out seed), since compiling the closed-loop gradient dominates the time
+of this file. In this process: one forward closed loop (the recomputed objectives) and, for the
+backtracking tests, stand-in steps with no closed loop.
 """
 
 import json
 import math
 import subprocess
 import sys
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,7 @@ from jaxugv.studies import tune
 from jaxugv.studies.build import stack_params, study_batch
 from jaxugv.studies.config import ConfigError
 from jaxugv.studies.tune_config import HELDOUT_START, validate_tune
+from jaxugv.studies.tuning_loop import descend, learning_rate, make_optimizer
 
 REQUIRED = (
     "objective_initial",
@@ -263,3 +265,63 @@ def test_a_rejected_step_restores_the_last_kept_weights(monkeypatch, tmp_path):
     assert result["excluded_final"] == 0 and result["excluded_train"] == [0, 0, 0, 2, 0, 0]
     for key in ("R", "P"):  # not tuned
         assert result["weights_final"][key] == result["weights_initial"][key]
+
+
+class _Trial(NamedTuple):
+    """A stand-in evaluation for :func:`descend`: kept or not, and its optimiser state."""
+
+    kept: bool
+    opt_state: object
+
+
+@pytest.mark.parametrize("backtrack", [True, False])
+def test_descend_rejects_unkept_weights_and_halves_the_learning_rate(backtrack):
+    """The shared loop alone (:func:`jaxugv.studies.tuning_loop.descend`), on a stand-in: the
+    weights are a number ``w`` that every accepted step raises by ``1 + learning rate``; the
+    evaluations at ``w in {2, 3}`` are not kept. Backtracking rejects them and goes back to the
+    last kept weights, the learning rate halved; without it every evaluation is accepted.
+    Exact arithmetic on small binary fractions: compared with ``==``."""
+    optimizer = make_optimizer(0.5)
+    seen, accepted, rejected = [], [], []
+
+    def evaluate(k, weights, opt_state):
+        seen.append((k, float(weights), learning_rate(opt_state)))
+        return _Trial(float(weights) not in (2.0, 3.0), opt_state)
+
+    def accept(k, weights, trial):
+        accepted.append(k)
+        return weights + 1.0 + learning_rate(trial.opt_state), trial.opt_state
+
+    w0 = jnp.asarray(0.0)
+    descent = descend(evaluate, accept, lambda k, trial: rejected.append(k), w0,
+                      optimizer.init(w0), iterations=4, backtrack=backtrack)  # fmt: skip
+    if backtrack:
+        # w: 0 -> 1.5 -> 3 (rejected: back to 1.5, lr 0.25) -> 2.75 -> 4
+        assert seen == [(0, 0.0, 0.5), (1, 1.5, 0.5), (2, 3.0, 0.5), (3, 1.5, 0.25),
+                        (4, 2.75, 0.25)]  # fmt: skip
+        assert rejected == descent.rejected == [2] and accepted == [0, 1, 3, 4]
+        assert (float(descent.weights), descent.iteration) == (2.75, 4)
+    else:
+        assert [w for _, w, _ in seen] == [0.0, 1.5, 3.0, 4.5, 6.0]
+        assert rejected == descent.rejected == [] and accepted == [0, 1, 2, 3, 4]
+        assert (float(descent.weights), descent.iteration) == (6.0, 4)
+    assert descent.trial.kept  # the trial of the last accepted evaluation (w = 2.75 or 6)
+
+
+def test_descend_never_rejects_before_a_kept_evaluation():
+    """Unkept weights with no kept evaluation before them are accepted (nothing to go back to);
+    the first kept evaluation becomes the restore point."""
+    optimizer = make_optimizer(1.0)
+    kept = [False, False, True, False, True]  # by evaluation, in order
+    seen = []
+
+    def evaluate(k, weights, opt_state):
+        seen.append((float(weights), learning_rate(opt_state)))
+        return _Trial(kept[len(seen) - 1], opt_state)
+
+    w0 = jnp.asarray(0.0)
+    descent = descend(evaluate, lambda k, w, t: (w + 1.0, optimizer.init(w)), lambda k, t: None,
+                      w0, optimizer.init(w0), iterations=4)  # fmt: skip
+    # evaluations 0, 1 unkept, accepted; 2 kept (w = 2); 3 unkept: rejected, back to w = 2
+    assert seen == [(0.0, 1.0), (1.0, 1.0), (2.0, 1.0), (3.0, 1.0), (2.0, 0.5)]
+    assert descent.rejected == [3] and descent.iteration == 4 and float(descent.weights) == 2.0

@@ -18,12 +18,11 @@ import warnings
 import numpy as np
 
 from jaxugv._types import DIVERGED
-from jaxugv.models.dynamics import THESIS
 from jaxugv.results.axes import SPEC_COLUMNS, csv_coordinates
 from jaxugv.results.store import StudyResults
 
-#: Metrics summarised by default (besides every ``err_*`` the results hold).
-STAT_METRICS = (*THESIS.error_names, "consumption", "min_distance", "discrepancy")
+#: Metrics summarised by default besides every ``err_*`` the results hold (the model's).
+STAT_METRICS = ("consumption", "min_distance", "discrepancy")
 QUANTILES = (0.05, 0.5, 0.95)
 _STAT_COLUMNS = (
     "n_total",
@@ -52,10 +51,10 @@ MC_COLUMNS = mc_columns()
 
 
 def stat_metrics(results: StudyResults) -> tuple[str, ...]:
-    """The metrics summarised by default: the results' ``err_*`` and the others of
-    :data:`STAT_METRICS`."""
+    """The metrics summarised by default: the results' ``err_*`` (the study model's errors,
+    in state order) and :data:`STAT_METRICS`."""
     errors = tuple(m for m in results.metrics if m.startswith("err_"))
-    return (*errors, *(m for m in STAT_METRICS if not m.startswith("err_")))
+    return (*errors, *STAT_METRICS)
 
 
 _NOT_GROUPED = ("seed", "point", "run", "n_agents")

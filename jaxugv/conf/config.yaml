@@ -1,6 +1,6 @@
 # One jaxugv study (SPEC §9). Any axis (scenario, gamma, seed, apf.radius, apf.intensity, Tp,
 # u_max, formation_radius, topology_radius, w_scale, disturbance.period, disturbance.tau; see
-# jaxugv/axes.py) given as a list is a vectorised axis of ONE compiled run (the study is their
+# jaxugv/results/axes.py) given as a list is a vectorised axis of ONE compiled run (the study is their
 # cross product); `-m key=a,b` runs separate hydra jobs instead.
 defaults:
   - _self_
@@ -30,7 +30,7 @@ R: null               # (thesis: Q = [10000, 500, 200], R = [15, 15], P = [30, 5
 P: null
 formation_radius: 3.0  # the formation's scale: polygon radius, spacing of the other shapes
 formation:
-  shape: polygon       # polygon (thesis pentagon) | line | column | wedge | grid (jaxugv/formation.py)
+  shape: polygon       # polygon (thesis pentagon) | line | column | wedge | grid (jaxugv/formation/shapes.py)
 apf:                   # artificial potential field (thesis 3.3, SPEC §6)
   radius: null         # influence radius r > 0
   intensity: null      # intensity m >= 0; null = APF off
@@ -51,9 +51,9 @@ solver:
   segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
                        # 1 = single shooting (the thesis). Long horizons (Tp >= 0.5) need M > 1
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
-  lanes_last: false    # true: residual batches on [nx, B] arrays, 1.3-1.7x faster on the CPU;
+  lanes_last: false    # true: residual batches on [nx, B] arrays, faster on the CPU;
                        # rounds apart (~1e-13), which moves chaotic edges (critical gamma)
-worstcase:             # worst-case disturbance search (experiments/worstcase.py, SPEC §13)
+worstcase:             # worst-case disturbance search (jaxugv/studies/worstcase.py, SPEC §13)
   damage: tracking     # tracking (Ts sum (s-r)'W(s-r), summed over agents) | final_error | min_distance
   state_weight: null   # W of the damage; null = the model's Q (thesis: [10000, 500, 200])
   intervals: 10        # K piecewise-constant intervals of w(t) over the run, |w_i| <= w_bar_i
@@ -75,7 +75,7 @@ animate: false         # GIF of the formation in the plane for the first study p
 max_animations: 4      # at most this many points get a GIF
 record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
 devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
-                       # see experiments/runtime.py; JAXUGV_CPU_DEVICES=1 turns that off)
+                       # see jaxugv/runtime/host.py; JAXUGV_CPU_DEVICES=1 turns that off)
 compilation_cache: ~/.cache/jaxugv/xla  # persistent XLA compile cache (null = off)
 
 hydra:

@@ -1,4 +1,4 @@
-# Tuning the NMPC weights by gradient: python experiments/tune.py (experiments/tune.py).
+# Tuning the NMPC weights by gradient: python experiments/tune.py (jaxugv/studies/tune.py).
 # Shared settings (model, solver, Q/R/P start values = thesis weights) come from config.yaml;
 # `seed` is unused (training seeds 0..train_seeds-1, held-out seeds 1000..1000+heldout_seeds-1).
 defaults:
@@ -25,7 +25,7 @@ grad_check_seeds: 2    # ... on seeds 0..grad_check_seeds-1
 grad_check_t_stop: 0.5 # ... over this simulated time
 plots: true            # objective_history.png, closed_loop.png
 worst_case: false      # true: min over the weights of the worst-case damage found by the attack
-                       # (experiments/robust_tuning.py; the worstcase.* keys of config.yaml:
+                       # (jaxugv/studies/robust_tuning.py; the worstcase.* keys of config.yaml:
                        # its iterations are the attack steps per outer iteration)
 solver:                # tuned weights saturate often: the safeguarded, damped solver (pmp.py)
   line_search: 4

@@ -1,4 +1,4 @@
-# Worst-case disturbance search (SPEC §13): python experiments/worstcase.py (experiments/worstcase.py).
+# Worst-case disturbance search (SPEC §13): python experiments/worstcase.py (jaxugv/studies/worstcase.py).
 # Shared settings (model, formation, solver, weights) come from config.yaml. Chunked through the
 # results store: rerun with hydra.run.dir=<the run dir> to resume an interrupted run.
 defaults:

@@ -71,10 +71,8 @@ except ImportError:  # not POSIX: run directories are not locked
     fcntl = None
 
 from jaxugv._types import FAILURE_NAMES, STATUS_NAMES
-from jaxugv.models.dynamics import THESIS
 from jaxugv.results import axes
 from jaxugv.results.axes import csv_coordinates
-from jaxugv.sim.metrics import metric_names
 
 #: Metrics stored as codes and written to ``metrics.csv`` by name.
 NAMED_METRICS = {"status": STATUS_NAMES, "failure": FAILURE_NAMES}
@@ -103,10 +101,6 @@ def csv_columns(metric_names, coordinate_columns=axes.SPEC_COLUMNS) -> tuple[str
     extra = [c for c in coordinate_columns if c not in axes.SPEC_COLUMNS and c not in ids]
     rest = [m for m in metric_names if m not in errors and m not in spec]
     return (*axes.SPEC_COLUMNS, "agent", *errors, *spec, *extra, *ids, *rest)
-
-
-#: Columns of the thesis model's ``metrics.csv`` with the SPEC §9 axes only.
-CSV_COLUMNS = csv_columns(metric_names(THESIS))
 
 
 _UMASK = os.umask(0)
@@ -593,6 +587,32 @@ class StudyResults:
                 rows.append(row)
         return rows
 
+    def to_dataframe(self):
+        """The ``metrics.csv`` rows as a pandas ``DataFrame`` (the same columns, in order;
+        ``pip install "jaxugv[analysis]"``)."""
+        import pandas as pd
+
+        return pd.DataFrame(self.to_rows(), columns=list(self.columns))
+
+    def to_xarray(self):
+        """An xarray ``Dataset``: every metric a variable of dims ``(point, agent)``, every
+        coordinate (the axes, ``study``, ``point``) a coordinate along ``point``; statuses and
+        failure causes by name (``pip install "jaxugv[analysis]"``)."""
+        import xarray as xr
+
+        def named(k, v):
+            names = NAMED_METRICS.get(k)
+            return v if names is None else np.asarray(names, dtype=object)[np.asarray(v)]
+
+        data = {k: (("point", "agent"), named(k, v)) for k, v in self.metrics.items()}
+        coords = {k: ("point", np.asarray(v)) for k, v in self.coords.items() if k != "point"}
+        point = np.asarray(self.coords.get("point", np.arange(self.n_points)))
+        if len(np.unique(point)) < len(point):  # merged runs: (run, point) is the id
+            coords["point_in_run"] = ("point", point)
+            point = np.arange(self.n_points)
+        coords.update(point=point, agent=np.arange(self.n_agents))
+        return xr.Dataset(data, coords=coords, attrs={"axes": canonical_json(self.axes)})
+
 
 def _plain(name: str, value):
     if name in axes.BY_COLUMN:
@@ -705,7 +725,7 @@ def _format(value) -> str:
     return str(value)
 
 
-def write_csv(path, rows: list[dict], columns=CSV_COLUMNS) -> None:
+def write_csv(path, rows: list[dict], columns) -> None:
     """Write ``rows`` (their ``columns``) to ``path`` atomically (a full or read-only
     directory: :class:`StoreError`, nothing half-written)."""
 
@@ -717,6 +737,12 @@ def write_csv(path, rows: list[dict], columns=CSV_COLUMNS) -> None:
 
     with _writing(path):
         atomic_write(Path(path), write, binary=False)
+
+
+def read_csv(path) -> list[dict]:
+    """Read a ``metrics.csv`` (or any table :func:`write_csv` wrote) back, values as strings."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,13 @@ registry :data:`jaxugv.results.axes.AXES` (``scenario``, ``gamma``, ``seed``, ``
 ``disturbance.period``, ``disturbance.tau``) may be a list: the lists are the vectorised axes of
 the study. The model (``model=<name>``, :mod:`jaxugv.models.model`) fixes the lengths of ``Q, R, P,
 master_ref`` and supplies their defaults where the config leaves them ``null``.
+
+The checks every study module's keys share are here too: :func:`fail` (the one
+:class:`ConfigError` message, ``config key '<key>' = <value>: <why>``), :func:`number`,
+:func:`integer`, :func:`flag`, :func:`choice`, :func:`vector`, :func:`numbers`,
+:func:`multiple_of` (``t_stop`` and ``Ts``, a horizon and its step), :func:`segments_of`
+(segments that divide ``horizon_steps``), :func:`one_value` (no list where a study sets the axis
+itself) and :func:`fixed_value` (the one value a study is defined for).
 """
 
 from __future__ import annotations
@@ -39,7 +46,11 @@ from jaxugv.sim.rollout import WARM_STARTS, Problem
 
 METHODS = ("broyden", "newton")
 log = logging.getLogger(__name__)
-__all__ = ["ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate"]
+__all__ = [
+    "ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate",
+    "choice", "fail", "fixed_value", "flag", "integer", "multiple_of", "number", "numbers",
+    "one_value", "segments_of", "vector",
+]  # fmt: skip
 
 
 def register_model_configs() -> None:
@@ -99,7 +110,7 @@ class Study:
         """The value of an axis that is not swept over several values."""
         values = self.axes[key]
         if len(values) != 1:
-            ax.fail(key, list(values), "this use takes one value, not a list")
+            fail(key, list(values), "this use takes one value, not a list")
         return values[0]
 
     def with_axis(self, key: str, values) -> Study:
@@ -137,43 +148,105 @@ class Study:
         return any(m is not None for m in self.apf_intensity)
 
 
-_fail = ax.fail
-_number = ax.number
-_integer = ax.integer
+# ------------------------------------------------------------------ the shared checks
+# Every study module checks its keys with these, so that a message always reads
+# ``config key '<key>' = <value>: <why>``. ``fail``, ``number`` and ``integer`` are defined with
+# the axes (jaxugv.results.axes), which parse their values with them.
+fail = ax.fail
+number = ax.number
+integer = ax.integer
 
 
-def _as_list(value) -> list:
-    return list(value) if isinstance(value, list | tuple) else [value]
+def flag(cfg: dict, key: str, default: bool, name: str | None = None) -> bool:
+    """``cfg[key]`` (``default`` when absent), a bool; ``name``: the key the message names."""
+    value = cfg.get(key, default)
+    if not isinstance(value, bool):
+        fail(name or key, value, "must be true or false")
+    return value
 
 
-def _vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
-    if not isinstance(value, list | tuple) or len(value) != length:
-        _fail(key, value, f"must be a list of {length} numbers")
-    return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
-
-
-def _choice(key: str, value, allowed) -> str:
+def choice(key: str, value, allowed) -> str:
+    """``value`` if it is one of ``allowed``."""
     if value not in allowed:
-        _fail(key, value, f"expected one of {', '.join(map(str, allowed))}")
+        fail(key, value, f"expected one of {', '.join(map(str, allowed))}")
     return value
 
 
-def _rtol(value) -> float:
-    """``solver.rtol``: the relative part of the stopping threshold, in ``[0, 1)``."""
-    value = _number("solver.rtol", value, nonneg=True)
-    if value >= 1:
-        _fail("solver.rtol", value, "must be < 1 (a relative tolerance, e.g. 1e-12)")
-    return value
+def vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
+    """A list of ``length`` numbers, each checked by :func:`number` (``positive``, ``nonneg``)."""
+    if not isinstance(value, list | tuple) or len(value) != length:
+        fail(key, value, f"must be a list of {length} numbers")
+    return tuple(number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
 
 
+def numbers(
+    key: str, values, *, length: int | None = None, positive: bool = False, nonneg: bool = False
+) -> list[float]:
+    """A non-empty list of finite numbers (``length`` of them when given; each ``> 0`` with
+    ``positive``, ``>= 0`` with ``nonneg``); the message names the whole list."""
+    if not isinstance(values, list | tuple) or not values:
+        fail(key, values, "must be a non-empty list of numbers")
+    if length is not None and len(values) != length:
+        fail(key, values, f"must be a list of {length} numbers")
+    for v in values:
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or (positive and v <= 0) or (nonneg and v < 0):
+            bound = " > 0" if positive else " >= 0" if nonneg else ""
+            fail(key, values, f"must hold finite numbers{bound}")
+    return [float(v) for v in values]
+
+
+def multiple_of(key: str, value: float, step: float, step_key: str) -> int:
+    """How many ``step`` (the value of ``step_key``) make ``value``: a whole number >= 1 of them,
+    to a relative ``1e-9`` (``t_stop`` and ``Ts``; a horizon and its rk4 step)."""
+    steps = value / step
+    if round(steps) < 1 or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        fail(key, value, f"must be a multiple of {step_key} = {step}")
+    return round(steps)
+
+
+def segments_of(horizon_steps: int, value, key: str = "solver.segments") -> int:
+    """The multiple-shooting segments ``value`` of a horizon of ``horizon_steps`` steps: an
+    integer >= 1 that divides them (every segment the same number of steps)."""
+    segments = integer(key, value, minimum=1)
+    if horizon_steps % segments:
+        fail(key, segments, f"must divide horizon_steps = {horizon_steps}")
+    return segments
+
+
+def _lookup(cfg: dict, key: str, default=None):
+    """``cfg`` at the dotted ``key`` (``apf.radius``: ``cfg["apf"]["radius"]``), or ``default``."""
+    value = cfg
+    for part in key.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return default if value is None else value
+
+
+def one_value(cfg: dict, keys, why: str) -> None:
+    """Refuse a list (a swept axis) at any of the dotted ``keys``; ``why`` says what sets them
+    instead."""
+    for key in keys:
+        value = _lookup(cfg, key)
+        if isinstance(value, list | tuple):
+            fail(key, value, why)
+
+
+def fixed_value(cfg: dict, key: str, want, why: str, default=None) -> None:
+    """Refuse any value but ``want`` at the dotted ``key`` (absent: ``default``)."""
+    value = _lookup(cfg, key, default)
+    if value != want:
+        fail(key, value, why)
+
+
+# ------------------------------------------------------------------ the study
 def _model_vector(cfg: dict, key: str, default: tuple, model: str, **checks) -> tuple:
     """``cfg[key]`` checked against the model's length; ``null``: the model's default."""
     value = cfg.get(key)
     if value is None:
         return tuple(float(v) for v in default)
     if not isinstance(value, list | tuple) or len(value) != len(default):
-        _fail(key, value, f"model {model!r} takes a list of {len(default)} numbers")
-    return tuple(_number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
+        fail(key, value, f"model {model!r} takes a list of {len(default)} numbers")
+    return tuple(number(f"{key}[{i}]", v, **checks) for i, v in enumerate(value))
 
 
 def _model(cfg: dict) -> Model:
@@ -181,7 +254,7 @@ def _model(cfg: dict) -> Model:
     (:data:`jaxugv.models.model.PLUGIN_GROUP`);
     no module is imported because the config names it."""
     if "model_module" in cfg:
-        _fail(
+        fail(
             "model_module",
             cfg["model_module"],
             f"removed: a model of your own is a plugin, an entry point of the group "
@@ -189,85 +262,127 @@ def _model(cfg: dict) -> Model:
         )
     name = cfg.get("model", "thesis")
     if not isinstance(name, str) or name not in model_names():
-        _fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
+        fail("model", name, f"unknown model; registered: {', '.join(model_names())}")
     try:
         return get_model(name)
     except PluginError as err:
-        _fail("model", name, str(err))
+        fail("model", name, str(err))
+
+
+def _apf_radius_given(cfg: dict, axes: dict) -> None:
+    """An APF that is on (``apf.intensity`` set) needs a radius."""
+    if any(m is not None for m in axes["apf.intensity"]) and None in axes["apf.radius"]:
+        radius = (cfg.get("apf") or {}).get("radius")
+        fail("apf.radius", radius, "must be > 0 when apf.intensity is set")
+
+
+def _timing(cfg: dict) -> dict:
+    """``Ts`` and ``t_stop``, a whole number of samples."""
+    Ts = number("Ts", cfg.get("Ts"), positive=True)
+    t_stop = number("t_stop", cfg.get("t_stop"), positive=True)
+    multiple_of("t_stop", t_stop, Ts, "Ts")
+    return dict(Ts=Ts, t_stop=t_stop)
+
+
+def _disturbance(cfg: dict) -> dict:
+    """``disturbance.kind`` (one a config can give) and ``disturbance.shared``."""
+    disturbance = cfg.get("disturbance") or {}
+    kind = choice("disturbance.kind", disturbance.get("kind", "constant"), DISTURBANCE_KINDS)
+    if kind == "sequence":
+        fail("disturbance.kind", kind, "a sequence is an array given in Python (see README)")
+    shared = flag(disturbance, "shared", True, "disturbance.shared")
+    return dict(disturbance_kind=kind, disturbance_shared=shared)
+
+
+def _shooting(cfg: dict, model: Model, name: str) -> dict:
+    """How a sample's problem is shot: ``horizon_steps``, ``solver.segments`` (dividing them),
+    ``solver.continuation``, ``solver.lanes_last`` (declared by the model)."""
+    solver = cfg.get("solver") or {}
+    horizon_steps = integer("horizon_steps", cfg.get("horizon_steps"), minimum=1)
+    segments = segments_of(horizon_steps, solver.get("segments", 1))
+    continuation = solver.get("continuation")
+    if continuation is not None:
+        continuation = integer("solver.continuation", continuation, minimum=1)
+    default = Problem._field_defaults["lanes_last"]
+    lanes_last = flag(solver, "lanes_last", default, "solver.lanes_last")
+    if lanes_last and not model.lanes_last:
+        fail("solver.lanes_last", lanes_last, f"model {name!r} does not declare lanes_last")
+    return dict(
+        horizon_steps=horizon_steps,
+        segments=segments,
+        continuation=continuation,
+        lanes_last=lanes_last,
+    )
+
+
+def _max_neighbors(cfg: dict) -> dict:
+    """``topology_max_neighbors``: ``null`` (all pairs) or an integer >= 1."""
+    value = cfg.get("topology_max_neighbors")
+    if value is not None:
+        value = integer("topology_max_neighbors", value, minimum=1)
+    return dict(max_neighbors=value)
+
+
+def _weights(cfg: dict, model: Model, name: str) -> dict:
+    """The vectors whose lengths the model fixes: ``master_ref``, ``w_bar``, ``w_bound``,
+    ``Q``, ``R``, ``P`` (``null``: the model's default, where it has one)."""
+    w_bound = cfg.get("w_bound")
+    return dict(
+        master_ref=_model_vector(cfg, "master_ref", model.master_ref, name),
+        w_bar=vector("w_bar", cfg.get("w_bar"), model.nw, nonneg=True),
+        w_bound=None if w_bound is None else vector("w_bound", w_bound, model.nw, nonneg=True),
+        Q=_model_vector(cfg, "Q", model.Q, name, positive=True),
+        R=_model_vector(cfg, "R", model.R, name, positive=True),
+        P=_model_vector(cfg, "P", model.P, name, positive=True),
+    )
+
+
+def _formation(cfg: dict) -> dict:
+    """How the agents are arranged, linked and kept apart: APF placement, topology, safety
+    radius, formation shape, the neighbour search's cell capacity."""
+    apf = cfg.get("apf") or {}
+    formation = cfg.get("formation") or {}
+    capacity = cfg.get("topology_cell_capacity", Problem._field_defaults["cell_capacity"])
+    return dict(
+        apf_placement=choice("apf.placement", apf.get("placement"), PLACEMENTS),
+        topology=choice("topology", cfg.get("topology"), TOPOLOGIES),
+        safety_radius=number("safety_radius", cfg.get("safety_radius"), positive=True),
+        formation_shape=choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
+        cell_capacity=integer("topology_cell_capacity", capacity, minimum=1),
+    )
+
+
+def _solver(cfg: dict) -> dict:
+    """The per-sample solve: method, iterations, tolerances, warm start, line search."""
+    solver = cfg.get("solver") or {}
+    return dict(
+        method=choice("solver.method", solver.get("method"), METHODS),
+        max_iter=integer("solver.max_iter", solver.get("max_iter"), minimum=1),
+        tol=number("solver.tol", solver.get("tol"), positive=True),
+        rtol=_rtol(solver.get("rtol", Problem._field_defaults["rtol"])),
+        warm_start=choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
+        line_search=integer("solver.line_search", solver.get("line_search", 0), minimum=0),
+    )
+
+
+def _rtol(value) -> float:
+    """``solver.rtol``: the relative part of the stopping threshold, in ``[0, 1)``."""
+    value = number("solver.rtol", value, nonneg=True)
+    if value >= 1:
+        fail("solver.rtol", value, "must be < 1 (a relative tolerance, e.g. 1e-12)")
+    return value
 
 
 def validate(cfg: dict) -> Study:
     """Check a study config; return a :class:`Study` or raise :class:`ConfigError`."""
     model, name = _model(cfg), cfg.get("model", "thesis")
     axes, swept = ax.parse_axes(cfg)
-    apf = cfg.get("apf") or {}
-    if any(m is not None for m in axes["apf.intensity"]) and None in axes["apf.radius"]:
-        _fail("apf.radius", apf.get("radius"), "must be > 0 when apf.intensity is set")
-    Ts = _number("Ts", cfg.get("Ts"), positive=True)
-    t_stop = _number("t_stop", cfg.get("t_stop"), positive=True)
-    if abs(t_stop / Ts - round(t_stop / Ts)) > 1e-9 * max(1.0, t_stop / Ts):
-        _fail("t_stop", t_stop, f"must be a multiple of Ts = {Ts}")
-    solver = cfg.get("solver") or {}
-    disturbance = cfg.get("disturbance") or {}
-    kind = _choice("disturbance.kind", disturbance.get("kind", "constant"), DISTURBANCE_KINDS)
-    if kind == "sequence":
-        _fail("disturbance.kind", kind, "a sequence is an array given in Python (see README)")
-    shared = disturbance.get("shared", True)
-    if not isinstance(shared, bool):
-        _fail("disturbance.shared", shared, "must be true or false")
-    formation = cfg.get("formation") or {}
-    w_bound = cfg.get("w_bound")
-    horizon_steps = _integer("horizon_steps", cfg.get("horizon_steps"), minimum=1)
-    segments = _integer("solver.segments", solver.get("segments", 1), minimum=1)
-    if horizon_steps % segments:
-        _fail("solver.segments", segments, f"must divide horizon_steps = {horizon_steps}")
-    continuation = solver.get("continuation")
-    if continuation is not None:
-        continuation = _integer("solver.continuation", continuation, minimum=1)
-    lanes_last = _flag(
-        solver, "lanes_last", Problem._field_defaults["lanes_last"], "solver.lanes_last"
-    )
-    if lanes_last and not model.lanes_last:
-        _fail("solver.lanes_last", lanes_last, f"model {name!r} does not declare lanes_last")
-    max_neighbors = cfg.get("topology_max_neighbors")
-    if max_neighbors is not None:
-        max_neighbors = _integer("topology_max_neighbors", max_neighbors, minimum=1)
-    study = Study(
-        model=name,
-        axes=axes,
-        swept=swept,
-        n_agents=_integer("n_agents", cfg.get("n_agents"), minimum=1),
-        master_ref=_model_vector(cfg, "master_ref", model.master_ref, name),
-        t_stop=t_stop,
-        Ts=Ts,
-        horizon_steps=horizon_steps,
-        w_bar=_vector("w_bar", cfg.get("w_bar"), model.nw, nonneg=True),
-        w_bound=None if w_bound is None else _vector("w_bound", w_bound, model.nw, nonneg=True),
-        Q=_model_vector(cfg, "Q", model.Q, name, positive=True),
-        R=_model_vector(cfg, "R", model.R, name, positive=True),
-        P=_model_vector(cfg, "P", model.P, name, positive=True),
-        apf_placement=_choice("apf.placement", apf.get("placement"), PLACEMENTS),
-        topology=_choice("topology", cfg.get("topology"), TOPOLOGIES),
-        safety_radius=_number("safety_radius", cfg.get("safety_radius"), positive=True),
-        method=_choice("solver.method", solver.get("method"), METHODS),
-        max_iter=_integer("solver.max_iter", solver.get("max_iter"), minimum=1),
-        tol=_number("solver.tol", solver.get("tol"), positive=True),
-        rtol=_rtol(solver.get("rtol", Problem._field_defaults["rtol"])),
-        warm_start=_choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
-        line_search=_integer("solver.line_search", solver.get("line_search", 0), minimum=0),
-        segments=segments,
-        continuation=continuation,
-        lanes_last=lanes_last,
-        formation_shape=_choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
-        disturbance_kind=kind,
-        disturbance_shared=shared,
-        max_neighbors=max_neighbors,
-        cell_capacity=_integer(
-            "topology_cell_capacity",
-            cfg.get("topology_cell_capacity", Problem._field_defaults["cell_capacity"]),
-            minimum=1,
-        ),
-    )
+    _apf_radius_given(cfg, axes)
+    settings = {**_timing(cfg), **_disturbance(cfg), **_shooting(cfg, model, name)}
+    settings.update(_max_neighbors(cfg))
+    n_agents = integer("n_agents", cfg.get("n_agents"), minimum=1)
+    settings.update(_weights(cfg, model, name), **_formation(cfg), **_solver(cfg))
+    study = Study(model=name, axes=axes, swept=swept, n_agents=n_agents, **settings)
     _check_solvable(study, model)
     return study
 
@@ -286,12 +401,12 @@ def _check_solvable(study: Study, model: Model) -> None:
     ``|lam|``), single shooting from ``Tp`` = :data:`SINGLE_SHOOTING_MAX_TP`."""
     for tp in study.axes["Tp"]:
         if study.Ts > tp * (1 + 1e-12):
-            _fail("Ts", study.Ts, f"must be <= the prediction horizon Tp = {tp}")
+            fail("Ts", study.Ts, f"must be <= the prediction horizon Tp = {tp}")
     error = np.asarray(study.master_ref) - np.asarray(model.initial_states(study.n_agents))[0]
     floor = reachable_tolerance(study.P, error)
     scale = floor / np.finfo(np.float64).eps
     if study.tol + study.rtol * scale < floor:
-        _fail(
+        fail(
             "solver.tol",
             study.tol,
             f"float64 cannot meet it: the start's terminal costate (~{scale:.3g}) resolves to "
@@ -324,31 +439,24 @@ class RunOptions:
     max_animations: int = 4  # at most this many points get a GIF
 
 
-def _flag(cfg: dict, key: str, default: bool, name: str | None = None) -> bool:
-    value = cfg.get(key, default)
-    if not isinstance(value, bool):
-        _fail(name or key, value, "must be true or false")
-    return value
-
-
 def validate_options(cfg: dict) -> RunOptions:
     """The run options of ``cfg`` (``progress``, ``resume``, ``chunk_size``, ``plots``, ...)."""
     chunk = cfg.get("chunk_size")
     devices = cfg.get("devices")
     cache = cfg.get("compilation_cache")
     if cache is not None and (not isinstance(cache, str) or not cache.strip()):
-        _fail("compilation_cache", cache, "must be a directory path or null")
+        fail("compilation_cache", cache, "must be a directory path or null")
     return RunOptions(
-        chunk_size=None if chunk is None else _integer("chunk_size", chunk, minimum=1),
-        plots=_flag(cfg, "plots", True),
-        max_plots=_integer("max_plots", cfg.get("max_plots", 12), minimum=0),
-        progress=_flag(cfg, "progress", True),
-        resume=_flag(cfg, "resume", True),
-        record_every=_integer("record_every", cfg.get("record_every", 1), minimum=1),
-        devices=None if devices is None else _integer("devices", devices, minimum=1),
+        chunk_size=None if chunk is None else integer("chunk_size", chunk, minimum=1),
+        plots=flag(cfg, "plots", True),
+        max_plots=integer("max_plots", cfg.get("max_plots", 12), minimum=0),
+        progress=flag(cfg, "progress", True),
+        resume=flag(cfg, "resume", True),
+        record_every=integer("record_every", cfg.get("record_every", 1), minimum=1),
+        devices=None if devices is None else integer("devices", devices, minimum=1),
         compilation_cache=cache,
-        animate=_flag(cfg, "animate", False),
-        max_animations=_integer("max_animations", cfg.get("max_animations", 4), minimum=1),
+        animate=flag(cfg, "animate", False),
+        max_animations=integer("max_animations", cfg.get("max_animations", 4), minimum=1),
     )
 
 
@@ -368,24 +476,24 @@ def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
     seed_list = cfg.get("seed_list")
     if seed_list is not None:
         if not isinstance(seed_list, list | tuple) or not seed_list:
-            _fail("seed_list", seed_list, "must be a non-empty list of seeds (or null)")
-        seeds = tuple(_integer("seed_list", s, minimum=0) for s in seed_list)
+            fail("seed_list", seed_list, "must be a non-empty list of seeds (or null)")
+        seeds = tuple(integer("seed_list", s, minimum=0) for s in seed_list)
         if len(set(seeds)) != len(seeds):
-            _fail("seed_list", seed_list, "must not repeat a seed")
+            fail("seed_list", seed_list, "must not repeat a seed")
     else:
-        seeds = tuple(range(_integer("seeds", cfg.get("seeds"), minimum=1)))
+        seeds = tuple(range(integer("seeds", cfg.get("seeds"), minimum=1)))
     for s in seeds:
         if s > MAX_SEED:
-            _fail("seed_list" if seed_list is not None else "seeds", s, f"must be <= {MAX_SEED}")
-    confidence = _number("confidence", cfg.get("confidence", 0.95), positive=True)
+            fail("seed_list" if seed_list is not None else "seeds", s, f"must be <= {MAX_SEED}")
+    confidence = number("confidence", cfg.get("confidence", 0.95), positive=True)
     if confidence >= 1:
-        _fail("confidence", confidence, "must be in (0, 1)")
+        fail("confidence", confidence, "must be in (0, 1)")
     return MonteCarloOptions(
         seeds=seeds,
-        n_boot=_integer("n_boot", cfg.get("n_boot", 2000), minimum=1),
-        boot_seed=_integer("boot_seed", cfg.get("boot_seed", 0), minimum=0),
+        n_boot=integer("n_boot", cfg.get("n_boot", 2000), minimum=1),
+        boot_seed=integer("boot_seed", cfg.get("boot_seed", 0), minimum=0),
         confidence=confidence,
-        mc_plots=_flag(cfg, "mc_plots", True),
+        mc_plots=flag(cfg, "mc_plots", True),
     )
 
 
@@ -401,67 +509,87 @@ class WorstCaseOptions:
     eval_batch: int = 32  # (point, disturbance) pairs per compiled evaluation call
 
 
-def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
-    """Check the ``worstcase`` mapping of ``cfg`` against the validated ``study``."""
+#: The keys of the ``worstcase`` mapping: the attack's fields, then the study's.
+WORSTCASE_KEYS = (
+    *Attack._fields,
+    *(f.name for f in dataclasses.fields(WorstCaseOptions) if f.name != "attack"),
+)
+
+
+def _worstcase_mapping(cfg: dict) -> dict:
+    """``cfg["worstcase"]``: a mapping of known keys only."""
     wc = cfg.get("worstcase")
     if not isinstance(wc, dict):
-        _fail("worstcase", wc, "must be a mapping (see conf/worstcase.yaml)")
-    known = {
-        "intervals", "shared", "iterations", "learning_rate", "damage", "state_weight",
-        "restarts", "mc_samples", "seed", "init_from_mc", "eval_batch",
-    }  # fmt: skip
+        fail("worstcase", wc, "must be a mapping (see conf/worstcase.yaml)")
     for key in wc:
-        if key not in known:
-            _fail(f"worstcase.{key}", wc[key], f"unknown key; expected some of {sorted(known)}")
-    damage = _choice("worstcase.damage", wc.get("damage", Attack().damage), DAMAGES)
+        if key not in WORSTCASE_KEYS:
+            fail(
+                f"worstcase.{key}",
+                wc[key],
+                f"unknown key; expected some of {sorted(WORSTCASE_KEYS)}",
+            )
+    return wc
+
+
+def _damage(wc: dict, study: Study) -> str:
+    """``worstcase.damage``, for a study it can score: ``min_distance`` needs two agents, and
+    every study needs a constant seed draw to compare with."""
+    damage = choice("worstcase.damage", wc.get("damage", Attack().damage), DAMAGES)
     if damage == "min_distance" and study.n_agents < 2:
-        _fail("worstcase.damage", damage, f"needs n_agents >= 2 (n_agents = {study.n_agents})")
+        fail("worstcase.damage", damage, f"needs n_agents >= 2 (n_agents = {study.n_agents})")
     if study.disturbance_kind not in ("constant", "per_agent"):
-        _fail(
+        fail(
             "disturbance.kind",
             study.disturbance_kind,
             "the worst-case study scores the seed's constant draw: expected constant or per_agent",
         )
-    weight = wc.get("state_weight")
-    shared = wc.get("shared", Attack().shared)
-    if not isinstance(shared, bool):
-        _fail("worstcase.shared", shared, "must be true or false")
+    return damage
+
+
+def _attack(wc: dict, study: Study) -> Attack:
+    """The static ascent options: intervals (at most one per sample of the run), per-agent or
+    shared profiles, iterations, learning rate, damage and its state weight."""
     default = Attack()
+    damage = _damage(wc, study)
+    shared = flag(wc, "shared", default.shared, "worstcase.shared")
+    weight = wc.get("state_weight")
+    intervals = integer("worstcase.intervals", wc.get("intervals", default.intervals), minimum=1)
     attack = Attack(
-        intervals=_integer(
-            "worstcase.intervals", wc.get("intervals", default.intervals), minimum=1
-        ),
+        intervals=intervals,
         shared=shared,
-        iterations=_integer(
+        iterations=integer(
             "worstcase.iterations", wc.get("iterations", default.iterations), minimum=1
         ),
-        learning_rate=_number(
+        learning_rate=number(
             "worstcase.learning_rate", wc.get("learning_rate", default.learning_rate), positive=True
         ),
         damage=damage,
         state_weight=None
         if weight is None
-        else _vector("worstcase.state_weight", weight, len(study.Q), positive=True),
+        else vector("worstcase.state_weight", weight, len(study.Q), positive=True),
     )
     if attack.intervals > study.n_steps + 1:
-        _fail(
+        fail(
             "worstcase.intervals",
             attack.intervals,
             f"must be <= the run's {study.n_steps + 1} samples",
         )
+    return attack
+
+
+def validate_worstcase(cfg: dict, study: Study) -> WorstCaseOptions:
+    """Check the ``worstcase`` mapping of ``cfg`` against the validated ``study``."""
+    wc = _worstcase_mapping(cfg)
+    count = lambda key, minimum=1: integer(
+        f"worstcase.{key}", wc.get(key, getattr(WorstCaseOptions, key)), minimum=minimum
+    )
     return WorstCaseOptions(
-        attack=attack,
-        restarts=_integer(
-            "worstcase.restarts", wc.get("restarts", WorstCaseOptions.restarts), minimum=1
-        ),
-        mc_samples=_integer(
-            "worstcase.mc_samples", wc.get("mc_samples", WorstCaseOptions.mc_samples), minimum=1
-        ),
-        seed=_integer("worstcase.seed", wc.get("seed", WorstCaseOptions.seed), minimum=0),
-        init_from_mc=_flag(
+        attack=_attack(wc, study),
+        restarts=count("restarts"),
+        mc_samples=count("mc_samples"),
+        seed=count("seed", minimum=0),
+        init_from_mc=flag(
             wc, "init_from_mc", WorstCaseOptions.init_from_mc, name="worstcase.init_from_mc"
         ),
-        eval_batch=_integer(
-            "worstcase.eval_batch", wc.get("eval_batch", WorstCaseOptions.eval_batch), minimum=1
-        ),
+        eval_batch=count("eval_batch"),
     )

@@ -141,7 +141,7 @@ def _critical_gammas(lanes: np.ndarray, m: dict, batch: StudyBatch) -> dict[int,
         heading = 0.0 if model.heading is None else float(params.master_ref[lane][model.heading])
         weights = [np.asarray(w[lane][a], float) for w in (params.Q, params.R, params.P)]
         key = (*(tuple(w) for w in weights), float(params.tp[lane]), round(heading, 12))
-        if key not in cache and len(cache) < 16:  # ~1 s each: a weight sweep is sampled
+        if key not in cache and len(cache) < 16:  # each is costly: a weight sweep is sampled
             crit = model_critical_gammas(model, *weights, key[3], heading)
             cache[key] = max(crit.values())
         if key in cache:

@@ -28,13 +28,14 @@ batch (nominal, then both players x ``formation.gammas``), its refining batch (o
 gammas inside the finite brackets of both players), the single-UGV batch (``gamma_factors`` x
 the linearised critical gamma at its heading) and its refining batch; and the unicycle batch.
 The refining batch fills exactly one chunk so that it reuses the first batch's compiled shape.
-Tracing and compiling a Problem takes 20-40 s of one core here, about as long as running it, so
+Tracing and compiling a Problem costs one core about as long as running it does, so
 the (grid, part) tasks run on ``horizon.workers`` threads, costliest first: one traces (Python,
 holding the GIL) while another's compiled call runs (XLA, every device, without the GIL). Lanes
 are independent, so results do not depend on it; the tasks' results are assembled in report
 order.
-Writes ``horizon_report.md``, ``horizon.csv`` (one row per lane and agent: part, call, player,
-Tp, horizon_steps, segments, then the ``metrics.csv`` columns) and ``horizon_*.png``.
+Writes ``horizon_report.md`` (its prose in ``templates/horizon_*.md``), ``horizon.csv`` (one row
+per lane and agent: part, call, player, Tp, horizon_steps, segments, then the ``metrics.csv``
+columns) and ``horizon_*.png``.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ from jaxugv.results import store
 from jaxugv.results.axes import SPEC_COLUMNS
 from jaxugv.runtime.chunks import device_count
 from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.studies import config
 from jaxugv.studies.build import (
     StudyBatch,
     make_point,
@@ -73,8 +75,9 @@ from jaxugv.studies.build import (
     point_params,
     stack_params,
 )
-from jaxugv.studies.config import ConfigError, Study, validate, validate_options
+from jaxugv.studies.config import Study, validate, validate_options
 from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
+from jaxugv.studies.report import figure_list, markdown_table, render_template
 from jaxugv.studies.run import STUDIES, check_devices, run_study
 
 log = logging.getLogger(__name__)
@@ -101,12 +104,7 @@ class Grid:
 def discretise(tp: float, rk4_step: float, segment_max: float) -> tuple[int, int]:
     """``(horizon_steps, segments)`` of horizon ``tp``: steps of ``rk4_step`` (``tp`` must be a
     multiple of it) and the fewest segments of at most ``segment_max`` that divide the steps."""
-    steps = round(tp / rk4_step)
-    if steps < 1 or abs(steps * rk4_step - tp) > 1e-9 * max(tp, 1.0):
-        raise ConfigError(
-            f"config key 'horizon.Tp' = {tp!r}: must be a multiple of horizon.rk4_step = "
-            f"{rk4_step!r}"
-        )
+    steps = config.multiple_of("horizon.Tp", tp, rk4_step, "horizon.rk4_step")
     fewest = max(1, math.ceil(tp / segment_max - 1e-9))
     return steps, next(m for m in range(fewest, steps + 1) if steps % m == 0)
 
@@ -150,7 +148,8 @@ def linearised_gammas(model, study: Study, tps, headings) -> dict:
 
 
 def _critical(model, study: Study, tp: float, heading: float) -> dict:
-    """:func:`jaxugv.ocp.robust.model_critical_gammas` (about 0.5 s each), once per value."""
+    """:func:`jaxugv.ocp.robust.model_critical_gammas` (a Riccati flow per call), once per
+    value."""
     key = (model.name, study.Q, study.R, study.P, float(tp), round(float(heading), 12))
     if key not in _CRITICAL:
         _CRITICAL[key] = model_critical_gammas(model, study.Q, study.R, study.P, tp, heading)
@@ -365,84 +364,67 @@ def run_unicycle(study: Study, hz: dict, grid: Grid, out_dir: Path, opts) -> lis
 
 
 # ------------------------------------------------------------------ config
+def _numbers(key, values, length=None, positive=True) -> list[float]:
+    """``horizon.<key>``: a non-empty list of finite numbers (``> 0`` unless ``positive`` is
+    off)."""
+    return config.numbers(f"horizon.{key}", values, length=length, positive=positive)
+
+
+def _positive(key, value) -> float:
+    return config.number(f"horizon.{key}", value, positive=True)
+
+
+def _count(key, value) -> int:
+    return config.integer(f"horizon.{key}", value, minimum=1)
+
+
 def _validate_horizon(cfg: dict, hz) -> dict:
     """Check the ``horizon`` keys before anything is compiled; return them with defaults."""
-
-    def fail(key, value, why):
-        raise ConfigError(f"config key 'horizon.{key}' = {value!r}: {why}")
-
-    def numbers(key, values, length=None, positive=True):
-        if not isinstance(values, list | tuple) or not values:
-            fail(key, values, "must be a non-empty list of numbers")
-        if length is not None and len(values) != length:
-            fail(key, values, f"must be a list of {length} numbers")
-        for v in values:
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            if not ok or (positive and v <= 0):
-                fail(key, values, "must hold finite numbers" + (" > 0" if positive else ""))
-        return [float(v) for v in values]
-
-    def positive(key, value):
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        if not ok or not math.isfinite(value) or value <= 0:
-            fail(key, value, "must be a finite number > 0")
-        return float(value)
-
-    def count(key, value):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            fail(key, value, "must be an integer >= 1")
-        return value
-
     if not isinstance(hz, dict):
-        raise ConfigError(f"config key 'horizon' = {hz!r}: must be a mapping (conf/horizon.yaml)")
-    if cfg.get("model", "thesis") != "thesis":
-        raise ConfigError(
-            f"config key 'model' = {cfg.get('model')!r}: the horizon study is for the thesis "
-            "model (its unicycle part selects the unicycle itself)"
-        )
-    for key in ("scenario", "gamma", "seed", "Tp"):
-        if isinstance(cfg.get(key), list):
-            raise ConfigError(
-                f"config key '{key}' = {cfg[key]!r}: the horizon study sets its own axes "
-                "(horizon.Tp, horizon.formation.gammas, ...)"
-            )
-    out = {"Tp": sorted(set(numbers("Tp", hz.get("Tp"))))}
-    out["workers"] = count("workers", hz.get("workers", 2))
+        config.fail("horizon", hz, "must be a mapping (conf/horizon.yaml)")
+    why = (
+        "the horizon study is for the thesis model (its unicycle part selects the unicycle itself)"
+    )
+    config.fixed_value(cfg, "model", "thesis", why, default="thesis")
+    why = "the horizon study sets its own axes (horizon.Tp, horizon.formation.gammas, ...)"
+    config.one_value(cfg, ("scenario", "gamma", "seed", "Tp"), why)
+    out = {"Tp": sorted(set(_numbers("Tp", hz.get("Tp"))))}
+    out["workers"] = _count("workers", hz.get("workers", 2))
     for key in ("rk4_step", "segment_max"):
-        out[key] = positive(key, hz.get(key))
+        out[key] = _positive(key, hz.get(key))
     for part in ("formation", "single", "unicycle"):
-        sub = hz.get(part)
-        if not isinstance(sub, dict):
-            fail(part, sub, "must be a mapping")
-        out[part] = dict(sub)
-        out[part]["t_stop"] = positive(f"{part}.t_stop", sub.get("t_stop"))
-        out[part]["chunk_size"] = count(f"{part}.chunk_size", sub.get("chunk_size"))
-        share = sub.get("share_problem", False)
-        if not isinstance(share, bool):
-            fail(f"{part}.share_problem", share, "must be true or false")
-        out[part]["share_problem"] = share
-    fm, sg, un = out["formation"], out["single"], out["unicycle"]
-    fm["master_ref"] = numbers("formation.master_ref", fm.get("master_ref"), 3, positive=False)
-    fm["gammas"] = sorted(set(numbers("formation.gammas", fm.get("gammas"))))
-    fm["w_bound"] = numbers("formation.w_bound", fm.get("w_bound"), 2)
-    sg["master_ref"] = numbers("single.master_ref", sg.get("master_ref"), 3, positive=False)
-    sg["s0"] = numbers("single.s0", sg.get("s0"), 3, positive=False)
-    sg["gamma_factors"] = sorted(set(numbers("single.gamma_factors", sg.get("gamma_factors"))))
-    for part, sub in (("single", sg), ("unicycle", un)):  # null: horizon.Tp; []: part off
-        given = sub.get("Tp")
-        if given is None:
-            sub["Tp"] = out["Tp"]
-        elif isinstance(given, list | tuple) and not given:
-            sub["Tp"] = []
-        else:
-            sub["Tp"] = sorted(set(numbers(f"{part}.Tp", given)))
-    for tp in set(out["Tp"]) | set(sg["Tp"]) | set(un["Tp"]):
+        out[part] = _part_keys(part, hz.get(part), out["Tp"])
+    for tp in set(out["Tp"]) | set(out["single"]["Tp"]) | set(out["unicycle"]["Tp"]):
         discretise(tp, out["rk4_step"], out["segment_max"])
-    if cfg.get("n_agents") != 6:
-        raise ConfigError(
-            f"config key 'n_agents' = {cfg.get('n_agents')!r}: the formation parts are the "
-            "thesis' 6 agents"
-        )
+    config.fixed_value(cfg, "n_agents", 6, "the formation parts are the thesis' 6 agents")
+    return out
+
+
+def _part_keys(part: str, sub, tps: list[float]) -> dict:
+    """The keys of ``horizon.<part>`` checked, with defaults (``tps``: ``horizon.Tp``)."""
+    if not isinstance(sub, dict):
+        config.fail(f"horizon.{part}", sub, "must be a mapping")
+    out = dict(sub)
+    out["t_stop"] = _positive(f"{part}.t_stop", sub.get("t_stop"))
+    out["chunk_size"] = _count(f"{part}.chunk_size", sub.get("chunk_size"))
+    out["share_problem"] = config.flag(sub, "share_problem", False, f"horizon.{part}.share_problem")
+    if part == "formation":
+        out["master_ref"] = _numbers(f"{part}.master_ref", sub.get("master_ref"), 3, positive=False)
+        out["gammas"] = sorted(set(_numbers(f"{part}.gammas", sub.get("gammas"))))
+        out["w_bound"] = _numbers(f"{part}.w_bound", sub.get("w_bound"), 2)
+        return out
+    if part == "single":
+        out["master_ref"] = _numbers(f"{part}.master_ref", sub.get("master_ref"), 3, positive=False)
+        out["s0"] = _numbers(f"{part}.s0", sub.get("s0"), 3, positive=False)
+        factors = _numbers(f"{part}.gamma_factors", sub.get("gamma_factors"))
+        out["gamma_factors"] = sorted(set(factors))
+    given = sub.get("Tp")  # null: horizon.Tp; []: part off
+    if given is None:
+        out["Tp"] = tps
+    elif isinstance(given, list | tuple) and not given:
+        out["Tp"] = []
+    else:
+        out["Tp"] = sorted(set(_numbers(f"{part}.Tp", given)))
     return out
 
 
@@ -459,56 +441,16 @@ def run_horizon(cfg: dict, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    model = get_model(base.model)
-    tps = hz["Tp"]
-    step, seg = hz["rk4_step"], hz["segment_max"]
-
-    def linearised() -> dict:
-        t0 = time.perf_counter()
-        heads = formation_headings(
-            model, hz["formation"]["master_ref"], base.n_agents, base.formation_radius
-        )
-        linear = linearised_gammas(model, base, tps, heads)
-        heading = hz["single"]["master_ref"][model.heading]
-        linear["single"] = {
-            tp: max(_critical(model, base, tp, heading).values()) for tp in hz["single"]["Tp"]
-        }
-        linear["headings"] = heads.tolist()
-        timings["linearised critical gammas"] = time.perf_counter() - t0
-        return linear
-
-    sg, un, fm = hz["single"], hz["unicycle"], hz["formation"]
-    pool = ThreadPoolExecutor(max_workers=hz["workers"], thread_name_prefix="horizon")
-    try:
-        linear_done = pool.submit(linearised)
-        single = lambda g: run_single(base, hz, g, linear_done.result(), out_dir, opts)
-        tasks = [  # (cost estimate, task) per part and grid, in report order
-            *((6 * fm["t_stop"], g, partial(run_formation, base, hz, g, out_dir, opts))
-              for g in grids(tps, step, seg, share=fm["share_problem"])),
-            *((sg["t_stop"], g, partial(single, g))
-              for g in (grids(sg["Tp"], step, seg, share=sg["share_problem"]) if sg["Tp"] else [])),
-            *((un["t_stop"], g, partial(run_unicycle, ustudy, hz, g, out_dir, opts))
-              for g in (grids(un["Tp"], step, seg, share=un["share_problem"]) if un["Tp"] else [])),
-        ]  # fmt: skip
-        # submitted costliest first: while one worker's call runs (XLA, every device), the
-        # other traces and compiles the next grid's (Python, one core)
-        cost = lambda i: -tasks[i][0] * tasks[i][1].horizon_steps * len(tasks[i][1].tps)
-        futures = {i: pool.submit(tasks[i][2]) for i in sorted(range(len(tasks)), key=cost)}
-        calls = [call for i in range(len(tasks)) for call in futures[i].result()]
-        linear = linear_done.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    calls, linear = _run_calls(base, hz, ustudy, out_dir, opts, timings)
     for call in calls:
         timings[f"call {call.name}"] = call.wall
-
     rows = tidy_rows(calls)
     columns = list(LEADING) + [c for c in _all_columns(calls) if c not in LEADING]
-    store.write_csv(out_dir / "horizon.csv", [{c: r.get(c, "") for c in columns} for r in rows],
-                    columns)  # fmt: skip
-    summary = summary_of(calls, base, hz, linear)
+    tidy = [{c: r.get(c, "") for c in columns} for r in rows]
+    store.write_csv(out_dir / "horizon.csv", tidy, columns)
     res = dict(
         calls=calls,
-        summary=summary,
+        summary=summary_of(calls, base, hz, linear),
         linear=linear,
         study=base,
         unicycle_study=ustudy,
@@ -525,6 +467,57 @@ def run_horizon(cfg: dict, out_dir: Path) -> dict:
     write_report(out_dir / "horizon_report.md", res)
     log.info("horizon study written to %s in %.1f s", out_dir, timings["total"])
     return res
+
+
+def _linearised(base: Study, hz: dict, timings: dict) -> dict:
+    """:func:`linearised_gammas` at the formation's headings, ``"single"``: the larger channel
+    at the single UGV's heading per Tp, and ``"headings"``."""
+    t0 = time.perf_counter()
+    model = get_model(base.model)
+    heads = formation_headings(
+        model, hz["formation"]["master_ref"], base.n_agents, base.formation_radius
+    )
+    linear = linearised_gammas(model, base, hz["Tp"], heads)
+    heading = hz["single"]["master_ref"][model.heading]
+    linear["single"] = {
+        tp: max(_critical(model, base, tp, heading).values()) for tp in hz["single"]["Tp"]
+    }
+    linear["headings"] = heads.tolist()
+    timings["linearised critical gammas"] = time.perf_counter() - t0
+    return linear
+
+
+def _run_calls(base: Study, hz: dict, ustudy: Study, out_dir: Path, opts, timings: dict):
+    """Every (grid, part) task on ``horizon.workers`` threads, costliest first; ``(calls in
+    report order, linearised gammas)``. While one worker's call runs (XLA, every device), another
+    traces and compiles the next grid's (Python, one core)."""
+    pool = ThreadPoolExecutor(max_workers=hz["workers"], thread_name_prefix="horizon")
+    try:
+        linear_done = pool.submit(_linearised, base, hz, timings)
+        tasks = _tasks(base, hz, ustudy, out_dir, opts, lambda: linear_done.result())
+        cost = lambda i: -tasks[i][0] * tasks[i][1].horizon_steps * len(tasks[i][1].tps)
+        futures = {i: pool.submit(tasks[i][2]) for i in sorted(range(len(tasks)), key=cost)}
+        calls = [call for i in range(len(tasks)) for call in futures[i].result()]
+        return calls, linear_done.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _tasks(base: Study, hz: dict, ustudy: Study, out_dir: Path, opts, linear) -> list[tuple]:
+    """``(cost estimate, grid, task)`` per part and grid, in report order (``linear()``: the
+    linearised gammas, which the single-UGV part waits for)."""
+    step, seg = hz["rk4_step"], hz["segment_max"]
+    part_grids = lambda part, tps: grids(tps, step, seg, share=hz[part]["share_problem"])
+    single = lambda g: run_single(base, hz, g, linear(), out_dir, opts)
+    fm, sg, un = hz["formation"], hz["single"], hz["unicycle"]
+    return [
+        *((6 * fm["t_stop"], g, partial(run_formation, base, hz, g, out_dir, opts))
+          for g in part_grids("formation", hz["Tp"])),
+        *((sg["t_stop"], g, partial(single, g))
+          for g in (part_grids("single", sg["Tp"]) if sg["Tp"] else [])),
+        *((un["t_stop"], g, partial(run_unicycle, ustudy, hz, g, out_dir, opts))
+          for g in (part_grids("unicycle", un["Tp"]) if un["Tp"] else [])),
+    ]  # fmt: skip
 
 
 def tidy_rows(calls: list[Call]) -> list[dict]:
@@ -629,11 +622,6 @@ def summary_of(calls: list[Call], base: Study, hz: dict, linear: dict) -> dict:
 
 
 # ------------------------------------------------------------------ report
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
-
-
 def _fmt_bracket(lo: float, hi: float, above=()) -> str:
     """A closed-loop bracket as text: ``(lo, hi]`` or the side that is missing; ``above``:
     gammas above ``hi`` that diverged all the same (the bisection assumes they do not)."""
@@ -655,142 +643,112 @@ def _short(status: str, failure: str) -> str:
     return names.get(status, f"div: {failure}")
 
 
+def _ref(values) -> tuple:
+    return tuple(round(v, 3) for v in values)
+
+
+def _tp_gammas(pairs) -> str:
+    return ", ".join(f"Tp {tp:g} gamma {g:g}" for tp, g in pairs)
+
+
 def write_report(path: Path, res: dict) -> None:
     """Write ``horizon_report.md`` for the results ``res`` of :func:`run_horizon`."""
     study, hz, summ = res["study"], res["horizon"], res["summary"]
-    tps = hz["Tp"]
-    fm, sg, un = hz["formation"], hz["single"], hz["unicycle"]
-    out = ["# Horizon study: critical gamma, bounded game, offsets and the unicycle vs Tp\n"]
-    grid_text = ", ".join(
-        f"Tp = {tp:g}: {summ['grid'][('formation', tp)][0]} steps / "
-        f"{summ['grid'][('formation', tp)][1]} segments"
-        for tp in tps
+    grid = lambda tp: summ["grid"][("formation", tp)]
+    text = render_template(
+        "horizon_report.md",
+        Q=study.Q,
+        R=study.R,
+        P=study.P,
+        u_max=study.u_max,
+        Ts=study.Ts,
+        seed=study.seed[0],
+        method=study.method,
+        tol=f"{study.tol:g}",
+        rk4_step_ms=f"{hz['rk4_step'] * 1e3:g}",
+        segment_max=f"{hz['segment_max']:g}",
+        grids=", ".join(
+            f"Tp = {tp:g}: {grid(tp)[0]} steps / {grid(tp)[1]} segments" for tp in hz["Tp"]
+        ),
+        **{f"t_{part}": f"{hz[part]['t_stop']:g}" for part in ("formation", "single", "unicycle")},
+        timings="; ".join(f"{k}: {v:.1f} s" for k, v in res["timings"].items()),
+        resumed=", ".join(f"{k}: {v}" for k, v in res["resumed"].items()),
+        part_critical=_part_critical(res),
+        part_bounded=_part_bounded(res),
+        part_offsets=_part_offsets(res),
+        part_unicycle=_part_unicycle(res),
+        figures=figure_list(path.parent, "horizon_*.png"),
     )
-    out.append(
-        f"Thesis model (SPEC §1-§3): Q = {study.Q}, R = {study.R}, P = {study.P}, u_max = "
-        f"{study.u_max}, Ts = {study.Ts}, seed {study.seed[0]}, solver {study.method} (tol "
-        f"{study.tol:g}). Prediction: RK4 steps of {hz['rk4_step'] * 1e3:g} ms, multiple-shooting "
-        f"segments of at most {hz['segment_max']:g} s ({grid_text}; M = 1 is the thesis' single "
-        f"shooting). Simulated time, shortened from the thesis' 40 s: formation {fm['t_stop']:g}"
-        f" s, single UGV {sg['t_stop']:g} s, unicycle {un['t_stop']:g} s; errors are r - s at "
-        "t_stop and consumption is trapz(0:T-1, |u1|) over those samples, so it is not comparable "
-        "with the 40 s tables of report.md.\n"
-    )
-    out.append(
-        "Wall time (compile included; the calls overlap on the worker threads, so they add up "
-        "to more than the total): "
-        + "; ".join(f"{k}: {v:.1f} s" for k, v in res["timings"].items())
-        + ". Chunks read back from the results stores: "
-        + ", ".join(f"{k}: {v}" for k, v in res["resumed"].items())
-        + ".\n"
-    )
-    out.append(_part_critical(res))
-    out.append(_part_bounded(res))
-    out.append(_part_offsets(res))
-    out.append(_part_unicycle(res))
-    pngs = sorted(p.name for p in path.parent.glob("horizon_*.png"))
-    out.append("## Figures\n\n" + "\n".join(f"![{n}]({n})" for n in pngs) + "\n")
-    path.write_text("\n".join(out))
+    path.write_text(text + "\n")
 
 
 def _part_critical(res: dict) -> str:
-    study, hz, summ, lin = res["study"], res["horizon"], res["summary"], res["linear"]
-    tps, headings = hz["Tp"], lin["headings"]
+    study, hz, lin = res["study"], res["horizon"], res["linear"]
     fm, sg = hz["formation"], hz["single"]
-    heads = " / ".join(f"{h:.3f}" for h in headings)
-    rows = []
-    for tp in tps:
-        rows.append(
-            [
-                f"{tp:g}",
-                f"{lin['theta'][tp]:.2f}",
-                " / ".join(f"{g:.2f}" for g in lin["xv"][tp]),
-                f"{lin['single'][tp]:.2f}" if tp in lin["single"] else "",
-                _fmt_bracket(*summ["brackets"][("single", tp)]),
-                _fmt_bracket(*summ["brackets"][("bounded", tp)]),
-                _fmt_bracket(*summ["brackets"][("unbounded", tp)]),
-            ]
-        )
-    rows.append(
-        [
-            "inf",
-            f"{lin['theta_inf']:.2f}",
-            " / ".join(f"{g:.2f}" for g in lin["xv_inf"]),
-            f"{max(lin['theta_inf'], study.R[0] / math.cos(sg['master_ref'][2]) ** 2):.2f}",
-            "",
-            "",
-            "",
-        ]
-    )
-    text = [
-        "## 1. Critical gamma vs Tp\n",
-        "Linearised (SPEC §3, §11; `jaxugv.ocp.robust.model_critical_gammas`, the game Riccati "
-        "equation must not escape within Tp): theta channel and x-v channel at the reference "
-        f"headings {heads} rad of agents 0..5 (formed around the master at "
-        f"{tuple(round(v, 3) for v in fm['master_ref'])}); the single UGV's value is the larger "
-        f"channel at its heading {sg['master_ref'][2]:.3f}. Row inf: gamma > R22 (theta) and "
-        "gamma > R11 / cos^2(heading) (x-v). Closed loop: `(lo, hi]` = largest diverged gamma "
-        "below the smallest surviving one, from a first batch and one refining batch "
-        "(`jaxugv.ocp.robust.closed_loop_bracket`). (a) one UGV from "
-        f"{tuple(sg['s0'])} to {tuple(round(v, 3) for v in sg['master_ref'])} (no saturation), "
-        f"gammas {', '.join(f'{f:g}' for f in sg['gamma_factors'])} x its linearised value; "
-        f"(b) the thesis formation (6 agents from its initial states, seed {study.seed[0]}) "
-        f"with the bounded player w_bound = {fm['w_bound']}; (c) the same with the unbounded "
-        f"player; (b) and (c) first batch gammas {', '.join(f'{g:g}' for g in fm['gammas'])}.\n",
-        _table(
-            [
-                "Tp",
-                "linearised theta",
-                f"linearised x-v by heading ({heads})",
-                "linearised, single UGV",
-                "(a) single UGV, closed loop",
-                "(b) formation, bounded player",
-                "(c) formation, unbounded player",
-            ],
-            rows,
-        ),
+    heads = " / ".join(f"{h:.3f}" for h in lin["headings"])
+    header = [
+        "Tp",
+        "linearised theta",
+        f"linearised x-v by heading ({heads})",
+        "linearised, single UGV",
+        "(a) single UGV, closed loop",
+        "(b) formation, bounded player",
+        "(c) formation, unbounded player",
     ]
-    text.append(_flagged_text(res))
-    text.append(_critical_findings(res))
-    return "\n".join(text)
-
-
-def _flagged_text(res: dict) -> str:
-    """Part 1c: which unbounded lanes the loop flagged, and why."""
-    summ, tps = res["summary"], res["horizon"]["Tp"]
-    parts = []
-    for tp in tps:
-        lanes = sorted(
-            (g, e) for (t, p, g), e in summ["lanes"].items() if t == tp and p == "unbounded"
-        )
-        flagged = [(g, e) for g, e in lanes if e["failure"] == "saturated_game"]
-        other = [
-            (g, e)
-            for g, e in lanes
-            if e["status"] == "diverged" and e["failure"] != "saturated_game"
-        ]
-        if not flagged and not other:
-            parts.append(f"Tp = {tp:g}: none of {len(lanes)} diverged")
-            continue
-        text = f"Tp = {tp:g}: {len(flagged)} of {len(lanes)} flagged saturated_game"
-        if flagged:
-            text += (
-                " (gamma "
-                + ", ".join(
-                    f"{g:g} at {e['failed_at']:.2f} s, agent {e['failed_agent']}"
-                    for g, e in flagged
-                )
-                + ")"
-            )
-        if other:
-            text += "; other failures: " + ", ".join(
-                f"gamma {g:g} {e['failure']}" for g, e in other
-            )
-        parts.append(text)
-    return (
-        "**(c) Unbounded player from the thesis' start: flagged lanes** (failure column, "
-        "`jaxugv.FAILURE_NAMES`; time and agent of the first failure). " + "; ".join(parts) + ".\n"
+    return render_template(
+        "horizon_critical.md",
+        headings=heads,
+        formation_ref=_ref(fm["master_ref"]),
+        single_heading=f"{sg['master_ref'][2]:.3f}",
+        single_s0=tuple(sg["s0"]),
+        single_ref=_ref(sg["master_ref"]),
+        gamma_factors=", ".join(f"{f:g}" for f in sg["gamma_factors"]),
+        seed=study.seed[0],
+        w_bound=fm["w_bound"],
+        gammas=", ".join(f"{g:g}" for g in fm["gammas"]),
+        table=markdown_table(header, _critical_rows(res)),
+        flagged="; ".join(_flagged(res["summary"], tp) for tp in hz["Tp"]),
+        **_critical_findings(res),
     )
+
+
+def _critical_rows(res: dict) -> list[list[str]]:
+    """Table of part 1: linearised and closed-loop critical gammas per Tp, then Tp = inf."""
+    study, summ, lin = res["study"], res["summary"], res["linear"]
+    brackets = summ["brackets"]
+    rows = [
+        [
+            f"{tp:g}",
+            f"{lin['theta'][tp]:.2f}",
+            " / ".join(f"{g:.2f}" for g in lin["xv"][tp]),
+            f"{lin['single'][tp]:.2f}" if tp in lin["single"] else "",
+            *(_fmt_bracket(*brackets[(p, tp)]) for p in ("single", "bounded", "unbounded")),
+        ]
+        for tp in res["horizon"]["Tp"]
+    ]
+    heading = res["horizon"]["single"]["master_ref"][2]
+    single_inf = max(lin["theta_inf"], study.R[0] / math.cos(heading) ** 2)
+    inf = ["inf", f"{lin['theta_inf']:.2f}", " / ".join(f"{g:.2f}" for g in lin["xv_inf"])]
+    return rows + [inf + [f"{single_inf:.2f}", "", "", ""]]
+
+
+def _flagged(summ: dict, tp: float) -> str:
+    """Part 1c at ``tp``: which unbounded lanes the loop flagged ``saturated_game``, and why
+    the others diverged."""
+    lanes = sorted((g, e) for (t, p, g), e in summ["lanes"].items() if t == tp and p == "unbounded")
+    flagged = [(g, e) for g, e in lanes if e["failure"] == "saturated_game"]
+    other = [
+        (g, e) for g, e in lanes if e["status"] == "diverged" and e["failure"] != "saturated_game"
+    ]
+    if not flagged and not other:
+        return f"Tp = {tp:g}: none of {len(lanes)} diverged"
+    text = f"Tp = {tp:g}: {len(flagged)} of {len(lanes)} flagged saturated_game"
+    if flagged:
+        when = (f"{g:g} at {e['failed_at']:.2f} s, agent {e['failed_agent']}" for g, e in flagged)
+        text += " (gamma " + ", ".join(when) + ")"
+    if other:
+        text += "; other failures: " + ", ".join(f"gamma {g:g} {e['failure']}" for g, e in other)
+    return text
 
 
 def _where(value: float, lo: float, hi: float) -> str:
@@ -802,7 +760,8 @@ def _where(value: float, lo: float, hi: float) -> str:
     return "inside the bracket" if np.isfinite(lo) and np.isfinite(hi) else "below hi"
 
 
-def _critical_findings(res: dict) -> str:
+def _critical_findings(res: dict) -> dict:
+    """The findings of part 1: trends of the linearised values, the closed loop against them."""
     summ, lin, tps = res["summary"], res["linear"], res["horizon"]["Tp"]
     brackets = summ["brackets"]
     ratios = [
@@ -810,7 +769,7 @@ def _critical_findings(res: dict) -> str:
         for tp in lin["single"]
         if np.isfinite(brackets[("single", tp)][1])
     ]
-    unb_all = [
+    all_diverged = [
         tp
         for tp in tps
         if np.isnan(brackets[("unbounded", tp)][1]) and np.isfinite(brackets[("unbounded", tp)][0])
@@ -820,127 +779,148 @@ def _critical_findings(res: dict) -> str:
         f"{max(lin['xv'][tp]):.2f} {_where(max(lin['xv'][tp]), *brackets[('bounded', tp)][:2])}"
         for tp in tps
     ]
-    return (
-        "**Findings.** The linearised critical gamma grows with Tp in both channels: theta "
-        f"from {lin['theta'][tps[0]]:.2f} to {lin['theta'][tps[-1]]:.2f}, x-v (largest "
-        f"heading) from {max(lin['xv'][tps[0]]):.2f} to {max(lin['xv'][tps[-1]]):.2f}, towards "
-        f"the infinite-horizon limits {lin['theta_inf']:.0f} and {max(lin['xv_inf']):.2f}. "
-        "(a) Without saturation the closed loop follows the linearised value: smallest "
-        "surviving gamma / linearised, by Tp: "
-        + (", ".join(ratios) or "none")
-        + ". (c) With the unbounded player every gamma of the grid diverged at Tp = "
-        + (", ".join(f"{t:g}" for t in unb_all) or "none")
-        + ". (b) The bounded player against the largest follower heading's linearised x-v "
-        "value: " + "; ".join(bounded) + ".\n"
+    return dict(
+        theta_first=f"{lin['theta'][tps[0]]:.2f}",
+        theta_last=f"{lin['theta'][tps[-1]]:.2f}",
+        xv_first=f"{max(lin['xv'][tps[0]]):.2f}",
+        xv_last=f"{max(lin['xv'][tps[-1]]):.2f}",
+        theta_inf=f"{lin['theta_inf']:.0f}",
+        xv_inf=f"{max(lin['xv_inf']):.2f}",
+        ratios=", ".join(ratios) or "none",
+        all_diverged=", ".join(f"{t:g}" for t in all_diverged) or "none",
+        bounded="; ".join(bounded),
     )
 
 
 def _part_bounded(res: dict) -> str:
     summ, hz = res["summary"], res["horizon"]
-    tps, gammas = hz["Tp"], hz["formation"]["gammas"]
-    lanes = summ["lanes"]
+    tps, gammas, lanes = hz["Tp"], hz["formation"]["gammas"], summ["lanes"]
+    pairs = [(tp, g) for tp in tps for g in gammas]
+    survives = {
+        (tp, g, p): lanes[(tp, p, g)]["status"] != "diverged" for tp, g in pairs for p in PLAYERS
+    }
+    outcome = lambda unbounded, bounded: [  # the (Tp, gamma) where each player survives or not
+        (tp, g) for tp, g in pairs if survives[(tp, g, "unbounded")] == unbounded
+        and survives[(tp, g, "bounded")] == bounded
+    ]  # fmt: skip
+    rescued, lost, both = outcome(False, True), outcome(True, False), outcome(True, True)
+    in_brackets = lambda found: " (" + _tp_gammas(found) + ")" if found else ""
+    return render_template(
+        "horizon_bounded.md",
+        seed=res["study"].seed[0],
+        master_ref=_ref(hz["formation"]["master_ref"]),
+        w_bound=hz["formation"]["w_bound"],
+        status_table=_status_table(tps, gammas, lanes),
+        n_diverged=sum(not survives[(tp, g, "unbounded")] for tp, g in pairs),
+        n_lanes=len(pairs),
+        n_rescued=len(rescued),
+        rescued=in_brackets(rescued),
+        n_lost=len(lost),
+        lost=in_brackets(lost),
+        offsets=_both_survive(both, lanes, summ["nominal"]),
+    )
+
+
+def _status_table(tps, gammas, lanes: dict) -> str:
+    """Status (failure cause) of every gamma x Tp lane of both players."""
     header = ["gamma"] + [f"Tp = {tp:g} unbounded / bounded" for tp in tps]
+    short = lambda tp, g: " / ".join(
+        _short(lanes[(tp, p, g)]["status"], lanes[(tp, p, g)]["failure"]) for p in PLAYERS
+    )
+    rows = [[f"{g:g}"] + [short(tp, g) for tp in tps] for g in gammas]
+    return markdown_table(header, rows)
+
+
+def _both_survive(both: list, lanes: dict, nominal: dict) -> str:
+    """The offsets of both players (and plain NMPC's) where both survive, and how they differ."""
+    if not both:
+        return "(no gamma where both survive)"
+    players = ("unbounded", "bounded", "nominal")
+    header = ["Tp", "gamma"] + [f"{k} {p}" for k in ("err_x", "err_theta") for p in players]
     rows = []
-    for g in gammas:
-        row = [f"{g:g}"]
-        for tp in tps:
-            u, b = lanes[(tp, "unbounded", g)], lanes[(tp, "bounded", g)]
-            row.append(f"{_short(u['status'], u['failure'])} / {_short(b['status'], b['failure'])}")
-        rows.append(row)
-    rescued = [
-        (tp, g)
-        for tp in tps
-        for g in gammas
-        if lanes[(tp, "unbounded", g)]["status"] == "diverged"
-        and lanes[(tp, "bounded", g)]["status"] != "diverged"
-    ]
-    lost = [
-        (tp, g)
-        for tp in tps
-        for g in gammas
-        if lanes[(tp, "unbounded", g)]["status"] != "diverged"
-        and lanes[(tp, "bounded", g)]["status"] == "diverged"
-    ]
-    both = [
-        (tp, g)
-        for tp in tps
-        for g in gammas
-        if lanes[(tp, "unbounded", g)]["status"] != "diverged"
-        and lanes[(tp, "bounded", g)]["status"] != "diverged"
-    ]
-    orows = []
     for tp, g in both:
         u, b = lanes[(tp, "unbounded", g)], lanes[(tp, "bounded", g)]
-        nominal = summ["nominal"].get(tp, {})
-        orows.append(
-            [f"{tp:g}", f"{g:g}"]
-            + [f"{e[k]:.4f}" for k in ("err_x", "err_theta") for e in (u, b, nominal)]
+        e = (u, b, nominal.get(tp, {}))
+        rows.append(
+            [f"{tp:g}", f"{g:g}"] + [f"{x[k]:.4f}" for k in ("err_x", "err_theta") for x in e]
         )
-    n = sum(lanes[(tp, "unbounded", g)]["status"] == "diverged" for tp in tps for g in gammas)
-    w_bound = hz["formation"]["w_bound"]
-    text = [
-        "## 2. What the bounded game rescues\n",
-        f"The thesis formation from its initial states (seed {res['study'].seed[0]}, master "
-        f"reference {tuple(round(v, 3) for v in hz['formation']['master_ref'])}), robust "
-        f"scenario, first-batch gammas; unbounded player vs w_bound = {w_bound}. conv: every "
-        "sample converged; not_conv: some samples hit the Newton cap and recovered; div: the "
-        "lane froze (its failure cause).\n",
-        _table(header, rows),
-        f"Of the {n} lanes (of {len(tps) * len(gammas)}) that diverge with the unbounded player, "
-        f"the bounded player keeps {len(rescued)}"
-        + (" (" + ", ".join(f"Tp {tp:g} gamma {g:g}" for tp, g in rescued) + ")" if rescued else "")
-        + f"; {len(lost)} lanes diverge only with the bounded player"
-        + (" (" + ", ".join(f"Tp {tp:g} gamma {g:g}" for tp, g in lost) + ")" if lost else "")
-        + ".\n",
-        "Final offsets where both players survive (means over the 6 agents; nominal: the "
-        "plain-NMPC lane of the same Tp):\n",
-    ]
-    if not orows:
-        return "\n".join(text + ["(no gamma where both survive)\n"])
-    players = ("unbounded", "bounded", "nominal")
-    text.append(
-        _table(
-            ["Tp", "gamma"] + [f"{k} {p}" for k in ("err_x", "err_theta") for p in players], orows
-        )
+    delta = lambda k: np.asarray(
+        [lanes[(tp, "bounded", g)][k] - lanes[(tp, "unbounded", g)][k] for tp, g in both]
     )
-    d_theta = np.asarray(
-        [lanes[(tp, "bounded", g)]["err_theta"] - lanes[(tp, "unbounded", g)]["err_theta"]
-         for tp, g in both]
-    )  # fmt: skip
-    d_x = np.asarray(
-        [
-            lanes[(tp, "bounded", g)]["err_x"] - lanes[(tp, "unbounded", g)]["err_x"]
-            for tp, g in both
-        ]
-    )
+    d_theta, d_x = delta("err_theta"), delta("err_x")
     same = np.abs(d_theta) < 1e-4
-    to_nominal = np.asarray(  # the bounded offset lies on plain NMPC's side of the unbounded
-        [(summ["nominal"][tp]["err_theta"] - lanes[(tp, "unbounded", g)]["err_theta"]) * d > 0
-         for (tp, g), d in zip(both, d_theta)]
-    )  # fmt: skip
-    differ = [(tp, g) for (tp, g), s_ in zip(both, same) if not s_]
-    text.append(
-        f"The two players give the same offsets (|difference| < 1e-4 in err_theta) on "
-        f"{int(same.sum())} of {len(both)} lanes: there the unbounded player's w* stays inside "
-        "the box. "
-        + (
-            "Where they differ ("
-            + ", ".join(f"Tp {tp:g} gamma {g:g}" for tp, g in differ)
-            + "), the box caps the predicted disturbance: the bounded player's theta offset "
-            f"lies towards plain NMPC's on {int(to_nominal[~same].sum())} of {len(differ)}, "
-            f"by {np.max(np.abs(d_theta[~same])):.4f} at most"
-            f" (err_x changes by {np.min(d_x[~same]):+.4f} .. {np.max(d_x[~same]):+.4f})."
-            if differ
-            else ""
+    # the bounded offset lies on plain NMPC's side of the unbounded
+    unbounded = np.asarray([lanes[(tp, "unbounded", g)]["err_theta"] for tp, g in both])
+    towards = (np.asarray([nominal[tp]["err_theta"] for tp, _ in both]) - unbounded) * d_theta > 0
+    differ = [pair for pair, s_ in zip(both, same) if not s_]
+    where_differ = ""
+    if differ:
+        where_differ = render_template(
+            "horizon_bounded_differ.md",
+            differ=_tp_gammas(differ),
+            n_towards=int(towards[~same].sum()),
+            n_differ=len(differ),
+            largest=f"{np.max(np.abs(d_theta[~same])):.4f}",
+            dx_min=f"{np.min(d_x[~same]):+.4f}",
+            dx_max=f"{np.max(d_x[~same]):+.4f}",
         )
-        + "\n"
+    return render_template(
+        "horizon_bounded_offsets.md",
+        offsets_table=markdown_table(header, rows),
+        n_same=int(same.sum()),
+        n_both=len(both),
+        where_differ=where_differ,
     )
-    return "\n".join(text)
+
+
+_NOT_AT_REST = (  # part 3's clause on the horizons whose x-v channel has not settled
+    "; not yet at rest at Tp = {tps} (the x-v channel settles slowest at short horizons; its "
+    "err_x is still moving)"
+)
 
 
 def _part_offsets(res: dict) -> str:
-    summ, study, tps = res["summary"], res["study"], res["horizon"]["Tp"]
-    nominal = summ["nominal"]
+    study, tps, nominal = res["study"], res["horizon"]["Tp"], res["summary"]["nominal"]
+    rows, rel = _offset_rows(nominal, tps)
+    w2 = nominal[tps[0]]["w2"]
+    limit = math.sqrt(study.Q[2] * study.R[1])
+    best, worst = int(np.argmin(rel)), int(np.argmax(rel))
+    moving = [tp for tp in tps if nominal[tp]["err_v_max"] >= 1e-6]
+    not_at_rest = _NOT_AT_REST.format(tps=", ".join(f"{tp:g}" for tp in moving)) if moving else ""
+    header = [
+        "Tp",
+        "status",
+        "S(0)",
+        "analytic err_theta",
+        "jaxugv err_theta mean (min .. max)",
+        "rel. diff",
+        "err_x (agents)",
+        "max |err_v|",
+        "consumption, agents 0-5",
+    ]
+    return render_template(
+        "horizon_offsets.md",
+        seed=study.seed[0],
+        w2=f"{w2:.6f}",
+        limit=f"{limit:.2f}",
+        table=markdown_table(header, rows),
+        rel_min=f"{100 * min(rel):.2f}",
+        tp_best=f"{tps[best]:g}",
+        rel_max=f"{100 * max(rel):.2f}",
+        tp_worst=f"{tps[worst]:g}",
+        S_first=f"{nominal[tps[0]]['S0']:.2f}",
+        S_last=f"{nominal[tps[-1]]['S0']:.2f}",
+        offset_first=f"{nominal[tps[0]]['analytic']:.5f}",
+        offset_last=f"{nominal[tps[-1]]['analytic']:.5f}",
+        offset_limit=f"{-study.R[1] * w2 / limit:.5f}",
+        at_rest=", ".join(f"{tp:g}" for tp in tps if tp not in moving) or "none",
+        not_at_rest=not_at_rest,
+        **_consumption_values(nominal, tps),
+    )
+
+
+def _offset_rows(nominal: dict, tps) -> tuple[list[list[str]], list[float]]:
+    """Table of part 3, and the relative difference of the mean theta offset per Tp."""
     rows, rel = [], []
     for tp in tps:
         e = nominal[tp]
@@ -960,73 +940,28 @@ def _part_offsets(res: dict) -> str:
                 ", ".join(f"{c:.1f}" for c in e["consumption"]),
             ]
         )
-    w2 = nominal[tps[0]]["w2"]
-    limit = math.sqrt(study.Q[2] * study.R[1])
-    best = int(np.argmin(rel))
-    worst = int(np.argmax(rel))
-    return "\n".join(
-        [
-            "## 3. Nominal steady offsets and consumption vs Tp\n",
-            f"Plain NMPC, nominal scenario, seed {study.seed[0]} (w2 = {w2:.6f}), thesis "
-            "initial states. Analytic (SPEC §8, §11): at rest u2 = -w2, lam3(t_k) = 2 R22 w2 and "
-            "the linear theta channel gives err_theta = -R22 w2 / S(0), S(0) of -Sdot = Q33 - "
-            "S^2 / R22, S(Tp) = P33 (`jaxugv.ocp.robust.riccati_value`); S(0) tends to sqrt(Q33 "
-            f"R22) = {limit:.2f}.\n",
-            _table(
-                [
-                    "Tp",
-                    "status",
-                    "S(0)",
-                    "analytic err_theta",
-                    "jaxugv err_theta mean (min .. max)",
-                    "rel. diff",
-                    "err_x (agents)",
-                    "max |err_v|",
-                    "consumption, agents 0-5",
-                ],
-                rows,
-            ),
-            "Agreement: the mean theta offset matches the linearised value to "
-            f"{100 * min(rel):.2f} % (Tp = {tps[best]:g}) .. {100 * max(rel):.2f} % "
-            f"(Tp = {tps[worst]:g}); S(0) goes "
-            f"from {nominal[tps[0]]['S0']:.2f} to {nominal[tps[-1]]['S0']:.2f}, so the offset "
-            f"shrinks from {nominal[tps[0]]['analytic']:.5f} to {nominal[tps[-1]]['analytic']:.5f}"
-            f" (limit {-study.R[1] * w2 / limit:.5f}). The residual differences are the x-v "
-            "channel's coupling through lam2 u1 sin(theta) and what has not settled by t_stop: "
-            "at rest err_v = 0 (xdot = v), and max |err_v| is below 1e-6 at Tp = "
-            + (", ".join(f"{tp:g}" for tp in tps if nominal[tp]["err_v_max"] < 1e-6) or "none")
-            + (
-                "; not yet at rest at Tp = "
-                + ", ".join(f"{tp:g}" for tp in tps if nominal[tp]["err_v_max"] >= 1e-6)
-                + " (the x-v channel settles slowest at short horizons; its err_x is still "
-                "moving)"
-                if any(nominal[tp]["err_v_max"] >= 1e-6 for tp in tps)
-                else ""
-            )
-            + ". "
-            + _consumption_text(nominal, tps),
-        ]
-    )
+    return rows, rel
 
 
-def _consumption_text(nominal: dict, tps) -> str:
+def _consumption_values(nominal: dict, tps) -> dict:
     cons = np.asarray([nominal[tp]["consumption"] for tp in tps])  # [Tp, agent]
-    rising = int(np.sum(np.all(np.diff(cons, axis=0) > 0, axis=0)))
     ex = [max(abs(v) for v in nominal[tp]["err_x_agents"]) for tp in tps]
-    return (
-        f"Consumption over t_stop grows with Tp for {rising} of {cons.shape[1]} agents (master "
-        f"{cons[0, 0]:.1f} at Tp = {tps[0]:g}, {cons[-1, 0]:.1f} at Tp = {tps[-1]:g}): the "
-        "longer horizon's larger gains drive the formation in faster (largest |err_x| at "
-        f"t_stop {ex[0]:.4f} at Tp = {tps[0]:g}, {ex[-1]:.4f} at Tp = {tps[-1]:g}).\n"
+    return dict(
+        rising=int(np.sum(np.all(np.diff(cons, axis=0) > 0, axis=0))),
+        n_agents=cons.shape[1],
+        cons_first=f"{cons[0, 0]:.1f}",
+        cons_last=f"{cons[-1, 0]:.1f}",
+        tp_first=f"{tps[0]:g}",
+        tp_last=f"{tps[-1]:g}",
+        ex_first=f"{ex[0]:.4f}",
+        ex_last=f"{ex[-1]:.4f}",
     )
 
 
 def _part_unicycle(res: dict) -> str:
-    summ, us = res["summary"], res["unicycle_study"]
-    uni = summ["unicycle"]
-    title = "## 4. The unicycle's lateral residual vs Tp\n"
+    uni, us = res["summary"]["unicycle"], res["unicycle_study"]
     if not uni:
-        return title + "Not run (horizon.unicycle.Tp is empty).\n"
+        return render_template("horizon_unicycle_off.md")
     tps = sorted(uni)
     names = [k for k in uni[tps[0]] if k.startswith("err_")]
     rows = [
@@ -1040,41 +975,41 @@ def _part_unicycle(res: dict) -> str:
         ]
         for tp in tps
     ]
-    res_y = [abs(uni[tp]["err_y"]) for tp in tps]
-    failed = [tp for tp in tps if uni[tp]["status"] == "diverged"]
+    header = ["Tp", "steps / segments", "RK4 step (ms)", "status", *names, "consumption"]
     s0 = tuple(float(v) + 0.0 for v in get_model(us.model).initial_states(1)[0])
-    return "\n".join(
-        [
-            title,
-            f"model=unicycle (SPEC §10), one vehicle from {s0} to the pose {us.master_ref}, ideal "
-            f"scenario, Q = {us.Q}, R = {us.R}, P = {us.P}, t_stop = {us.t_stop:g} s. By "
-            "Brockett's condition no smooth static feedback stabilises the pose: the lateral "
-            "residual err_y is what a finite horizon leaves.\n",
-            _table(
-                ["Tp", "steps / segments", "RK4 step (ms)", "status", *names, "consumption"],
-                rows,
-            ),
-            f"The lateral residual |err_y| goes from {res_y[0]:.4f} at Tp = {tps[0]:g} to "
-            f"{res_y[-1]:.4f} at Tp = {tps[-1]:g} (smallest {min(res_y):.4f} at Tp = "
-            f"{tps[int(np.argmin(res_y))]:g}; ratio first / last {res_y[0] / res_y[-1]:.1f}"
-            + (
-                "; it shrinks monotonically"
-                if all(b <= a for a, b in zip(res_y, res_y[1:]))
-                else "; not monotonically: it grows from Tp = "
-                + ", ".join(
-                    f"{t0:g} to {t1:g}"
-                    for t0, t1, a, b in zip(tps, tps[1:], res_y, res_y[1:])
-                    if b > a
-                )
-            )
-            + "). "
-            + (
-                "Diverged at Tp = " + ", ".join(f"{t:g}" for t in failed)
-                if failed
-                else f"Every horizon up to {tps[-1]:g} s converged with multiple shooting"
-            )
-            + ".\n",
-        ]
+    return render_template(
+        "horizon_unicycle.md",
+        s0=s0,
+        pose=us.master_ref,
+        Q=us.Q,
+        R=us.R,
+        P=us.P,
+        t_stop=f"{us.t_stop:g}",
+        table=markdown_table(header, rows),
+        **_residual_values(uni, tps),
+    )
+
+
+def _residual_values(uni: dict, tps: list) -> dict:
+    """How the unicycle's lateral residual changes with Tp, and which horizons diverged."""
+    res_y = [abs(uni[tp]["err_y"]) for tp in tps]
+    steps = list(zip(tps, tps[1:], res_y, res_y[1:]))
+    grows = ", ".join(f"{t0:g} to {t1:g}" for t0, t1, a, b in steps if b > a)
+    failed = [tp for tp in tps if uni[tp]["status"] == "diverged"]
+    return dict(
+        first=f"{res_y[0]:.4f}",
+        tp_first=f"{tps[0]:g}",
+        last=f"{res_y[-1]:.4f}",
+        tp_last=f"{tps[-1]:g}",
+        smallest=f"{min(res_y):.4f}",
+        tp_smallest=f"{tps[int(np.argmin(res_y))]:g}",
+        ratio=f"{res_y[0] / res_y[-1]:.1f}",
+        monotone="; not monotonically: it grows from Tp = " + grows
+        if grows
+        else "; it shrinks monotonically",
+        outcome="Diverged at Tp = " + ", ".join(f"{t:g}" for t in failed)
+        if failed
+        else f"Every horizon up to {tps[-1]:g} s converged with multiple shooting",
     )
 
 
@@ -1083,10 +1018,16 @@ def write_figures(out_dir: Path, res: dict) -> None:
     """The report's figures as ``horizon_*.png`` in ``out_dir``."""
     from jaxugv.viz import plotting
 
-    summ, lin, hz = res["summary"], res["linear"], res["horizon"]
-    tps = hz["Tp"]
     save = lambda fig, name: plotting.save(fig, out_dir / name)
-    b = summ["brackets"]
+    _critical_figure(save, plotting, res)
+    _bounded_figures(save, plotting, res)
+    _nominal_figures(save, plotting, res)
+    _unicycle_figure(save, plotting, res["summary"]["unicycle"])
+
+
+def _critical_figure(save, plotting, res: dict) -> None:
+    """Critical gamma vs Tp: the linearised values, their limits and the closed-loop brackets."""
+    lin, tps, b = res["linear"], res["horizon"]["Tp"], res["summary"]["brackets"]
     heads = lin["headings"]
     hmax = int(np.argmax(heads))
     series = {
@@ -1095,78 +1036,73 @@ def write_figures(out_dir: Path, res: dict) -> None:
         f"linearised x-v, heading {heads[hmax]:.3f}": [lin["xv"][tp][hmax] for tp in tps],
         "Tp = inf: R22": [lin["theta_inf"]] * len(tps),
         f"Tp = inf: R11/cos^2({heads[hmax]:.3f})": [lin["xv_inf"][hmax]] * len(tps),
-        "(a) single UGV, survives from": [b[("single", tp)][1] for tp in tps],
-        "(a) single UGV, diverges at": [b[("single", tp)][0] for tp in tps],
-        "(b) bounded formation, survives from": [b[("bounded", tp)][1] for tp in tps],
-        "(b) bounded formation, diverges at": [b[("bounded", tp)][0] for tp in tps],
-        "(c) unbounded formation, survives from": [b[("unbounded", tp)][1] for tp in tps],
     }
+    sides = [("survives from", 1), ("diverges at", 0)]
+    for player, label, shown in [
+        ("single", "(a) single UGV", sides),
+        ("bounded", "(b) bounded formation", sides),
+        ("unbounded", "(c) unbounded formation", sides[:1]),
+    ]:
+        for side, i in shown:
+            series[f"{label}, {side}"] = [b[(player, tp)][i] for tp in tps]
     save(
         plotting.plot_series(tps, series, "Tp (s)", "gamma", "critical gamma vs Tp", logy=True),
         "horizon_critical_gamma.png",
     )
-    gammas = hz["formation"]["gammas"]
-    lanes = summ["lanes"]
-    offsets = {}
-    for tp in tps:
-        for player in PLAYERS:
-            offsets[f"{player}, Tp = {tp:g}"] = [
-                lanes[(tp, player, g)]["err_theta"]
-                if lanes[(tp, player, g)]["status"] != "diverged"
-                else np.nan
-                for g in gammas
-            ]
+
+
+def _bounded_figures(save, plotting, res: dict) -> None:
+    """Final theta offsets of the surviving lanes, and survivors per player vs Tp."""
+    tps, gammas = res["horizon"]["Tp"], res["horizon"]["formation"]["gammas"]
+    lanes = res["summary"]["lanes"]
+    alive = lambda e: e["status"] != "diverged"
+    offsets = {
+        f"{player}, Tp = {tp:g}": [
+            e["err_theta"] if alive(e) else np.nan for e in (lanes[(tp, player, g)] for g in gammas)
+        ]
+        for tp in tps
+        for player in PLAYERS
+    }
+    title = "final theta offset of surviving lanes, unbounded vs bounded player"
     save(
-        plotting.plot_series(
-            gammas,
-            offsets,
-            "gamma",
-            "mean err_theta",
-            "final theta offset of surviving lanes, unbounded vs bounded player",
-        ),
+        plotting.plot_series(gammas, offsets, "gamma", "mean err_theta", title),
         "horizon_bounded_offsets.png",
     )
     survivors = {
-        player: [sum(lanes[(tp, player, g)]["status"] != "diverged" for g in gammas) for tp in tps]
+        player: [sum(alive(lanes[(tp, player, g)]) for g in gammas) for tp in tps]
         for player in PLAYERS
     }
+    ylabel = f"surviving lanes of {len(gammas)} gammas"
+    title = "what the bounded player rescues (thesis formation start)"
     save(
-        plotting.plot_series(
-            tps,
-            survivors,
-            "Tp (s)",
-            f"surviving lanes of {len(gammas)} gammas",
-            "what the bounded player rescues (thesis formation start)",
-        ),  # fmt: skip
+        plotting.plot_series(tps, survivors, "Tp (s)", ylabel, title),
         "horizon_bounded_survivors.png",
     )
-    nominal = summ["nominal"]
+
+
+def _nominal_figures(save, plotting, res: dict) -> None:
+    """The nominal steady theta offset beside the analytic one, and consumption, vs Tp."""
+    hz, nominal = res["horizon"], res["summary"]["nominal"]
+    tps = hz["Tp"]
+    offsets = {
+        "jaxugv, mean over agents": [np.mean(nominal[tp]["err_theta_agents"]) for tp in tps],
+        "analytic -R22 w2 / S(0)": [nominal[tp]["analytic"] for tp in tps],
+    }
+    title = "nominal steady theta offset vs Tp"
     save(
-        plotting.plot_series(
-            tps,
-            {
-                "jaxugv, mean over agents": [
-                    np.mean(nominal[tp]["err_theta_agents"]) for tp in tps
-                ],
-                "analytic -R22 w2 / S(0)": [nominal[tp]["analytic"] for tp in tps],
-            },
-            "Tp (s)",
-            "err_theta",
-            "nominal steady theta offset vs Tp",
-        ),
+        plotting.plot_series(tps, offsets, "Tp (s)", "err_theta", title),
         "horizon_nominal_offsets.png",
     )
+    consumption = {f"agent {a}": [nominal[tp]["consumption"][a] for tp in tps] for a in range(6)}
+    title = f"nominal consumption over {hz['formation']['t_stop']:g} s vs Tp"
     save(
-        plotting.plot_series(
-            tps,
-            {f"agent {a}": [nominal[tp]["consumption"][a] for tp in tps] for a in range(6)},
-            "Tp (s)",
-            "consumption",
-            f"nominal consumption over {hz['formation']['t_stop']:g} s vs Tp",
-        ),
+        plotting.plot_series(tps, consumption, "Tp (s)", "consumption", title),
         "horizon_consumption.png",
     )
-    uni = summ["unicycle"]
+
+
+def _unicycle_figure(save, plotting, uni: dict) -> None:
+    """The unicycle's final lateral error vs Tp (none when part 4 is off)."""
     utps = sorted(uni)
     if not utps:
         return

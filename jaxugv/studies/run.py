@@ -4,10 +4,9 @@ List values of any axis (:data:`jaxugv.results.axes.AXES`: ``scenario``, ``gamma
 ``apf.radius``, ``apf.intensity``, ``Tp``, ``u_max``, ``formation_radius``, ...) are vectorised
 axes of one compiled ``jit(vmap(simulate))`` shape. Only the distinct points run (plain NMPC
 repeats across ``gamma``, ideal across ``seed``); their metrics are expanded back to every
-point. The lanes run in chunks through the results store (:mod:`jaxugv.results.store`) of the hydra
-run
-directory, so a rerun there (``hydra.run.dir=DIR``) resumes after the last finished chunk.
-Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (reload with
+point. The lanes run in chunks through the results store (:mod:`jaxugv.results.store`) of the
+hydra run directory, so a rerun there (``hydra.run.dir=DIR``) resumes after the last finished
+chunk. Writes ``metrics.csv`` (one row per study point and agent), ``results.npz`` (reload with
 ``jaxugv.load(DIR)``), unless ``plots=false`` trajectory and control figures, and with
 ``animate=true`` a GIF of the formation for the first points.
 """
@@ -29,7 +28,7 @@ from omegaconf import DictConfig
 import jaxugv
 from jaxugv.results import axes as ax
 from jaxugv.results import store
-from jaxugv.results.tables import write_csv
+from jaxugv.results.store import write_csv
 from jaxugv.runtime import memory
 from jaxugv.runtime.chunks import device_plan, run_chunked
 from jaxugv.runtime.host import enable_compilation_cache, export_dir, run_job
@@ -85,13 +84,63 @@ def params_digest(params) -> str:
 
 def _progress_log() -> logging.Logger:
     """``jaxugv.runtime.progress``, sent only to hydra's log file when there is one (not the
-    console:
-    the terminal gets the redrawn line instead, and nothing when it is not a TTY)."""
+    console: the terminal gets the redrawn line instead, and nothing when it is not a TTY)."""
     logger = logging.getLogger("jaxugv.runtime.progress")
     files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
     if files:
         logger.handlers, logger.propagate = files, False
     return logger
+
+
+def _plan_chunks(batch: StudyBatch, opts, *, metrics_only: bool):
+    """The device plan of the lanes (a lone big formation: its agents split, or one CPU device;
+    run_chunked plans the same), the devices a chunk may use, and the chunk size, refused by
+    :func:`jaxugv.runtime.memory.check` before anything compiles if a chunk cannot fit."""
+    n_devices = jax.local_device_count() if opts.devices is None else opts.devices
+    planned, lane_devices = device_plan(batch.problem, len(batch.first), n_devices)
+    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, lane_devices)
+    try:
+        memory.check(
+            planned, chunk, lane_devices, metrics_only=metrics_only,
+            record_every=opts.record_every,
+        )  # fmt: skip
+    except MemoryError as err:
+        raise ConfigError(str(err)) from None
+    return planned, n_devices, chunk
+
+
+def _chunk_callbacks(run_store: store.RunStore, progress: Progress, *, metrics_only: bool):
+    """``(skip, on_chunk)`` of :func:`jaxugv.runtime.chunks.run_chunked`: a finished chunk is
+    read back from the store, a computed one saved; both reported to ``progress``."""
+
+    def skip(index: int):
+        done = run_store.skip(index, None if metrics_only else jaxugv.Trajectory)
+        if done is not None:
+            progress.skipped(index)
+        return done
+
+    def on_chunk(index, lanes, metrics, **traj):  # traj=: with trajectories
+        run_store.save(index, lanes, metrics, **traj)
+        progress(index, lanes, metrics)
+
+    return skip, on_chunk
+
+
+def _point_results(batch: StudyBatch, lane_metrics, axes: dict, name: str) -> store.StudyResults:
+    """The lanes' metrics expanded to every study point (``name``: the points' study)."""
+    points = batch.points
+    if name:
+        points = [dataclasses.replace(p, study=name) for p in points]
+    names = metric_names(batch.problem.model)  # the model's order (jax sorts dict keys)
+    metrics = {k: np.asarray(lane_metrics[k])[batch.inverse] for k in names}
+    return store.StudyResults(point_coords(points, batch.columns), metrics, axes)
+
+
+def _log_diagnoses(results: store.StudyResults, batch: StudyBatch, out_dir: Path, name: str):
+    """Why lanes failed (:func:`jaxugv.studies.diagnose.lane_diagnoses`), named by their call."""
+    call = name or (out_dir.name if out_dir.parent.name == STUDIES else "")
+    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
+        log.log(level, "%s%s", f"{call}: " if call else "", line)
 
 
 def run_study(
@@ -102,19 +151,8 @@ def run_study(
 
     Returns ``(results [points], trajectory [lanes] or None, the store, wall seconds)``."""
     study = batch.study
-    n_devices = jax.local_device_count() if opts.devices is None else opts.devices
     options = MetricOptions(safety_radius=study.safety_radius)
-    # the devices the lanes get (a lone big formation: its agents split, or one CPU device);
-    # run_chunked plans the same
-    planned, lane_devices = device_plan(batch.problem, len(batch.first), n_devices)
-    chunk = store.chunk_lanes(len(batch.first), opts.chunk_size, lane_devices)
-    try:  # before anything compiles: a study whose chunk cannot fit is refused, not crashed
-        memory.check(
-            planned, chunk, lane_devices, metrics_only=metrics_only,
-            record_every=opts.record_every,
-        )  # fmt: skip
-    except MemoryError as err:
-        raise ConfigError(str(err)) from None
+    planned, n_devices, chunk = _plan_chunks(batch, opts, metrics_only=metrics_only)
     run_store = store.RunStore(
         out_dir,
         _manifest(batch, options, chunk),
@@ -128,17 +166,7 @@ def run_study(
         log=_progress_log(),
         enabled=opts.progress,
     )
-
-    def skip(index: int):
-        done = run_store.skip(index, None if metrics_only else jaxugv.Trajectory)
-        if done is not None:
-            progress.skipped(index)
-        return done
-
-    def on_chunk(index, lanes, metrics, **traj):  # traj=: with trajectories
-        run_store.save(index, lanes, metrics, **traj)
-        progress(index, lanes, metrics)
-
+    skip, on_chunk = _chunk_callbacks(run_store, progress, metrics_only=metrics_only)
     t0 = time.perf_counter()
     lane_metrics, traj = run_chunked(
         planned,  # run_chunked keeps a plan (an agent split, or the devices) it is given
@@ -153,18 +181,9 @@ def run_study(
         export_dir=export_dir(opts.compilation_cache),
     )
     wall = time.perf_counter() - t0
-    points = batch.points
-    if name:
-        points = [dataclasses.replace(p, study=name) for p in points]
-    names = metric_names(batch.problem.model)  # the model's order (jax sorts dict keys)
-    metrics = {k: np.asarray(lane_metrics[k])[batch.inverse] for k in names}
-    results = store.StudyResults(
-        point_coords(points, batch.columns), metrics, run_store.manifest["axes"]
-    )
+    results = _point_results(batch, lane_metrics, run_store.manifest["axes"], name)
     store.write_results(out_dir, results)
-    for level, line in diagnose.lane_diagnoses(results.take(batch.first), batch):
-        call = name or (out_dir.name if out_dir.parent.name == STUDIES else "")
-        log.log(level, "%s%s", f"{call}: " if call else "", line)
+    _log_diagnoses(results, batch, out_dir, name)
     return results, traj, run_store, wall
 
 

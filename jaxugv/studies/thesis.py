@@ -35,9 +35,10 @@ import jaxugv
 from jaxugv.ocp.robust import closed_loop_bracket, model_critical_gammas, refinement_gammas
 from jaxugv.results import store
 from jaxugv.results.axes import SPEC_COLUMNS
-from jaxugv.results.tables import write_csv
+from jaxugv.results.store import write_csv
 from jaxugv.runtime.host import enable_compilation_cache, run_job
 from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
+from jaxugv.studies import config
 from jaxugv.studies.build import (
     StudyBatch,
     StudyPoint,
@@ -46,7 +47,7 @@ from jaxugv.studies.build import (
     point_params,
     stack_params,
 )
-from jaxugv.studies.config import ConfigError, Study, validate, validate_options
+from jaxugv.studies.config import Study, validate, validate_options
 from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import write_figures, write_report
 from jaxugv.studies.run import STUDIES, check_devices, run_study
@@ -86,48 +87,29 @@ THESIS_GRID = {  # values the report's Tables 3.2-3.12 set beside the thesis
 
 def _validate_thesis(cfg: dict, th: dict) -> None:
     """Check the thesis keys (and the base keys the report relies on) before any compile."""
-
-    def fail(key, value, why):
-        raise ConfigError(f"config key '{key}' = {value!r}: {why}")
-
-    for key in ("scenario", "gamma", "seed"):
-        if isinstance(cfg.get(key), list):
-            fail(key, cfg[key], "the thesis job takes one value (its studies set their own axes)")
-    if cfg.get("model", "thesis") != "thesis":
-        fail("model", cfg.get("model"), "the thesis tables are for the thesis model")
-    thesis_settings = {  # extensions that would change what the tables compare
-        "formation.shape": ("polygon", (cfg.get("formation") or {}).get("shape", "polygon")),
-        "disturbance.kind": ("constant", (cfg.get("disturbance") or {}).get("kind", "constant")),
-        "w_scale": (1.0, cfg.get("w_scale", 1.0)),
-    }
-    for key, (want, got) in thesis_settings.items():
-        if got != want:
-            fail(key, got, f"the thesis tables need {want!r}")
-    if cfg.get("n_agents") != 6:
-        fail("n_agents", cfg.get("n_agents"), "the thesis tables are for 6 agents")
+    config.one_value(
+        cfg, ("scenario", "gamma", "seed"), "the thesis job takes one value (its studies set"
+        " their own axes)",
+    )  # fmt: skip
+    config.fixed_value(cfg, "model", "thesis", "the thesis tables are for the thesis model",
+                       default="thesis")  # fmt: skip
+    # extensions that would change what the tables compare
+    for key, want in (("formation.shape", "polygon"), ("disturbance.kind", "constant"),
+                      ("w_scale", 1.0)):  # fmt: skip
+        config.fixed_value(cfg, key, want, f"the thesis tables need {want!r}", default=want)
+    config.fixed_value(cfg, "n_agents", 6, "the thesis tables are for 6 agents")
     for key in ("gammas", "apf_gammas", "apf_radii", "critical_scan", "apf_intensities"):
-        values = th.get(key)
-        if not isinstance(values, list) or not values:
-            fail(f"thesis.{key}", values, "must be a non-empty list of numbers")
-        for v in values:
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            if not ok or (v < 0 if key == "apf_intensities" else v <= 0):
-                fail(f"thesis.{key}", v, "must be a finite number > 0 (intensities >= 0)")
-        missing = set(THESIS_GRID.get(key, ())) - {float(v) for v in values}
+        values = config.numbers(
+            f"thesis.{key}", th.get(key), positive=key != "apf_intensities", nonneg=True
+        )
+        missing = set(THESIS_GRID.get(key, ())) - set(values)
         if missing:
-            fail(f"thesis.{key}", values, f"must contain the thesis' values {sorted(missing)}")
+            why = f"must contain the thesis' values {sorted(missing)}"
+            config.fail(f"thesis.{key}", th.get(key), why)
     for key in ("single_ref", "robust_ref"):
-        ref = th.get(key)
-        if not isinstance(ref, list) or len(ref) != 3:
-            fail(f"thesis.{key}", ref, "must be a list of 3 numbers")
-        if not all(isinstance(v, int | float) and math.isfinite(v) for v in ref):
-            fail(f"thesis.{key}", ref, "must be finite numbers")
-    refine = th.get("critical_refine")
-    if isinstance(refine, bool) or not isinstance(refine, int) or refine < 1:
-        fail("thesis.critical_refine", refine, "must be an integer >= 1")
-    tol = th.get("reform_tol")
-    if isinstance(tol, bool) or not isinstance(tol, int | float) or not tol > 0:
-        fail("thesis.reform_tol", tol, "must be a number > 0")
+        config.vector(f"thesis.{key}", th.get(key), 3)
+    config.integer("thesis.critical_refine", th.get("critical_refine"), minimum=1)
+    config.number("thesis.reform_tol", th.get("reform_tol"), positive=True)
 
 
 def _point(
@@ -196,6 +178,14 @@ def _sub(batch: Batch, lanes: list[int]) -> Batch:
     return Batch(points, take(batch.params), take(batch.traj), results)
 
 
+def _timed(timings: dict, key: str, fn, *args):
+    """``fn(*args)``, its wall time (compile included) recorded as ``timings[key]``."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    timings[key] = time.perf_counter() - t0
+    return out
+
+
 def run_thesis(cfg: dict, out_dir: Path) -> dict:
     """Run every study of chapter 3; write metrics.csv, results.npz, report.md and figures."""
     base = validate(cfg)
@@ -210,15 +200,44 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     t_start = time.perf_counter()
     timings = {}
     six = make_problem(base)._replace(apf_placement=base.apf_placement)  # the APF grid's
-
-    t0 = time.perf_counter()
-    main = run_batch("main", six, base, *formation_points(base, th), out_dir, opts)
-    timings["call 1: formation, robust, APF, critical scan"] = time.perf_counter() - t0
+    run = lambda *args: run_batch(*args, out_dir, opts)
+    call_1 = "call 1: formation, robust, APF, critical scan"
+    main = _timed(timings, call_1, run, "main", six, base, *formation_points(base, th))
     log.info("call 1: %d study points x %d agents", len(main.points), base.n_agents)
+    call_2 = "call 2: re-formation and critical-gamma refinement"
+    second, found = _timed(timings, call_2, _second_call, run, six, base, th, main)
+    single = _timed(timings, "call 3: single UGV", _single_call, run, base, th)
+    analytic = _timed(timings, "analytic critical gamma", _analytic, six.model, base, main)
+    batches = {"main": main, "second": second, "single": single}
+    results = dict(
+        main=main,
+        single=single,
+        **found,
+        analytic=analytic,
+        timings=timings,
+        study=base,
+        thesis=th,
+        rows=_write_results(out_dir),
+        resumed={name: batch.resumed_chunks for name, batch in batches.items()},
+    )
+    figures = write_figures if cfg.get("plots", True) else lambda *args: None
+    _timed(timings, "figures", figures, out_dir, results)
+    timings["total"] = time.perf_counter() - t_start
+    write_report(out_dir / "report.md", results)
+    if opts.animate:
+        lanes = {"formation": (main, main.lane("formation")), "reformation": (results["reform"], 0)}
+        _animate(out_dir, six.model, base.Ts, lanes)
+    log.info("thesis reproduction written to %s in %.1f s", out_dir, timings["total"])
+    return results
 
-    # Call 2: the re-formation (restart from the formed states towards robust_ref, SPEC §5)
-    # and the refinement of the closed-loop critical-gamma bracket of call 1, in one batch.
-    t0 = time.perf_counter()
+
+def _second_call(run, six, base: Study, th: dict, main: Batch) -> tuple[Batch, dict]:
+    """Call 2: the re-formation (restart from the formed states towards ``robust_ref``, SPEC
+    §5) and the refinement of call 1's closed-loop critical-gamma bracket, in one batch.
+
+    Returns the batch and ``{reform, refine, formed, critical_closed_loop}``: its sub-batches
+    (``refine`` ``None`` without refinement), whether the formation had formed, and the refined
+    bracket ``(lo, hi)``."""
     f_lane = main.lane("formation")
     traj_f = jax.tree.map(lambda a: a[f_lane], main.traj)
     formed = bool(reformation_tolerance_met(traj_f, th["reform_tol"]))
@@ -236,78 +255,43 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
             _point(base, "critical_refine", len(points), "robust", float(g), base.seed[0])
         )
         params.append(point_params(robust, points[-1]))
-    second = run_batch("second", six, base, points, params, out_dir, opts)
-    reform = _sub(second, [0])
+    second = run("second", six, base, points, params)
     refine = _sub(second, list(range(1, len(points)))) if len(points) > 1 else None
     if refine is not None:
         lo_r, hi_r = critical_bracket(refine, ("critical_refine",))
         lo = lo_r if np.isfinite(lo_r) else lo
         hi = hi_r if np.isfinite(hi_r) else hi
-    timings["call 2: re-formation and critical-gamma refinement"] = time.perf_counter() - t0
+    found = dict(reform=_sub(second, [0]), refine=refine, formed=formed)
+    return second, {**found, "critical_closed_loop": (lo, hi)}
 
-    # Call 3: the single UGV of 3.2.1.
-    t0 = time.perf_counter()
-    single_study = dataclasses.replace(base, n_agents=1, master_ref=tuple(th["single_ref"]))
-    single_point = _point(single_study, "single", 0, "ideal")
-    single = run_batch(
-        "single",
-        make_problem(single_study),
-        single_study,
-        [single_point],
-        [point_params(single_study, single_point)],
-        out_dir,
-        opts,
-    )
-    timings["call 3: single UGV"] = time.perf_counter() - t0
 
-    # Analytic (linearised) critical gammas per agent and channel.
-    t0 = time.perf_counter()
-    model = six.model
+def _single_call(run, base: Study, th: dict) -> Batch:
+    """Call 3: the single UGV of 3.2.1 (one agent: another compiled shape)."""
+    study = dataclasses.replace(base, n_agents=1, master_ref=tuple(th["single_ref"]))
+    point = _point(study, "single", 0, "ideal")
+    return run("single", make_problem(study), study, [point], [point_params(study, point)])
+
+
+def _analytic(model, base: Study, main: Batch) -> dict:
+    """Linearised critical gammas per agent and channel at the formation's reference headings."""
     theta_ref = np.asarray(main.traj.ref[main.lane("robust", scenario="ideal"), -1, :, 2])
     per_agent = [
         model_critical_gammas(model, base.Q, base.R, base.P, base.Tp, h) for h in theta_ref
     ]
-    analytic = {
+    return {
         "theta": per_agent[0]["theta"],
         "xv": [g["xv"] for g in per_agent],
         "theta_ref": theta_ref,
     }
-    timings["analytic critical gamma"] = time.perf_counter() - t0
 
+
+def _write_results(out_dir: Path) -> list[dict]:
+    """Merge the three calls' stores into ``results.npz`` and ``metrics.csv``; their rows."""
     merged = store.merge([out_dir / STUDIES / name for name in ("main", "second", "single")])
     store.write_results(out_dir, merged)
     rows = merged.to_rows()
     write_csv(out_dir / "metrics.csv", rows, merged.columns)
-    results = dict(
-        main=main,
-        reform=reform,
-        single=single,
-        refine=refine,
-        formed=formed,
-        critical_closed_loop=(lo, hi),
-        analytic=analytic,
-        timings=timings,
-        study=base,
-        thesis=th,
-        rows=rows,
-        resumed={
-            "main": main.resumed_chunks,
-            "second": second.resumed_chunks,
-            "single": single.resumed_chunks,
-        },  # fmt: skip
-    )
-    t0 = time.perf_counter()
-    if cfg.get("plots", True):
-        write_figures(out_dir, results)
-    timings["figures"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
-    write_report(out_dir / "report.md", results)
-    if opts.animate:
-        _animate(
-            out_dir, six.model, base.Ts, {"formation": (main, f_lane), "reformation": (reform, 0)}
-        )
-    log.info("thesis reproduction written to %s in %.1f s", out_dir, timings["total"])
-    return results
+    return rows
 
 
 def _animate(out_dir: Path, model, ts: float, lanes: dict) -> None:

@@ -393,6 +393,55 @@ def _manifest(batch: StudyBatch, opts: WorstCaseOptions, chunk: int) -> dict:
     }
 
 
+def _check_memory(batch: StudyBatch, opts: WorstCaseOptions, chunk: int, n_devices: int) -> None:
+    """Refuse, before anything compiles, a study whose largest call cannot fit: the
+    comparisons' pairs or the chunk's (point, restart) pairs."""
+    try:
+        memory.check(batch.problem, max(opts.eval_batch, chunk * opts.restarts), n_devices)
+    except MemoryError as err:
+        raise ConfigError(str(err)) from None
+
+
+def _log_plan(batch: StudyBatch, opts: WorstCaseOptions, n_chunks: int) -> None:
+    attack = opts.attack
+    log.info(
+        "worst-case search: %d points (%d distinct) x %d agents, %.3g s; %s damage, K = %d"
+        " intervals (%s), %d restarts x %d iterations, %d Monte-Carlo draws; %d chunk(s)",
+        len(batch.points),
+        len(batch.first),
+        batch.study.n_agents,
+        batch.study.t_stop,
+        attack.damage,
+        attack.intervals,
+        "shared" if attack.shared else "per agent",
+        opts.restarts,
+        attack.iterations,
+        opts.mc_samples,
+        n_chunks,
+    )
+
+
+def attack_in_chunks(batch, opts: WorstCaseOptions, chunk: int, n_devices: int, run_store) -> dict:
+    """:func:`attack_chunk` of every chunk of ``chunk`` distinct lanes (finished ones read back
+    from ``run_store``), concatenated along the lane axis."""
+
+    def compute(lanes):  # the last chunk comes padded with repeats: the same compiled shapes
+        t = time.perf_counter()
+        out = attack_chunk(batch, lanes, opts, n_devices)
+        log.info("chunk of %d points: %.1f s", len(lanes), time.perf_counter() - t)
+        return out
+
+    outs = map_chunks(
+        compute,
+        lambda lanes: lanes,
+        len(batch.first),
+        chunk,
+        on_chunk=run_store.save,
+        skip=run_store.skip,
+    )
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
 def run(cfg: dict, out_dir: Path) -> dict:
     """Validate ``cfg`` (before anything is compiled), attack every distinct point in chunks
     through the results store of ``out_dir`` (resuming finished chunks), write the tables."""
@@ -404,46 +453,12 @@ def run(cfg: dict, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     batch = study_batch(study)
     n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
-    n_lanes = len(batch.first)
-    chunk = store.chunk_lanes(n_lanes, run_opts.chunk_size)
-    try:  # the largest call: the comparisons' pairs or the chunk's (point, restart) pairs
-        memory.check(batch.problem, max(opts.eval_batch, chunk * opts.restarts), n_devices)
-    except MemoryError as err:
-        raise ConfigError(str(err)) from None
+    chunk = store.chunk_lanes(len(batch.first), run_opts.chunk_size)
+    _check_memory(batch, opts, chunk, n_devices)
     run_store = store.RunStore(out_dir, _manifest(batch, opts, chunk), resume=run_opts.resume)
-    attack = opts.attack
-    log.info(
-        "worst-case search: %d points (%d distinct) x %d agents, %.3g s; %s damage, K = %d"
-        " intervals (%s), %d restarts x %d iterations, %d Monte-Carlo draws; %d chunk(s)",
-        len(batch.points),
-        n_lanes,
-        study.n_agents,
-        study.t_stop,
-        attack.damage,
-        attack.intervals,
-        "shared" if attack.shared else "per agent",
-        opts.restarts,
-        attack.iterations,
-        opts.mc_samples,
-        run_store.n_chunks,
-    )
+    _log_plan(batch, opts, run_store.n_chunks)
     t0 = time.perf_counter()
-
-    def compute(lanes):  # the last chunk comes padded with repeats: the same compiled shapes
-        t = time.perf_counter()
-        out = attack_chunk(batch, lanes, opts, n_devices)
-        log.info("chunk of %d points: %.1f s", len(lanes), time.perf_counter() - t)
-        return out
-
-    outs = map_chunks(
-        compute,
-        lambda lanes: lanes,
-        n_lanes,
-        chunk,
-        on_chunk=run_store.save,
-        skip=run_store.skip,
-    )
-    out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    out = attack_in_chunks(batch, opts, chunk, n_devices, run_store)
     wall = time.perf_counter() - t0
     table = point_table(out)
     rows = csv_rows(batch, table, opts.restarts)

@@ -58,6 +58,37 @@ def animate_formation(
     path up to the current sample. Non-finite points are not drawn. The file is written
     atomically (temp file beside it, then ``os.replace``). Returns ``Path(path)``.
     """
+    pos, ref, labels = _checked(positions, references, agent_labels, dt, fps, max_frames)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+    centre, half = _square_view(pos, ref)
+    ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half))
+    ax.set(xlabel="x", ylabel="y", aspect="equal")
+    ax.grid(True)
+    trails, refs, dots = _artists(ax, labels, ref is not None, trail)
+    ax.legend(fontsize=8, loc="upper right")
+
+    def draw(k: int):
+        for lines, a in [(dots, pos), (refs, ref)]:
+            for i, line in enumerate(lines):  # a non-finite point: an empty marker
+                line.set_data(*(a[k, i, :, None] if np.isfinite(a[k, i]).all() else ([], [])))
+        for i, line in enumerate(trails):
+            line.set_data(pos[: k + 1, i, 0], pos[: k + 1, i, 1])  # NaN: a gap in the line
+        ax.set_title(f"{title + '   ' if title else ''}t = {k * dt:.2f} s  (k = {k})")
+        return [*trails, *refs, *dots]
+
+    def save(tmp: str) -> None:  # made once the temp file exists: no animation left unsaved
+        frames = frame_indices(len(pos), max_frames)
+        anim = FuncAnimation(fig, draw, frames=frames, init_func=lambda: [], cache_frame_data=False)
+        anim.save(tmp, writer=PillowWriter(fps=fps))
+
+    try:
+        return _write_atomically(Path(path), save)
+    finally:
+        plt.close(fig)
+
+
+def _checked(positions, references, agent_labels, dt, fps, max_frames):
+    """``(positions, references, labels)`` checked, non-finite points set to NaN."""
     pos = np.asarray(positions)
     if pos.ndim != 3 or pos.shape[2] != 2 or pos.shape[1] < 1:
         raise ValueError(f"positions must have shape [T, N, 2], got {pos.shape}")
@@ -76,47 +107,39 @@ def animate_formation(
     labels = [_agent_label(i) for i in range(N)] if agent_labels is None else list(agent_labels)
     if len(labels) != N:
         raise ValueError(f"agent_labels must name the N = {N} agents, got {len(labels)} labels")
+    return _masked(pos), None if ref is None else _masked(ref), labels
 
-    pos = _masked(pos)
-    ref = None if ref is None else _masked(ref)
+
+def _square_view(pos: np.ndarray, ref) -> tuple[np.ndarray, float]:
+    """``(centre [2], half width)`` of a square view of every finite point, 8 % margin."""
     pts = pos if ref is None else np.concatenate([pos, ref])
     finite = pts[np.isfinite(pts).all(axis=-1)]
     lo, hi = (finite.min(0), finite.max(0)) if len(finite) else (np.zeros(2), np.zeros(2))
-    centre, half = (lo + hi) / 2, max((hi - lo).max() / 2, 0.5) * 1.08  # square, 8 % margin
+    return (lo + hi) / 2, max((hi - lo).max() / 2, 0.5) * 1.08
 
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
-    ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half))
-    ax.set(xlabel="x", ylabel="y", aspect="equal")
-    ax.grid(True)
+
+def _artists(ax, labels: list, with_refs: bool, trail: bool):
+    """Empty ``(trails, references, dots)`` lines per agent: master a star, followers dots."""
+    N = len(labels)
     style = lambda i: dict(color=f"C{i % 10}", ls="", marker="o" if i else "*", ms=7 if i else 14)
     trails = [ax.plot([], [], lw=0.8, color=f"C{i % 10}")[0] for i in range(N)] if trail else []
     hollow = dict(mfc="none", mew=1.2)
-    refs = [] if ref is None else [ax.plot([], [], **style(i), **hollow)[0] for i in range(N)]
+    refs = [ax.plot([], [], **style(i), **hollow)[0] for i in range(N)] if with_refs else []
     dots = [ax.plot([], [], label=labels[i], **style(i))[0] for i in range(N)]
-    ax.legend(fontsize=8, loc="upper right")
-    frames = frame_indices(T, max_frames)
+    return trails, refs, dots
 
-    def draw(k: int):
-        for lines, a in [(dots, pos), (refs, ref)]:
-            for i, line in enumerate(lines):  # a non-finite point: an empty marker
-                line.set_data(*(a[k, i, :, None] if np.isfinite(a[k, i]).all() else ([], [])))
-        for i, line in enumerate(trails):
-            line.set_data(pos[: k + 1, i, 0], pos[: k + 1, i, 1])  # NaN: a gap in the line
-        ax.set_title(f"{title + '   ' if title else ''}t = {k * dt:.2f} s  (k = {k})")
-        return [*trails, *refs, *dots]
 
-    path, tmp = Path(path), None
+def _write_atomically(path: Path, write) -> Path:
+    """``write(tmp)`` to a temp file beside ``path``, then ``os.replace`` it there."""
+    tmp = None
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".gif")
         os.close(fd)
-        anim = FuncAnimation(fig, draw, frames=frames, init_func=lambda: [], cache_frame_data=False)
-        anim.save(tmp, writer=PillowWriter(fps=fps))
+        write(tmp)
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
         raise
-    finally:
-        plt.close(fig)
     return path

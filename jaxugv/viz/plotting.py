@@ -24,24 +24,93 @@ def _agent_label(i: int) -> str:
     return "master" if i == 0 else f"follower {i}"
 
 
-def plot_trajectories(s: np.ndarray, title: str = "", model=None) -> Figure:
+def freeze_index(status) -> int | None:
+    """First sample of ``status [T, N]`` from which every agent is ``DIVERGED`` (the lane froze,
+    SPEC §3); ``None`` if the lane never froze."""
+    from jaxugv._types import DIVERGED
+
+    frozen = np.all(np.asarray(status) == DIVERGED, axis=-1)  # [T]
+    if not frozen[-1]:
+        return None
+    return int(len(frozen) - np.argmin(frozen[::-1])) if not frozen.all() else 0
+
+
+def view_box(paths: np.ndarray, anchors: np.ndarray):
+    """The box ``(lo [2], hi [2])`` a trajectory plot frames, and whether a path leaves it.
+
+    The box of the finite ``anchors [M, 2]`` (starts, ends, references), widened to every finite
+    point of ``paths [K, 2]`` within one box span of it (a span of at least 1). Points farther
+    out are excursions of a diverging lane (the thesis' ``y = x tan(theta)`` as theta crosses
+    +-pi/2) that would shrink everything else to a dot: they are left outside the view.
+    """
+    finite = lambda a: a[np.isfinite(a).all(axis=-1)]
+    anchors, pts = finite(np.reshape(anchors, (-1, 2))), finite(np.reshape(paths, (-1, 2)))
+    if not len(anchors):
+        anchors = pts[:1] if len(pts) else np.zeros((1, 2))
+    lo, hi = anchors.min(0), anchors.max(0)
+    span = max(float((hi - lo).max()), 1.0)
+    inside = np.all((pts >= lo - span) & (pts <= hi + span), axis=-1)
+    if inside.any():
+        lo, hi = np.minimum(lo, pts[inside].min(0)), np.maximum(hi, pts[inside].max(0))
+    return lo, hi, not inside.all()
+
+
+def plot_trajectories(
+    s: np.ndarray, title: str = "", model=None, *, status=None, dt=None, references=None
+) -> Figure:
     """Paths in the plane of states ``s [T, N, nx]`` (fig. 3.10, 3.14): the position of
-    ``model`` (a :class:`jaxugv.models.model.Model`; default the thesis' ``(x, x tan(theta))``)."""
-    s = np.asarray(s)
-    p = positions(s, model)
+    ``model`` (a :class:`jaxugv.models.model.Model`; default the thesis' ``(x, x tan(theta))``).
+
+    ``status [T, N]`` (:class:`jaxugv.Trajectory`'s): a lane that froze (:func:`freeze_index`)
+    is drawn up to its freeze sample, marked ``x`` ("diverged at t = k dt"; ``dt`` in s, or
+    the sample index without it). ``references [N, nx]``: drawn as hollow diamonds. The axes
+    frame the drawn data and the references (:func:`view_box`); excursions beyond it are noted.
+    """
+    p = positions(np.asarray(s), model)
+    k = None if status is None else freeze_index(status)
+    drawn = p if k is None else p[: k + 1]
     fig, ax = plt.subplots(figsize=(6, 5))
-    for i in range(s.shape[1]):
-        x, y = p[:, i, 0], p[:, i, 1]
-        (line,) = ax.plot(x, y, lw=1.8, label=_agent_label(i))
-        ax.plot(x[0], y[0], "o", color=line.get_color(), ms=4)
-        ax.plot(x[-1], y[-1], "s", color=line.get_color(), ms=5)
+    _draw_paths(ax, drawn, end_marker="s" if k is None else None)
+    anchors = [drawn[0], drawn[-1]]
+    if k is not None:
+        when = f"t = {k * dt:.2f} s" if dt is not None else f"sample {k}"
+        ax.plot(*drawn[-1].T, "x", color="k", ms=8, mew=2, label=f"diverged at {when}")
+    if references is not None:
+        ref = positions(np.asarray(references), model)
+        ax.plot(*ref.T, "D", color="0.35", mfc="none", ms=6, label="references")
+        anchors.append(ref)
+    _frame(ax, drawn, np.concatenate(anchors))
     ylabel = "y = x tan(theta)" if model is None or model.name == "thesis" else "y"  # polar
     ax.set(xlabel="x", ylabel=ylabel, title=title or "trajectories")
-    ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def _draw_paths(ax, p: np.ndarray, end_marker: str | None) -> None:
+    """Each agent's path of ``p [T, N, 2]``: a line, its start ``o`` and its end."""
+    for i in range(p.shape[1]):
+        x, y = p[:, i, 0], p[:, i, 1]
+        (line,) = ax.plot(x, y, lw=1.8, label=_agent_label(i))
+        ax.plot(x[0], y[0], "o", color=line.get_color(), ms=4)
+        if end_marker:
+            ax.plot(x[-1], y[-1], end_marker, color=line.get_color(), ms=5)
+
+
+def _frame(ax, drawn: np.ndarray, anchors: np.ndarray) -> None:
+    """Frame the box of :func:`view_box` (plus the usual margins, equal aspect); a note where a
+    path leaves it."""
+    lo, hi, clipped = view_box(drawn, anchors)
+    ax.ignore_existing_data_limits = True  # autoscale to the box, not to every point drawn
+    ax.update_datalim(np.stack([lo, hi]))
+    ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="datalim")
+    if clipped:
+        pts = drawn[np.isfinite(drawn).all(axis=-1)]
+        a, b = pts.min(0), pts.max(0)
+        note = f"paths leave the view: x {a[0]:.3g} .. {b[0]:.3g}, y {a[1]:.3g} .. {b[1]:.3g}"
+        ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, va="bottom")
 
 
 def plot_controls(t: np.ndarray, u: np.ndarray, title: str = "", names=("F", "omega")) -> Figure:
