@@ -186,6 +186,73 @@ class _State(NamedTuple):
     iterations: Array  # []
 
 
+def _norm(G: Array) -> Array:
+    return jnp.sqrt(jnp.sum(G * G))
+
+
+def _costates(X: Array, s0: Array, segments: int) -> Array:
+    """Every costate among the unknowns: ``lam0`` and the nodes' ``lam_j``."""
+    nx = s0.shape[-1]
+    return jnp.concatenate([X[:nx], _unpack(X, s0, segments)[1:, nx:].ravel()])
+
+
+def _healthy(state: _State, s0: Array, segments: int, lam_max: float) -> Array:
+    """Finite ``G`` and every costate within ``lam_max`` (else the solve is ``DIVERGED``)."""
+    lam = _costates(state.X, s0, segments)
+    return jnp.all(jnp.isfinite(state.G)) & (jnp.max(jnp.abs(lam)) <= lam_max)
+
+
+def _newton_system(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Array]:
+    """``(dX, jac_inv, G)``: the Newton step ``dX = -(dG/dX)^-1 G`` and the ``lam0``-rows /
+    terminal-columns block of ``(dG/dX)^-1``, from one pass of :func:`segment_flows`."""
+    nx = s0.shape[-1]
+    Z0 = _unpack(X, s0, segments)
+    Z_end, J = segment_flows(Z0, r, d, cp, **kw)
+    A = _jacobian(Z_end, J, r, cp)
+    G = _residual(Z0, Z_end, r, cp)
+    rhs = jnp.concatenate([-G[:, None], jnp.eye(G.shape[0], nx, -G.shape[0] + nx)], 1)
+    sol = linalg.solve(A, rhs)
+    return sol[:, 0], sol[:nx, 1:], G
+
+
+def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int):
+    """``(X, G)`` at ``X0 + t dX``, ``t = 1, 1/2, ..., 1/2^halvings``: the first trial whose
+    ``G`` is finite with ``|G|_2 < |G0|_2``, else the last one."""
+
+    def trial(c):
+        t, _, _, k = c
+        X = X0 + t * dX
+        return 0.5 * t, X, residual(X), k + 1
+
+    def retry(c):
+        _, _, G_new, k = c
+        worse = ~(jnp.all(jnp.isfinite(G_new)) & (_norm(G_new) < _norm(G0)))
+        return (k == 0) | ((k <= halvings) & worse)
+
+    c = lax.while_loop(retry, trial, (jnp.ones((), G0.dtype), X0, G0, 0))
+    return c[1], c[2]
+
+
+def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search, kw) -> _State:
+    """One backtracked Newton step on ``G(X) = 0``."""
+    dX, jac_inv, G = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
+    X, G_new = _backtrack(residual, state.X, dX, G, line_search)
+    return _State(X, G_new, jac_inv, state.iterations + 1)
+
+
+def _solution(state: _State, s0, d, cp, *, segments, tol, rtol, lam_max, model):
+    """The :class:`MultipleShootingSolution` of the last iterate (status by ``solve_status``)."""
+    nx = s0.shape[-1]
+    res = jnp.max(jnp.abs(state.G))
+    met = res <= tolerance(tol, rtol, _costates(state.X, s0, segments))
+    status = solve_status(_healthy(state, s0, segments, lam_max), met)
+    lam0 = state.X[:nx]
+    u0, w0 = saddle_point(s0, lam0, d, cp, model)
+    nodes = _unpack(state.X, s0, segments)[1:]
+    its, jac_inv = state.iterations, state.jac_inv
+    return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes)
+
+
 def solve_multiple_shooting(
     s0: Array,
     r: Array,
@@ -224,53 +291,23 @@ def solve_multiple_shooting(
             model=model, field=field,
         )  # fmt: skip
     kw = dict(horizon_steps=horizon_steps, model=model, field=field)
-
     residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
 
-    def costates(X):
-        return jnp.concatenate([X[:nx], _unpack(X, s0, segments)[1:, nx:].ravel()])
-
-    def healthy(state):
-        return jnp.all(jnp.isfinite(state.G)) & (jnp.max(jnp.abs(costates(state.X))) <= lam_max)
-
     def cond(state):
-        unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, costates(state.X))
-        return active & (state.iterations < max_iter) & unconverged & healthy(state)
+        lam = _costates(state.X, s0, segments)
+        unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, lam)
+        go = active & (state.iterations < max_iter) & unconverged
+        return go & _healthy(state, s0, segments, lam_max)
 
-    norm = lambda G: jnp.sqrt(jnp.sum(G * G))
-
-    def newton_step(state):
-        Z0 = _unpack(state.X, s0, segments)
-        Z_end, J = segment_flows(Z0, r, d, cp, **kw)
-        A = _jacobian(Z_end, J, r, cp)
-        G = _residual(Z0, Z_end, r, cp)
-        rhs = jnp.concatenate([-G[:, None], jnp.eye(G.shape[0], nx, -G.shape[0] + nx)], 1)
-        sol = linalg.solve(A, rhs)
-        dX, jac_inv = sol[:, 0], sol[:nx, 1:]
-
-        def trial(c):  # X + t dX, t = 1, 1/2, ..., 1/2^line_search
-            t, _, _, k = c
-            X = state.X + t * dX
-            return 0.5 * t, X, residual(X), k + 1
-
-        def retry(c):
-            _, _, G_new, k = c
-            worse = ~(jnp.all(jnp.isfinite(G_new)) & (norm(G_new) < norm(G)))
-            return (k == 0) | ((k <= line_search) & worse)
-
-        c = lax.while_loop(retry, trial, (jnp.ones((), G.dtype), state.X, G, 0))
-        return _State(c[1], c[2], jac_inv, state.iterations + 1)
-
+    step = partial(
+        _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, residual=residual,
+        line_search=line_search, kw=kw,
+    )  # fmt: skip
     X0 = pack(lam_guess, nodes_guess)
     state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
-    state = lax.while_loop(cond, newton_step, state)
-    res = jnp.max(jnp.abs(state.G))
-    status = solve_status(healthy(state), res <= tolerance(tol, rtol, costates(state.X)))
-    lam0 = state.X[:nx]
-    u0, w0 = saddle_point(s0, lam0, d, cp, model)
-    nodes = _unpack(state.X, s0, segments)[1:]
-    its, jac_inv = state.iterations, state.jac_inv
-    return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes)
+    state = lax.while_loop(cond, step, state)
+    opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
+    return _solution(state, s0, d, cp, **opts)
 
 
 def implicit_root(

@@ -275,6 +275,114 @@ class _SolverState(NamedTuple):
     broyden_ok: Array  # [] False once a Broyden step was rejected (hand over to Newton)
 
 
+def _norm(F: Array) -> Array:
+    return jnp.sqrt(jnp.sum(F * F))
+
+
+def _decreased(F: Array, F0: Array) -> Array:
+    """Whether the trial residual ``F`` is finite and ``|F|_2 < |F0|_2`` (the safeguards' test)."""
+    return jnp.all(jnp.isfinite(F)) & (_norm(F) < _norm(F0))
+
+
+def _healthy(state: _SolverState, lam_max: float) -> Array:
+    """Finite residual and ``max |lam| <= lam_max`` (else the solve is ``DIVERGED``)."""
+    return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
+
+
+def _keep_going(active, limit: int, tol: float, rtol: float, lam_max: float, broyden=False):
+    """The ``while_loop`` condition: ``active``, under ``limit`` steps, ``max |F|`` above
+    :func:`tolerance`, healthy (and, for Broyden, no step rejected yet)."""
+
+    def cond(state: _SolverState) -> Array:
+        unconverged = jnp.max(jnp.abs(state.F)) > tolerance(tol, rtol, state.lam)
+        go = active & (state.iterations < limit) & unconverged & _healthy(state, lam_max)
+        return go & state.broyden_ok if broyden else go
+
+    return cond
+
+
+def _newton_direction(J: Array, F: Array, lapack: bool) -> tuple[Array, Array]:
+    """``(dl, J^-1)`` with ``dl = -J^-1 F``: LAPACK, or one pivoted elimination on ``[F | I]``."""
+    if lapack:
+        return -jnp.linalg.solve(J, F), jnp.linalg.inv(J)
+    eye = jnp.eye(F.shape[0], dtype=F.dtype)
+    X = linalg.eliminate(J, jnp.concatenate([F[:, None], eye], axis=1))
+    return -X[:, 0], X[:, 1:]
+
+
+def _backtrack(evaluate, lam0: Array, dl: Array, F0: Array, halvings: int):
+    """``(lam, F)`` at ``lam0 + t dl``, ``t = 1, 1/2, ..., 1/2^halvings``: the first ``t`` with
+    :func:`_decreased` residual, else the last trial (``halvings = 0``: the full step)."""
+    lam = lam0 + dl
+    F = evaluate(lam)
+    if not halvings:
+        return lam, F
+
+    def halve(c):
+        t, _, _, k = c
+        lam = lam0 + 0.5 * t * dl
+        return 0.5 * t, lam, evaluate(lam), k + 1
+
+    def no_decrease(c):
+        return (c[3] < halvings) & ~_decreased(c[2], F0)
+
+    _, lam, F, _ = lax.while_loop(no_decrease, halve, (jnp.ones((), F0.dtype), lam, F, 0))
+    return lam, F
+
+
+def _newton_step(state: _SolverState, *, residual, evaluate, line_search: int, lapack: bool):
+    """``lam <- lam - J^-1 F`` with ``J = dF/dlam`` by forward mode (backtracked if asked)."""
+    J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
+    dl, J_inv = _newton_direction(J, F, lapack)
+    lam, F_new = _backtrack(evaluate, state.lam, dl, F, line_search)
+    return _SolverState(lam, F_new, J_inv, state.iterations + 1, state.broyden_ok)
+
+
+def _broyden_update(M: Array, dl: Array, m_df: Array) -> Array:
+    """Good Broyden by Sherman-Morrison: ``M + (dl - M dF) dl' M / (dl' M dF)`` (held where the
+    denominator vanishes); ``m_df = M dF``."""
+    denom = dl @ m_df
+    safe = jnp.abs(denom) > 1e-300
+    return M + jnp.where(safe, jnp.outer(dl - m_df, dl @ M) / jnp.where(safe, denom, 1.0), 0.0)
+
+
+def _broyden_step(state: _SolverState, *, evaluate, line_search: int) -> _SolverState:
+    """``lam <- lam - M F`` and :func:`_broyden_update` of ``M``; safeguarded (``line_search``): a
+    step that does not reduce ``|F|_2`` is rejected and hands over to Newton."""
+    dl = -state.M @ state.F
+    lam = state.lam + dl
+    F = evaluate(lam)
+    M = _broyden_update(state.M, dl, state.M @ (F - state.F))
+    ok = _decreased(F, state.F) if line_search else jnp.array(True)
+    keep = lambda new, old: jnp.where(ok, new, old)
+    return _SolverState(
+        keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok
+    )
+
+
+def _residuals(s0, r, d, cp, *, horizon_steps, model, field, lanes_last):
+    """``(residual, evaluate)``: ``F(lam)`` as the Jacobian differentiates it, and as the plain
+    evaluations take it (lanes last where the model and the absent APF cost term allow)."""
+
+    def residual(lam):
+        return _traced_residual(
+            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
+        )
+
+    if lanes_last and field is None and model.lanes_last:
+        lanes_residual = _lanes_last_residual(horizon_steps, model)
+        return residual, lambda lam: lanes_residual(lam, s0, r, d, cp)
+    return residual, residual
+
+
+def _solution(state: _SolverState, s0, d, cp, *, tol, rtol, lam_max, model) -> ShootingSolution:
+    """The :class:`ShootingSolution` of the last iterate, classified by :func:`solve_status`."""
+    res = jnp.max(jnp.abs(state.F))
+    status = solve_status(_healthy(state, lam_max), res <= tolerance(tol, rtol, state.lam))
+    u0, w0 = saddle_point(s0, state.lam, d, cp, model)
+    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)
+
+
 def solve_shooting(
     s0: Array,
     r: Array,
@@ -334,81 +442,19 @@ def solve_shooting(
     programs whose agents are split over several CPU devices, where jaxlib's batched LU can
     deadlock on the shared thread pool (see :mod:`jaxugv.ocp.linalg`). Equal to rounding.
     """
-
-    def residual(lam):  # the one the Jacobian differentiates
-        return _traced_residual(
-            lam, s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field
-        )
-
-    if lanes_last and field is None and model.lanes_last:  # plain evaluations, lanes last
-        lanes_residual = _lanes_last_residual(horizon_steps, model)
-        evaluate = lambda lam: lanes_residual(lam, s0, r, d, cp)
-    else:
-        evaluate = residual
-
-    def healthy(state):
-        return jnp.all(jnp.isfinite(state.F)) & (jnp.max(jnp.abs(state.lam)) <= lam_max)
-
-    def keep_going(limit, broyden=False):
-        def cond(state):
-            unconverged = jnp.max(jnp.abs(state.F)) > tolerance(tol, rtol, state.lam)
-            go = active & (state.iterations < limit) & unconverged & healthy(state)
-            return go & state.broyden_ok if broyden else go
-
-        return cond
-
-    norm = lambda F: jnp.sqrt(jnp.sum(F * F))
-    decreased = lambda F, F0: jnp.all(jnp.isfinite(F)) & (norm(F) < norm(F0))
-
-    def newton_step(state):
-        J, F = jax.jacfwd(lambda l: (residual(l),) * 2, has_aux=True)(state.lam)
-        if lapack:
-            dl, J_inv = -jnp.linalg.solve(J, F), jnp.linalg.inv(J)
-        else:  # both from one elimination on [F | I]
-            eye = jnp.eye(F.shape[0], dtype=F.dtype)
-            X = linalg.eliminate(J, jnp.concatenate([F[:, None], eye], axis=1))
-            dl, J_inv = -X[:, 0], X[:, 1:]
-
-        def halve(c):  # backtracking: lam + t dl, t = 1, 1/2, ..., 1/2^line_search
-            t, _, _, k = c
-            lam = state.lam + 0.5 * t * dl
-            return 0.5 * t, lam, evaluate(lam), k + 1
-
-        def no_decrease(c):
-            return (c[3] < line_search) & ~decreased(c[2], F)
-
-        lam = state.lam + dl
-        F_new = evaluate(lam)
-        if line_search:
-            _, lam, F_new, _ = lax.while_loop(
-                no_decrease, halve, (jnp.ones((), F.dtype), lam, F_new, 0)
-            )
-        return _SolverState(lam, F_new, J_inv, state.iterations + 1, state.broyden_ok)
-
-    def broyden_step(state):
-        dl = -state.M @ state.F
-        lam = state.lam + dl
-        F = evaluate(lam)
-        m_df = state.M @ (F - state.F)
-        denom = dl @ m_df
-        safe = jnp.abs(denom) > 1e-300
-        M = state.M + jnp.where(
-            safe, jnp.outer(dl - m_df, dl @ state.M) / jnp.where(safe, denom, 1.0), 0.0
-        )
-        # safeguarded: a step that does not reduce the residual is rejected, Newton takes over
-        ok = decreased(F, state.F) if line_search else jnp.array(True)
-        keep = lambda new, old: jnp.where(ok, new, old)
-        return _SolverState(
-            keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok
-        )
-
+    residual, evaluate = _residuals(
+        s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field, lanes_last=lanes_last
+    )
     nx = lam_guess.shape[-1]
     M0 = jnp.eye(nx, dtype=lam_guess.dtype) if jac_inv_guess is None else jac_inv_guess
     state = _SolverState(lam_guess, evaluate(lam_guess), M0, jnp.int32(0), jnp.array(True))
     if jac_inv_guess is not None:
-        state = lax.while_loop(keep_going(max_iter // 2, broyden=True), broyden_step, state)
-    state = lax.while_loop(keep_going(max_iter), newton_step, state)
-    res = jnp.max(jnp.abs(state.F))
-    status = solve_status(healthy(state), res <= tolerance(tol, rtol, state.lam))
-    u0, w0 = saddle_point(s0, state.lam, d, cp, model)
-    return ShootingSolution(state.lam, u0, w0, res, state.iterations, status, state.M)
+        cond = _keep_going(active, max_iter // 2, tol, rtol, lam_max, broyden=True)
+        body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
+        state = lax.while_loop(cond, body, state)
+    cond = _keep_going(active, max_iter, tol, rtol, lam_max)
+    body = partial(
+        _newton_step, residual=residual, evaluate=evaluate, line_search=line_search, lapack=lapack
+    )
+    state = lax.while_loop(cond, body, state)
+    return _solution(state, s0, d, cp, tol=tol, rtol=rtol, lam_max=lam_max, model=model)

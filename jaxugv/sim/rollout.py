@@ -19,6 +19,7 @@ as a real-time NMPC would.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
@@ -90,8 +91,8 @@ class Problem(NamedTuple):
     # sets it for a lone big formation with neighbour lists)
     agent_shards: int = 1
     # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes; the model must declare
-    # lanes_last): 1.3-1.7x faster on the CPU; rounds apart from the default (~1e-13), which
-    # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
+    # lanes_last): faster on the CPU; rounds apart from the default (~1e-13), which moves
+    # chaotic edges such as the closed-loop critical gamma: the reference keeps it off
     lanes_last: bool = False
 
 
@@ -181,8 +182,8 @@ def warm_start_guess(lam: Array, lam_history: Array, history: Array, problem: Pr
     initial costate is a guess, not a solution, so it is never extrapolated from).
 
     The closed loop is smooth in time, so the extrapolation error is ``O(Ts^(order+1))``; with
-    the carried Broyden Jacobian (linear convergence, ~1e-2 per step) this saves one to two
-    residual evaluations per sample over the plain previous-costate guess.
+    the carried Broyden Jacobian this saves residual evaluations over the plain previous-costate
+    guess.
     """
     l1, l2 = lam_history[0], lam_history[1]
     order = jnp.minimum(_ORDER[problem.warm_start], jnp.maximum(history - 1, 0))
@@ -311,7 +312,17 @@ def validate_problem(problem: Problem) -> None:
         raise ValueError(f"continuation = {stages!r}: expected an integer >= 1 (or None: auto)")
 
 
-def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
+class Exogenous(NamedTuple):
+    """The APF terms of a sample (:func:`_exogenous`)."""
+
+    force: Array  # [N, 2] APF force on each agent at t_k (zeros when off)
+    d_pred: Array  # [N, nx] exogenous term of the prediction model
+    d_plant: Array  # [N, nx] exogenous term of the plant
+    fields: RepulsiveField | None  # the neighbours of the ``cost`` placement (else None)
+    geometry: Geometry  # :func:`geometry` (its ``nearest`` and ``overflow`` are logged)
+
+
+def _exogenous(problem: Problem, params: ScenarioParams, s: Array) -> Exogenous:
     """APF force at ``t_k`` and where it enters: ``(force [N, 2], d_prediction [N, nx],
     d_plant [N, nx], fields, geometry)`` (``fields``: the neighbours of the ``cost``
     placement; ``geometry``: :func:`geometry`, whose ``nearest`` and ``overflow`` are logged)."""
@@ -320,20 +331,20 @@ def _exogenous(problem: Problem, params: ScenarioParams, s: Array):
     p = model.position(s)
     geo = geometry(problem, params, p)
     if problem.apf_placement is None:
-        return jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None, geo
+        return Exogenous(jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None, geo)
     apf = ApfParams(params.apf_radius, params.apf_intensity)
     force = neighbor_forces(geo.diff, geo.dist, geo.links, apf)
     if problem.apf_placement == "prediction":
-        return force, model.apf_push(force), zeros, None, geo
+        return Exogenous(force, model.apf_push(force), zeros, None, geo)
     if problem.apf_placement == "plant":
-        return force, zeros, model.apf_push(force), None, geo
+        return Exogenous(force, zeros, model.apf_push(force), None, geo)
     n = s.shape[0]
     fields = RepulsiveField(
         points=jnp.broadcast_to(p, (n, *p.shape)) if geo.index is None else p[geo.index],
         mask=geo.links,
         apf=ApfParams(jnp.broadcast_to(apf.radius, (n,)), jnp.broadcast_to(apf.intensity, (n,))),
     )
-    return force, zeros, zeros, fields, geo
+    return Exogenous(force, zeros, zeros, fields, geo)
 
 
 def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_state: Array):
@@ -373,191 +384,308 @@ def _initial_disturbance_state(problem: Problem, params: ScenarioParams, dtype) 
     )
 
 
-def closed_loop(
-    problem: Problem,
-    params: ScenarioParams,
-    lam_init: Array | None = None,
-    differentiable: bool = False,
-):
-    """The closed loop of one scenario as ``(step, init)`` for ``lax.scan``.
+class Solver(NamedTuple):
+    """The per-sample TPBVP solver, chosen once from ``problem.segments`` (:func:`make_solver`).
 
-    ``step(state, _) -> (state, log)`` advances one sample and returns its :class:`Trajectory`
-    entry (fields without the time axis); :func:`simulate` stacks the logs,
-    :func:`jaxugv.sim.online.simulate_metrics` folds them into running metrics instead.
+    Every function is for one agent (the stages ``vmap`` them) except ``guess`` and ``advance``,
+    which see all ``N``; all solutions are :class:`jaxugv.ocp.multishoot.MultipleShootingSolution`
+    (single shooting's with empty nodes ``[0, 2nx]``, :func:`sol_with_nodes`)."""
 
-    The per-sample solver: single shooting (:func:`jaxugv.ocp.pmp.solve_shooting`, warm-started by
-    extrapolated costates) for ``problem.segments == 1``; multiple shooting
-    (:func:`jaxugv.ocp.multishoot.solve_multiple_shooting`) otherwise, warm-started by the previous
-    sample's solution shifted by ``Ts`` (:func:`jaxugv.ocp.multishoot.shift_nodes`), with exact
-    Newton steps (``method`` applies to single shooting only) and backtracking always on (at
-    least 8 halvings: the safeguard is part of the method). The first solve starts from the
-    continuation in ``Tp`` of :func:`continuation_stages` (1 stage: none).
+    solve: Callable  # (s, r, lam, nodes, d, cp, field, jac_inv, active) -> solution
+    guess: Callable  # (problem, state) -> lam(t_k) guess [N, nx]
+    advance: Callable  # (sol, s, r, d, cps, fields, ts) -> (lam guess, nodes guess) for t_{k+1}
+    root: Callable  # (lam0, nodes, s, r, d, cp, field) -> X* (X*[:nx] = lam*), implicit derivative
+    broyden_seed: bool  # whether the first sample's Broyden Jacobian comes from one Newton solve
 
-    ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
-    re-attached by the implicit function theorem at the solution (:func:`jaxugv.ocp.pmp.
-    implicit_root`, or :func:`jaxugv.ocp.multishoot.implicit_root` on the whole multiple-shooting
-    root), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*`` without
-    differentiating the Newton/Broyden iterations. At a sample whose solve did not converge the
-    theorem does not apply: its costate is held constant for the derivative.
-    """
-    validate_problem(problem)
-    model = problem.model
-    cps = controller_params(params)
-    segments = problem.segments
-    options = dict(
+
+def _solver_options(problem: Problem) -> dict:
+    return dict(
         horizon_steps=problem.horizon_steps,
         max_iter=problem.max_iter,
         tol=problem.tol,
         rtol=problem.rtol,
         lam_max=problem.lam_max,
-        model=model,
+        model=problem.model,
     )
-    ms_options = dict(options, segments=segments, line_search=max(problem.line_search, 8))
 
-    def solve(s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None):
-        def one(s, r, lam, nodes, d, cp, field, jac_inv, active):
-            if segments > 1:
-                return ms.solve_multiple_shooting(
-                    s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **ms_options
-                )
-            return solve_shooting(
-                s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
-                line_search=problem.line_search, lanes_last=problem.lanes_last,
-                lapack=problem.agent_shards == 1, **options,
-            )  # fmt: skip
 
-        controller = cps if controller is None else controller
-        per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
-        every = lambda args, active: jax.vmap(partial(one, active=active))(*args)
-        return over_agents(every, problem.agent_shards)(per_agent, jnp.asarray(active))
+def _multiple_shooting_options(problem: Problem) -> dict:
+    """Multiple shooting's options (also the cold start's): backtracking always on, at least 8
+    halvings (the safeguard is part of the method)."""
+    line_search = max(problem.line_search, 8)
+    return dict(_solver_options(problem), segments=problem.segments, line_search=line_search)
 
-    def differentiable_solve(state, ref, lam_guess, d_pred, fields, guess):
-        """Solve on stopped inputs, then re-attach lam* by the implicit function theorem."""
-        sg = lax.stop_gradient
-        inputs = map(sg, (state.s, ref, lam_guess, state.nodes, d_pred, fields, guess))
-        sol = solve(*inputs, state.alive, sg(cps))
-        # saved for the backward pass, so its rematerialisation never re-runs the solver
-        sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
-        if segments > 1:
-            root = partial(ms.implicit_root, segments=segments, horizon_steps=problem.horizon_steps)
-            X = jax.vmap(ms.pack)(sol.lam0, sol.nodes)
-        else:
-            root = partial(implicit_root, horizon_steps=problem.horizon_steps)
-            X = sol.lam0
-        X_star = jax.vmap(lambda X, s, r, d, cp, f: root(X, s, r, d, cp, model=model, field=f))(
-            X, state.s, ref, d_pred, cps, fields
+
+def _previous_solution(sol, s, r, d, cps, fields, ts):
+    return sol.lam0, sol.nodes
+
+
+def single_shooting(problem: Problem) -> Solver:
+    """:func:`jaxugv.ocp.pmp.solve_shooting`, warm-started by :func:`warm_start_guess` (and the
+    carried inverse Jacobian with ``method = "broyden"``)."""
+    options = _solver_options(problem)
+
+    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
+        sol = solve_shooting(
+            s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
+            line_search=problem.line_search, lanes_last=problem.lanes_last,
+            lapack=problem.agent_shards == 1, **options,
+        )  # fmt: skip
+        return sol_with_nodes(sol, nodes)
+
+    def root(lam0, nodes, s, r, d, cp, field):
+        return implicit_root(
+            lam0, s, r, d, cp, horizon_steps=problem.horizon_steps, model=problem.model, field=field
         )
-        lam_star = checkpoint_name(X_star[:, : model.nx], SOLVER_OUTPUT)
-        # the implicit derivative holds at a root only: an unconverged sample passes none
-        converged = (sol.status == CONVERGED)[:, None]
-        lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
-        u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
-            state.s, lam_star, d_pred, cps
-        )
-        return sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
 
-    def shifted(sol, s, ref, d_pred, fields):
-        """Next sample's multiple-shooting guess: this solution advanced by ``Ts``."""
-        if segments == 1:
-            return sol.lam0, sol.nodes
-        shift = partial(ms.shift_nodes, ts=params.ts, model=model)
-        args = map(lax.stop_gradient, (sol.nodes, sol.lam0, s, ref, d_pred, cps, fields))
+    guess = lambda problem, state: warm_start_guess(
+        state.lam, state.lam_history, state.history, problem
+    )
+    return Solver(solve, guess, _previous_solution, root, problem.method == "broyden")
+
+
+def multiple_shooting(problem: Problem) -> Solver:
+    """:func:`jaxugv.ocp.multishoot.solve_multiple_shooting` (exact Newton steps, backtracking),
+    warm-started by the previous solution advanced by ``Ts``
+    (:func:`jaxugv.ocp.multishoot.shift_nodes`)."""
+    options = _multiple_shooting_options(problem)
+    model = problem.model
+
+    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
+        return ms.solve_multiple_shooting(
+            s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **options
+        )
+
+    def advance(sol, s, r, d, cps, fields, ts):
+        shift = partial(ms.shift_nodes, ts=ts, model=model)
+        args = map(lax.stop_gradient, (sol.nodes, sol.lam0, s, r, d, cps, fields))
         return jax.vmap(lambda *a: shift(*a[:-1], field=a[-1]))(*args)
 
-    def _saturated(s, lam, d):
-        """[N] whether a control component of ``u*(s, lam)`` sits at its bound."""
-        u = jax.vmap(partial(optimal_control, model=model))(s, lam, d, cps)
-        return jnp.any(jnp.abs(u) >= cps.u_max[:, None] * (1.0 - 1e-9), axis=-1)
+    def root(lam0, nodes, s, r, d, cp, field):
+        X = ms.pack(lam0, nodes)
+        return ms.implicit_root(
+            X, s, r, d, cp, segments=problem.segments, horizon_steps=problem.horizon_steps,
+            model=model, field=field,
+        )  # fmt: skip
 
-    def plant(s, u, w, d):
-        return jax.vmap(lambda s, u, w, d: rk4_step(model, s, params.ts, u, w, d))(s, u, w, d)
+    guess = lambda problem, state: state.lam_shifted
+    return Solver(solve, guess, advance, root, False)
 
-    def references(s):
-        return formation_references(
-            s, params.master_ref, params.formation_radius, model, problem.formation_shape
-        )
 
-    def step(state: _LoopState, _):
-        ref = references(state.s)
-        force, d_pred, d_plant, fields, geo = _exogenous(problem, params, state.s)
-        guess = state.jac_inv if problem.method == "broyden" else None
-        if segments > 1:
-            lam_guess = state.lam_shifted
-        else:
-            lam_guess = warm_start_guess(state.lam, state.lam_history, state.history, problem)
-        if differentiable:
-            sol = differentiable_solve(state, ref, lam_guess, d_pred, fields, guess)
-        else:
-            sol = solve(state.s, ref, lam_guess, state.nodes, d_pred, fields, guess, state.alive)
-        if segments == 1:
-            sol = sol_with_nodes(sol, state.nodes)
-        valid = (state.alive & (sol.status != DIVERGED))[:, None]
-        u = jnp.where(valid, sol.u0, 0.0)
-        w, w_state = _plant_disturbance(problem, params, state.k, state.w_state)
-        s_next = plant(state.s, u, w, d_plant)
-        fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
-        cause = failure_cause(
-            sol.status == DIVERGED,
-            fail_streak >= problem.patience,
-            ~jnp.all(jnp.isfinite(s_next), axis=-1)
-            | (jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max),
-            saturated_game=_unbounded_game(cps) & _saturated(state.s, lam_guess, d_pred),
-        )
-        bad = cause != 0  # [N] what makes the scenario diverge, per agent (SPEC §3)
-        alive_next = state.alive & ~jnp.any(bad)
-        log = Trajectory(
-            s=state.s,
-            u=u,
-            ref=ref,
-            lam=jnp.where(valid, sol.lam0, state.lam),
-            w_star=jnp.where(valid, sol.w0, 0.0),
-            iterations=sol.iterations,
-            residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
-            status=jnp.where(state.alive, sol.status, DIVERGED),
-            apf_force=force,
-            failed=jnp.where(state.alive, cause, 0),
-            w=w,
-            nearest=geo.nearest,
-            overflow=geo.overflow,
-        )
-        lam_shifted, nodes = shifted(sol, state.s, ref, d_pred, fields)
-        keep = lambda new, old: jnp.where(alive_next, new, old)
-        next_state = _LoopState(
-            s=keep(s_next, state.s),
-            lam=keep(sol.lam0, state.lam),
-            lam_history=jnp.stack([state.lam, state.lam_history[0]]),
-            history=jnp.minimum(state.history + 1, 3),
-            jac_inv=keep(sol.jac_inv, state.jac_inv),
-            fail_streak=fail_streak,
-            alive=alive_next,
-            k=state.k + 1,
-            w_state=w_state,
-            lam_shifted=keep(lam_shifted, state.lam_shifted),
-            nodes=keep(nodes, state.nodes),
-        )
-        return next_state, log
+def make_solver(problem: Problem) -> Solver:
+    """:func:`single_shooting` for ``segments == 1``, else :func:`multiple_shooting`."""
+    return single_shooting(problem) if problem.segments == 1 else multiple_shooting(problem)
 
+
+class LoopContext(NamedTuple):
+    """Per-scenario constants of the closed loop, built once (:func:`loop_context`)."""
+
+    problem: Problem
+    params: ScenarioParams
+    cps: ControllerParams  # per agent, leading axis N
+    solver: Solver
+
+
+def loop_context(problem: Problem, params: ScenarioParams) -> LoopContext:
+    """Validate ``problem``, choose its solver and form the agents' controller parameters."""
+    validate_problem(problem)
+    return LoopContext(problem, params, controller_params(params), make_solver(problem))
+
+
+class Failure(NamedTuple):
+    """Failure detection of one sample (SPEC §3)."""
+
+    cause: Array  # [N] int: jaxugv.FAILURE_NAMES code of each agent (0: none)
+    fail_streak: Array  # [N] consecutive non-converged samples, this one included
+    alive: Array  # [] bool: the scenario still runs at t_{k+1}
+
+
+def references(problem: Problem, params: ScenarioParams, s: Array) -> Array:
+    """``r_i(t_k) [N, nx]``: the master's reference and the followers' formation slots."""
+    return formation_references(
+        s, params.master_ref, params.formation_radius, problem.model, problem.formation_shape
+    )
+
+
+def solve_agents(
+    ctx: LoopContext, s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None
+):
+    """The ``N`` agents' TPBVPs of a sample, one ``vmap`` (split over ``agent_shards``)."""
+    controller = ctx.cps if controller is None else controller
+    per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
+    every = lambda args, active: jax.vmap(partial(ctx.solver.solve, active=active))(*args)
+    return over_agents(every, ctx.problem.agent_shards)(per_agent, jnp.asarray(active))
+
+
+def _implicit_solve(ctx: LoopContext, state: _LoopState, ref, exo: Exogenous, lam_guess, jac_inv):
+    """The solve on stopped inputs, its costate re-attached by the implicit function theorem,
+    ``dlam*/dtheta = -(dF/dlam)^-1 dF/dtheta`` (``Solver.root``); an unconverged sample passes
+    no derivative (not a root)."""
+    sg, model = lax.stop_gradient, ctx.problem.model
+    inputs = map(sg, (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv))
+    sol = solve_agents(ctx, *inputs, state.alive, sg(ctx.cps))
+    # saved for the backward pass, so its rematerialisation never re-runs the solver
+    sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
+    X_star = jax.vmap(ctx.solver.root)(
+        sol.lam0, sol.nodes, state.s, ref, exo.d_pred, ctx.cps, exo.fields
+    )
+    lam_star = checkpoint_name(X_star[:, : model.nx], SOLVER_OUTPUT)
+    converged = (sol.status == CONVERGED)[:, None]
+    lam_star = jnp.where(converged, lam_star, lax.stop_gradient(lam_star))
+    u_star, w_star = jax.vmap(partial(saddle_point, model=model))(
+        state.s, lam_star, exo.d_pred, ctx.cps
+    )
+    return sol._replace(lam0=lam_star, u0=u_star, w0=w_star)
+
+
+def solve_sample(
+    ctx: LoopContext,
+    state: _LoopState,
+    ref: Array,
+    exo: Exogenous,
+    lam_guess: Array,
+    differentiable: bool = False,
+) -> ms.MultipleShootingSolution:
+    """Solve every agent's TPBVP at ``t_k`` from ``lam_guess`` (and ``state.nodes``,
+    ``state.jac_inv`` for Broyden). ``differentiable``: :func:`_implicit_solve`."""
+    jac_inv = state.jac_inv if ctx.problem.method == "broyden" else None
+    if differentiable:
+        return _implicit_solve(ctx, state, ref, exo, lam_guess, jac_inv)
+    args = (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv)
+    return solve_agents(ctx, *args, state.alive)
+
+
+def applied_control(state: _LoopState, sol) -> tuple[Array, Array]:
+    """``(u [N, nu], valid [N, 1])``: ``u*(t_k)`` where the scenario runs and the solve did not
+    diverge, else zero (a frozen lane)."""
+    valid = (state.alive & (sol.status != DIVERGED))[:, None]
+    return jnp.where(valid, sol.u0, 0.0), valid
+
+
+def plant(problem: Problem, params: ScenarioParams, state: _LoopState, u: Array, d: Array):
+    """``(s(t_{k+1}), w, next disturbance state)``: one RK4 step of ``Ts`` of the true model,
+    ``s' = f(s, u, w, d)`` with ``u`` held and the plant disturbance ``w`` of sample ``k``."""
+    w, w_state = _plant_disturbance(problem, params, state.k, state.w_state)
+    step = lambda s, u, w, d: rk4_step(problem.model, s, params.ts, u, w, d)
+    return jax.vmap(step)(state.s, u, w, d), w, w_state
+
+
+def _saturated(model: Model, cps: ControllerParams, s: Array, lam: Array, d: Array) -> Array:
+    """[N] whether a control component of ``u*(s, lam)`` sits at its bound."""
+    u = jax.vmap(partial(optimal_control, model=model))(s, lam, d, cps)
+    return jnp.any(jnp.abs(u) >= cps.u_max[:, None] * (1.0 - 1e-9), axis=-1)
+
+
+def detect_failure(
+    problem: Problem, cps: ControllerParams, state: _LoopState, sol, s_next, lam_guess, d_pred
+) -> Failure:
+    """:func:`failure_cause` of every agent: the solve diverged, ``patience`` samples in a row
+    unconverged, or ``s(t_{k+1})`` non-finite or beyond ``state_max``; the scenario stays alive
+    while no agent has a cause."""
+    fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
+    plant_bad = ~jnp.all(jnp.isfinite(s_next), axis=-1) | (
+        jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max
+    )
+    saturated = _unbounded_game(cps) & _saturated(problem.model, cps, state.s, lam_guess, d_pred)
+    cause = failure_cause(
+        sol.status == DIVERGED,
+        fail_streak >= problem.patience,
+        plant_bad,
+        saturated_game=saturated,
+    )
+    return Failure(cause, fail_streak, state.alive & ~jnp.any(cause != 0))
+
+
+def log_sample(state: _LoopState, sol, ref, exo: Exogenous, u, valid, w, fail: Failure):
+    """The :class:`Trajectory` entry of ``t_k`` (a frozen lane logs ``DIVERGED``, finite)."""
+    return Trajectory(
+        s=state.s,
+        u=u,
+        ref=ref,
+        lam=jnp.where(valid, sol.lam0, state.lam),
+        w_star=jnp.where(valid, sol.w0, 0.0),
+        iterations=sol.iterations,
+        residual=jnp.where(jnp.isfinite(sol.residual), sol.residual, jnp.inf),
+        status=jnp.where(state.alive, sol.status, DIVERGED),
+        apf_force=exo.force,
+        failed=jnp.where(state.alive, fail.cause, 0),
+        w=w,
+        nearest=exo.geometry.nearest,
+        overflow=exo.geometry.overflow,
+    )
+
+
+def next_state(
+    ctx: LoopContext, state: _LoopState, sol, ref, exo: Exogenous, s_next, w_state, fail: Failure
+) -> _LoopState:
+    """The carry of ``t_{k+1}``: the new state, costate history and guesses where the scenario
+    stays alive, the old ones held where it froze."""
+    lam_shifted, nodes = ctx.solver.advance(
+        sol, state.s, ref, exo.d_pred, ctx.cps, exo.fields, ctx.params.ts
+    )
+    keep = lambda new, old: jnp.where(fail.alive, new, old)
+    return _LoopState(
+        s=keep(s_next, state.s),
+        lam=keep(sol.lam0, state.lam),
+        lam_history=jnp.stack([state.lam, state.lam_history[0]]),
+        history=jnp.minimum(state.history + 1, 3),
+        jac_inv=keep(sol.jac_inv, state.jac_inv),
+        fail_streak=fail.fail_streak,
+        alive=fail.alive,
+        k=state.k + 1,
+        w_state=w_state,
+        lam_shifted=keep(lam_shifted, state.lam_shifted),
+        nodes=keep(nodes, state.nodes),
+    )
+
+
+def sample_step(ctx: LoopContext, state: _LoopState, differentiable: bool = False):
+    """One sample ``t_k -> t_{k+1}``: ``(next state, Trajectory entry)``."""
+    problem, params = ctx.problem, ctx.params
+    ref = references(problem, params, state.s)
+    exo = _exogenous(problem, params, state.s)
+    lam_guess = ctx.solver.guess(problem, state)
+    sol = solve_sample(ctx, state, ref, exo, lam_guess, differentiable)
+    u, valid = applied_control(state, sol)
+    s_next, w, w_state = plant(problem, params, state, u, exo.d_plant)
+    fail = detect_failure(problem, ctx.cps, state, sol, s_next, lam_guess, exo.d_pred)
+    log = log_sample(state, sol, ref, exo, u, valid, w, fail)
+    return next_state(ctx, state, sol, ref, exo, s_next, w_state, fail), log
+
+
+def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: Array):
+    """``(lam0, nodes)`` of the first sample: the continuation in ``Tp`` of
+    :func:`continuation_stages` from ``lam`` (multiple shooting: always, for the nodes; single
+    shooting with 1 stage: ``lam`` itself, the thesis' cold start)."""
+    problem = ctx.problem
+    stages = continuation_stages(problem)
+    if stages == 1 and problem.segments == 1:
+        return lam, nodes
+    cold = partial(ms.continuation_solve, tp_steps=stages, **_multiple_shooting_options(problem))
+    first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
+        ctx.params.s0, ref, lam, exo.d_pred, ctx.cps, exo.fields
+    )
+    first = jax.tree.map(lax.stop_gradient, first)
+    return first.lam0, first.nodes
+
+
+def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState:
+    """The carry of ``t_0``: :func:`cold_start` from ``lam_init`` (zeros by default), and with
+    ``Solver.broyden_seed`` the inverse Jacobian of one Newton solve there."""
+    problem, params = ctx.problem, ctx.params
     s0 = params.s0
     nx = s0.shape[-1]
     lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
-    nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
-    stages = continuation_stages(problem)
-    ref0 = references(s0)
-    _, d_pred0, _, fields0, _ = _exogenous(problem, params, s0)
-    if stages > 1 or segments > 1:  # cold start: continuation in Tp (or the integrated nodes)
-        cold = partial(ms.continuation_solve, tp_steps=stages, **ms_options)
-        first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
-            s0, ref0, lam0, d_pred0, cps, fields0
-        )
-        first = jax.tree.map(lax.stop_gradient, first)
-        lam0 = first.lam0
-        if segments > 1:
-            nodes0 = first.nodes
-    if problem.method == "broyden" and segments == 1:  # one exact Jacobian seeds Broyden
-        jac_inv0 = solve(s0, ref0, lam0, nodes0, d_pred0, fields0, None).jac_inv
+    nodes0 = jnp.zeros((*s0.shape[:-1], problem.segments - 1, 2 * nx), s0.dtype)
+    ref0 = references(problem, params, s0)
+    exo0 = _exogenous(problem, params, s0)
+    lam0, nodes0 = cold_start(ctx, ref0, exo0, lam0, nodes0)
+    if ctx.solver.broyden_seed:
+        args = (s0, ref0, lam0, nodes0, exo0.d_pred, exo0.fields, None)
+        jac_inv0 = solve_agents(ctx, *args).jac_inv
     else:
         jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
-    init = _LoopState(
+    return _LoopState(
         s=s0,
         lam=lam0,
         lam_history=jnp.stack([lam0, lam0]),
@@ -570,7 +698,38 @@ def closed_loop(
         lam_shifted=lam0,
         nodes=nodes0,
     )
-    return step, init
+
+
+def closed_loop(
+    problem: Problem,
+    params: ScenarioParams,
+    lam_init: Array | None = None,
+    differentiable: bool = False,
+):
+    """The closed loop of one scenario as ``(step, init)`` for ``lax.scan``.
+
+    ``step(state, _) -> (state, log)`` advances one sample (:func:`sample_step`: references ->
+    exogenous terms -> warm start -> solve -> plant -> failure -> log) and returns its
+    :class:`Trajectory` entry (fields without the time axis); :func:`simulate` stacks the logs,
+    :func:`jaxugv.sim.online.simulate_metrics` folds them into running metrics instead.
+    ``init`` is :func:`initial_state`.
+
+    The per-sample solver (:func:`make_solver`): single shooting (warm-started by extrapolated
+    costates) for ``problem.segments == 1``; multiple shooting otherwise, warm-started by the
+    previous solution shifted by ``Ts``, with exact Newton steps (``method`` applies to single
+    shooting only) and backtracking always on. The first solve starts from the continuation in
+    ``Tp`` of :func:`continuation_stages` (1 stage: none).
+
+    ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
+    re-attached by the implicit function theorem at the solution (:func:`jaxugv.ocp.pmp.
+    implicit_root`, or :func:`jaxugv.ocp.multishoot.implicit_root` on the whole multiple-shooting
+    root), so ``jax.grad`` flows through ``lam*(s, r, d, params)`` and ``u*`` without
+    differentiating the Newton/Broyden iterations. At a sample whose solve did not converge the
+    theorem does not apply: its costate is held constant for the derivative.
+    """
+    ctx = loop_context(problem, params)
+    step = lambda state, _: sample_step(ctx, state, differentiable)
+    return step, initial_state(ctx, lam_init)
 
 
 def _unbounded_game(cps: ControllerParams) -> Array:
