@@ -44,7 +44,8 @@ from jaxugv.runtime.chunks import run_chunked
 from jaxugv.sim.disturbance import thesis_disturbance
 from jaxugv.sim.metrics import MetricOptions, summarise
 from jaxugv.sim.online import simulate_metrics
-from jaxugv.sim.rollout import Problem, ScenarioParams, Trajectory, simulate_batch
+from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
+from jaxugv.sim.rollout import simulate_batch
 
 __all__ = [
     "CONVERGED", "DIVERGED", "FAILURE_NAMES", "NOT_CONVERGED", "STATUS_NAMES",

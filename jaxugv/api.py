@@ -4,7 +4,7 @@
   model's group file), with ``keys`` merged in; a key the config does not have is refused with
   the close matches (as on the command line: no key is silently ignored).
 - :func:`scenario`: ``(problem, params)`` of one study point: the static
-  :class:`~jaxugv.sim.rollout.Problem` and the :class:`~jaxugv.sim.rollout.ScenarioParams`
+  :class:`~jaxugv.sim.problem.Problem` and the :class:`~jaxugv.sim.problem.ScenarioParams`
   that :func:`simulate` runs.
 - :func:`simulate`: the jitted closed loop of one scenario (one compile per ``Problem``).
 - :func:`run_study`: a study (lists are axes), run as ``run.py`` runs it, returning its
@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 
 from jaxugv.sim import rollout
+from jaxugv.sim.problem import Problem, ScenarioParams
 
 CONFIG_MODULE = "jaxugv.conf"  # the packaged configs (a checkout's conf/ links there)
 
@@ -81,7 +82,7 @@ def config(name: str = "config", **keys) -> dict:
     return OmegaConf.to_container(OmegaConf.merge(cfg, keys), resolve=True)
 
 
-def scenario(**keys) -> tuple[rollout.Problem, rollout.ScenarioParams]:
+def scenario(**keys) -> tuple[Problem, ScenarioParams]:
     """``(problem, params)`` of the one study point that ``keys`` define (every key not given
     takes its config default, and the model's where the config leaves it null), e.g.
     ``scenario(n_agents=6, scenario="robust", gamma=10.0, seed=42)``. A list-valued axis would

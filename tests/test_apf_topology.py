@@ -99,7 +99,7 @@ def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     # inside the BVP; check the first solve of the closed loop against a hand-made solve.
     from jaxugv.formation.shapes import formation_references
     from jaxugv.models.dynamics import planar_position
-    from jaxugv.sim.rollout import controller_params
+    from jaxugv.sim.problem import controller_params
 
     problem = jaxugv.Problem(n_agents=2, n_steps=1, apf_placement="prediction", method="newton")
     params = scenario(2)._replace(

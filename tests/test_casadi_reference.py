@@ -39,7 +39,7 @@ from scenarios import scenario, simulate
 
 import jaxugv
 from jaxugv.ocp.pmp import predict, saddle_point, solve_shooting
-from jaxugv.sim.rollout import controller_params
+from jaxugv.sim.problem import controller_params
 
 sys.path.insert(0, str(BENCHMARKS))
 import casadi_reference  # noqa: E402  (imports without casadi; its functions then raise)

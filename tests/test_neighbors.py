@@ -14,7 +14,9 @@ from jaxugv.formation import neighbors as nb
 from jaxugv.formation.apf import ApfParams, neighbor_forces, repulsive_forces
 from jaxugv.formation.topology import radius_adjacency, radius_links, star_adjacency, star_links
 from jaxugv.runtime import memory
-from jaxugv.sim.rollout import ScenarioParams, geometry, simulate
+from jaxugv.sim.problem import ScenarioParams
+from jaxugv.sim.rollout import simulate
+from jaxugv.sim.stages import geometry
 
 
 def _cloud(n: int, spread: float, seed: int = 0) -> np.ndarray:

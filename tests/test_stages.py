@@ -14,11 +14,12 @@ from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.ocp import multishoot as ms
 from jaxugv.ocp.pmp import shooting_residual
-from jaxugv.sim import rollout as ro
+from jaxugv.sim import stages as ro
+from jaxugv.sim.problem import Problem
 
 
 def _ctx(n_agents=2, **problem):
-    problem = ro.Problem(n_agents=n_agents, n_steps=3, **({"method": "newton"} | problem))
+    problem = Problem(n_agents=n_agents, n_steps=3, **({"method": "newton"} | problem))
     return ro.loop_context(problem, scenario(n_agents, w=(0.1, -0.05)))
 
 
@@ -28,7 +29,7 @@ def test_warm_start_is_exact_on_a_quadratic_sequence():
     a, b, c = np.array([1.0, -2.0, 3.0]), np.array([0.5, 0.25, -1.0]), np.array([2.0, 1.0, 0.5])
     quad = lambda j: a + b * j + c * j**2
     hist = jnp.asarray(np.stack([quad(2), quad(1)])[:, None])  # [2, N=1, nx]
-    problem = ro.Problem(n_agents=1, n_steps=1, warm_start="quadratic")
+    problem = Problem(n_agents=1, n_steps=1, warm_start="quadratic")
     got = ro.warm_start_guess(jnp.asarray(quad(3)[None]), hist, jnp.int32(3), problem)
     np.testing.assert_allclose(got[0], quad(4), rtol=0, atol=1e-12)
     lin = lambda j: a + b * j
@@ -115,7 +116,7 @@ def test_failure_detection_flags_each_cause_and_nothing_else():
 
 def test_a_diverged_saturated_game_is_named_as_such():
     # unbounded game (1/gamma > 0, w_bound inf), guess saturating u1 = -lam2 / (2 R11) > u_max
-    problem = ro.Problem(n_agents=2, n_steps=3, method="newton")
+    problem = Problem(n_agents=2, n_steps=3, method="newton")
     ctx = ro.loop_context(problem, scenario(2, inv_gamma=0.1))
     lam = jnp.asarray([[0.0, -1e4, 0.0], [0.0, 0.0, 0.0]])
     fail = _failure(ctx, [DIVERGED, DIVERGED], jnp.ones((2, 3)), lam=lam)
@@ -141,7 +142,7 @@ def _riccati_costate(Q, R, P, tp, e0):
 def test_solve_stage_on_a_linear_quadratic_agent(segments):
     # theta = theta_r = 0 keeps lam3 = 0 and u2 = 0: the x-v channel is a double integrator
     # with u1 = u, linear-quadratic and (small error) unsaturated
-    problem = ro.Problem(n_agents=1, n_steps=1, method="newton", segments=segments)
+    problem = Problem(n_agents=1, n_steps=1, method="newton", segments=segments)
     params = scenario(1, master_ref=(5.1, 0.0, 0.0))
     ctx = ro.loop_context(problem, params)
 

@@ -41,7 +41,9 @@ from jax.flatten_util import ravel_pytree
 from jaxugv._types import DIVERGED, Array
 from jaxugv.formation.geometry import distances_to_others
 from jaxugv.models.model import Model
-from jaxugv.sim.rollout import SOLVER_OUTPUT, Problem, ScenarioParams, closed_loop
+from jaxugv.sim.problem import Problem, ScenarioParams
+from jaxugv.sim.rollout import closed_loop
+from jaxugv.sim.stages import SOLVER_OUTPUT
 
 
 class Weights(NamedTuple):

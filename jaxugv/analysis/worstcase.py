@@ -51,7 +51,7 @@ from jax import lax
 from jaxugv._types import Array
 from jaxugv.analysis.gradients import fold_closed_loop, tracking_rate
 from jaxugv.formation.geometry import distances_to_others
-from jaxugv.sim.rollout import Problem, ScenarioParams
+from jaxugv.sim.problem import Problem, ScenarioParams
 
 DAMAGES = ("tracking", "final_error", "min_distance")
 

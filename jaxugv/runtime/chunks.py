@@ -41,7 +41,7 @@ from jaxugv.runtime import exported
 from jaxugv.runtime.sharding import LANES, agent_mesh, lane_mesh, over_devices
 from jaxugv.sim.metrics import MetricOptions
 from jaxugv.sim.online import simulate_metrics, simulate_recorded
-from jaxugv.sim.rollout import Problem, ScenarioParams, Trajectory
+from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
 
 exported.serializable(ScenarioParams, Trajectory)  # the chunk function's argument and result
 

@@ -26,7 +26,7 @@ import os
 import jax
 
 from jaxugv.formation.neighbors import candidate_slots
-from jaxugv.sim.rollout import Problem
+from jaxugv.sim.problem import Problem
 
 PAIR_BYTES = 17  # [N, N, 2] float64 differences + [N, N] bool mask, per pair (see above)
 CANDIDATE_BYTES = 25  # [N, M, 2] + [N, M] float64 + [N, M] bool, per candidate slot

@@ -33,7 +33,7 @@ of :mod:`jaxugv.sim.online`, memory ``O(N)``), and :func:`summarise` is the same
 - ``neighbor_overflow``: samples at which the agent's neighbour search was incomplete (a cell
   held more than ``Problem.cell_capacity`` agents: its APF force and ``min_distance`` may miss
   an agent; always 0 with the dense geometry). With ``Problem.max_neighbors`` the closest
-  approach is searched within the search radius (:func:`jaxugv.sim.rollout.search_radius`):
+  approach is searched within the search radius (:func:`jaxugv.sim.stages.search_radius`):
   ``min_distance = inf`` says no agent came that close.
 - ``status`` (``jaxugv.STATUS_NAMES``), the same rule for the whole scenario, whose agents
   interact (references, APF): ``DIVERGED`` on every agent of a diverged scenario (``failure``

@@ -14,7 +14,8 @@ from jax import lax
 
 from jaxugv.sim import metrics
 from jaxugv.sim.metrics import MetricOptions
-from jaxugv.sim.rollout import Problem, ScenarioParams, Trajectory, closed_loop
+from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
+from jaxugv.sim.rollout import closed_loop
 
 
 def _fold_step(problem: Problem, params: ScenarioParams, options: MetricOptions):

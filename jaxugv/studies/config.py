@@ -42,7 +42,7 @@ from jaxugv.ocp.pmp import reachable_tolerance
 from jaxugv.results import axes as ax
 from jaxugv.results.axes import MAX_SEED, SCENARIOS, ConfigError
 from jaxugv.sim.disturbance import KINDS as DISTURBANCE_KINDS
-from jaxugv.sim.rollout import WARM_STARTS, Problem
+from jaxugv.sim.problem import WARM_STARTS, Problem
 
 METHODS = ("broyden", "newton")
 log = logging.getLogger(__name__)
