@@ -272,9 +272,11 @@ def cost_split(segments, batch_sizes, repeats):
     )
     s0, r, d = (jnp.asarray(a, jnp.float64) for a in (bc.S0, bc.REF, np.zeros(3)))
     kw = dict(horizon_steps=h, model=THESIS, field=None)
-    sol = jax.jit(partial(ms.continuation_solve, segments=segments, tp_steps=10, horizon_steps=h))(
-        s0, r, d, cp
-    )
+    sol = jax.jit(
+        partial(
+            ms.continuation_solve, segments=segments, tp_steps=10, horizon_steps=h, model=THESIS
+        )
+    )(s0, r, d, cp)
     X = ms.pack(sol.lam0, sol.nodes)
     n, nx = X.shape[0], s0.shape[0]
     print(

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import jaxugv
+from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp import pmp
 
 #: Thesis weights and horizon (SPEC §2).
@@ -99,7 +100,7 @@ def newton_fn(horizon_steps: int, lapack: bool = True):
     algebra, see :func:`jaxugv.ocp.pmp.solve_shooting`)."""
     return jax.jit(
         lambda s0, r, lam, cp: pmp.solve_shooting(
-            s0, r, lam, _D0, cp, horizon_steps=horizon_steps, lapack=lapack
+            s0, r, lam, _D0, cp, horizon_steps=horizon_steps, lapack=lapack, model=THESIS
         )
     )
 
@@ -109,7 +110,7 @@ def broyden_fn(horizon_steps: int):
     """``jit((s0, r, lam_guess, jac_inv_guess, cp) -> ShootingSolution)``, Broyden path."""
     return jax.jit(
         lambda s0, r, lam, M, cp: pmp.solve_shooting(
-            s0, r, lam, _D0, cp, jac_inv_guess=M, horizon_steps=horizon_steps
+            s0, r, lam, _D0, cp, jac_inv_guess=M, horizon_steps=horizon_steps, model=THESIS
         )
     )
 
@@ -119,7 +120,7 @@ def residual_fn(horizon_steps: int):
     """``jit((lam0, s0, r, cp) -> F(lam0) [3])`` (:func:`jaxugv.ocp.pmp.shooting_residual`)."""
     return jax.jit(
         lambda lam, s0, r, cp: pmp.shooting_residual(
-            lam, s0, r, _D0, cp, horizon_steps=horizon_steps
+            lam, s0, r, _D0, cp, horizon_steps=horizon_steps, model=THESIS
         )
     )
 
@@ -129,8 +130,10 @@ def path_fn(horizon_steps: int):
     """``jit((lam0, s0, r, cp) -> (z [H+1, 6], u* [H+1, 2]))``: PMP path and u* along it."""
 
     def f(lam, s0, r, cp):
-        z = pmp.predict(lam, s0, r, _D0, cp, horizon_steps=horizon_steps, keep_path=True)
-        u = jax.vmap(lambda zi: pmp.optimal_control(zi[:3], zi[3:], _D0, cp))(z)
+        z = pmp.predict(
+            lam, s0, r, _D0, cp, horizon_steps=horizon_steps, keep_path=True, model=THESIS
+        )
+        u = jax.vmap(lambda zi: pmp.optimal_control(zi[:3], zi[3:], _D0, cp, model=THESIS))(z)
         return z, u
 
     return jax.jit(f)

@@ -10,6 +10,7 @@ from scenarios import scenario, simulate
 import jaxugv
 from jaxugv.formation.apf import ApfParams, repulsive_forces, repulsive_potential
 from jaxugv.formation.topology import radius_adjacency, star_adjacency
+from jaxugv.models.dynamics import THESIS
 
 APF = ApfParams(radius=jnp.array(2.0), intensity=jnp.array(10.0))
 
@@ -84,7 +85,7 @@ def _approach(placement: str, m: float):
         apf_intensity=jnp.array(m),
     )
     traj = simulate(problem, params)
-    return jaxugv.summarise(traj, params)
+    return jaxugv.summarise(traj, params, model=THESIS)
 
 
 @pytest.mark.parametrize("placement", ["cost"])
@@ -113,12 +114,12 @@ def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     dist = np.linalg.norm(d)
     force_on_1 = 10.0 * np.exp(-dist) * d / dist  # by hand: m exp(-d) (p_i - p_j) / d
     np.testing.assert_allclose(np.asarray(traj.apf_force[0, 1]), force_on_1, rtol=1e-12)
-    ref = formation_references(params.s0, params.master_ref, params.formation_radius)
+    ref = formation_references(params.s0, params.master_ref, params.formation_radius, model=THESIS)
     cp = jax.tree.map(lambda a: a[1], controller_params(params))
     push = jnp.array([force_on_1[0], 0.0, 0.0])
-    sol = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), push, cp)
+    sol = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), push, cp, model=THESIS)
     np.testing.assert_allclose(np.asarray(traj.u[0, 1]), np.asarray(sol.u0), rtol=1e-10)
-    bare = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), jnp.zeros(3), cp)
+    bare = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), jnp.zeros(3), cp, model=THESIS)
     assert np.max(np.abs(np.asarray(sol.u0 - bare.u0))) > 1e-3  # the push changes the control
 
 

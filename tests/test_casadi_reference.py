@@ -44,6 +44,8 @@ from jaxugv.sim.problem import controller_params
 sys.path.insert(0, str(BENCHMARKS))
 import casadi_reference  # noqa: E402  (imports without casadi; its functions then raise)
 
+from jaxugv.models.dynamics import THESIS
+
 N_STEPS = 50
 W_NOMINAL = (-0.050183952461055, 0.180285722563966)  # thesis_disturbance(42)
 TP, TS = 0.1, 0.01
@@ -60,9 +62,13 @@ def _interval_mean_control(s, lam_guess, params, h):
     """PMP solve at ``s``; ``(lam(t_k), mean of u*(t) over [t_k, t_k + h], status)``."""
     cp = jax.tree.map(lambda a: a[0], controller_params(params))
     r, d = params.master_ref, jnp.zeros(3)
-    sol = solve_shooting(s, r, lam_guess, d, cp, max_iter=40)
-    path = predict(sol.lam0, s, r, d, cp._replace(tp=h), horizon_steps=SIMPSON, keep_path=True)
-    u = jax.vmap(lambda z: saddle_point(z[:3], z[3:], d, cp)[0])(path)  # [SIMPSON + 1, 2]
+    sol = solve_shooting(s, r, lam_guess, d, cp, max_iter=40, model=THESIS)
+    path = predict(
+        sol.lam0, s, r, d, cp._replace(tp=h), horizon_steps=SIMPSON, keep_path=True, model=THESIS
+    )
+    u = jax.vmap(lambda z: saddle_point(z[:3], z[3:], d, cp, model=THESIS)[0])(
+        path
+    )  # [SIMPSON + 1, 2]
     weights = np.ones(SIMPSON + 1)
     weights[1:-1:2], weights[2:-1:2] = 4.0, 2.0
     return sol.lam0, jnp.asarray(weights / weights.sum()) @ u, sol.status

@@ -11,6 +11,7 @@ from scenarios import ROBUST_REF, scenario, simulate, stack
 from test_metrics import _trajectory
 
 import jaxugv
+from jaxugv.models.dynamics import THESIS
 from jaxugv.models.unicycle import UNICYCLE
 from jaxugv.sim import metrics
 from jaxugv.sim.disturbance import constant_draw
@@ -24,7 +25,7 @@ def test_per_agent_disturbance_gives_each_agent_its_own_analytic_offset():
     problem = jaxugv.Problem(n_agents=1, n_steps=4000, disturbance="per_agent")
     params = stack([scenario(1, w=row) for row in w])
     traj = jaxugv.simulate_batch(problem, params)
-    m = jax.vmap(jaxugv.summarise)(traj, params)
+    m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(traj, params)
     S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
     expected = -15.0 * w[:, 1] / S0
     # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) (as in test_rollout)
@@ -37,7 +38,12 @@ def test_failed_agent_and_time_of_a_diverged_lane():
     good = scenario(2, w=jaxugv.thesis_disturbance(42), inv_gamma=1 / 25, master_ref=ROBUST_REF)
     params = stack([bad, good])
     traj = jaxugv.simulate_batch(problem, params)
-    m = {k: np.asarray(v) for k, v in jax.vmap(jaxugv.summarise)(traj, params).items()}
+    m = {
+        k: np.asarray(v)
+        for k, v in jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(
+            traj, params
+        ).items()
+    }
     assert np.all(m["status"][0] == jaxugv.DIVERGED)
     status = np.asarray(traj.status[0])  # [T, N]
     frozen = int(np.argmax(np.all(status == jaxugv.DIVERGED, axis=1)))  # first frozen sample
@@ -57,7 +63,7 @@ def test_saturation_is_its_own_flag_unless_the_error_is_stuck():
     s[:, 1, 0] = -2.0  # agent 1 stuck at a constant error
     u = np.zeros((T, 2, 2))
     u[-150:, :, 0] = 20.0  # both pinned at u_max over the last 150 samples
-    m = metrics.summarise(_trajectory(s, u), scenario(2), saturation_tail=tail)
+    m = metrics.summarise(_trajectory(s, u), scenario(2), saturation_tail=tail, model=THESIS)
     assert np.asarray(m["saturated"]).tolist() == [True, True]
     # the stuck agent makes the scenario diverge: every agent of it is diverged (issue 21)
     assert np.asarray(m["status"]).tolist() == [jaxugv.DIVERGED, jaxugv.DIVERGED]
@@ -65,7 +71,9 @@ def test_saturation_is_its_own_flag_unless_the_error_is_stuck():
     assert np.asarray(m["failed_agent"]).tolist() == [1, 1]
     np.testing.assert_allclose(np.asarray(m["failed_at"]), 0.01 * (T - 150))
     # alone, the agent still closing in is saturated and converged: saturation is no failure
-    alone = metrics.summarise(_trajectory(s[:, :1], u[:, :1]), scenario(1), saturation_tail=tail)
+    alone = metrics.summarise(
+        _trajectory(s[:, :1], u[:, :1]), scenario(1), saturation_tail=tail, model=THESIS
+    )
     assert np.asarray(alone["saturated"]).tolist() == [True]
     assert np.asarray(alone["status"]).tolist() == [jaxugv.CONVERGED]
     assert np.asarray(alone["failure"]).tolist() == [0]

@@ -25,6 +25,7 @@ from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
 from jaxugv.analysis import gradients as G
+from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
 
 APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
@@ -71,13 +72,19 @@ def test_implicit_shooting_derivative_equals_unrolled_newton():
     def implicit(s0, log_q):
         cp = _cp(log_q)
         sol = solve_shooting(
-            jax.lax.stop_gradient(s0), r, jnp.zeros(3), d, jax.lax.stop_gradient(cp), max_iter=40
+            jax.lax.stop_gradient(s0),
+            r,
+            jnp.zeros(3),
+            d,
+            jax.lax.stop_gradient(cp),
+            max_iter=40,
+            model=THESIS,
         )
-        return implicit_root(sol.lam0, s0, r, d, cp, horizon_steps=20)
+        return implicit_root(sol.lam0, s0, r, d, cp, horizon_steps=20, model=THESIS)
 
     def unrolled(s0, log_q):  # plain Newton, every iteration differentiated
         cp = _cp(log_q)
-        F = lambda lam: shooting_residual(lam, s0, r, d, cp, horizon_steps=20)
+        F = lambda lam: shooting_residual(lam, s0, r, d, cp, horizon_steps=20, model=THESIS)
         newton = lambda lam, _: (lam - jnp.linalg.solve(jax.jacfwd(F)(lam), F(lam)), None)
         lam, _ = jax.lax.scan(newton, jnp.zeros(3), None, length=12)
         return lam, F(lam)

@@ -22,6 +22,7 @@ from scenarios import scenario, stack
 import jaxugv
 from jaxugv import FAILURE_NAMES
 from jaxugv.analysis import gradients as G
+from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.robust import model_critical_gammas
 
 STEADY_REF = (5.5, 0.0, np.pi / 6)  # reached from (5, 0, 0) without saturating (SPEC §11)
@@ -90,7 +91,7 @@ def test_ten_and_twenty_segments_give_the_same_closed_loop():
 @pytest.mark.slow
 def test_steady_offsets_at_one_second_are_the_riccati_ones():
     traj = long_loop(10)
-    m = jaxugv.summarise(jax.tree.map(lambda a: a[0], traj), LANES[0])
+    m = jaxugv.summarise(jax.tree.map(lambda a: a[0], traj), LANES[0], model=THESIS)
     # SPEC §8/§11: at rest u2 = -w2, lam3 = 2 R22 w2 = 2 S(0) e3 on the linear theta channel,
     # err_theta = -R22 w2 / S(0), S from -Sdot = Q33 - S^2 / R22, S(Tp) = P33 over Tp = 1
     S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 1.0)[0, 0])
@@ -112,7 +113,7 @@ def test_gamma_below_the_long_horizon_critical_value_is_flagged():
     status = np.asarray(traj.status)
     assert np.any(status[1] == jaxugv.DIVERGED)  # gamma = 12: no saddle point over 1 s
     assert np.all(status[2] == jaxugv.CONVERGED)  # gamma = 40 converges at every sample
-    m = jax.vmap(jaxugv.summarise)(traj, stack(LANES))
+    m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(traj, stack(LANES))
     assert FAILURE_NAMES[int(m["failure"][1, 0])] != "none"
     assert FAILURE_NAMES[int(m["failure"][2, 0])] == "none"
     # at Tp = 0.1 the same gamma = 12 is far above critical (~5): the horizon made it fail
@@ -125,7 +126,7 @@ def test_saturated_unbounded_game_is_named_and_the_bounded_game_rescues_it():
     within ~0.3 s, so from the thesis' start the unbounded game has no solution over 1 s at
     gamma = 40 (above the linearised critical value, test above); a box on w* removes it."""
     traj = long_loop(10)
-    m = jax.vmap(jaxugv.summarise)(traj, stack(LANES))
+    m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(traj, stack(LANES))
     assert np.any(np.asarray(traj.status[3]) == jaxugv.DIVERGED)
     assert FAILURE_NAMES[int(m["failure"][3, 0])] == "saturated_game"
     assert float(m["failed_at"][3, 0]) < 0.3

@@ -49,7 +49,7 @@ def ms_fn(horizon_steps: int, segments: int):
     """``jit((s0, r, lam_guess, cp) -> MultipleShootingSolution)``, nodes from integration."""
     return jax.jit(
         lambda s0, r, lam, cp: ms.solve_multiple_shooting(
-            s0, r, lam, ZERO3, cp, segments=segments, horizon_steps=horizon_steps
+            s0, r, lam, ZERO3, cp, segments=segments, horizon_steps=horizon_steps, model=THESIS
         )
     )
 
@@ -59,7 +59,15 @@ def ms_nodes_fn(horizon_steps: int, segments: int):
     """``jit((s0, r, lam_guess, nodes_guess, cp) -> MultipleShootingSolution)``."""
     return jax.jit(
         lambda s0, r, lam, nodes, cp: ms.solve_multiple_shooting(
-            s0, r, lam, ZERO3, cp, segments=segments, horizon_steps=horizon_steps, nodes_guess=nodes
+            s0,
+            r,
+            lam,
+            ZERO3,
+            cp,
+            segments=segments,
+            horizon_steps=horizon_steps,
+            nodes_guess=nodes,
+            model=THESIS,
         )
     )
 
@@ -68,7 +76,7 @@ def ms_nodes_fn(horizon_steps: int, segments: int):
 def initial_nodes_fn(horizon_steps: int, segments: int):
     return jax.jit(
         lambda s0, lam, r, cp: ms.initial_nodes(
-            s0, lam, r, ZERO3, cp, segments=segments, horizon_steps=horizon_steps
+            s0, lam, r, ZERO3, cp, segments=segments, horizon_steps=horizon_steps, model=THESIS
         )
     )
 
@@ -77,7 +85,14 @@ def initial_nodes_fn(horizon_steps: int, segments: int):
 def continuation_fn(horizon_steps: int, segments: int, tp_steps: int):
     return jax.jit(
         lambda s0, r, cp: ms.continuation_solve(
-            s0, r, ZERO3, cp, segments=segments, tp_steps=tp_steps, horizon_steps=horizon_steps
+            s0,
+            r,
+            ZERO3,
+            cp,
+            segments=segments,
+            tp_steps=tp_steps,
+            horizon_steps=horizon_steps,
+            model=THESIS,
         )
     )
 
@@ -119,7 +134,9 @@ def test_segments_agree_with_single_shooting(segments):
     # the discrete TPBVP is the same (the RK4 steps are only grouped), so the root is too; the
     # costate is ~3e4 and Newton stops at 1e-10 absolute: 1e-8 relative is far above both
     assert _rel(sol.lam0, ref.lam0) < 1e-8
-    path = pmp.predict(ref.lam0, S_FIRST, R_REF, ZERO3, cp, horizon_steps=20, keep_path=True)
+    path = pmp.predict(
+        ref.lam0, S_FIRST, R_REF, ZERO3, cp, horizon_steps=20, keep_path=True, model=THESIS
+    )
     starts = path[20 // segments : 20 : 20 // segments]
     assert sol.nodes.shape == (segments - 1, 6)
     assert _rel(sol.nodes, starts) < 1e-8
@@ -132,7 +149,7 @@ def test_relative_tolerance_stops_multiple_shooting_earlier():
     cp = thesis_controller()
     solve = lambda rtol: jax.jit(
         lambda s0, r, lam, cp: ms.solve_multiple_shooting(
-            s0, r, lam, ZERO3, cp, segments=4, horizon_steps=20, rtol=rtol
+            s0, r, lam, ZERO3, cp, segments=4, horizon_steps=20, rtol=rtol, model=THESIS
         )
     )(S_FIRST, R_REF, ZERO3, cp)
     exact, loose = solve(0.0), solve(1e-9)
@@ -183,7 +200,9 @@ def test_shifted_nodes_warm_start():
     ts = 0.01
     s1 = rk4_step(THESIS, S_FIRST, ts, sol.u0, jnp.zeros(2), ZERO3)  # one plant step with u0
     shift = jax.jit(
-        lambda nodes, lam, s0, cp: ms.shift_nodes(nodes, lam, s0, R_REF, ZERO3, cp, ts=ts)
+        lambda nodes, lam, s0, cp: ms.shift_nodes(
+            nodes, lam, s0, R_REF, ZERO3, cp, ts=ts, model=THESIS
+        )
     )
     lam_guess, nodes_guess = shift(sol.nodes, sol.lam0, S_FIRST, cp)
     warm = ms_nodes_fn(**LONG)(s1, R_REF, lam_guess, nodes_guess, cp)
@@ -232,4 +251,6 @@ def test_long_horizon_root_matches_direct_method():
 def test_segments_must_divide_horizon():
     cp = thesis_controller()
     with pytest.raises(ValueError, match=r"horizon_steps = 20 .* segments = 3"):
-        ms.solve_multiple_shooting(S_FIRST, R_REF, ZERO3, ZERO3, cp, segments=3, horizon_steps=20)
+        ms.solve_multiple_shooting(
+            S_FIRST, R_REF, ZERO3, ZERO3, cp, segments=3, horizon_steps=20, model=THESIS
+        )

@@ -13,6 +13,7 @@ import jaxugv
 from jaxugv.formation import neighbors as nb
 from jaxugv.formation.apf import ApfParams, neighbor_forces, repulsive_forces
 from jaxugv.formation.topology import radius_adjacency, radius_links, star_adjacency, star_links
+from jaxugv.models.dynamics import THESIS
 from jaxugv.runtime import memory
 from jaxugv.sim.problem import ScenarioParams
 from jaxugv.sim.rollout import simulate
@@ -145,7 +146,7 @@ def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placem
         assert float(jnp.abs(a.apf_force[0, 3, 0])) > 0.1  # through the repair link
     for field in ("s", "u", "lam", "apf_force"):
         np.testing.assert_allclose(getattr(b, field), getattr(a, field), rtol=1e-10, atol=1e-10)
-    ma, mb = jaxugv.summarise(a, params), jaxugv.summarise(b, params)
+    ma, mb = jaxugv.summarise(a, params, model=THESIS), jaxugv.summarise(b, params, model=THESIS)
     for name in ("min_distance", "close_samples", "consumption", "err_x"):
         np.testing.assert_allclose(mb[name], ma[name], rtol=1e-10, atol=1e-10)
     assert int(jnp.sum(mb["neighbor_overflow"])) == 0 and a.nearest is None

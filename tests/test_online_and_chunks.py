@@ -7,6 +7,7 @@ import pytest
 from scenarios import ROBUST_REF, scenario, stack
 
 import jaxugv
+from jaxugv.models.dynamics import THESIS
 from jaxugv.runtime.chunks import run_chunked
 
 W = jaxugv.thesis_disturbance(42)
@@ -29,7 +30,12 @@ def reference():
     """Metrics from stored trajectories, the batch in one call."""
     params = stack(_lanes())
     traj = jaxugv.simulate_batch(PROBLEM, params)
-    return params, {k: np.asarray(v) for k, v in jax.vmap(jaxugv.summarise)(traj, params).items()}
+    return params, {
+        k: np.asarray(v)
+        for k, v in jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(
+            traj, params
+        ).items()
+    }
 
 
 def _assert_same(a: dict, b: dict, lanes=slice(None), solver_stats=True):

@@ -40,6 +40,8 @@ from helpers import (  # noqa: E402
     thesis_controller,
 )
 
+from jaxugv.models.dynamics import THESIS
+
 R_REF = jnp.array(R_THESIS)
 S_FIRST = jnp.array(S0_THESIS)  # thesis first sample: large error, u1 saturated
 S_SMALL = jnp.array([19.0, 0.0, 0.4])  # small error: nothing saturates
@@ -59,9 +61,15 @@ def _random_points(n, seed, lam_scale):
     return s, r, u, w, d, lam
 
 
-_costate_batch = jax.jit(jax.vmap(pmp.costate_rhs, in_axes=(0, 0, 0, 0, 0, 0, None)))
-_saddle_batch = jax.jit(jax.vmap(pmp.saddle_point, in_axes=(0, 0, 0, None)))
-_control_batch = jax.jit(jax.vmap(pmp.optimal_control, in_axes=(0, 0, 0, None)))
+_costate_batch = jax.jit(
+    jax.vmap(lambda *a: pmp.costate_rhs(*a, model=THESIS), in_axes=(0, 0, 0, 0, 0, 0, None))
+)
+_saddle_batch = jax.jit(
+    jax.vmap(lambda *a: pmp.saddle_point(*a, model=THESIS), in_axes=(0, 0, 0, None))
+)
+_control_batch = jax.jit(
+    jax.vmap(lambda *a: pmp.optimal_control(*a, model=THESIS), in_axes=(0, 0, 0, None))
+)
 
 
 @pytest.mark.parametrize("with_w", [False, True])
@@ -141,7 +149,7 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
             np.asarray(sol.lam0), np.asarray(newton.lam0), rtol=0, atol=1e-12 * scale
         )
         # The applied control is u*(s0, lam0) (first sample: u1 pinned at +u_max).
-        u = np.asarray(pmp.optimal_control(S_FIRST, sol.lam0, ZERO3, cp))
+        u = np.asarray(pmp.optimal_control(S_FIRST, sol.lam0, ZERO3, cp, model=THESIS))
         np.testing.assert_allclose(np.asarray(sol.u0), u, rtol=1e-14, atol=0)  # roundoff only
         assert np.asarray(sol.u0)[0] == U_MAX
     # Newton's returned jac_inv inverts the residual's Jacobian, here by central differences

@@ -8,6 +8,7 @@ from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
+from jaxugv.models.dynamics import THESIS
 from jaxugv.sim import rollout
 
 W42 = jaxugv.thesis_disturbance(42)
@@ -24,7 +25,7 @@ def single_nominal():
 
 
 def test_single_ugv_ideal_reaches_reference(single_ideal):
-    m = jaxugv.summarise(single_ideal, scenario(1))
+    m = jaxugv.summarise(single_ideal, scenario(1), model=THESIS)
     err = np.array([m["err_x"][0], m["err_v"][0], m["err_theta"][0]])
     # SPEC §8: ideal converges to below 1e-6 in every component at t = 40.
     assert np.all(np.abs(err) < 1e-6), err
@@ -40,7 +41,7 @@ def test_single_ugv_nominal_steady_offsets(single_nominal):
     # lam3 = 2 S(0) (theta - thr), hence err_theta = thr - theta = -R22 w2 / S(0) (~ -0.0516).
     S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
     expected = -15.0 * W42[1] / S0
-    m = jaxugv.summarise(single_nominal, scenario(1, w=W42))
+    m = jaxugv.summarise(single_nominal, scenario(1, w=W42), model=THESIS)
     # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) with u1 ~ -w1/cos(theta)
     assert abs(float(m["err_theta"][0]) - expected) < 5e-4, (float(m["err_theta"][0]), expected)
     assert abs(expected + 0.0516) < 1e-3
@@ -117,7 +118,7 @@ def test_diverged_lane_is_flagged_and_isolated():
     bad = scenario(1, w=W42, inv_gamma=1 / 0.01, master_ref=ROBUST_REF)
     params = stack([bad, good])
     batch = jaxugv.simulate_batch(problem, params)
-    m = jax.vmap(jaxugv.summarise)(batch, params)
+    m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(batch, params)
     assert int(m["status"][0, 0]) == jaxugv.DIVERGED
     status = np.asarray(batch.status[0, :, 0])
     first = int(np.argmax(status == jaxugv.DIVERGED))
@@ -139,7 +140,7 @@ def test_diverged_lane_is_flagged_and_isolated():
 
 def test_formation_converges_to_the_pentagon():
     traj = simulate(jaxugv.Problem(n_agents=6, n_steps=4000), scenario(6))
-    m = jaxugv.summarise(traj, scenario(6))
+    m = jaxugv.summarise(traj, scenario(6), model=THESIS)
     for key in ("err_x", "err_v", "err_theta"):
         assert np.max(np.abs(np.asarray(m[key]))) < 1e-6, key
     # followers sit on the pentagon of radius 3 around the master: follower k at angle

@@ -11,7 +11,7 @@ from scenarios import scenario
 from scipy.integrate import solve_ivp
 
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED
-from jaxugv.models.dynamics import rk4_step
+from jaxugv.models.dynamics import THESIS, rk4_step
 from jaxugv.ocp import multishoot as ms
 from jaxugv.ocp.pmp import shooting_residual
 from jaxugv.sim import stages as ro
@@ -163,7 +163,9 @@ def test_solve_stage_on_a_linear_quadratic_agent(segments):
     assert int(sol.status[0]) == CONVERGED
     assert sol.nodes.shape == (1, segments - 1, 6)
     cp = jax.tree.map(lambda a: a[0], ctx.cps)
-    F = shooting_residual(sol.lam0[0], state.s[0], ref[0], exo.d_pred[0], cp, horizon_steps=20)
+    F = shooting_residual(
+        sol.lam0[0], state.s[0], ref[0], exo.d_pred[0], cp, horizon_steps=20, model=THESIS
+    )
     assert float(jnp.max(jnp.abs(F))) <= 1e-8  # tol 1e-10 on G; F rounds apart (~1e-12)
     # lam(0) against the continuous Riccati solution: RK4 at 20 steps is ~1e-6 relative
     Q, R, P = (np.asarray(a[0]) for a in (params.Q, params.R, params.P))

@@ -7,6 +7,7 @@ from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
+from jaxugv.models.dynamics import THESIS
 from jaxugv.sim.metrics import master_distance
 from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
 
@@ -23,7 +24,12 @@ def robust_batch():
     items += [scenario(6, w=W42, inv_gamma=1 / g, master_ref=ROBUST_REF) for g in GAMMAS.values()]
     params = stack(items)
     traj = jaxugv.simulate_batch(SIX, params)
-    metrics = {k: np.asarray(v) for k, v in jax.vmap(jaxugv.summarise)(traj, params).items()}
+    metrics = {
+        k: np.asarray(v)
+        for k, v in jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(
+            traj, params
+        ).items()
+    }
     return names, items, traj, metrics
 
 
@@ -66,7 +72,7 @@ def test_below_critical_gamma_diverges_without_disturbing_the_batch(robust_batch
     assert np.all(m["status"][b] == jaxugv.CONVERGED)
     solo = simulate(SIX, items[b])
     np.testing.assert_allclose(np.asarray(traj.s[b]), np.asarray(solo.s), atol=1e-12, rtol=0)
-    solo_m = jaxugv.summarise(solo, items[b])
+    solo_m = jaxugv.summarise(solo, items[b], model=THESIS)
     np.testing.assert_allclose(m["consumption"][b], np.asarray(solo_m["consumption"]), rtol=1e-12)
     for leaf in jax.tree.leaves(traj):
         if np.issubdtype(leaf.dtype, np.floating):
@@ -81,9 +87,9 @@ def test_reformation_restarts_from_the_formed_states():
     short = jaxugv.Problem(n_agents=6, n_steps=1500)
     traj = simulate(short, restart)
     np.testing.assert_array_equal(np.asarray(traj.s[0]), np.asarray(formed.s[-1]))
-    m = jaxugv.summarise(traj, restart)
+    m = jaxugv.summarise(traj, restart, model=THESIS)
     disc = np.asarray(m["discrepancy"])
     assert disc[0] == 0.0 and np.all(np.isfinite(disc)) and np.all(disc[1:] > 0.1)
     # the followers are back on the circle of radius 3 once the master has arrived
-    d = np.asarray(master_distance(traj.s))
+    d = np.asarray(master_distance(traj.s, model=THESIS))
     np.testing.assert_allclose(d[-1, 1:], 3.0, atol=0.05)

@@ -29,7 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxugv._types import Array
-from jaxugv.models.dynamics import THESIS
 from jaxugv.models.model import Model
 
 SHAPES = ("polygon", "line", "column", "wedge", "grid")
@@ -71,7 +70,7 @@ def slot_offsets(shape: str, n_agents: int, scale: float = 1.0) -> np.ndarray:
     return scale * np.stack([rho * np.cos(phi), rho * np.sin(phi)], axis=-1)
 
 
-def slot_positions(s: Array, scale: Array, model: Model = THESIS, shape: str = "polygon") -> Array:
+def slot_positions(s: Array, scale: Array, model: Model, shape: str = "polygon") -> Array:
     """World positions ``[N-1, 2]`` of the slots around the master's state ``s[0]``."""
     rho, phi = unit_slots(shape, s.shape[0])
     p0 = model.position(s[0])
@@ -82,7 +81,7 @@ def slot_positions(s: Array, scale: Array, model: Model = THESIS, shape: str = "
 
 
 def formation_references(
-    s: Array, master_ref: Array, radius: Array, model: Model = THESIS, shape: str = "polygon"
+    s: Array, master_ref: Array, radius: Array, model: Model, shape: str = "polygon"
 ) -> Array:
     """References ``[N, nx]`` of all agents given their states ``s [N, nx]`` (module doc);
     ``radius`` is the shape's scale."""

@@ -45,7 +45,7 @@ from jax import lax
 
 from jaxugv._types import Array
 from jaxugv.formation.apf import RepulsiveField
-from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import linalg
 from jaxugv.ocp.costs import terminal_cost
@@ -87,7 +87,7 @@ def segment_flows(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> tuple[Array, Array]:
     """End points ``Z_end [M, 2nx]`` and Jacobians ``J [M, 2nx, 2nx]`` of all segment flows.
@@ -167,7 +167,7 @@ def initial_nodes(
     *,
     segments: int,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Nodes ``[M-1, 2nx]`` of the single-shooting path from ``(s0, lam0)`` at the segment starts
@@ -267,7 +267,7 @@ def solve_multiple_shooting(
     tol: float = 1e-10,
     rtol: float = 0.0,
     lam_max: float = 1e8,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 8,
@@ -319,7 +319,7 @@ def implicit_root(
     *,
     segments: int,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """The root ``X* = (lam0, nodes)`` of ``G`` as a differentiable function of
@@ -356,7 +356,7 @@ def shift_nodes(
     cp: ControllerParams,
     *,
     ts: float | Array,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> tuple[Array, Array]:
     """Warm start ``(lam0_guess [nx], nodes_guess [M-1, 2nx])`` for the next sample ``t_k + ts``.
@@ -382,7 +382,7 @@ def continuation_solve(
     tp_steps: int,
     lam_guess: Array | None = None,
     horizon_steps: int = 20,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
     **solver_kw,
 ) -> MultipleShootingSolution:

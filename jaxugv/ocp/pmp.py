@@ -37,7 +37,7 @@ from jax import lax
 
 from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
 from jaxugv.formation.apf import RepulsiveField, repulsive_potential
-from jaxugv.models.dynamics import THESIS, rk4_step
+from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import lanes, linalg
 from jaxugv.ocp.costs import running_cost, terminal_cost
@@ -76,7 +76,7 @@ def hamiltonian(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``H = L(s, u) [+ U_apf(p(s))] + lam' f(s, u, w, d)``.
@@ -97,7 +97,7 @@ def _costate_projections(model: Model, s, u, w, lam, d):
 
 
 def saddle_point(
-    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
+    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model
 ) -> tuple[Array, Array]:
     """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
 
@@ -112,9 +112,7 @@ def saddle_point(
     return u, worst_case_disturbance(d_lam, cp.inv_gamma, cp.w_bound)
 
 
-def optimal_control(
-    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model = THESIS
-) -> Array:
+def optimal_control(s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model) -> Array:
     """``u* = argmin_{|u_i| <= u_max} H`` (see :func:`saddle_point`)."""
     return saddle_point(s, lam, d, cp, model)[0]
 
@@ -127,7 +125,7 @@ def costate_rhs(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
@@ -139,7 +137,7 @@ def augmented_field(
     r: Array,
     d: Array,
     cp: ControllerParams,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage.
@@ -160,7 +158,7 @@ def predict(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     keep_path: bool = False,
     field: RepulsiveField | None = None,
 ) -> Array:
@@ -187,7 +185,7 @@ def shooting_residual(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """Boundary residual ``F(lam0) = lam(T) - dpsi/ds(s(T)) = lam(T) - 2 P (s(T) - r)`` [nx]."""
@@ -220,7 +218,7 @@ def implicit_root(
     cp: ControllerParams,
     *,
     horizon_steps: int,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
     """``lam*`` as a differentiable function of ``(s0, r, d, cp, field)``.
@@ -396,7 +394,7 @@ def solve_shooting(
     tol: float = 1e-10,
     rtol: float = 0.0,
     lam_max: float = 1e8,
-    model: Model = THESIS,
+    model: Model,
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 0,

@@ -57,7 +57,6 @@ from jax import lax
 
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
 from jaxugv.formation.geometry import distance_to, distances_to_others
-from jaxugv.models.dynamics import THESIS
 from jaxugv.models.model import Model
 
 
@@ -86,7 +85,7 @@ OTHER_METRICS = (
 )
 
 
-def metric_names(model: Model = THESIS) -> tuple[str, ...]:
+def metric_names(model: Model) -> tuple[str, ...]:
     """Every metric :func:`finalize` returns (``status`` included), for ``model``."""
     return (*model.error_names, *OTHER_METRICS, "status")
 
@@ -122,7 +121,7 @@ def trapezoid_unit(y: Array, axis: int = 0) -> Array:
     return jnp.sum(y, axis=0) - 0.5 * (y[0] + y[-1])
 
 
-def master_distance(s: Array, model: Model = THESIS) -> Array:
+def master_distance(s: Array, model: Model) -> Array:
     """Planar distance of every agent to the master, ``s [..., N, nx] -> [..., N]``."""
     return distance_to(model.position(s), 0)
 
@@ -168,7 +167,7 @@ def update(
     options: MetricOptions = MetricOptions(),
     *,
     n_samples: int,
-    model: Model = THESIS,
+    model: Model,
 ) -> RunningMetrics:
     """Fold one sample's log (:class:`jaxugv.Trajectory` fields ``[N, ...]``, no time axis) of a
     run of ``n_samples`` samples into the carry."""
@@ -220,7 +219,7 @@ def finalize(
     params,
     options: MetricOptions = MetricOptions(),
     *,
-    model: Model = THESIS,
+    model: Model,
 ) -> dict[str, Array]:
     """The metrics ``{name: [N]}`` of a finished carry (``params``: the scenario's
     :class:`jaxugv.ScenarioParams`, for ``Ts``)."""
@@ -275,7 +274,7 @@ def lane_status(status_max: Array, diverged: Array, overflow: Array) -> Array:
     return jnp.where(diverged, DIVERGED, jnp.maximum(status_max, floor)).astype(jnp.int32)
 
 
-def summarise(traj, params, *, model: Model = THESIS, **options) -> dict[str, Array]:
+def summarise(traj, params, *, model: Model, **options) -> dict[str, Array]:
     """Metrics ``{name: [N]}`` of one scenario's stored trajectory: the fold over its samples
     (vmap both arguments for a batch). ``options``: fields of :class:`MetricOptions`."""
     opts = MetricOptions(**options)

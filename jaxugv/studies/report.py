@@ -17,6 +17,7 @@ from string import Template
 import numpy as np
 
 from jaxugv import STATUS_NAMES
+from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.robust import channel_matrices, riccati_value
 from jaxugv.sim.metrics import master_distance
 from jaxugv.studies import thesis_values as tv
@@ -417,7 +418,9 @@ def _formation_figures(save, plotting, res: dict, t: np.ndarray) -> None:
     )
     save(
         plotting.plot_master_distance(
-            t, np.asarray(master_distance(rs)), "master-follower distance, re-formation (3.18-3.19)"
+            t,
+            np.asarray(master_distance(rs, model=THESIS)),
+            "master-follower distance, re-formation (3.18-3.19)",
         ),
         "fig_3_18_reformation_distance.png",
     )
