@@ -196,3 +196,26 @@ def test_frozen_scenario_holds_its_state():
     log = ro.log_sample(state, sol, ref, exo, u, valid, ctx.params.w, frozen)
     np.testing.assert_array_equal(log.lam, [[1.0] * 3, [0.0] * 3])  # held where invalid
     np.testing.assert_array_equal(log.failed, [0, 1])
+
+
+def test_a_batch_shares_exactly_its_rank_0_fields():
+    """One rule decides which fields the lanes share (``shared_fields``): a Python number, a
+    numpy scalar and a 0-d array alike; every field with the lane axis is batched, and
+    ``take_lanes`` indexes exactly those."""
+    from jaxugv.runtime.chunks import take_lanes
+    from jaxugv.sim.problem import ScenarioParams, shared_fields
+
+    B = 4
+    lanes = ScenarioParams(*(np.arange(B * 2.0).reshape(B, 2) + i for i in range(12)))
+    params = lanes._replace(
+        apf_radius=1.5, apf_intensity=np.float64(2.0), topology_radius=jnp.asarray(3.0)
+    )
+    shared = shared_fields(params)
+    names = ScenarioParams._fields
+    assert [n for n, s in zip(names, shared) if s] == list(names[12:])
+    taken = take_lanes(params, np.array([3, 1]))
+    for name, s, before, after in zip(names, shared, params, taken):
+        if s:
+            assert after is before, name
+        else:
+            np.testing.assert_array_equal(after, np.asarray(before)[[3, 1]], err_msg=name)

@@ -12,6 +12,7 @@ from tests_support import base_config
 
 import jaxugv
 from jaxugv._types import FAILURE_CODES
+from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.robust import model_critical_gammas
 from jaxugv.results import store
 from jaxugv.sim import metrics
@@ -50,7 +51,7 @@ def _log(T: int, N: int, *, status=None, failed=None, overflow=None) -> jaxugv.T
 
 
 def _summary(traj, **options) -> dict:
-    m = metrics.summarise(traj, scenario(traj.s.shape[1]), **options)
+    m = metrics.summarise(traj, scenario(traj.s.shape[1]), model=THESIS, **options)
     return {k: np.asarray(v) for k, v in m.items()}
 
 

@@ -41,7 +41,7 @@ from jaxugv.runtime import exported
 from jaxugv.runtime.sharding import LANES, agent_mesh, lane_mesh, over_devices
 from jaxugv.sim.metrics import MetricOptions
 from jaxugv.sim.online import simulate_metrics, simulate_recorded
-from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
+from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
 
 exported.serializable(ScenarioParams, Trajectory)  # the chunk function's argument and result
 
@@ -99,10 +99,10 @@ def batch_size(params: ScenarioParams) -> int:
 
 
 def take_lanes(params: ScenarioParams, lanes: np.ndarray) -> ScenarioParams:
-    """The lanes ``lanes`` of a batch (plain-number fields are shared and kept as they are)."""
-    return ScenarioParams(
-        *(f if isinstance(f, int | float) else np.asarray(f)[lanes] for f in params)
-    )
+    """The lanes ``lanes`` of a batch (shared fields, :func:`~jaxugv.sim.problem.shared_fields`,
+    are kept as they are)."""
+    shared = shared_fields(params)
+    return ScenarioParams(*(f if s else np.asarray(f)[lanes] for f, s in zip(params, shared)))
 
 
 def device_count(devices: int | None = None) -> int:
@@ -213,7 +213,7 @@ def run_chunked(
     n = batch_size(params)
     problem, n_devices = device_plan(problem, n, device_count(devices))
     chunk = chunk_plan(n, chunk_size, n_devices)
-    shared = tuple(isinstance(f, int | float) for f in params)
+    shared = shared_fields(params)
     fn = compiled_batch(
         problem, shared, n_devices, metrics_only, record_every, metric_options, export_dir
     )

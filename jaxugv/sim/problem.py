@@ -8,6 +8,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxugv._types import Array
 from jaxugv.formation.apf import PLACEMENTS
@@ -87,6 +88,14 @@ class ScenarioParams(NamedTuple):
     dist_period: Array = 1.0  # [] piecewise: seconds between draws
     dist_tau: Array = 1.0  # [] gauss_markov: time constant (s)
     w_sequence: Array = 0.0  # [K, N, nw] sequence: values over K equal intervals of the run
+
+
+def shared_fields(params: ScenarioParams) -> tuple[bool, ...]:
+    """Which fields of a batch of :class:`ScenarioParams` every lane shares: those given as a
+    single number (rank 0: a Python or numpy scalar, or a 0-d array), such as the defaults of
+    the optional fields; every other field carries the batch's leading lane axis ``B``. The one
+    place this is decided (outside ``jit``, on the host values)."""
+    return tuple(np.ndim(f) == 0 for f in params)
 
 
 class Trajectory(NamedTuple):

@@ -19,11 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxugv._types import Array
-from jaxugv.sim.problem import (
-    Problem,
-    ScenarioParams,
-    Trajectory,
-)
+from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
 from jaxugv.sim.stages import (
     initial_state,
     loop_context,
@@ -92,8 +88,7 @@ def _simulate_batch(problem: Problem, params: ScenarioParams, shared: tuple[bool
 def simulate_batch(problem: Problem, params: ScenarioParams) -> Trajectory:
     """``jit(vmap(simulate))`` over the leading axis ``B`` of the array fields of ``params``.
 
-    Fields left at their plain-number defaults (e.g. the APF ones) are shared by every lane
-    (decided here, outside ``jit``, where they are still Python numbers).
+    Fields given as single numbers (e.g. the APF defaults) are shared by every lane
+    (:func:`jaxugv.sim.problem.shared_fields`).
     """
-    shared = tuple(isinstance(f, int | float) for f in params)
-    return _simulate_batch(problem, params, shared)
+    return _simulate_batch(problem, params, shared_fields(params))

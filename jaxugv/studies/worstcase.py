@@ -61,6 +61,7 @@ from jaxugv.runtime.chunks import map_chunks, take_lanes
 from jaxugv.runtime.host import enable_compilation_cache, run_job
 from jaxugv.runtime.sharding import over_devices
 from jaxugv.sim.disturbance import constant_draw
+from jaxugv.sim.problem import shared_fields
 from jaxugv.studies.build import StudyBatch, point_coords, study_batch
 from jaxugv.studies.config import (
     ConfigError,
@@ -102,9 +103,10 @@ def csv_columns(coordinates) -> tuple[str, ...]:
 
 # --------------------------------------------------------------------- compiled pieces
 def all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
-    """Every field with the lane axis (plain-number fields broadcast), for sharding."""
+    """Every field with the lane axis (shared fields broadcast), for sharding."""
+    shared = shared_fields(params)
     return jaxugv.ScenarioParams(
-        *(np.full(n, f) if isinstance(f, int | float) else np.asarray(f) for f in params)
+        *(np.full(n, f) if s else np.asarray(f) for f, s in zip(params, shared))
     )
 
 
