@@ -66,6 +66,7 @@ def config(name: str = "config", **keys) -> dict:
     as hydra composes it for the entry point (``model`` selects the model group)."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
     from omegaconf import OmegaConf
 
     import jaxugv.studies.config  # noqa: F401  (registers the model plugins' config groups)
@@ -73,10 +74,13 @@ def config(name: str = "config", **keys) -> dict:
     keys = _nested(keys)
     model = keys.pop("model", None)
     overrides = [] if model is None else [f"model={model}"]
-    if GlobalHydra.instance().is_initialized():  # inside a hydra app: compose on our own
-        GlobalHydra.instance().clear()
-    with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
-        cfg = OmegaConf.to_container(compose(name, overrides=overrides), resolve=True)
+    caller = get_gh_backup()  # inside a hydra app: compose on our own, then give its state back
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
+            cfg = OmegaConf.to_container(compose(name, overrides=overrides), resolve=True)
+    finally:
+        restore_gh_from_backup(caller)
     cfg.pop("hydra", None)
     _check_known(keys, cfg, f"jaxugv/conf/{name}.yaml")
     return OmegaConf.to_container(OmegaConf.merge(cfg, keys), resolve=True)

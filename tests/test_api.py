@@ -98,3 +98,18 @@ def test_to_xarray_holds_the_rows_of_to_dataframe(study):
     assert list(ds["scenario"].values) == list(frame["scenario"][::2])
     np.testing.assert_array_equal(ds["err_x"].values.ravel(), frame["err_x"].to_numpy())
     assert list(ds["status"].values.ravel()) == list(frame["status"])
+
+
+def test_config_inside_a_hydra_app_leaves_the_apps_hydra_as_it_was():
+    """Called where hydra is initialised (a user's own app), ``config`` composes on its own and
+    gives the caller's global hydra state back."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    with initialize_config_module("jaxugv.conf", version_base="1.3"):
+        before = compose("thesis")
+        assert jaxugv.config(n_agents=3)["n_agents"] == 3
+        assert GlobalHydra.instance().is_initialized()
+        assert compose("thesis") == before  # the app's loader still composes its configs
+    assert not GlobalHydra.instance().is_initialized()
+    assert jaxugv.config()["n_agents"] == 6  # and outside any app
