@@ -93,11 +93,13 @@ def bench_jax(
     problem = J.Problem(
         n_agents=1,
         n_steps=n_steps,
-        horizon_steps=horizon_steps,
-        method=method,
-        segments=segments,
-        lanes_last=lanes_last,
-        rtol=rtol,
+        solver={
+            "horizon_steps": horizon_steps,
+            "method": method,
+            "segments": segments,
+            "lanes_last": lanes_last,
+            "rtol": rtol,
+        },
     )
     chunk = CHUNK if b * (n_steps + 1) > MAX_LANE_SAMPLES and b > CHUNK else b
     n_chunks = -(-b // chunk)

@@ -133,7 +133,7 @@ def _row(args, batch, metrics: dict, times: dict) -> dict:
         jax=jax.__version__,
         x64=bool(jax.config.jax_enable_x64),
         result_dtype=str(metrics["consumption"].dtype),
-        tol=batch.problem.tol,
+        tol=batch.problem.solver.tol,
         chunk_size=args.chunk_size,
         points=len(batch.points),
         lanes=len(batch.first),

@@ -65,7 +65,7 @@ def run_batch(batch, chunk_size: int | None) -> dict:
     and compile included on the first call with this structure)."""
     import jaxugv
 
-    options = jaxugv.MetricOptions(safety_radius=batch.study.safety_radius)
+    options = jaxugv.MetricOptions(safety_radius=batch.study.apf.min_search_radius)
     metrics, _ = jaxugv.run_chunked(
         batch.problem, batch.params, chunk_size=chunk_size, metric_options=options
     )

@@ -56,10 +56,8 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle") ->
         model=model,
         n_agents=n,
         n_steps=samples - 1,
-        apf_placement="prediction",
-        topology="radius",
-        formation_shape="grid",
-        max_neighbors=k,
+        apf={"placement": "prediction", "topology": "radius", "max_neighbors": k},
+        formation={"shape": "grid"},
     )
     start = jnp.asarray(model.initial_states(1)[0])
     master = jnp.broadcast_to(start, (n, model.nx))
@@ -90,7 +88,7 @@ def worker(n: int, k: int | None, samples: int, model_name: str = "unicycle") ->
     c0, t1 = time.process_time(), time.perf_counter()
     m, _ = jaxugv.run_chunked(problem, params)
     run, cpu = time.perf_counter() - t1, time.process_time() - c0
-    dense_bound = memory.chunk_bytes(problem._replace(max_neighbors=None), 1)
+    dense_bound = memory.chunk_bytes(problem.replace(apf={"max_neighbors": None}), 1)
     status = np.asarray(m["status"])
     return dict(
         n_agents=n,

@@ -76,7 +76,9 @@ def test_thesis_disturbance_seed_42():
 
 def _approach(placement: str, m: float):
     """Two agents; agent 1 targets the spot agent 0 sits on, from 1.5 away along x."""
-    problem = jaxugv.Problem(n_agents=2, n_steps=800, apf_placement=placement, topology="radius")
+    problem = jaxugv.Problem(
+        n_agents=2, n_steps=800, apf={"placement": placement, "topology": "radius"}
+    )
     params = scenario(2, master_ref=(8.0, 0.0, 0.0))
     params = params._replace(
         s0=jnp.array([[8.0, 0.0, 0.0], [6.5, 0.0, 0.0]]),
@@ -102,7 +104,9 @@ def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     from jaxugv.models.dynamics import planar_position
     from jaxugv.sim.problem import controller_params
 
-    problem = jaxugv.Problem(n_agents=2, n_steps=1, apf_placement="prediction", method="newton")
+    problem = jaxugv.Problem(
+        n_agents=2, n_steps=1, apf={"placement": "prediction"}, solver={"method": "newton"}
+    )
     params = scenario(2)._replace(
         s0=jnp.array([[8.0, 0.0, 0.0], [7.2, 0.0, 0.1]]),
         apf_radius=jnp.array(2.0),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxugv
-from jaxugv.results.axes import ConfigError
+from jaxugv.options import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 # the README's study (its compiled shape is shared by the tests below)

@@ -25,7 +25,9 @@ from jaxugv.studies import run
 
 # The smallest closed loop that still solves the min-max game (lane 0) and plain NMPC (lane 1):
 # one agent, three samples, a short Newton (about 2.5 s to compile, 1.3 s to trace).
-PROBLEM = jaxugv.Problem(n_agents=1, n_steps=3, horizon_steps=4, max_iter=3, method="newton")
+PROBLEM = jaxugv.Problem(
+    n_agents=1, n_steps=3, solver={"horizon_steps": 4, "max_iter": 3, "method": "newton"}
+)
 W = jaxugv.thesis_disturbance(42)
 PARAMS = stack([scenario(1, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF), scenario(1)])
 ARGS = (study.take_lanes(PARAMS, np.arange(2)),)  # one chunk, as run_chunked passes it
@@ -82,12 +84,12 @@ def test_b_structure_change_misses(tmp_path):
     assert not hit
     _, again, hit = exported.load_or_export(_plain_fn(), ARGS, STATIC, tmp_path)
     assert hit and again == first
-    changed = {**STATIC, "problem": PROBLEM._replace(max_iter=4)}  # a Problem field
+    changed = {**STATIC, "problem": PROBLEM.replace(solver={"max_iter": 4})}  # a Problem field
     _, second, hit = exported.load_or_export(_plain_fn(), ARGS, changed, tmp_path)
     assert not hit and second != first and len(_entries(tmp_path)) == 2
     # another agent count: other shapes and another Problem, so another key (not exported)
     two = study.take_lanes(stack([scenario(2), scenario(2)]), np.arange(2))
-    wider = {**STATIC, "problem": PROBLEM._replace(n_agents=2)}
+    wider = {**STATIC, "problem": PROBLEM.replace(n_agents=2)}
     assert exported.entry_key((two,), wider) != exported.entry_key(ARGS, STATIC)
     assert exported.entry_key((two,), STATIC) != exported.entry_key(ARGS, STATIC)
     assert exported.entry_key(ARGS, wider) != exported.entry_key(ARGS, STATIC)
@@ -142,8 +144,8 @@ def test_unexportable_function_or_static_runs_traced(tmp_path, caplog):
 def test_describe_is_by_value():
     text = exported.describe(PROBLEM)
     assert "0x" not in text and "jaxugv.models.dynamics.ugv" in text  # functions by name
-    assert text == exported.describe(jaxugv.Problem(**PROBLEM._asdict()))
-    assert text != exported.describe(PROBLEM._replace(tol=1e-9))
+    assert text == exported.describe(dataclasses.replace(PROBLEM))  # an equal copy
+    assert text != exported.describe(PROBLEM.replace(solver={"tol": 1e-9}))
     with pytest.raises(exported.Unkeyable):
         exported.describe(object())
 
@@ -157,7 +159,7 @@ def test_code_outside_jaxugv_is_never_keyed():
 
     mine = dataclasses.replace(jaxugv.THESIS, name="mine", vector_field=my_field)
     with pytest.raises(exported.Unkeyable, match="test_exported"):
-        exported.describe(PROBLEM._replace(model=mine))
+        exported.describe(PROBLEM.replace(model=mine))
     with pytest.raises(exported.Unkeyable):
         exported.describe(type("Local", (), {"__module__": "my_models"}))
 

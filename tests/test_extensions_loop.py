@@ -22,7 +22,7 @@ def test_per_agent_disturbance_gives_each_agent_its_own_analytic_offset():
     # theta channel's Riccati equation; three single UGVs (no formation coupling) in one batch.
     w = constant_draw("per_agent", 11, 3, (0.2, 0.2))
     assert len({tuple(row) for row in w}) == 3
-    problem = jaxugv.Problem(n_agents=1, n_steps=4000, disturbance="per_agent")
+    problem = jaxugv.Problem(n_agents=1, n_steps=4000, disturbance={"kind": "per_agent"})
     params = stack([scenario(1, w=row) for row in w])
     traj = jaxugv.simulate_batch(problem, params)
     m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(traj, params)
@@ -132,7 +132,7 @@ def test_a_sequence_disturbance_is_applied_interval_by_interval():
     # the 31 samples; the plant sees sequence[floor(3 k / 31)] at sample k; a bad shape names
     # itself before anything runs
     values = jnp.asarray([[[0.1, -0.05]], [[-0.2, 0.15]], [[0.0, 0.2]]])
-    problem = jaxugv.Problem(n_agents=1, n_steps=30, disturbance="sequence")
+    problem = jaxugv.Problem(n_agents=1, n_steps=30, disturbance={"kind": "sequence"})
     traj = simulate(problem, scenario(1)._replace(w_sequence=values))
     k = np.arange(31)
     np.testing.assert_array_equal(np.asarray(traj.w[:, 0]), np.asarray(values)[3 * k // 31, 0])

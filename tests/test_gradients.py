@@ -29,7 +29,7 @@ from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
 
 APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
-PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf_placement="prediction")
+PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf={"placement": "prediction"})
 OBJECTIVE = G.Objective(consumption_weight=1.0, safety_weight=100.0, safety_radius=0.5)
 
 

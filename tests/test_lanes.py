@@ -114,7 +114,7 @@ def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_mode
     default = jaxugv.Problem(n_agents=3, n_steps=120)
     fast, ref = (
         jaxugv.simulate_batch(problem, stack(items))
-        for problem in (default._replace(lanes_last=True), default)
+        for problem in (default.replace(solver={"lanes_last": True}), default)
     )
     np.testing.assert_array_equal(fast.status, ref.status)
     for name in ("s", "u", "lam"):
@@ -122,4 +122,4 @@ def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_mode
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
     other = dataclasses.replace(get_model("thesis"), name="thesis-lane-first", lanes_last=False)
     with pytest.raises(ValueError, match="thesis-lane-first"):
-        jaxugv.simulate(default._replace(model=other, lanes_last=True), items[0])
+        jaxugv.simulate(default.replace(model=other, solver={"lanes_last": True}), items[0])

@@ -11,6 +11,7 @@ batch each) and one gradient, shared by the tests through module-level caches.
 from __future__ import annotations
 
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,7 @@ from jaxugv import FAILURE_NAMES
 from jaxugv.analysis import gradients as G
 from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.robust import model_critical_gammas
+from jaxugv.options import ConfigError
 
 STEADY_REF = (5.5, 0.0, np.pi / 6)  # reached from (5, 0, 0) without saturating (SPEC §11)
 W = (0.08, -0.1)  # nominal constant disturbance
@@ -49,14 +51,18 @@ LANES = [
 @functools.cache
 def long_loop(segments: int) -> jaxugv.Trajectory:
     """Tp = 1 (200 RK4 steps of 5 ms). M = 10: every lane of ``LANES``; M = 20: the nominal."""
-    problem = jaxugv.Problem(n_agents=1, n_steps=LONG_STEPS, horizon_steps=200, segments=segments)
+    problem = jaxugv.Problem(
+        n_agents=1, n_steps=LONG_STEPS, solver={"horizon_steps": 200, "segments": segments}
+    )
     return simulate_batch(problem, stack(LANES if segments == 10 else LANES[:1]))
 
 
 @functools.cache
 def short_loop(segments: int) -> jaxugv.Trajectory:
     """The thesis transient at Tp = 0.1 (20 steps): 30 samples from (5, 0, 0), nominal."""
-    problem = jaxugv.Problem(n_agents=1, n_steps=30, horizon_steps=20, segments=segments)
+    problem = jaxugv.Problem(
+        n_agents=1, n_steps=30, solver={"horizon_steps": 20, "segments": segments}
+    )
     return simulate_batch(problem, stack([scenario(1, w=W, master_ref=(10.0, 0.0, np.pi / 6))]))
 
 
@@ -139,7 +145,9 @@ def test_saturated_unbounded_game_is_named_and_the_bounded_game_rescues_it():
 def test_gradient_through_multiple_shooting_matches_central_differences():
     """Tp = 0.5 (single shooting diverges from here on, SPEC §11; 10 ms RK4 steps) with M = 5
     segments: the implicit derivative of the whole multiple-shooting root (lam0 and the nodes)."""
-    problem = jaxugv.Problem(n_agents=1, n_steps=8, horizon_steps=50, segments=5, continuation=1)
+    problem = jaxugv.Problem(
+        n_agents=1, n_steps=8, solver={"horizon_steps": 50, "segments": 5, "continuation": 1}
+    )
     params = stack([_long()._replace(tp=jnp.asarray(0.5)), _long(w=(-0.05, 0.1))])
     params = params._replace(tp=jnp.full((2,), 0.5))
     start = G.weights_of(jax.tree.map(lambda a: a[0], params))
@@ -148,13 +156,11 @@ def test_gradient_through_multiple_shooting_matches_central_differences():
 
 
 @pytest.mark.parametrize(
-    ("segments", "horizon_steps", "message"),
-    [(3, 20, "not a multiple of segments = 3"), (0, 20, "segments = 0"), (2.0, 20, "segments")],
+    ("segments", "message"),
+    [(3, "= 3: must divide horizon_steps = 20"), (0, "= 0: must be >= 1"), (2.5, "= 2.5: must be an integer")],
 )
-def test_bad_segments_are_rejected_before_compiling(segments, horizon_steps, message, request):
-    problem = jaxugv.Problem(n_agents=1, n_steps=2, horizon_steps=horizon_steps, segments=segments)
-    params = scenario(1)  # its arrays are built (compiled) before the check starts
+def test_bad_segments_are_rejected_before_compiling(segments, message, request):
     jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
     request.getfixturevalue("no_compile")  # from here on a compile raises AssertionError
-    with pytest.raises(ValueError, match=message):
-        jaxugv.simulate(problem, params)  # not jitted: an op before the check would compile
+    with pytest.raises(ConfigError, match=re.escape(f"config key 'solver.segments' {message}")):
+        jaxugv.Problem(n_agents=1, n_steps=2, solver={"horizon_steps": 20, "segments": segments})

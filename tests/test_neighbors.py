@@ -12,8 +12,10 @@ from scenarios import scenario
 import jaxugv
 from jaxugv.formation import neighbors as nb
 from jaxugv.formation.apf import ApfParams, neighbor_forces, repulsive_forces
+from jaxugv.formation.options import ApfOptions
 from jaxugv.formation.topology import radius_adjacency, radius_links, star_adjacency, star_links
 from jaxugv.models.dynamics import THESIS
+from jaxugv.options import ConfigError
 from jaxugv.runtime import memory
 from jaxugv.sim.problem import ScenarioParams
 from jaxugv.sim.rollout import simulate
@@ -86,8 +88,10 @@ def test_k_nearest_force_is_the_sum_over_the_k_nearest_linked_agents():
     p = _cloud(60, 3.0, 3)
     k, r, m = 3, 2.0, 7.0
     params = scenario(60)._replace(apf_radius=jnp.asarray(r), apf_intensity=jnp.asarray(m))
-    problem = jaxugv.Problem(n_agents=60, n_steps=1, apf_placement="prediction", topology="star")
-    geo = geometry(problem._replace(max_neighbors=k), params, jnp.asarray(p))
+    problem = jaxugv.Problem(
+        n_agents=60, n_steps=1, apf={"placement": "prediction", "topology": "star"}
+    )
+    geo = geometry(problem.replace(apf={"max_neighbors": k}), params, jnp.asarray(p))
     force = np.asarray(neighbor_forces(geo.diff, geo.dist, geo.links, ApfParams(r, m)))
     d = np.linalg.norm(p[:, None] - p[None], axis=-1)
     expected = np.zeros_like(p)
@@ -114,8 +118,12 @@ def test_forces_of_the_neighbour_lists_are_those_of_the_full_graph(link_radius):
         apf_intensity=jnp.asarray(m),
         topology_radius=jnp.asarray(link_radius),
     )
-    problem = jaxugv.Problem(n_agents=n, n_steps=1, apf_placement="prediction", topology="radius")
-    geo = geometry(problem._replace(max_neighbors=n - 1, cell_capacity=n), params, jnp.asarray(p))
+    problem = jaxugv.Problem(
+        n_agents=n, n_steps=1, apf={"placement": "prediction", "topology": "radius"}
+    )
+    geo = geometry(
+        problem.replace(apf={"max_neighbors": n - 1, "cell_capacity": n}), params, jnp.asarray(p)
+    )
     sparse = neighbor_forces(geo.diff, geo.dist, geo.links, ApfParams(r, m))
     links = radius_adjacency(jnp.asarray(p), link_radius)
     dense = repulsive_forces(jnp.asarray(p), links, ApfParams(r, m))
@@ -138,9 +146,11 @@ def _spread_formation() -> ScenarioParams:
 @pytest.mark.parametrize("topology, placement", [("radius", "cost"), ("star", "prediction")])
 def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placement):
     params = _spread_formation()
-    dense = jaxugv.Problem(n_agents=6, n_steps=30, apf_placement=placement, topology=topology)
+    dense = jaxugv.Problem(
+        n_agents=6, n_steps=30, apf={"placement": placement, "topology": topology}
+    )
     a = simulate(dense, params)
-    b = simulate(dense._replace(max_neighbors=5, cell_capacity=6), params)
+    b = simulate(dense.replace(apf={"max_neighbors": 5, "cell_capacity": 6}), params)
     assert float(jnp.max(jnp.abs(a.apf_force))) > 1.0  # the APF acts
     if topology == "radius":
         assert float(jnp.abs(a.apf_force[0, 3, 0])) > 0.1  # through the repair link
@@ -153,8 +163,8 @@ def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placem
 
 
 def test_memory_of_10000_agents_with_neighbour_lists_is_below_4_gib():
-    dense = jaxugv.Problem(n_agents=10_000, n_steps=100, apf_placement="prediction")
-    limited = dense._replace(max_neighbors=8, topology="radius")
+    dense = jaxugv.Problem(n_agents=10_000, n_steps=100, apf={"placement": "prediction"})
+    limited = dense.replace(apf={"max_neighbors": 8, "topology": "radius"})
     assert memory.chunk_bytes(dense, 1) > 4 * 2**30 / 3  # 1.7 GB of pairs a lane, 2 lanes pad
     assert memory.chunk_bytes(limited, 2) < 2**30 / 4
     with pytest.raises(MemoryError, match="topology_max_neighbors"):
@@ -170,12 +180,18 @@ def test_config_keys_reach_the_problem():
 
     cfg = base_config(topology_max_neighbors=8, topology_cell_capacity=24, safety_radius=0.7)
     problem = make_problem(validate(cfg))
-    assert (problem.max_neighbors, problem.cell_capacity, problem.min_search_radius) == (8, 24, 0.7)
-    assert make_problem(validate(base_config())).max_neighbors is None  # all pairs by default
+    assert (
+        problem.apf.max_neighbors,
+        problem.apf.cell_capacity,
+        problem.apf.min_search_radius,
+    ) == (8, 24, 0.7)
+    assert make_problem(validate(base_config())).apf.max_neighbors is None  # all pairs by default
 
 
 def test_a_search_that_would_miss_near_collisions_is_refused():
-    problem = jaxugv.Problem(n_agents=2, n_steps=1, max_neighbors=1, min_search_radius=0.5)
+    problem = jaxugv.Problem(
+        n_agents=2, n_steps=1, apf={"max_neighbors": 1, "min_search_radius": 0.5}
+    )
     with pytest.raises(ValueError, match="safety_radius = 2.0"):
         jaxugv.simulate_metrics(
             problem, scenario(2), options=jaxugv.MetricOptions(safety_radius=2.0)
@@ -186,6 +202,6 @@ def test_a_search_that_would_miss_near_collisions_is_refused():
     "field, value", [("max_neighbors", 0), ("cell_capacity", 2.5), ("min_search_radius", 0.0)]
 )
 def test_bad_neighbour_options_are_named(field, value):
-    problem = jaxugv.Problem(n_agents=2, n_steps=1)._replace(**{field: value})
-    with pytest.raises(ValueError, match=field):
-        simulate(problem, scenario(2))
+    key = ApfOptions.key(field)  # the config key, e.g. topology_max_neighbors
+    with pytest.raises(ConfigError, match=f"config key '{key}' = {value!r}"):
+        jaxugv.Problem(n_agents=2, n_steps=1, apf={field: value})

@@ -11,7 +11,7 @@ from jaxugv.models.dynamics import THESIS
 from jaxugv.runtime.chunks import run_chunked
 
 W = jaxugv.thesis_disturbance(42)
-PROBLEM = jaxugv.Problem(n_agents=3, n_steps=250, apf_placement="prediction")
+PROBLEM = jaxugv.Problem(n_agents=3, n_steps=250, apf={"placement": "prediction"})
 
 
 def _lanes():

@@ -1,12 +1,22 @@
 """Validation of the run and Monte-Carlo keys: a ConfigError naming key and value, no compile
 (``no_compile``, conftest: XLA's compile entry point raises), nothing written."""
 
+import dataclasses
+import re
+
 import jax
 import pytest
 from tests_support import base_config
 
+import jaxugv
+from jaxugv.formation.options import ApfOptions, FormationOptions
+from jaxugv.ocp.options import SolverOptions
+from jaxugv.options import lookup
+from jaxugv.sim.options import DisturbanceOptions, FailureOptions
+from jaxugv.sim.problem import OPTIONS as PROBLEM_OPTIONS
 from jaxugv.studies import montecarlo
-from jaxugv.studies.config import ConfigError, validate_montecarlo, validate_options
+from jaxugv.studies.build import make_problem
+from jaxugv.studies.config import ConfigError, validate, validate_montecarlo, validate_options
 from jaxugv.studies.run import run
 
 
@@ -68,3 +78,88 @@ def test_bad_keys_stop_before_anything_runs(entry, no_compile, tmp_path):
     with pytest.raises(ConfigError, match="'progress'"):  # no_compile: a compile raises instead
         (run if entry == "run" else montecarlo.run)(cfg, tmp_path)
     assert not any(tmp_path.iterdir()), "a refused config wrote results"  # no manifest, chunk
+
+
+# ------------------------------------------------------------------ the options objects
+OPTIONS = [SolverOptions, FormationOptions, ApfOptions, DisturbanceOptions, FailureOptions]
+# where the yaml's default is not the field's, and why: a Problem's APF is off (placement None)
+# unless a study turns it on, which it does at the yaml's placement
+NOT_THE_FIELD_DEFAULT = {("apf", "placement"): "prediction"}
+
+
+@pytest.mark.parametrize("cls", OPTIONS, ids=lambda c: c.__name__)
+def test_the_yaml_defaults_are_the_fields_defaults(cls):
+    """One default per option: ``conf/config.yaml`` holds every field at its key, with the
+    field's default value (the one exception named above)."""
+    cfg = base_config()
+    for f in dataclasses.fields(cls):
+        key = cls.key(f.name)
+        assert lookup(cfg, key, "absent") != "absent", f"{key} is not in conf/config.yaml"
+        want = NOT_THE_FIELD_DEFAULT.get((cls.GROUP, f.name), f.default)
+        assert lookup(cfg, key) == want, key
+
+
+@pytest.mark.parametrize(
+    "cls, name",
+    [(cls, f.name) for cls in OPTIONS for f in dataclasses.fields(cls)],
+    ids=lambda v: getattr(v, "__name__", v),
+)
+def test_every_option_is_checked_and_named_by_its_config_key(cls, name):
+    """A value of the wrong kind, at any field, is refused at construction, and the message
+    names the field's config key; the default config builds every options object."""
+    key = cls.key(name)
+    with pytest.raises(ConfigError, match=re.escape(f"config key '{key}' = 'nonsense'")):
+        cls.from_config(_set(base_config(), key, "nonsense"))
+    cls.from_config(base_config())  # the yaml's values pass
+
+
+def _set(cfg: dict, key: str, value) -> dict:
+    *parents, last = key.split(".")
+    node = cfg
+    for part in parents:
+        node = node[part]
+    node[last] = value
+    return cfg
+
+
+def test_the_problem_is_built_from_the_config_without_copying_fields():
+    """Every key of every options object reaches the Problem, for non-default values too."""
+    changes = {
+        "solver.method": "newton", "solver.max_iter": 7, "solver.tol": 1e-9, "solver.rtol": 1e-12,
+        "solver.warm_start": "linear", "solver.line_search": 2, "solver.segments": 4,
+        "solver.continuation": 3, "horizon_steps": 40, "formation.shape": "wedge",
+        "topology": "radius", "topology_max_neighbors": 5, "topology_cell_capacity": 9,
+        "safety_radius": 0.25, "apf.placement": "plant", "disturbance.kind": "piecewise",
+        "disturbance.shared": False, "failure.lam_max": 1e7, "failure.state_max": 1e5,
+        "failure.patience": 4,
+    }  # fmt: skip
+    cfg = base_config(apf={"radius": 1.0, "intensity": 2.0, "placement": "prediction"})
+    for key, value in changes.items():
+        _set(cfg, key, value)
+    problem = make_problem(validate(cfg))
+    got = {
+        cls.key(name): value
+        for group, cls in PROBLEM_OPTIONS.items()
+        for name, value in getattr(problem, group).as_dict().items()
+    }
+    assert {k: got[k] for k in changes} == changes
+    assert len(got) == sum(len(dataclasses.fields(cls)) for cls in OPTIONS)
+
+
+def test_a_problem_takes_and_updates_options_as_mappings():
+    problem = jaxugv.Problem(n_agents=2, n_steps=3, solver={"method": "newton", "max_iter": 5})
+    assert problem.solver == SolverOptions(method="newton", max_iter=5)
+    wider = problem.replace(n_agents=3, apf={"max_neighbors": 2})
+    assert (wider.n_agents, wider.apf.max_neighbors, wider.solver) == (3, 2, problem.solver)
+    same = jaxugv.Problem(2, 3, solver=SolverOptions(method="newton", max_iter=5.0))
+    assert same == problem and hash(same) == hash(problem)  # normalised: 5.0 is the integer 5
+    with pytest.raises(ConfigError, match="config key 'solver.segments' = 3: must divide"):
+        problem.replace(solver={"segments": 3})  # 20 RK4 steps do not split into 3
+    with pytest.raises(TypeError, match="Problem.failure"):
+        jaxugv.Problem(n_agents=2, n_steps=3, failure=SolverOptions())
+    with pytest.raises(ConfigError, match="config key 'solver.lanes_last' = True"):
+        jaxugv.Problem(n_agents=1, n_steps=1, model=_not_lanes_last(), solver={"lanes_last": True})
+
+
+def _not_lanes_last():
+    return dataclasses.replace(jaxugv.THESIS, name="plain", lanes_last=False)

@@ -9,6 +9,7 @@ transcription optimised by L-BFGS-B, and the independent numpy implementation in
 from __future__ import annotations
 
 import functools
+import re
 import sys
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import pytest
 
 import jaxugv
 from jaxugv.ocp import pmp
+from jaxugv.options import ConfigError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import (  # noqa: E402
@@ -453,7 +455,7 @@ def _scenario(inv_gamma: float) -> jaxugv.ScenarioParams:
 @pytest.mark.parametrize("method, rtol", [("newton", 0.0), ("broyden", 0.0), ("broyden", 1e-12)])
 def test_closed_loop_matches_numpy_reference(method, rtol):
     out = _numpy_closed_loop()
-    problem = jaxugv.Problem(n_agents=1, n_steps=CL_STEPS, method=method, rtol=rtol)
+    problem = jaxugv.Problem(n_agents=1, n_steps=CL_STEPS, solver={"method": method, "rtol": rtol})
     for lane, inv_gamma in enumerate(INV_GAMMAS):  # nominal, robust
         traj = _simulate(problem, _scenario(float(inv_gamma)))
         assert np.all(np.asarray(traj.status) == jaxugv.CONVERGED)
@@ -487,11 +489,11 @@ def test_closed_loop_matches_numpy_reference(method, rtol):
 
 # ------------------------------------------------------------------ bad input (last: it clears
 # the compile caches, which the tests above share)
-@pytest.mark.parametrize("rtol", [-1e-12, 1.0, "1e-12"])
-def test_a_bad_relative_tolerance_is_named_before_compiling(rtol, request):
-    problem = jaxugv.Problem(n_agents=1, n_steps=2, rtol=rtol)
-    params = _scenario(0.0)  # its arrays are built (compiled) before the check starts
+@pytest.mark.parametrize(
+    "rtol, why", [(-1e-12, "must be >= 0"), (1.0, "must be < 1"), ("1e-12", "must be a number")]
+)
+def test_a_bad_relative_tolerance_is_named_before_compiling(rtol, why, request):
     jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
     request.getfixturevalue("no_compile")  # from here on a compile raises AssertionError
-    with pytest.raises(ValueError, match="rtol = "):
-        jaxugv.simulate(problem, params)  # not jitted: an op before the check would compile
+    with pytest.raises(ConfigError, match=re.escape(f"config key 'solver.rtol' = {rtol!r}: {why}")):
+        jaxugv.Problem(n_agents=1, n_steps=2, solver={"rtol": rtol})  # the Problem checks itself

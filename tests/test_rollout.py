@@ -56,8 +56,8 @@ def test_single_ugv_nominal_steady_offsets(single_nominal):
 def test_newton_and_broyden_closed_loops_agree():
     # Same tolerance on the true residual => the same closed loop up to ~tol-sized differences.
     params = scenario(1, w=W42)
-    a = simulate(jaxugv.Problem(n_agents=1, n_steps=300, method="newton"), params)
-    b = simulate(jaxugv.Problem(n_agents=1, n_steps=300, method="broyden"), params)
+    a = simulate(jaxugv.Problem(n_agents=1, n_steps=300, solver={"method": "newton"}), params)
+    b = simulate(jaxugv.Problem(n_agents=1, n_steps=300, solver={"method": "broyden"}), params)
     np.testing.assert_allclose(np.asarray(a.s), np.asarray(b.s), atol=1e-9, rtol=0)
     np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-8, rtol=0)
 
@@ -124,7 +124,7 @@ def test_diverged_lane_is_flagged_and_isolated():
     first = int(np.argmax(status == jaxugv.DIVERGED))
     # the freeze follows `patience` consecutive failed solves, or the solve at `first` diverged
     # itself (then it iterated: a lane frozen before `first` takes no step) ...
-    before = status[max(first - problem.patience, 0) : first]
+    before = status[max(first - problem.failure.patience, 0) : first]
     solved_at_first = int(batch.iterations[0, first, 0]) > 0
     assert first > 0 and (np.all(before == jaxugv.NOT_CONVERGED) or solved_at_first)
     # ... and holds the state from then on

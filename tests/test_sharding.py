@@ -41,14 +41,14 @@ for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
 # one lane of 7 agents (odd: padded to 8) split over the 2 devices, APF on the radius graph
 seven = stack([scenario(7, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF)._replace(
     apf_radius=2.0, apf_intensity=10.0)])
-problem = jaxugv.Problem(n_agents=7, n_steps=40, apf_placement="prediction", topology="radius")
+problem = jaxugv.Problem(n_agents=7, n_steps=40, apf={{"placement": "prediction", "topology": "radius"}})
 for name, shards in [("whole", 1), ("split", 2)]:
-    m, traj = run_chunked(problem._replace(agent_shards=shards), seven, metrics_only=False)
+    m, traj = run_chunked(problem.replace(agent_shards=shards), seven, metrics_only=False)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
     out[name + "_s"] = np.asarray(traj.s).tolist()
     # LAPACK kernels in the program (the split one must have none: jaxugv.ocp.linalg's deadlock)
-    shared = tuple(isinstance(f, int | float) for f in seven)
-    planned = problem._replace(agent_shards=shards)
+    shared = jaxugv.sim.problem.shared_fields(seven)
+    planned = problem.replace(agent_shards=shards)
     lowered = jaxugv.sim.rollout._simulate_batch.lower(planned, seven, shared)
     out[name + "_lapack"] = "lapack_" in lowered.as_text()
 print(json.dumps(out))
@@ -89,12 +89,14 @@ def test_results_are_identical_across_device_counts():
 def test_a_lone_big_formation_splits_its_agents_or_runs_on_one_cpu_device():
     big, small = jaxugv.Problem(n_agents=1000, n_steps=1), jaxugv.Problem(n_agents=6, n_steps=1)
     assert device_plan(big, 1, 2) == (big, 1)  # all pairs: no padding copy competing for cores
-    listed = big._replace(max_neighbors=8)  # neighbour lists: the agents split over the devices
-    assert device_plan(listed, 1, 2) == (listed._replace(agent_shards=2), 1)
+    listed = big.replace(
+        apf={"max_neighbors": 8}
+    )  # neighbour lists: the agents split over the devices
+    assert device_plan(listed, 1, 2) == (listed.replace(agent_shards=2), 1)
     assert device_plan(listed, 2, 2) == (listed, 2)
     assert device_plan(big, 2, 2) == (big, 2)  # enough lanes: lanes are the unit
     assert device_plan(small, 1, 2) == (small, 2)  # small: a padding lane, as before
-    split = big._replace(agent_shards=2)
+    split = big.replace(agent_shards=2)
     assert device_plan(split, 1, 2) == (split, 1)  # agents split by the caller: never nested
 
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scenarios import scenario
+from scenarios import scenario, stack
 from scipy.integrate import solve_ivp
 
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED
@@ -18,8 +18,9 @@ from jaxugv.sim import stages as ro
 from jaxugv.sim.problem import Problem
 
 
-def _ctx(n_agents=2, **problem):
-    problem = Problem(n_agents=n_agents, n_steps=3, **({"method": "newton"} | problem))
+def _ctx(n_agents=2, failure=None, **solver):
+    solver = {"method": "newton"} | solver
+    problem = Problem(n_agents=n_agents, n_steps=3, solver=solver, failure=failure or {})
     return ro.loop_context(problem, scenario(n_agents, w=(0.1, -0.05)))
 
 
@@ -29,7 +30,7 @@ def test_warm_start_is_exact_on_a_quadratic_sequence():
     a, b, c = np.array([1.0, -2.0, 3.0]), np.array([0.5, 0.25, -1.0]), np.array([2.0, 1.0, 0.5])
     quad = lambda j: a + b * j + c * j**2
     hist = jnp.asarray(np.stack([quad(2), quad(1)])[:, None])  # [2, N=1, nx]
-    problem = Problem(n_agents=1, n_steps=1, warm_start="quadratic")
+    problem = Problem(n_agents=1, n_steps=1, solver={"warm_start": "quadratic"})
     got = ro.warm_start_guess(jnp.asarray(quad(3)[None]), hist, jnp.int32(3), problem)
     np.testing.assert_allclose(got[0], quad(4), rtol=0, atol=1e-12)
     lin = lambda j: a + b * j
@@ -54,7 +55,7 @@ def test_exogenous_terms_vanish_with_the_apf_off_and_repel_with_it_on():
     np.testing.assert_array_equal(exo.d_pred, 0.0)
     assert exo.fields is None
     # two agents 0.1 apart on the x axis (theta = 0), radius topology: equal and opposite
-    problem = ctx.problem._replace(apf_placement="prediction", topology="radius")
+    problem = ctx.problem.replace(apf={"placement": "prediction", "topology": "radius"})
     params = ctx.params._replace(apf_intensity=jnp.asarray(1.0), apf_radius=jnp.asarray(1.0))
     exo = ro._exogenous(problem, params, params.s0)
     np.testing.assert_allclose(exo.force[0], -exo.force[1], rtol=0, atol=1e-12)
@@ -95,7 +96,7 @@ def _failure(ctx, status, s_next, streak=(0, 0), lam=None):
 
 
 def test_failure_detection_flags_each_cause_and_nothing_else():
-    ctx = _ctx(2, patience=3)
+    ctx = _ctx(2, failure={"patience": 3})
     ok = jnp.ones((2, 3))
     fine = _failure(ctx, [CONVERGED, NOT_CONVERGED], ok, streak=(4, 1))
     np.testing.assert_array_equal(fine.cause, 0)
@@ -109,14 +110,14 @@ def test_failure_detection_flags_each_cause_and_nothing_else():
     nan = ok.at[1, 2].set(jnp.nan)
     plant_bad = _failure(ctx, [CONVERGED, CONVERGED], nan)
     np.testing.assert_array_equal(plant_bad.cause, [0, FAILURE_CODES["plant"]])
-    big = ok.at[0, 0].set(2 * ctx.problem.state_max)
+    big = ok.at[0, 0].set(2 * ctx.problem.failure.state_max)
     beyond = _failure(ctx, [CONVERGED] * 2, big).cause
     np.testing.assert_array_equal(beyond, [FAILURE_CODES["plant"], 0])
 
 
 def test_a_diverged_saturated_game_is_named_as_such():
     # unbounded game (1/gamma > 0, w_bound inf), guess saturating u1 = -lam2 / (2 R11) > u_max
-    problem = Problem(n_agents=2, n_steps=3, method="newton")
+    problem = Problem(n_agents=2, n_steps=3, solver={"method": "newton"})
     ctx = ro.loop_context(problem, scenario(2, inv_gamma=0.1))
     lam = jnp.asarray([[0.0, -1e4, 0.0], [0.0, 0.0, 0.0]])
     fail = _failure(ctx, [DIVERGED, DIVERGED], jnp.ones((2, 3)), lam=lam)
@@ -142,7 +143,7 @@ def _riccati_costate(Q, R, P, tp, e0):
 def test_solve_stage_on_a_linear_quadratic_agent(segments):
     # theta = theta_r = 0 keeps lam3 = 0 and u2 = 0: the x-v channel is a double integrator
     # with u1 = u, linear-quadratic and (small error) unsaturated
-    problem = Problem(n_agents=1, n_steps=1, method="newton", segments=segments)
+    problem = Problem(n_agents=1, n_steps=1, solver={"method": "newton", "segments": segments})
     params = scenario(1, master_ref=(5.1, 0.0, 0.0))
     ctx = ro.loop_context(problem, params)
 
@@ -198,24 +199,31 @@ def test_frozen_scenario_holds_its_state():
     np.testing.assert_array_equal(log.failed, [0, 1])
 
 
-def test_a_batch_shares_exactly_its_rank_0_fields():
-    """One rule decides which fields the lanes share (``shared_fields``): a Python number, a
-    numpy scalar and a 0-d array alike; every field with the lane axis is batched, and
-    ``take_lanes`` indexes exactly those."""
+def test_a_batch_shares_exactly_the_declared_fields_it_gives_once():
+    """One declaration decides which fields the lanes share (``SHAREABLE``): an optional field
+    given as one number (a Python number, a numpy scalar, a 0-d array alike); every field with
+    the lane axis is batched (a stacked default too), and ``take_lanes`` indexes exactly
+    those; a required field given as one number is refused, named."""
     from jaxugv.runtime.chunks import take_lanes
-    from jaxugv.sim.problem import ScenarioParams, shared_fields
+    from jaxugv.sim.problem import SHAREABLE, ScenarioParams, shared_fields
 
+    assert SHAREABLE == ScenarioParams._fields[12:]  # the optional ones
     B = 4
-    lanes = ScenarioParams(*(np.arange(B * 2.0).reshape(B, 2) + i for i in range(12)))
+    lanes = stack([scenario(2, w=(0.01 * i, 0.0), inv_gamma=0.1 * i) for i in range(B)])
     params = lanes._replace(
-        apf_radius=1.5, apf_intensity=np.float64(2.0), topology_radius=jnp.asarray(3.0)
-    )
+        apf_radius=1.5, apf_intensity=np.float64(2.0), topology_radius=jnp.asarray(3.0),
+        w_bar=np.full((B, 2), 0.1), dist_seed=np.arange(B), dist_period=np.full(B, 0.5),
+        dist_tau=jnp.asarray(2.0), w_sequence=np.zeros(B),  # a stacked default: per lane
+    )  # fmt: skip
     shared = shared_fields(params)
     names = ScenarioParams._fields
-    assert [n for n, s in zip(names, shared) if s] == list(names[12:])
+    given_once = ["apf_radius", "apf_intensity", "topology_radius", "dist_tau"]
+    assert [n for n, s in zip(names, shared) if s] == given_once
     taken = take_lanes(params, np.array([3, 1]))
     for name, s, before, after in zip(names, shared, params, taken):
         if s:
             assert after is before, name
         else:
             np.testing.assert_array_equal(after, np.asarray(before)[[3, 1]], err_msg=name)
+    with pytest.raises(ValueError, match="ScenarioParams.u_max = 20.0: a batch gives it per"):
+        shared_fields(params._replace(u_max=20.0))  # the saturation of every lane, not shareable

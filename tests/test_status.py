@@ -115,7 +115,7 @@ def test_a_lane_diverged_by_saturation_alone_is_diverged_on_every_agent():
 # ------------------------------------------------------------------ the reproductions, small
 def test_overflowing_neighbour_search_is_not_converged_in_the_closed_loop():
     # the thesis formation starts 0.1 m apart: with one agent per cell every search overflows
-    problem = jaxugv.Problem(n_agents=4, n_steps=3, max_neighbors=2, cell_capacity=1)
+    problem = jaxugv.Problem(n_agents=4, n_steps=3, apf={"max_neighbors": 2, "cell_capacity": 1})
     m = jax.jit(simulate_metrics, static_argnums=0)(problem, scenario(4))
     overflow, status = np.asarray(m["neighbor_overflow"]), np.asarray(m["status"])
     assert overflow.sum() > 0
@@ -235,7 +235,7 @@ def test_costate_escape_at_a_long_horizon_names_the_segments():
 
 def test_newton_cap_names_the_solver_keys():
     batch = _batch(t_stop=0.5)
-    lanes = _lanes(batch, status=NC, newton_iters_max=batch.problem.max_iter)
+    lanes = _lanes(batch, status=NC, newton_iters_max=batch.problem.solver.max_iter)
     (line,) = [x for x in _warnings(batch, lanes) if x.startswith("Newton cap")]
     assert "1 lanes" in line and "solver.max_iter = 20" in line and "solver.tol" in line
 

@@ -226,7 +226,7 @@ def test_dedup_gives_the_rows_of_the_full_computation(tmp_path, count_calls):
     s = validate(cfg)
     points = study_points(s)
     params = stack_params([point_params(s, p) for p in points])
-    options = MetricOptions(safety_radius=s.safety_radius)
+    options = MetricOptions(safety_radius=s.apf.min_search_radius)
     full, _ = run_chunked(make_problem(s), params, chunk_size=2, metric_options=options)
     assert len(result["rows"]) == 12 * 2
     for row in result["rows"]:

@@ -35,15 +35,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from jaxugv._types import DIVERGED, Array
 from jaxugv.formation.geometry import distances_to_others
 from jaxugv.models.model import Model
 from jaxugv.sim.problem import Problem, ScenarioParams
-from jaxugv.sim.rollout import closed_loop
-from jaxugv.sim.stages import SOLVER_OUTPUT
+from jaxugv.sim.rollout import fold_samples
 
 
 class Weights(NamedTuple):
@@ -129,25 +127,19 @@ def fold_closed_loop(
     ``carry_{k+1} = update(carry_k, log_k)`` over the ``T = n_steps + 1`` samples.
 
     Returns ``(carry_T, diverged)`` (whether any sample was ``DIVERGED``), and with ``record``
-    also ``record(log_k)`` stacked over the samples. ``differentiable``:
-    the loop of ``closed_loop(differentiable=True)``, each sample ``jax.checkpoint``-ed keeping
+    also ``record(log_k)`` stacked over the samples (:func:`jaxugv.sim.rollout.fold_samples`).
+    ``differentiable``: the implicit-function loop, each sample ``jax.checkpoint``-ed keeping
     only the carry and the solved costates (see the module docstring); otherwise the plain loop
     (the same values, to rounding, at a fraction of the cost, with nothing to differentiate).
     """
-    step, init = closed_loop(problem, params, differentiable=differentiable)
-
-    def fold(carry, _):
-        state, acc, diverged = carry
-        state, log = step(state, None)
-        kept = None if record is None else record(log)
-        return (state, update(acc, log), diverged | jnp.any(log.status == DIVERGED)), kept
-
-    if differentiable:
-        policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
-        fold = jax.checkpoint(fold, policy=policy)
-    (_, acc, diverged), kept = lax.scan(
-        fold, (init, carry0, jnp.array(False)), None, length=problem.n_steps + 1
+    update_all = lambda carry, log: (
+        update(carry[0], log),
+        carry[1] | jnp.any(log.status == DIVERGED),
     )
+    (acc, diverged), kept = fold_samples(
+        problem, params, update_all, (carry0, jnp.array(False)), record=record,
+        differentiable=differentiable,
+    )  # fmt: skip
     return (acc, diverged) if record is None else (acc, diverged, kept)
 
 

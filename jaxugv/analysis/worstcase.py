@@ -89,7 +89,7 @@ def profile_shape(attack: Attack, problem: Problem) -> tuple[int, int, int]:
 
 def sequence_problem(problem: Problem) -> Problem:
     """``problem`` with the plant disturbance read from ``params.w_sequence``."""
-    return problem._replace(disturbance="sequence")
+    return problem.replace(disturbance={"kind": "sequence"})
 
 
 def expand(z: Array, n_samples: int, axis: int = 0) -> Array:

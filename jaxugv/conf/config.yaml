@@ -53,6 +53,10 @@ solver:
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
   lanes_last: false    # true: residual batches on [nx, B] arrays, faster on the CPU;
                        # rounds apart (~1e-13), which moves chaotic edges (critical gamma)
+failure:               # when a scenario is declared diverged and frozen (SPEC §3)
+  lam_max: 1.0e8       # a costate beyond this (the solve also stops there)
+  state_max: 1.0e6     # a plant state beyond this
+  patience: 10         # this many consecutive unconverged samples
 worstcase:             # worst-case disturbance search (jaxugv/studies/worstcase.py, SPEC §13)
   damage: tracking     # tracking (Ts sum (s-r)'W(s-r), summed over agents) | final_error | min_distance
   state_weight: null   # W of the damage; null = the model's Q (thesis: [10000, 500, 200])

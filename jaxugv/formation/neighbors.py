@@ -2,7 +2,7 @@
 
 The dense path (:func:`jaxugv.formation.geometry.pairwise`) forms all ``N^2`` pairs every sample,
 which
-caps a formation near ``N = 10^4`` (``17 N^2`` bytes a lane). With ``Problem.max_neighbors = k``
+caps a formation near ``N = 10^4`` (``17 N^2`` bytes a lane). With ``Problem.apf.max_neighbors = k``
 the closed loop uses this module instead, in two steps:
 
 1. :func:`cell_candidates`: agents are binned into square cells of side ``h`` (the search

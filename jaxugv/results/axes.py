@@ -27,44 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from jaxugv.options import fail, integer, number
+
 SCENARIOS = ("ideal", "nominal", "robust")
 MAX_SEED = 2**32 - 1  # numpy's RandomState (MATLAB-compatible draw) takes 32-bit seeds
-
-
-class ConfigError(ValueError):
-    """A config value is invalid; the message names the key and the value."""
-
-
-def fail(key: str, value: Any, why: str):
-    """Raise :class:`ConfigError` ``config key 'key' = value: why``."""
-    raise ConfigError(f"config key '{key}' = {value!r}: {why}")
-
-
-def number(key: str, value, *, positive=False, nonneg=False) -> float:
-    """A finite float (optionally ``> 0`` / ``>= 0``) or :class:`ConfigError`."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        fail(key, value, "must be a number")
-    value = float(value)
-    if not math.isfinite(value):
-        fail(key, value, "must be finite")
-    if positive and value <= 0:
-        fail(key, value, "must be > 0")
-    if nonneg and value < 0:
-        fail(key, value, "must be >= 0")
-    return value
-
-
-def integer(key: str, value, *, minimum: int, maximum: int | None = None) -> int:
-    """An integer in ``[minimum, maximum]`` (a float with an integral value is accepted)."""
-    if isinstance(value, bool) or not (
-        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
-    ):
-        fail(key, value, "must be an integer")
-    if int(value) < minimum:
-        fail(key, value, f"must be >= {minimum}")
-    if maximum is not None and int(value) > maximum:
-        fail(key, value, f"must be <= {maximum}")
-    return int(value)
 
 
 def _scenario(key, value):

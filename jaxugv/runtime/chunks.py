@@ -127,7 +127,7 @@ def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem
     - At least as many lanes as devices, or a small formation: the lanes are split (padded to
       a multiple of the device count).
     - Fewer lanes than devices and a big formation (:data:`MIN_AGENTS_PER_DEVICE` agents a
-      device or more) with neighbour lists (``Problem.max_neighbors``): the **agents** are
+      device or more) with neighbour lists (``Problem.apf.max_neighbors``): the **agents** are
       split over the devices (``agent_shards = n_devices``), every lane on all of them. The
       per-agent solves are then the bulk of a sample (measured on 2 CPU devices, 100 samples of
       the unicycle grid of ``benchmarks/bench_scale.py``, against one device: 1.7-2.1x at
@@ -141,8 +141,8 @@ def device_plan(problem: Problem, n_lanes: int, n_devices: int) -> tuple[Problem
         return problem, 1
     big = problem.n_agents >= MIN_AGENTS_PER_DEVICE * n_devices
     if n_lanes < n_devices and big:
-        if problem.max_neighbors is not None:
-            return problem._replace(agent_shards=n_devices), 1
+        if problem.apf.max_neighbors is not None:
+            return problem.replace(agent_shards=n_devices), 1
         if jax.default_backend() == "cpu":
             return problem, 1
     return problem, n_devices

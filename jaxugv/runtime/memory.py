@@ -8,7 +8,7 @@ lanes of a :class:`jaxugv.Problem`, from the arrays the closed loop cannot avoid
   topology and
   the ``min_distance`` metric), ``[lanes, N, N, 2]`` float64 plus an ``[N, N]`` mask:
   ``17 N^2`` bytes a lane (XLA's own failed allocation for ``N = 100,000`` was
-  170,044,403,528 bytes, ``17.0 N^2``); with ``Problem.max_neighbors`` the neighbour lists of
+  170,044,403,528 bytes, ``17.0 N^2``); with ``Problem.apf.max_neighbors`` the neighbour lists of
   :mod:`jaxugv.formation.neighbors` instead: ``M = 9 cell_capacity`` candidates an agent, their
   ``[N, M, 2]`` differences, ``[N, M]`` distances and mask, ``25 N M`` bytes a lane;
 - **recorded trajectories** (``metrics_only=False``): every field of :class:`jaxugv.Trajectory`
@@ -37,7 +37,7 @@ def trajectory_floats(problem: Problem) -> int:
     m = problem.model
     # s, ref, lam [nx]; u [nu]; w_star, w [nw]; apf_force [2]; iterations, residual, status, failed
     # (and nearest, overflow with neighbour lists)
-    return 3 * m.nx + m.nu + 2 * m.nw + 2 + 4 + (0 if problem.max_neighbors is None else 2)
+    return 3 * m.nx + m.nu + 2 * m.nw + 2 + 4 + (0 if problem.apf.max_neighbors is None else 2)
 
 
 def chunk_bytes(
@@ -47,10 +47,10 @@ def chunk_bytes(
     n = problem.n_agents
     if n == 1:
         pairwise = 0
-    elif problem.max_neighbors is None:
+    elif problem.apf.max_neighbors is None:
         pairwise = PAIR_BYTES * n * n
     else:
-        pairwise = CANDIDATE_BYTES * n * candidate_slots(problem.cell_capacity)
+        pairwise = CANDIDATE_BYTES * n * candidate_slots(problem.apf.cell_capacity)
     recorded = 0
     if not metrics_only:
         samples = math.ceil((problem.n_steps + 1) / record_every)
@@ -100,7 +100,7 @@ def check(
     total = need * (n_devices if cpu else 1)  # CPU devices share the host's memory
     have = available_bytes() if available is None else available
     if have is not None and total > have:
-        dense = problem.max_neighbors is None
+        dense = problem.apf.max_neighbors is None
         counted = [
             f"{PAIR_BYTES} N^2 bytes of pairwise geometry a lane"
             if dense

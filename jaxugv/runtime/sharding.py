@@ -38,7 +38,12 @@ def lane_mesh(n_devices: int) -> jax.sharding.Mesh:
 def agent_mesh(n_shards: int) -> jax.sharding.Mesh:
     """The 1-D mesh of the first ``n_shards`` local devices, axis :data:`AGENTS`, of ``Auto``
     type: the compiler reshards what the loop hands it (arrays of no particular sharding,
-    inside a jitted loop)."""
+    inside a jitted loop). A ``Problem`` may name more shards than this host has (a plan for
+    another machine); running it here is refused, naming the count."""
+    if n_shards > jax.local_device_count():
+        raise ValueError(
+            f"agent_shards = {n_shards}: only {jax.local_device_count()} local devices"
+        )
     devices = jax.local_devices()[:n_shards]
     return jax.make_mesh((n_shards,), (AGENTS,), (AxisType.Auto,), devices=devices)
 

@@ -31,8 +31,8 @@ of :mod:`jaxugv.sim.online`, memory ``O(N)``), and :func:`summarise` is the same
   ``costate_escape``, ``not_converged``, ``plant``, ``saturated_game``, ``saturation``;
   ``none`` when it did not diverge; a code here, its name in ``metrics.csv``);
 - ``neighbor_overflow``: samples at which the agent's neighbour search was incomplete (a cell
-  held more than ``Problem.cell_capacity`` agents: its APF force and ``min_distance`` may miss
-  an agent; always 0 with the dense geometry). With ``Problem.max_neighbors`` the closest
+  held more than ``Problem.apf.cell_capacity`` agents: its APF force and ``min_distance`` may miss
+  an agent; always 0 with the dense geometry). With ``Problem.apf.max_neighbors`` the closest
   approach is searched within the search radius (:func:`jaxugv.sim.stages.search_radius`):
   ``min_distance = inf`` says no agent came that close.
 - ``status`` (``jaxugv.STATUS_NAMES``), the same rule for the whole scenario, whose agents
@@ -57,6 +57,7 @@ from jax import lax
 
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED, Array
 from jaxugv.formation.geometry import distance_to, distances_to_others
+from jaxugv.formation.options import ApfOptions
 from jaxugv.models.model import Model
 
 
@@ -64,7 +65,7 @@ class MetricOptions(NamedTuple):
     """Options of the metrics (static; the defaults of every entry point)."""
 
     saturation_tail: int = 100  # samples of the "sat at saturation" test
-    safety_radius: float = 0.5  # distance counted as a near collision in close_samples
+    safety_radius: float = ApfOptions.min_search_radius  # a near collision in close_samples
 
 
 #: Metric names after the model's ``err_<state>`` ones, in ``metrics.csv`` order.

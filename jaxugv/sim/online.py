@@ -8,45 +8,33 @@ into the :class:`jaxugv.sim.metrics.RunningMetrics` carry (the one definition of
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-from jax import lax
-
 from jaxugv.sim import metrics
 from jaxugv.sim.metrics import MetricOptions
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
-from jaxugv.sim.rollout import closed_loop
+from jaxugv.sim.rollout import fold_samples
 
 
-def _fold_step(problem: Problem, params: ScenarioParams, options: MetricOptions):
-    """One closed-loop sample folded into the metrics: ``((state, m), _) -> ((state, m), log)``."""
-    limited = problem.max_neighbors is not None
-    if limited and options.safety_radius > problem.min_search_radius:
+def _metrics_fold(problem: Problem, params: ScenarioParams, options: MetricOptions):
+    """``(update, m0)``: every sample's log folded into the running metrics."""
+    limited = problem.apf.max_neighbors is not None
+    if limited and options.safety_radius > problem.apf.min_search_radius:
         raise ValueError(
-            f"safety_radius = {options.safety_radius} > Problem.min_search_radius = "
-            f"{problem.min_search_radius}: the neighbour search would miss the near collisions"
+            f"safety_radius = {options.safety_radius} > Problem.apf.min_search_radius = "
+            f"{problem.apf.min_search_radius}: the neighbour search would miss the near collisions"
             " close_samples counts (raise min_search_radius)"
         )
-    step, loop_init = closed_loop(problem, params)
-    n_samples = problem.n_steps + 1
-
-    def fold(carry, _):
-        state, m = carry
-        state, log = step(state, None)
-        m = metrics.update(m, log, params.u_max, options, n_samples=n_samples, model=problem.model)
-        return (state, m), log
-
-    m0 = metrics.init_for(problem.model, problem.n_agents, params.s0.dtype)
-    return fold, (loop_init, m0)
+    n_samples, model = problem.n_steps + 1, problem.model
+    update = lambda m, log: metrics.update(
+        m, log, params.u_max, options, n_samples=n_samples, model=model
+    )
+    return update, metrics.init_for(model, problem.n_agents, params.s0.dtype)
 
 
 def simulate_metrics(
     problem: Problem, params: ScenarioParams, options: MetricOptions = MetricOptions()
 ) -> dict:
     """Closed loop of one scenario returning only its metrics ``{name: [N]}`` (no trajectory)."""
-    fold, carry = _fold_step(problem, params, options)
-    no_log = lambda carry, x: (fold(carry, x)[0], None)
-    (_, m), _ = lax.scan(no_log, carry, None, length=problem.n_steps + 1)
+    m, _ = fold_samples(problem, params, *_metrics_fold(problem, params, options))
     return metrics.finalize(m, params, options, model=problem.model)
 
 
@@ -56,29 +44,10 @@ def simulate_recorded(
     every: int = 1,
     options: MetricOptions = MetricOptions(),
 ) -> tuple[dict, Trajectory]:
-    """Metrics of every sample and the trajectory recorded at samples ``0, every, 2 every, ...``.
-
-    Memory is ``O(T / every)``: the scan runs in groups of ``every`` samples and keeps only the
-    first log of each group (a remainder group when ``every`` does not divide ``T = n_steps +
-    1``). ``every = 1`` is :func:`jaxugv.simulate` plus :func:`jaxugv.summarise`, in one pass.
+    """Metrics of every sample and the trajectory recorded at samples ``0, every, 2 every, ...``
+    (memory ``O(T / every)``, :func:`jaxugv.sim.rollout.fold_samples`). ``every = 1`` is
+    :func:`jaxugv.simulate` plus :func:`jaxugv.summarise`, in one pass.
     """
-    if every < 1:
-        raise ValueError(f"every = {every!r}: must be >= 1")
-    fold, carry = _fold_step(problem, params, options)
-    n_samples = problem.n_steps + 1
-
-    def group(length):
-        def run(carry, _):
-            carry, first = fold(carry, None)
-            no_log = lambda c, x: (fold(c, x)[0], None)
-            carry, _ = lax.scan(no_log, carry, None, length=length - 1)
-            return carry, first
-
-        return run
-
-    n_groups, rest = divmod(n_samples, every)
-    carry, logs = lax.scan(group(every), carry, None, length=n_groups)
-    if rest:
-        carry, last = group(rest)(carry, None)
-        logs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), logs, last)
-    return metrics.finalize(carry[1], params, options, model=problem.model), logs
+    update, m0 = _metrics_fold(problem, params, options)
+    m, logs = fold_samples(problem, params, update, m0, record=lambda log: log, every=every)
+    return metrics.finalize(m, params, options, model=problem.model), logs

@@ -4,64 +4,76 @@ axis to batch) and the logged :class:`Trajectory`; the checks of a ``Problem``."
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxugv._types import Array
-from jaxugv.formation.apf import PLACEMENTS
-from jaxugv.formation.shapes import SHAPES
-from jaxugv.formation.topology import (
-    TOPOLOGIES,
-)
+from jaxugv.formation.options import ApfOptions, FormationOptions
 from jaxugv.models.dynamics import THESIS
 from jaxugv.models.model import Model
-from jaxugv.ocp.pmp import (
-    ControllerParams,
-)
-from jaxugv.sim import disturbance as dist
-from jaxugv.sim.metrics import MetricOptions
+from jaxugv.ocp.options import SolverOptions
+from jaxugv.ocp.pmp import ControllerParams
+from jaxugv.options import fail, integer
+from jaxugv.sim.options import DisturbanceOptions, FailureOptions
+
+#: The options objects a :class:`Problem` is composed of, by field.
+OPTIONS = {
+    "solver": SolverOptions,
+    "formation": FormationOptions,
+    "apf": ApfOptions,
+    "disturbance": DisturbanceOptions,
+    "failure": FailureOptions,
+}
 
 
-class Problem(NamedTuple):
-    """Static structure of a study (hashable; changing it recompiles)."""
+@dataclass(frozen=True)
+class Problem:
+    """Static structure of a study (hashable; changing it recompiles): the sizes, the vehicle
+    and one options object per concern. Each is checked at construction (a
+    :class:`jaxugv.options.ConfigError` naming the config key); an options field also takes a
+    mapping of its fields (``solver={"method": "newton"}``), and :meth:`replace` updates one
+    that way (``problem.replace(apf={"max_neighbors": 8})``)."""
 
     n_agents: int
     n_steps: int  # samples simulated; t_stop = n_steps * Ts
-    horizon_steps: int = 20  # RK4 steps over Tp in the prediction
-    max_iter: int = 20  # Newton iteration cap per sample
-    tol: float = 1e-10  # Newton tolerance on max |F|
-    rtol: float = 0.0  # plus rtol max |lam| (pmp.tolerance); 0: absolute, the reference
-    lam_max: float = 1e8  # costate magnitude flagged as divergence
-    state_max: float = 1e6  # plant state magnitude flagged as divergence
-    patience: int = 10  # consecutive non-converged samples flagged as divergence
-    apf_placement: str | None = None  # None (off) | "prediction" | "plant" | "cost"
-    topology: str = "star"  # APF links: "star" (thesis eq. 3.1) | "radius" (time-varying)
-    method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
-    warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
-    line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
     model: Model = THESIS  # the vehicle (jaxugv.models.model): dynamics, position, references, APF
-    formation_shape: str = "polygon"  # jaxugv.formation.shapes.SHAPES
-    disturbance: str = "constant"  # plant disturbance model, jaxugv.sim.disturbance.KINDS
-    disturbance_shared: bool = True  # piecewise / gauss_markov: one draw for all agents
-    segments: int = 1  # multiple shooting (jaxugv.ocp.multishoot, SPEC §11): M segments; 1 = single
-    continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
-    # neighbour-limited geometry (jaxugv.formation.neighbors): None = all N^2 pairs (the thesis'
-    # way)
-    max_neighbors: int | None = None  # k: each agent feels its k nearest linked agents
-    cell_capacity: int = 16  # agents per cell of the neighbour search (more are counted)
-    # least radius of the neighbour search: >= the metrics' safety_radius (checked by online)
-    min_search_radius: float = MetricOptions().safety_radius
+    solver: SolverOptions = SolverOptions()
+    formation: FormationOptions = FormationOptions()
+    apf: ApfOptions = ApfOptions()  # placement None: the APF off
+    disturbance: DisturbanceOptions = DisturbanceOptions()
+    failure: FailureOptions = FailureOptions()
     # devices the agents' solves of a sample are split over (jaxugv.runtime.sharding;
-    # study.device_plan
-    # sets it for a lone big formation with neighbour lists)
+    # runtime.chunks.device_plan sets it for a lone big formation with neighbour lists)
     agent_shards: int = 1
-    # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes; the model must declare
-    # lanes_last): faster on the CPU; rounds apart from the default (~1e-13), which moves
-    # chaotic edges such as the closed-loop critical gamma: the reference keeps it off
-    lanes_last: bool = False
+
+    def __post_init__(self):
+        for name, cls in OPTIONS.items():
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                object.__setattr__(self, name, cls(**value))
+            elif not isinstance(value, cls):
+                raise TypeError(f"Problem.{name} = {value!r}: expected a {cls.__name__} or a dict")
+        validate_problem(self)
+
+    def replace(self, **changes) -> Problem:
+        """A copy with ``changes``; a mapping given for an options field updates that object."""
+        for name, value in changes.items():
+            if name in OPTIONS and isinstance(value, Mapping):
+                changes[name] = getattr(self, name).replace(**value)
+        return dataclasses.replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        """The structure as plain values (the model by name, each options object a dict)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {
+            k: v.name if isinstance(v, Model) else v.as_dict() if k in OPTIONS else v
+            for k, v in values.items()
+        }
 
 
 class ScenarioParams(NamedTuple):
@@ -90,12 +102,27 @@ class ScenarioParams(NamedTuple):
     w_sequence: Array = 0.0  # [K, N, nw] sequence: values over K equal intervals of the run
 
 
+#: The fields a batch may give once for all its lanes, as a single number (rank 0: a Python or
+#: numpy scalar, a 0-d array), such as their defaults: the optional ones, which a hand-built
+#: batch of the thesis set-up leaves at their defaults. Every other field carries the lane axis.
+SHAREABLE = tuple(ScenarioParams._field_defaults)
+
+
 def shared_fields(params: ScenarioParams) -> tuple[bool, ...]:
-    """Which fields of a batch of :class:`ScenarioParams` every lane shares: those given as a
-    single number (rank 0: a Python or numpy scalar, or a 0-d array), such as the defaults of
-    the optional fields; every other field carries the batch's leading lane axis ``B``. The one
-    place this is decided (outside ``jit``, on the host values)."""
-    return tuple(np.ndim(f) == 0 for f in params)
+    """Which fields of a batch of :class:`ScenarioParams` every lane shares, as declared by
+    :data:`SHAREABLE`: a shareable field given as a single number; every other field is
+    batched, with the lane axis ``B`` first (a ``ValueError`` names a required field given as
+    a number). The one place this is decided (outside ``jit``, on the host values)."""
+    shared = []
+    for name, value in zip(ScenarioParams._fields, params):
+        number = np.ndim(value) == 0
+        if number and name not in SHAREABLE:
+            raise ValueError(
+                f"ScenarioParams.{name} = {value!r}: a batch gives it per lane (the lane axis "
+                f"first); only {', '.join(SHAREABLE)} may be one number for every lane"
+            )
+        shared.append(number)
+    return tuple(shared)
 
 
 class Trajectory(NamedTuple):
@@ -113,7 +140,7 @@ class Trajectory(NamedTuple):
     failed: Array | None = None  # [T, N] int: why agent i made the scenario diverge at t_k
     # (a jaxugv.FAILURE_NAMES code; 0: it did not)
     w: Array | None = None  # [T, N, nw] true plant disturbance held over [t_k, t_k+1)
-    # neighbour-limited geometry only (Problem.max_neighbors; None otherwise):
+    # neighbour-limited geometry only (Problem.apf.max_neighbors; None otherwise):
     nearest: Array | None = None  # [T, N] distance to the closest agent (inf: none in range)
     overflow: Array | None = None  # [T, N] bool: the agent's neighbour search missed agents
 
@@ -133,64 +160,17 @@ def controller_params(params: ScenarioParams) -> ControllerParams:
     )
 
 
-WARM_STARTS = ("previous", "linear", "quadratic")
-
-
-def continuation_stages(problem: Problem) -> int:
-    """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.ocp.multishoot.
-    continuation_solve`): ``problem.continuation``, or by default 1 (none: the thesis' cold
-    start) for single shooting and 10 for multiple shooting (SPEC §11: from zero costates
-    Newton stalls at Tp = 1; 10 stages solve Tp/10, 2Tp/10, ... each from the last)."""
-    if problem.continuation is not None:
-        return problem.continuation
-    return 1 if problem.segments == 1 else 10
-
-
 def validate_problem(problem: Problem) -> None:
-    """Check the options of ``problem`` (ValueError naming the bad value)."""
-    for key, value, allowed in (
-        ("apf_placement", problem.apf_placement, (None, *PLACEMENTS)),
-        ("topology", problem.topology, TOPOLOGIES),
-        ("method", problem.method, ("broyden", "newton")),
-        ("warm_start", problem.warm_start, WARM_STARTS),
-        ("formation_shape", problem.formation_shape, SHAPES),
-        ("disturbance", problem.disturbance, dist.KINDS),
-    ):
-        if value not in allowed:
-            raise ValueError(f"{key} = {value!r}: expected one of {allowed}")
+    """The checks across concerns and the sizes (each options object checked itself): a
+    ``ValueError`` naming the bad value."""
+    for key, minimum in (("n_agents", 1), ("n_steps", 0), ("agent_shards", 1)):
+        integer(key, getattr(problem, key), minimum=minimum)
     if not isinstance(problem.model, Model):
         raise ValueError(f"model = {problem.model!r}: expected a jaxugv.models.model.Model")
-    if problem.lanes_last and not problem.model.lanes_last:
-        raise ValueError(
-            f"lanes_last = True: model {problem.model.name!r} does not declare lanes_last "
-            "(a vector field that broadcasts over trailing lanes, jaxugv.models.model.Model)"
+    if problem.solver.lanes_last and not problem.model.lanes_last:
+        fail(
+            "solver.lanes_last",
+            True,
+            f"model {problem.model.name!r} does not declare lanes_last (a vector field that "
+            "broadcasts over trailing lanes, jaxugv.models.model.Model)",
         )
-    segments = problem.segments
-    if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
-        raise ValueError(f"segments = {segments!r}: expected an integer >= 1")
-    if problem.horizon_steps % segments:
-        raise ValueError(
-            f"horizon_steps = {problem.horizon_steps} is not a multiple of segments = {segments}"
-        )
-    for key, value in (
-        ("max_neighbors", problem.max_neighbors),
-        ("cell_capacity", problem.cell_capacity),
-        ("agent_shards", problem.agent_shards),
-    ):
-        bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
-        if bad and not (key == "max_neighbors" and value is None):
-            raise ValueError(f"{key} = {value!r}: expected an integer >= 1")
-    if problem.agent_shards > jax.local_device_count():
-        raise ValueError(
-            f"agent_shards = {problem.agent_shards}: only {jax.local_device_count()} local devices"
-        )
-    if not (isinstance(problem.rtol, int | float) and 0 <= problem.rtol < 1):
-        raise ValueError(f"rtol = {problem.rtol!r}: expected a number in [0, 1)")
-    if not problem.min_search_radius > 0:
-        raise ValueError(
-            f"min_search_radius = {problem.min_search_radius!r}: expected a radius > 0"
-        )
-    stages = problem.continuation
-    bad_stages = not isinstance(stages, int) or isinstance(stages, bool) or stages < 1
-    if stages is not None and bad_stages:
-        raise ValueError(f"continuation = {stages!r}: expected an integer >= 1 (or None: auto)")

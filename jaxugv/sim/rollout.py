@@ -12,6 +12,7 @@ diverging scenario is frozen: :mod:`jaxugv.sim.stages`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -20,11 +21,7 @@ from jax import lax
 
 from jaxugv._types import Array
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
-from jaxugv.sim.stages import (
-    initial_state,
-    loop_context,
-    sample_step,
-)
+from jaxugv.sim.stages import SOLVER_OUTPUT, initial_state, loop_context, sample_step
 
 
 def closed_loop(
@@ -42,10 +39,10 @@ def closed_loop(
     ``init`` is :func:`initial_state`.
 
     The per-sample solver (:func:`make_solver`): single shooting (warm-started by extrapolated
-    costates) for ``problem.segments == 1``; multiple shooting otherwise, warm-started by the
+    costates) for ``problem.solver.segments == 1``; multiple shooting otherwise, warm-started by the
     previous solution shifted by ``Ts``, with exact Newton steps (``method`` applies to single
     shooting only) and backtracking always on. The first solve starts from the continuation in
-    ``Tp`` of :func:`continuation_stages` (1 stage: none).
+    ``Tp`` of ``problem.solver.continuation_stages`` (1 stage: none).
 
     ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
     re-attached by the implicit function theorem at the solution (:func:`jaxugv.ocp.pmp.
@@ -59,11 +56,74 @@ def closed_loop(
     return step, initial_state(ctx, lam_init)
 
 
+def fold_samples(
+    problem: Problem,
+    params: ScenarioParams,
+    update: Callable | None = None,
+    acc0=None,
+    *,
+    record: Callable | None = None,
+    every: int = 1,
+    differentiable: bool = False,
+    lam_init: Array | None = None,
+):
+    """The one fold over the ``T = n_steps + 1`` samples of a scenario's closed loop, which the
+    recording (:func:`simulate`), the metrics-only (:func:`jaxugv.sim.online.simulate_metrics`)
+    and the differentiable loop (:func:`jaxugv.analysis.gradients.fold_closed_loop`) share:
+
+        acc_{k+1} = update(acc_k, log_k),   kept = [record(log_k) for k = 0, every, 2 every, ...]
+
+    Returns ``(acc_T, kept)`` (``kept`` None without ``record``). Memory is ``O(T / every)``:
+    with ``every > 1`` the samples run in groups of ``every`` (a remainder group when it does
+    not divide ``T``) keeping the first log of each. ``differentiable``: the loop of
+    :func:`closed_loop` ``(differentiable=True)``, each sample ``jax.checkpoint``-ed keeping only
+    the carry and the solver's outputs (:data:`jaxugv.sim.stages.SOLVER_OUTPUT`), so the
+    backward pass never re-runs a solve.
+    """
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every = {every!r}: must be an integer >= 1")
+    step, init = closed_loop(problem, params, lam_init, differentiable)
+
+    def fold(carry, _):
+        state, acc = carry
+        state, log = step(state, None)
+        acc = acc if update is None else update(acc, log)
+        return (state, acc), None if record is None else record(log)
+
+    if differentiable:
+        policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
+        fold = jax.checkpoint(fold, policy=policy)
+    n_samples = problem.n_steps + 1
+    if record is None or every == 1:
+        (_, acc), kept = lax.scan(fold, (init, acc0), None, length=n_samples)
+        return acc, kept
+    (_, acc), kept = _grouped_scan(fold, (init, acc0), n_samples, every)
+    return acc, kept
+
+
+def _grouped_scan(fold, carry, n_samples: int, every: int):
+    """``lax.scan`` of ``fold`` over ``n_samples`` keeping the output of every ``every``-th."""
+    no_output = lambda c, x: (fold(c, x)[0], None)
+
+    def group(length):
+        def run(carry, _):
+            carry, first = fold(carry, None)
+            carry, _ = lax.scan(no_output, carry, None, length=length - 1)
+            return carry, first
+
+        return run
+
+    n_groups, rest = divmod(n_samples, every)
+    carry, kept = lax.scan(group(every), carry, None, length=n_groups)
+    if rest:
+        carry, last = group(rest)(carry, None)
+        kept = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), kept, last)
+    return carry, kept
+
+
 def simulate(problem: Problem, params: ScenarioParams, lam_init: Array | None = None) -> Trajectory:
     """Run the receding-horizon closed loop of one scenario for ``problem.n_steps`` samples."""
-    step, init = closed_loop(problem, params, lam_init)
-    _, traj = lax.scan(step, init, None, length=problem.n_steps + 1)
-    return traj
+    return fold_samples(problem, params, record=lambda log: log, lam_init=lam_init)[1]
 
 
 def reformation_tolerance_met(traj: Trajectory, tol: float = 0.02) -> Array:

@@ -57,9 +57,7 @@ from jaxugv.sim.problem import (
     Problem,
     ScenarioParams,
     Trajectory,
-    continuation_stages,
     controller_params,
-    validate_problem,
 )
 
 SOLVER_OUTPUT = "shooting_solution"  # checkpoint name of the (stopped) solver's results
@@ -93,7 +91,7 @@ def warm_start_guess(lam: Array, lam_history: Array, history: Array, problem: Pr
     guess.
     """
     l1, l2 = lam_history[0], lam_history[1]
-    order = jnp.minimum(_ORDER[problem.warm_start], jnp.maximum(history - 1, 0))
+    order = jnp.minimum(_ORDER[problem.solver.warm_start], jnp.maximum(history - 1, 0))
     return jnp.select(
         [order == 2, order == 1], [3.0 * lam - 3.0 * l1 + l2, 2.0 * lam - l1], default=lam
     )
@@ -101,7 +99,7 @@ def warm_start_guess(lam: Array, lam_history: Array, history: Array, problem: Pr
 
 def _links(problem: Problem, params: ScenarioParams, p: Array) -> Array:
     """APF adjacency ``[N, N]`` at the current positions ``p [N, 2]``."""
-    if problem.topology == "radius":
+    if problem.apf.topology == "radius":
         return radius_adjacency(p, params.topology_radius)
     return jnp.asarray(star_adjacency(problem.n_agents), p.dtype)
 
@@ -117,8 +115,8 @@ def search_radius(problem: Problem, params: ScenarioParams) -> Array:
     candidate within ``R`` though it has a neighbour there: taken as isolated, it is repaired
     to a candidate at least ``R > r`` away, a link without force (the links then differ from
     the full graph's beyond ``h``; the forces do not)."""
-    h = jnp.asarray(problem.min_search_radius, jnp.result_type(float))
-    if problem.apf_placement is not None:
+    h = jnp.asarray(problem.apf.min_search_radius, jnp.result_type(float))
+    if problem.apf.placement is not None:
         h = jnp.maximum(h, params.apf_radius)
     return h
 
@@ -141,21 +139,21 @@ def geometry(problem: Problem, params: ScenarioParams, p: Array) -> Geometry:
     (``max_neighbors = k``): the cell search (:mod:`jaxugv.formation.neighbors`), the topology's
     links on
     the candidates, then the ``k`` nearest linked ones (SPEC §5-§6 with a cap of ``k``)."""
-    apf_on = problem.apf_placement is not None
-    if problem.max_neighbors is None:
+    apf_on = problem.apf.placement is not None
+    if problem.apf.max_neighbors is None:
         if not apf_on:
             return Geometry()
         return Geometry(*pairwise(p), _links(problem, params, p))  # index None: all agents
     h = search_radius(problem, params)
-    c = nb.cell_candidates(p, h, problem.cell_capacity)
+    c = nb.cell_candidates(p, h, problem.apf.cell_capacity)
     found = dict(nearest=nb.nearest_distance(c, h), overflow=c.overflow)
     if not apf_on:
         return Geometry(**found)
-    if problem.topology == "radius":
+    if problem.apf.topology == "radius":
         linked = radius_links(c.index, c.dist, c.valid, params.topology_radius)
     else:
         linked = star_links(c.index) & c.valid
-    c, linked = nb.nearest_linked(c, linked, problem.max_neighbors)
+    c, linked = nb.nearest_linked(c, linked, problem.apf.max_neighbors)
     return Geometry(c.diff, c.dist, linked.astype(p.dtype), c.index, **found)
 
 
@@ -177,13 +175,13 @@ def _exogenous(problem: Problem, params: ScenarioParams, s: Array) -> Exogenous:
     zeros = jnp.zeros_like(s)
     p = model.position(s)
     geo = geometry(problem, params, p)
-    if problem.apf_placement is None:
+    if problem.apf.placement is None:
         return Exogenous(jnp.zeros((s.shape[0], 2), s.dtype), zeros, zeros, None, geo)
     apf = ApfParams(params.apf_radius, params.apf_intensity)
     force = neighbor_forces(geo.diff, geo.dist, geo.links, apf)
-    if problem.apf_placement == "prediction":
+    if problem.apf.placement == "prediction":
         return Exogenous(force, model.apf_push(force), zeros, None, geo)
-    if problem.apf_placement == "plant":
+    if problem.apf.placement == "plant":
         return Exogenous(force, zeros, model.apf_push(force), None, geo)
     n = s.shape[0]
     fields = RepulsiveField(
@@ -198,15 +196,15 @@ def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_sta
     """``(w [N, nw], next disturbance state)`` held over sample ``k`` (SPEC §4, §12)."""
     n, nw = problem.n_agents, problem.model.nw
     w_const = jnp.broadcast_to(jnp.asarray(params.w), (n, nw))
-    if problem.disturbance in ("constant", "per_agent"):
+    if problem.disturbance.kind in ("constant", "per_agent"):
         return w_const, w_state
-    if problem.disturbance == "sequence" and jnp.ndim(params.w_sequence) != 3:
+    if problem.disturbance.kind == "sequence" and jnp.ndim(params.w_sequence) != 3:
         raise ValueError(
             f"w_sequence of shape {jnp.shape(params.w_sequence)}: disturbance='sequence' needs "
             f"values [K, N, nw] = [K, {n}, {nw}] over K equal intervals of the run"
         )
     return dist.sample(
-        problem.disturbance,
+        problem.disturbance.kind,
         k,
         w_state,
         w_const=w_const,
@@ -217,22 +215,23 @@ def _plant_disturbance(problem: Problem, params: ScenarioParams, k: Array, w_sta
         sequence=params.w_sequence,
         ts=params.ts,
         n_steps=problem.n_steps,
-        shared=problem.disturbance_shared,
+        shared=problem.disturbance.shared,
     )
 
 
 def _initial_disturbance_state(problem: Problem, params: ScenarioParams, dtype) -> Array:
     n, nw = problem.n_agents, problem.model.nw
-    if problem.disturbance != "gauss_markov":
+    if problem.disturbance.kind != "gauss_markov":
         return jnp.zeros((n, nw), dtype)
     w_bar = jnp.broadcast_to(jnp.asarray(params.w_bar, dtype), (nw,))
     return dist.initial_state(
-        problem.disturbance, params.dist_seed, w_bar, n, shared=problem.disturbance_shared
+        problem.disturbance.kind, params.dist_seed, w_bar, n, shared=problem.disturbance.shared
     )
 
 
 class Solver(NamedTuple):
-    """The per-sample TPBVP solver, chosen once from ``problem.segments`` (:func:`make_solver`).
+    """The per-sample TPBVP solver, chosen once from ``problem.solver.segments``
+    (:func:`make_solver`).
 
     Every function is for one agent (the stages ``vmap`` them) except ``guess`` and ``advance``,
     which see all ``N``; all solutions are :class:`jaxugv.ocp.multishoot.MultipleShootingSolution`
@@ -246,21 +245,18 @@ class Solver(NamedTuple):
 
 
 def _solver_options(problem: Problem) -> dict:
+    """The solve's keyword arguments: the solver options, the failure threshold on ``|lam|``
+    and the model."""
     return dict(
-        horizon_steps=problem.horizon_steps,
-        max_iter=problem.max_iter,
-        tol=problem.tol,
-        rtol=problem.rtol,
-        lam_max=problem.lam_max,
-        model=problem.model,
+        problem.solver.shooting_kwargs, lam_max=problem.failure.lam_max, model=problem.model
     )
 
 
 def _multiple_shooting_options(problem: Problem) -> dict:
     """Multiple shooting's options (also the cold start's): backtracking always on, at least 8
     halvings (the safeguard is part of the method)."""
-    line_search = max(problem.line_search, 8)
-    return dict(_solver_options(problem), segments=problem.segments, line_search=line_search)
+    line_search = max(problem.solver.line_search, 8)
+    return dict(_solver_options(problem), segments=problem.solver.segments, line_search=line_search)
 
 
 def _previous_solution(sol, s, r, d, cps, fields, ts):
@@ -275,20 +271,27 @@ def single_shooting(problem: Problem) -> Solver:
     def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
         sol = solve_shooting(
             s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
-            line_search=problem.line_search, lanes_last=problem.lanes_last,
+            line_search=problem.solver.line_search, lanes_last=problem.solver.lanes_last,
             lapack=problem.agent_shards == 1, **options,
         )  # fmt: skip
         return sol_with_nodes(sol, nodes)
 
     def root(lam0, nodes, s, r, d, cp, field):
         return implicit_root(
-            lam0, s, r, d, cp, horizon_steps=problem.horizon_steps, model=problem.model, field=field
+            lam0,
+            s,
+            r,
+            d,
+            cp,
+            horizon_steps=problem.solver.horizon_steps,
+            model=problem.model,
+            field=field,
         )
 
     guess = lambda problem, state: warm_start_guess(
         state.lam, state.lam_history, state.history, problem
     )
-    return Solver(solve, guess, _previous_solution, root, problem.method == "broyden")
+    return Solver(solve, guess, _previous_solution, root, problem.solver.method == "broyden")
 
 
 def multiple_shooting(problem: Problem) -> Solver:
@@ -311,8 +314,8 @@ def multiple_shooting(problem: Problem) -> Solver:
     def root(lam0, nodes, s, r, d, cp, field):
         X = ms.pack(lam0, nodes)
         return ms.implicit_root(
-            X, s, r, d, cp, segments=problem.segments, horizon_steps=problem.horizon_steps,
-            model=model, field=field,
+            X, s, r, d, cp, segments=problem.solver.segments,
+            horizon_steps=problem.solver.horizon_steps, model=model, field=field,
         )  # fmt: skip
 
     guess = lambda problem, state: state.lam_shifted
@@ -321,7 +324,7 @@ def multiple_shooting(problem: Problem) -> Solver:
 
 def make_solver(problem: Problem) -> Solver:
     """:func:`single_shooting` for ``segments == 1``, else :func:`multiple_shooting`."""
-    return single_shooting(problem) if problem.segments == 1 else multiple_shooting(problem)
+    return single_shooting(problem) if problem.solver.segments == 1 else multiple_shooting(problem)
 
 
 class LoopContext(NamedTuple):
@@ -334,8 +337,8 @@ class LoopContext(NamedTuple):
 
 
 def loop_context(problem: Problem, params: ScenarioParams) -> LoopContext:
-    """Validate ``problem``, choose its solver and form the agents' controller parameters."""
-    validate_problem(problem)
+    """Choose ``problem``'s solver and form the agents' controller parameters (``problem``
+    checked itself at construction)."""
     return LoopContext(problem, params, controller_params(params), make_solver(problem))
 
 
@@ -350,7 +353,7 @@ class Failure(NamedTuple):
 def references(problem: Problem, params: ScenarioParams, s: Array) -> Array:
     """``r_i(t_k) [N, nx]``: the master's reference and the followers' formation slots."""
     return formation_references(
-        s, params.master_ref, params.formation_radius, problem.model, problem.formation_shape
+        s, params.master_ref, params.formation_radius, problem.model, problem.formation.shape
     )
 
 
@@ -395,7 +398,7 @@ def solve_sample(
 ) -> ms.MultipleShootingSolution:
     """Solve every agent's TPBVP at ``t_k`` from ``lam_guess`` (and ``state.nodes``,
     ``state.jac_inv`` for Broyden). ``differentiable``: :func:`_implicit_solve`."""
-    jac_inv = state.jac_inv if ctx.problem.method == "broyden" else None
+    jac_inv = state.jac_inv if ctx.problem.solver.method == "broyden" else None
     if differentiable:
         return _implicit_solve(ctx, state, ref, exo, lam_guess, jac_inv)
     args = (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv)
@@ -431,12 +434,12 @@ def detect_failure(
     while no agent has a cause."""
     fail_streak = jnp.where(sol.status == NOT_CONVERGED, state.fail_streak + 1, 0)
     plant_bad = ~jnp.all(jnp.isfinite(s_next), axis=-1) | (
-        jnp.max(jnp.abs(s_next), axis=-1) > problem.state_max
+        jnp.max(jnp.abs(s_next), axis=-1) > problem.failure.state_max
     )
     saturated = _unbounded_game(cps) & _saturated(problem.model, cps, state.s, lam_guess, d_pred)
     cause = failure_cause(
         sol.status == DIVERGED,
-        fail_streak >= problem.patience,
+        fail_streak >= problem.failure.patience,
         plant_bad,
         saturated_game=saturated,
     )
@@ -502,11 +505,11 @@ def sample_step(ctx: LoopContext, state: _LoopState, differentiable: bool = Fals
 
 def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: Array):
     """``(lam0, nodes)`` of the first sample: the continuation in ``Tp`` of
-    :func:`continuation_stages` from ``lam`` (multiple shooting: always, for the nodes; single
-    shooting with 1 stage: ``lam`` itself, the thesis' cold start)."""
+    ``problem.solver.continuation_stages`` from ``lam`` (multiple shooting: always, for the
+    nodes; single shooting with 1 stage: ``lam`` itself, the thesis' cold start)."""
     problem = ctx.problem
-    stages = continuation_stages(problem)
-    if stages == 1 and problem.segments == 1:
+    stages = problem.solver.continuation_stages
+    if stages == 1 and problem.solver.segments == 1:
         return lam, nodes
     cold = partial(ms.continuation_solve, tp_steps=stages, **_multiple_shooting_options(problem))
     first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
@@ -523,7 +526,7 @@ def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState
     s0 = params.s0
     nx = s0.shape[-1]
     lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
-    nodes0 = jnp.zeros((*s0.shape[:-1], problem.segments - 1, 2 * nx), s0.dtype)
+    nodes0 = jnp.zeros((*s0.shape[:-1], problem.solver.segments - 1, 2 * nx), s0.dtype)
     ref0 = references(problem, params, s0)
     exo0 = _exogenous(problem, params, s0)
     lam0, nodes0 = cold_start(ctx, ref0, exo0, lam0, nodes0)

@@ -131,29 +131,17 @@ def point_coords(points: list[StudyPoint], columns=ax.SPEC_COLUMNS) -> dict[str,
 
 
 def make_problem(study: Study) -> jaxugv.Problem:
-    """Static structure (one compile per distinct value)."""
+    """Static structure (one compile per distinct value): the study's options objects, the APF
+    off (``apf.placement`` None) where no point has an intensity."""
     return jaxugv.Problem(
         n_agents=study.n_agents,
         n_steps=study.n_steps,
-        horizon_steps=study.horizon_steps,
-        max_iter=study.max_iter,
-        tol=study.tol,
-        rtol=study.rtol,
-        method=study.method,
-        warm_start=study.warm_start,
-        line_search=study.line_search,
-        segments=study.segments,
-        continuation=study.continuation,
-        lanes_last=study.lanes_last,
-        apf_placement=study.apf_placement if study.apf_on else None,
-        topology=study.topology,
         model=get_model(study.model),
-        formation_shape=study.formation_shape,
-        disturbance=study.disturbance_kind,
-        disturbance_shared=study.disturbance_shared,
-        max_neighbors=study.max_neighbors,
-        cell_capacity=study.cell_capacity,
-        min_search_radius=study.safety_radius,
+        solver=study.solver,
+        formation=study.formation,
+        apf=study.apf if study.apf_on else study.apf.replace(placement=None),
+        disturbance=study.disturbance,
+        failure=study.failure,
     )
 
 
@@ -176,7 +164,7 @@ def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioPar
     disturbed = point.seed is not None
     w_bar = np.asarray(study.w_bar, dtype=np.float64) * _value(point, "w_scale", 1.0)
     if disturbed:
-        w = constant_draw(study.disturbance_kind, point.seed, n, w_bar)
+        w = constant_draw(study.disturbance.kind, point.seed, n, w_bar)
     else:
         w, w_bar = np.zeros((n, model.nw)), np.zeros(model.nw)
     w_bound = np.full(model.nw, np.inf) if study.w_bound is None else np.asarray(study.w_bound)

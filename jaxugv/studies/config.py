@@ -28,8 +28,7 @@ import numpy as np
 
 from jaxugv.analysis.worstcase import DAMAGES, Attack
 from jaxugv.formation.apf import PLACEMENTS
-from jaxugv.formation.shapes import SHAPES
-from jaxugv.formation.topology import TOPOLOGIES
+from jaxugv.formation.options import ApfOptions, FormationOptions
 from jaxugv.models.model import (
     PLUGIN_GROUP,
     Model,
@@ -38,13 +37,14 @@ from jaxugv.models.model import (
     model_names,
     plugin_names,
 )
+from jaxugv.ocp.options import SolverOptions
 from jaxugv.ocp.pmp import reachable_tolerance
+from jaxugv.options import ConfigError, boolean, choice, integer, lookup, number
+from jaxugv.options import fail as fail
 from jaxugv.results import axes as ax
-from jaxugv.results.axes import MAX_SEED, SCENARIOS, ConfigError
-from jaxugv.sim.disturbance import KINDS as DISTURBANCE_KINDS
-from jaxugv.sim.problem import WARM_STARTS, Problem
+from jaxugv.results.axes import MAX_SEED, SCENARIOS
+from jaxugv.sim.options import DisturbanceOptions, FailureOptions
 
-METHODS = ("broyden", "newton")
 log = logging.getLogger(__name__)
 __all__ = [
     "ConfigError", "MAX_SEED", "SCENARIOS", "Study", "validate",
@@ -69,7 +69,9 @@ register_model_configs()  # every entry point imports this module before hydra c
 
 @dataclass(frozen=True)
 class Study:
-    """A validated study: the values of every axis, and the settings shared by every point."""
+    """A validated study: the values of every axis, the settings shared by every point and
+    the options objects of the :class:`jaxugv.Problem` it runs (:func:`jaxugv.studies.build.
+    make_problem`)."""
 
     model: str
     axes: dict[str, tuple]  # every registered axis (jaxugv.results.axes.AXES): its values
@@ -78,29 +80,16 @@ class Study:
     master_ref: tuple[float, ...]
     t_stop: float
     Ts: float
-    horizon_steps: int
     w_bar: tuple[float, ...]
     w_bound: tuple[float, ...] | None
     Q: tuple[float, ...]
     R: tuple[float, ...]
     P: tuple[float, ...]
-    apf_placement: str
-    topology: str
-    safety_radius: float
-    method: str
-    max_iter: int
-    tol: float
-    rtol: float = Problem._field_defaults["rtol"]  # solver.rtol
-    warm_start: str = "quadratic"
-    line_search: int = 0
-    formation_shape: str = "polygon"
-    disturbance_kind: str = "constant"
-    disturbance_shared: bool = True
-    segments: int = 1
-    continuation: int | None = None
-    max_neighbors: int | None = None  # topology_max_neighbors (None: all pairs)
-    cell_capacity: int = Problem._field_defaults["cell_capacity"]  # topology_cell_capacity
-    lanes_last: bool = Problem._field_defaults["lanes_last"]  # solver.lanes_last
+    solver: SolverOptions = SolverOptions()
+    formation: FormationOptions = FormationOptions()
+    apf: ApfOptions = ApfOptions(placement="prediction")  # placement: where the APF enters when on
+    disturbance: DisturbanceOptions = DisturbanceOptions()
+    failure: FailureOptions = FailureOptions()
 
     def values(self, key: str) -> tuple:
         """The values of axis ``key``."""
@@ -124,8 +113,8 @@ class Study:
     def settings(self) -> dict[str, Any]:
         """The study-level settings the axes' applicability depends on."""
         return {
-            "disturbance.kind": self.disturbance_kind,
-            "topology": self.topology,
+            "disturbance.kind": self.disturbance.kind,
+            "topology": self.apf.topology,
             "n_agents": self.n_agents,
         }
 
@@ -149,27 +138,13 @@ class Study:
 
 
 # ------------------------------------------------------------------ the shared checks
-# Every study module checks its keys with these, so that a message always reads
-# ``config key '<key>' = <value>: <why>``. ``fail``, ``number`` and ``integer`` are defined with
-# the axes (jaxugv.results.axes), which parse their values with them.
-fail = ax.fail
-number = ax.number
-integer = ax.integer
+# Every study module checks its keys with these (and those of jaxugv.options: fail, number,
+# integer, choice), so that a message always reads ``config key '<key>' = <value>: <why>``.
 
 
 def flag(cfg: dict, key: str, default: bool, name: str | None = None) -> bool:
     """``cfg[key]`` (``default`` when absent), a bool; ``name``: the key the message names."""
-    value = cfg.get(key, default)
-    if not isinstance(value, bool):
-        fail(name or key, value, "must be true or false")
-    return value
-
-
-def choice(key: str, value, allowed) -> str:
-    """``value`` if it is one of ``allowed``."""
-    if value not in allowed:
-        fail(key, value, f"expected one of {', '.join(map(str, allowed))}")
-    return value
+    return boolean(name or key, cfg.get(key, default))
 
 
 def vector(key: str, value, length: int, **checks) -> tuple[float, ...]:
@@ -214,26 +189,19 @@ def segments_of(horizon_steps: int, value, key: str = "solver.segments") -> int:
     return segments
 
 
-def _lookup(cfg: dict, key: str, default=None):
-    """``cfg`` at the dotted ``key`` (``apf.radius``: ``cfg["apf"]["radius"]``), or ``default``."""
-    value = cfg
-    for part in key.split("."):
-        value = value.get(part) if isinstance(value, dict) else None
-    return default if value is None else value
-
-
 def one_value(cfg: dict, keys, why: str) -> None:
     """Refuse a list (a swept axis) at any of the dotted ``keys``; ``why`` says what sets them
     instead."""
     for key in keys:
-        value = _lookup(cfg, key)
+        value = lookup(cfg, key)
         if isinstance(value, list | tuple):
             fail(key, value, why)
 
 
 def fixed_value(cfg: dict, key: str, want, why: str, default=None) -> None:
     """Refuse any value but ``want`` at the dotted ``key`` (absent: ``default``)."""
-    value = _lookup(cfg, key, default)
+    value = lookup(cfg, key)
+    value = default if value is None else value
     if value != want:
         fail(key, value, why)
 
@@ -284,45 +252,6 @@ def _timing(cfg: dict) -> dict:
     return dict(Ts=Ts, t_stop=t_stop)
 
 
-def _disturbance(cfg: dict) -> dict:
-    """``disturbance.kind`` (one a config can give) and ``disturbance.shared``."""
-    disturbance = cfg.get("disturbance") or {}
-    kind = choice("disturbance.kind", disturbance.get("kind", "constant"), DISTURBANCE_KINDS)
-    if kind == "sequence":
-        fail("disturbance.kind", kind, "a sequence is an array given in Python (see README)")
-    shared = flag(disturbance, "shared", True, "disturbance.shared")
-    return dict(disturbance_kind=kind, disturbance_shared=shared)
-
-
-def _shooting(cfg: dict, model: Model, name: str) -> dict:
-    """How a sample's problem is shot: ``horizon_steps``, ``solver.segments`` (dividing them),
-    ``solver.continuation``, ``solver.lanes_last`` (declared by the model)."""
-    solver = cfg.get("solver") or {}
-    horizon_steps = integer("horizon_steps", cfg.get("horizon_steps"), minimum=1)
-    segments = segments_of(horizon_steps, solver.get("segments", 1))
-    continuation = solver.get("continuation")
-    if continuation is not None:
-        continuation = integer("solver.continuation", continuation, minimum=1)
-    default = Problem._field_defaults["lanes_last"]
-    lanes_last = flag(solver, "lanes_last", default, "solver.lanes_last")
-    if lanes_last and not model.lanes_last:
-        fail("solver.lanes_last", lanes_last, f"model {name!r} does not declare lanes_last")
-    return dict(
-        horizon_steps=horizon_steps,
-        segments=segments,
-        continuation=continuation,
-        lanes_last=lanes_last,
-    )
-
-
-def _max_neighbors(cfg: dict) -> dict:
-    """``topology_max_neighbors``: ``null`` (all pairs) or an integer >= 1."""
-    value = cfg.get("topology_max_neighbors")
-    if value is not None:
-        value = integer("topology_max_neighbors", value, minimum=1)
-    return dict(max_neighbors=value)
-
-
 def _weights(cfg: dict, model: Model, name: str) -> dict:
     """The vectors whose lengths the model fixes: ``master_ref``, ``w_bar``, ``w_bound``,
     ``Q``, ``R``, ``P`` (``null``: the model's default, where it has one)."""
@@ -337,40 +266,26 @@ def _weights(cfg: dict, model: Model, name: str) -> dict:
     )
 
 
-def _formation(cfg: dict) -> dict:
-    """How the agents are arranged, linked and kept apart: APF placement, topology, safety
-    radius, formation shape, the neighbour search's cell capacity."""
-    apf = cfg.get("apf") or {}
-    formation = cfg.get("formation") or {}
-    capacity = cfg.get("topology_cell_capacity", Problem._field_defaults["cell_capacity"])
+def _options(cfg: dict, model: Model, name: str) -> dict:
+    """The options objects, each read from its keys (:meth:`jaxugv.options.Options.
+    from_config`), and what only a config can get wrong: an ``apf.placement`` of null (the APF
+    of a point with an intensity must enter somewhere), a ``sequence`` disturbance (an array,
+    given in Python), ``solver.lanes_last`` for a model that does not declare it."""
+    apf = ApfOptions.from_config(cfg)
+    choice("apf.placement", apf.placement, PLACEMENTS)
+    disturbance = DisturbanceOptions.from_config(cfg)
+    if disturbance.kind == "sequence":
+        fail("disturbance.kind", "sequence", "a sequence is an array given in Python (see README)")
+    solver = SolverOptions.from_config(cfg)
+    if solver.lanes_last and not model.lanes_last:
+        fail("solver.lanes_last", True, f"model {name!r} does not declare lanes_last")
     return dict(
-        apf_placement=choice("apf.placement", apf.get("placement"), PLACEMENTS),
-        topology=choice("topology", cfg.get("topology"), TOPOLOGIES),
-        safety_radius=number("safety_radius", cfg.get("safety_radius"), positive=True),
-        formation_shape=choice("formation.shape", formation.get("shape", "polygon"), SHAPES),
-        cell_capacity=integer("topology_cell_capacity", capacity, minimum=1),
+        solver=solver,
+        formation=FormationOptions.from_config(cfg),
+        apf=apf,
+        disturbance=disturbance,
+        failure=FailureOptions.from_config(cfg),
     )
-
-
-def _solver(cfg: dict) -> dict:
-    """The per-sample solve: method, iterations, tolerances, warm start, line search."""
-    solver = cfg.get("solver") or {}
-    return dict(
-        method=choice("solver.method", solver.get("method"), METHODS),
-        max_iter=integer("solver.max_iter", solver.get("max_iter"), minimum=1),
-        tol=number("solver.tol", solver.get("tol"), positive=True),
-        rtol=_rtol(solver.get("rtol", Problem._field_defaults["rtol"])),
-        warm_start=choice("solver.warm_start", solver.get("warm_start", "quadratic"), WARM_STARTS),
-        line_search=integer("solver.line_search", solver.get("line_search", 0), minimum=0),
-    )
-
-
-def _rtol(value) -> float:
-    """``solver.rtol``: the relative part of the stopping threshold, in ``[0, 1)``."""
-    value = number("solver.rtol", value, nonneg=True)
-    if value >= 1:
-        fail("solver.rtol", value, "must be < 1 (a relative tolerance, e.g. 1e-12)")
-    return value
 
 
 def validate(cfg: dict) -> Study:
@@ -378,10 +293,8 @@ def validate(cfg: dict) -> Study:
     model, name = _model(cfg), cfg.get("model", "thesis")
     axes, swept = ax.parse_axes(cfg)
     _apf_radius_given(cfg, axes)
-    settings = {**_timing(cfg), **_disturbance(cfg), **_shooting(cfg, model, name)}
-    settings.update(_max_neighbors(cfg))
     n_agents = integer("n_agents", cfg.get("n_agents"), minimum=1)
-    settings.update(_weights(cfg, model, name), **_formation(cfg), **_solver(cfg))
+    settings = {**_timing(cfg), **_weights(cfg, model, name), **_options(cfg, model, name)}
     study = Study(model=name, axes=axes, swept=swept, n_agents=n_agents, **settings)
     _check_solvable(study, model)
     return study
@@ -405,15 +318,15 @@ def _check_solvable(study: Study, model: Model) -> None:
     error = np.asarray(study.master_ref) - np.asarray(model.initial_states(study.n_agents))[0]
     floor = reachable_tolerance(study.P, error)
     scale = floor / np.finfo(np.float64).eps
-    if study.tol + study.rtol * scale < floor:
+    if study.solver.tol + study.solver.rtol * scale < floor:
         fail(
             "solver.tol",
-            study.tol,
+            study.solver.tol,
             f"float64 cannot meet it: the start's terminal costate (~{scale:.3g}) resolves to "
             f"{floor:.2g}; use solver.tol >= {floor:.2g} or solver.rtol",
         )
     long = [tp for tp in study.axes["Tp"] if tp >= SINGLE_SHOOTING_MAX_TP]
-    if long and study.segments == 1:
+    if long and study.solver.segments == 1:
         segments = math.ceil(max(long) / SEGMENT_MAX)
         log.warning(
             "Tp = %s with single shooting (solver.segments=1): it diverges from Tp = %g s with "
@@ -537,10 +450,10 @@ def _damage(wc: dict, study: Study) -> str:
     damage = choice("worstcase.damage", wc.get("damage", Attack().damage), DAMAGES)
     if damage == "min_distance" and study.n_agents < 2:
         fail("worstcase.damage", damage, f"needs n_agents >= 2 (n_agents = {study.n_agents})")
-    if study.disturbance_kind not in ("constant", "per_agent"):
+    if study.disturbance.kind not in ("constant", "per_agent"):
         fail(
             "disturbance.kind",
-            study.disturbance_kind,
+            study.disturbance.kind,
             "the worst-case study scores the seed's constant draw: expected constant or per_agent",
         )
     return damage

@@ -51,10 +51,13 @@ def _diverged_causes(m: dict, diverged: np.ndarray, batch: StudyBatch) -> list[s
     remedy = {
         "costate_escape": lambda lanes: _escape_remedy(lanes, m, batch),
         "not_converged": lambda lanes: (
-            f"{problem.patience} consecutive samples at the Newton cap: raise solver.max_iter "
-            f"(now {problem.max_iter}) or loosen solver.tol (now {problem.tol:g}) / solver.rtol"
+            f"{problem.failure.patience} consecutive samples at the Newton cap: raise "
+            f"solver.max_iter (now {problem.solver.max_iter}) or loosen solver.tol "
+            f"(now {problem.solver.tol:g}) / solver.rtol"
         ),
-        "plant": lambda lanes: f"the plant state became non-finite or passed {problem.state_max:g}",
+        "plant": lambda lanes: (
+            f"the plant state became non-finite or passed {problem.failure.state_max:g}"
+        ),
         "saturated_game": lambda lanes: (
             "the min-max solve failed while the control sat at its bound: an unbounded "
             "disturbance player has no saddle point there (SPEC §11): bound it with "
@@ -87,7 +90,7 @@ def _escape_remedy(lanes: np.ndarray, m: dict, batch: StudyBatch) -> str:
     long = lanes & (tp >= SINGLE_SHOOTING_MAX_TP)
     hints = []
     if long.any():
-        segments = batch.problem.segments
+        segments = batch.problem.solver.segments
         hints.append(
             f"{long.sum()} with Tp >= {SINGLE_SHOOTING_MAX_TP:g} (Tp {_values(tp, long)}): "
             f"multiple shooting, solver.segments (now {segments}; Tp / segments <= "
@@ -158,18 +161,18 @@ def _health_causes(m: dict, diverged: np.ndarray, batch: StudyBatch) -> list[str
         lines.append(
             f"neighbour overflow: {truncated.sum()} lanes ({int(np.sum(overflow > 0))} rows, up "
             f"to {int(overflow.max())} of {batch.study.n_steps + 1} samples an agent): a cell held "
-            f"more than topology_cell_capacity = {problem.cell_capacity} agents, so APF forces "
+            f"more than topology_cell_capacity = {problem.apf.cell_capacity} agents, so APF forces "
             "and min_distance missed agents (status at least not_converged): raise "
             "topology_cell_capacity"
         )
     status = np.asarray(m["status"])
     unconverged = ~diverged[:, None] & (status == jaxugv.NOT_CONVERGED)
-    capped = np.any(unconverged & (np.asarray(m["newton_iters_max"]) >= problem.max_iter), 1)
+    capped = np.any(unconverged & (np.asarray(m["newton_iters_max"]) >= problem.solver.max_iter), 1)
     if capped.any():
         lines.append(
             f"Newton cap: {capped.sum()} lanes had samples stop at solver.max_iter = "
-            f"{problem.max_iter} above solver.tol = {problem.tol:g} and recover: raise "
-            "solver.max_iter or loosen solver.tol / solver.rtol"
+            f"{problem.solver.max_iter} above solver.tol = {problem.solver.tol:g} and recover: "
+            "raise solver.max_iter or loosen solver.tol / solver.rtol"
         )
     other = np.any(unconverged, axis=1) & ~capped & ~truncated
     if other.any():
@@ -180,7 +183,7 @@ def _health_causes(m: dict, diverged: np.ndarray, batch: StudyBatch) -> list[str
 def _near_collisions(m: dict, status: np.ndarray, batch: StudyBatch) -> list[tuple[int, str]]:
     """Lanes whose agents came closer than ``safety_radius`` and than they started (warned,
     converged or not); an info line for lanes that only start that close."""
-    safety = batch.study.safety_radius
+    safety = batch.study.apf.min_search_radius
     closest = np.asarray(m["min_distance"])
     start = _start_separation(batch)
     close = (closest < safety) & (closest < start * (1.0 - 1e-9))
@@ -189,7 +192,7 @@ def _near_collisions(m: dict, status: np.ndarray, batch: StudyBatch) -> list[tup
     if lanes.any():
         converged = np.all(status[lanes] == jaxugv.CONVERGED, axis=1).sum()
         params = batch.params
-        if batch.problem.apf_placement is None or not np.any(np.asarray(params.apf_intensity)):
+        if batch.problem.apf.placement is None or not np.any(np.asarray(params.apf_intensity)):
             hint = "switch the APF on: apf.intensity, apf.radius"
         else:
             hint = (

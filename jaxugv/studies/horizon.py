@@ -192,9 +192,9 @@ class Call:
 
 def run_call(name, part, study, grid, points, params, out_dir: Path, opts) -> Call:
     """Run ``points`` (their ``params``) as one compiled call through ``studies/name``."""
-    study = dataclasses.replace(
-        study, horizon_steps=grid.horizon_steps, segments=grid.segments
-    ).with_axis("Tp", grid.tps[:1])  # the points carry their own Tp
+    solver = study.solver.replace(horizon_steps=grid.horizon_steps, segments=grid.segments)
+    study = dataclasses.replace(study, solver=solver).with_axis("Tp", grid.tps[:1])
+    # the points carry their own Tp
     problem = make_problem(study)
     lanes = np.arange(len(points))
     batch = StudyBatch(study, problem, points, lanes, lanes, stack_params(params), COLUMNS)
@@ -663,8 +663,8 @@ def write_report(path: Path, res: dict) -> None:
         u_max=study.u_max,
         Ts=study.Ts,
         seed=study.seed[0],
-        method=study.method,
-        tol=f"{study.tol:g}",
+        method=study.solver.method,
+        tol=f"{study.solver.tol:g}",
         rk4_step_ms=f"{hz['rk4_step'] * 1e3:g}",
         segment_max=f"{hz['segment_max']:g}",
         grids=", ".join(

@@ -6,7 +6,7 @@ key given twice (``gamma=5 gamma=12``: the last wins), a removal (``~gamma``: th
 fallback replaces the config's default), a key of the shared config that this entry point never
 reads (``worstcase.*`` for ``run.py``, ``seed`` for ``montecarlo.py``), and two keys of which
 one overrides the other (``seeds`` with ``seed_list``). :func:`check` refuses each with a
-:class:`~jaxugv.results.axes.ConfigError` naming the key, before the config is validated or anything
+:class:`~jaxugv.options.ConfigError` naming the key, before the config is validated or anything
 is compiled. Hydra's own keys (``hydra.*``, ``hydra/...``) are hydra's business.
 
 An entry point declares what it does not read as :class:`Keys` (``unread``: a key or a whole
@@ -19,7 +19,7 @@ import difflib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from jaxugv.results.axes import ConfigError
+from jaxugv.options import ConfigError
 
 #: The ``worstcase`` section of the shared config, which only the worst-case entry points read.
 WORSTCASE_UNREAD = {"worstcase": "the worst-case search is experiments/worstcase.py"}

@@ -135,13 +135,13 @@ def _setup_values(study, w42) -> dict:
         P=study.P,
         Tp=study.Tp,
         Ts=study.Ts,
-        horizon_steps=study.horizon_steps,
+        horizon_steps=study.solver.horizon_steps,
         u_max=study.u_max,
         seed=study.seed[0],
         w1=f"{w42[0]:.15f}",
         w2=f"{w42[1]:.15f}",
-        method=study.method,
-        tol=f"{study.tol:g}",
+        method=study.solver.method,
+        tol=f"{study.solver.tol:g}",
         t_stop=f"{study.t_stop:g}",
     )
 

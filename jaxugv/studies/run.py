@@ -53,10 +53,8 @@ def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
             "study": dataclasses.asdict(study),
             "chunk_size": chunk,
             "metrics": options._asdict(),
-            "problem": {  # the static structure (a hand-built one, as the thesis job's, too)
-                k: (v.name if isinstance(v, jaxugv.Model) else v)
-                for k, v in batch.problem._asdict().items()
-            },
+            # the static structure (a hand-built one, as the thesis job's, too)
+            "problem": batch.problem.as_dict(),
             "params": params_digest(batch.params),  # hand-built batches (thesis) differ here
             "jaxugv": jaxugv.__version__,
         },
@@ -151,7 +149,7 @@ def run_study(
 
     Returns ``(results [points], trajectory [lanes] or None, the store, wall seconds)``."""
     study = batch.study
-    options = MetricOptions(safety_radius=study.safety_radius)
+    options = MetricOptions(safety_radius=study.apf.min_search_radius)
     planned, n_devices, chunk = _plan_chunks(batch, opts, metrics_only=metrics_only)
     run_store = store.RunStore(
         out_dir,

@@ -199,7 +199,7 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     timings = {}
-    six = make_problem(base)._replace(apf_placement=base.apf_placement)  # the APF grid's
+    six = make_problem(base).replace(apf=base.apf)  # the APF grid's
     run = lambda *args: run_batch(*args, out_dir, opts)
     call_1 = "call 1: formation, robust, APF, critical scan"
     main = _timed(timings, call_1, run, "main", six, base, *formation_points(base, th))

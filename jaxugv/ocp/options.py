@@ -1,0 +1,70 @@
+"""The options of the per-sample TPBVP solve (config group ``solver``; SPEC §2, §11)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from jaxugv.options import Options, fail, option
+
+METHODS = ("broyden", "newton")  # single shooting's root finder
+WARM_STARTS = ("previous", "linear", "quadratic")  # the costate guess, by extrapolation order
+
+
+@dataclass(frozen=True)
+class SolverOptions(Options):
+    """How each sample's two-point boundary value problem is discretised and solved.
+
+    Single shooting (``segments = 1``, the thesis) by :func:`jaxugv.ocp.pmp.solve_shooting`,
+    multiple shooting over ``segments`` equal pieces by
+    :func:`jaxugv.ocp.multishoot.solve_multiple_shooting`. A solve stops when
+    ``max |F| <= tol + rtol max |lam|`` (:func:`jaxugv.ocp.pmp.tolerance`)."""
+
+    GROUP = "solver"
+    horizon_steps: int = option(20, key="horizon_steps")  # RK4 steps over Tp in the prediction
+    method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
+    max_iter: int = 20  # Newton iteration cap per sample
+    tol: float = 1e-10  # absolute tolerance on max |F|
+    rtol: float = 0.0  # plus rtol max |lam|; 0: absolute, the reference
+    warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
+    line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
+    segments: int = 1  # multiple shooting: M segments dividing horizon_steps; 1 = single
+    continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
+    # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes; the model must
+    # declare lanes_last): faster on the CPU; rounds apart from the default (~1e-13), which
+    # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
+    lanes_last: bool = False
+
+    def __post_init__(self):
+        self._integer("horizon_steps", minimum=1)
+        self._choice("method", METHODS)
+        self._integer("max_iter", minimum=1)
+        self._number("tol", positive=True)
+        self._number("rtol", nonneg=True)
+        if self.rtol >= 1:
+            fail(self.key("rtol"), self.rtol, "must be < 1 (a relative tolerance, e.g. 1e-12)")
+        self._choice("warm_start", WARM_STARTS)
+        self._integer("line_search", minimum=0)
+        self._integer("segments", minimum=1)
+        if self.horizon_steps % self.segments:
+            why = f"must divide horizon_steps = {self.horizon_steps}"
+            fail(self.key("segments"), self.segments, why)
+        self._integer("continuation", minimum=1, optional=True)
+        self._boolean("lanes_last")
+
+    @property
+    def continuation_stages(self) -> int:
+        """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.ocp.multishoot.
+        continuation_solve`): ``continuation``, or by default 1 (none: the thesis' cold start)
+        for single shooting and 10 for multiple shooting (SPEC §11: from zero costates Newton
+        stalls at Tp = 1; 10 stages solve Tp/10, 2Tp/10, ... each from the last)."""
+        if self.continuation is not None:
+            return self.continuation
+        return 1 if self.segments == 1 else 10
+
+    @property
+    def shooting_kwargs(self) -> dict:
+        """The keyword arguments :func:`jaxugv.ocp.pmp.solve_shooting` and
+        :func:`jaxugv.ocp.multishoot.solve_multiple_shooting` share."""
+        return dict(
+            horizon_steps=self.horizon_steps, max_iter=self.max_iter, tol=self.tol, rtol=self.rtol
+        )
