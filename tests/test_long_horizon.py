@@ -157,7 +157,11 @@ def test_gradient_through_multiple_shooting_matches_central_differences():
 
 @pytest.mark.parametrize(
     ("segments", "message"),
-    [(3, "= 3: must divide horizon_steps = 20"), (0, "= 0: must be >= 1"), (2.5, "= 2.5: must be an integer")],
+    [
+        (3, "= 3: must divide horizon_steps = 20"),
+        (0, "= 0: must be >= 1"),
+        (2.5, "= 2.5: must be an integer"),
+    ],
 )
 def test_bad_segments_are_rejected_before_compiling(segments, message, request):
     jax.clear_caches()  # no executable cached by an earlier test: every compile is seen

@@ -41,7 +41,8 @@ for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
 # one lane of 7 agents (odd: padded to 8) split over the 2 devices, APF on the radius graph
 seven = stack([scenario(7, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF)._replace(
     apf_radius=2.0, apf_intensity=10.0)])
-problem = jaxugv.Problem(n_agents=7, n_steps=40, apf={{"placement": "prediction", "topology": "radius"}})
+apf = {{"placement": "prediction", "topology": "radius"}}
+problem = jaxugv.Problem(n_agents=7, n_steps=40, apf=apf)
 for name, shards in [("whole", 1), ("split", 2)]:
     m, traj = run_chunked(problem.replace(agent_shards=shards), seven, metrics_only=False)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}
