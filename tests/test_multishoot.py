@@ -250,7 +250,7 @@ def test_long_horizon_root_matches_direct_method():
 # ------------------------------------------------------------------ 6. validation
 def test_segments_must_divide_horizon():
     cp = thesis_controller()
-    with pytest.raises(ValueError, match=r"horizon_steps = 20 .* segments = 3"):
+    with pytest.raises(ValueError, match=r"'solver.segments' = 3: must divide horizon_steps = 20"):
         ms.solve_multiple_shooting(
             S_FIRST, R_REF, ZERO3, ZERO3, cp, segments=3, horizon_steps=20, model=THESIS
         )

@@ -49,6 +49,7 @@ from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import linalg
 from jaxugv.ocp.costs import terminal_cost
+from jaxugv.ocp.options import segments_of
 from jaxugv.ocp.pmp import (
     ControllerParams,
     augmented_field,
@@ -73,11 +74,7 @@ class MultipleShootingSolution(NamedTuple):
 
 
 def _segment_steps(horizon_steps: int, segments: int) -> int:
-    if segments < 1 or horizon_steps % segments != 0:
-        raise ValueError(
-            f"horizon_steps = {horizon_steps} is not a multiple of segments = {segments}"
-        )
-    return horizon_steps // segments
+    return horizon_steps // segments_of(horizon_steps, segments)
 
 
 def segment_flows(

@@ -4,10 +4,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from jaxugv.options import Options, fail, option
+from jaxugv.options import Options, fail, integer, option
 
 METHODS = ("broyden", "newton")  # single shooting's root finder
 WARM_STARTS = ("previous", "linear", "quadratic")  # the costate guess, by extrapolation order
+
+
+def segments_of(horizon_steps: int, value, key: str = "solver.segments") -> int:
+    """The multiple-shooting segments ``value`` of a horizon of ``horizon_steps`` RK4 steps: an
+    integer >= 1 that divides them (every segment the same number of steps); the one check."""
+    segments = integer(key, value, minimum=1)
+    if horizon_steps % segments:
+        fail(key, segments, f"must divide horizon_steps = {horizon_steps}")
+    return segments
 
 
 @dataclass(frozen=True)
@@ -44,10 +53,7 @@ class SolverOptions(Options):
             fail(self.key("rtol"), self.rtol, "must be < 1 (a relative tolerance, e.g. 1e-12)")
         self._choice("warm_start", WARM_STARTS)
         self._integer("line_search", minimum=0)
-        self._integer("segments", minimum=1)
-        if self.horizon_steps % self.segments:
-            why = f"must divide horizon_steps = {self.horizon_steps}"
-            fail(self.key("segments"), self.segments, why)
+        self._set("segments", segments_of(self.horizon_steps, self.segments, self.key("segments")))
         self._integer("continuation", minimum=1, optional=True)
         self._boolean("lanes_last")
 

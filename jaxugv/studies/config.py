@@ -37,7 +37,7 @@ from jaxugv.models.model import (
     model_names,
     plugin_names,
 )
-from jaxugv.ocp.options import SolverOptions
+from jaxugv.ocp.options import SolverOptions, segments_of
 from jaxugv.ocp.pmp import reachable_tolerance
 from jaxugv.options import ConfigError, boolean, choice, integer, lookup, number
 from jaxugv.options import fail as fail
@@ -178,15 +178,6 @@ def multiple_of(key: str, value: float, step: float, step_key: str) -> int:
     if round(steps) < 1 or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         fail(key, value, f"must be a multiple of {step_key} = {step}")
     return round(steps)
-
-
-def segments_of(horizon_steps: int, value, key: str = "solver.segments") -> int:
-    """The multiple-shooting segments ``value`` of a horizon of ``horizon_steps`` steps: an
-    integer >= 1 that divides them (every segment the same number of steps)."""
-    segments = integer(key, value, minimum=1)
-    if horizon_steps % segments:
-        fail(key, segments, f"must divide horizon_steps = {horizon_steps}")
-    return segments
 
 
 def one_value(cfg: dict, keys, why: str) -> None:
