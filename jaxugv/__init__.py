@@ -14,7 +14,10 @@ The curated API (everything else lives in the subpackages, one idea each: ``mode
 
 - a study from config keys: :func:`scenario`, :func:`simulate`, :func:`run_study`,
   :func:`config`, :func:`load` (:mod:`jaxugv.api`);
-- the building blocks: :class:`Problem`, :class:`ScenarioParams`, :class:`Trajectory`,
+- the building blocks: :class:`Problem` and its options objects (:class:`SolverOptions`,
+  :class:`FormationOptions`, :class:`ApfOptions`, :class:`DisturbanceOptions`,
+  :class:`FailureOptions`; a bad value raises :class:`ConfigError`), :class:`ScenarioParams`,
+  :class:`Trajectory`,
   :func:`simulate_batch`, :func:`simulate_metrics`, :func:`run_chunked`, :func:`solve_shooting`,
   :class:`ControllerParams`, :func:`summarise`, :class:`MetricOptions`;
 - vehicles: :class:`Model`, :func:`register`, :func:`get_model`, ``THESIS``, ``UNICYCLE``,
@@ -35,15 +38,19 @@ jax.config.update("jax_enable_x64", _X64 == "1")
 # ruff: noqa: E402  (x64 is set above, before any module creates an array)
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_NAMES, NOT_CONVERGED, STATUS_NAMES
 from jaxugv.api import config, run_study, scenario, simulate
+from jaxugv.formation.options import ApfOptions, FormationOptions
 from jaxugv.models.dynamics import THESIS, rk4_step, ugv
 from jaxugv.models.model import Model, get_model, register
 from jaxugv.models.unicycle import UNICYCLE
+from jaxugv.ocp.options import SolverOptions
 from jaxugv.ocp.pmp import ControllerParams, ShootingSolution, solve_shooting
+from jaxugv.options import ConfigError
 from jaxugv.results.store import StudyResults, load
 from jaxugv.runtime.chunks import run_chunked
 from jaxugv.sim.disturbance import thesis_disturbance
 from jaxugv.sim.metrics import MetricOptions, summarise
 from jaxugv.sim.online import simulate_metrics
+from jaxugv.sim.options import DisturbanceOptions, FailureOptions
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory
 from jaxugv.sim.rollout import simulate_batch
 
@@ -53,6 +60,8 @@ __all__ = [
     "THESIS", "UNICYCLE", "Model", "get_model", "register", "rk4_step", "ugv",
     "ControllerParams", "ShootingSolution", "solve_shooting",
     "Problem", "ScenarioParams", "Trajectory", "simulate_batch", "simulate_metrics",
+    "SolverOptions", "FormationOptions", "ApfOptions", "DisturbanceOptions", "FailureOptions",
+    "ConfigError",
     "run_chunked", "MetricOptions", "summarise", "thesis_disturbance",
 ]  # fmt: skip
 
