@@ -46,10 +46,11 @@ A diverged JAX row is reported, not compared.
 Cost split (on by default; --no-split skips it, --split-only runs only it): one Newton step of
 ``jaxugv.ocp.multishoot.solve_multiple_shooting`` at Tp = 1, M = each of --split-segments (default
 10: 57 unknowns; 20: 117), at the thesis first sample (the iterate of a 10-stage continuation
-solve), in its pieces: the Jacobian (``segment_flows``: the vmapped jacfwd over segments, plus
-the dense assembly and the residual), the linear solve of ``[A | -G, e_lam]`` (1 + nx right-hand
-sides, as the solver does) by ``jnp.linalg.solve`` (LAPACK) and by ``jaxugv.ocp.linalg.eliminate``
-(pure XLA), and one line-search trial (``_full_residual``: a plain integration). Each piece is
+solve), in its pieces: the Jacobian (``segment_flows``: the vmapped jacfwd over segments, the
+residual and the terminal row), the linear solve by the backward Riccati sweep the solver uses
+(``_riccati_sweep``) and, as the baseline it replaced, the dense assembly of ``dG/dX`` solved for
+``[-G, e_lam]`` by ``jnp.linalg.solve`` (LAPACK), and one line-search trial (``_full_residual``:
+a plain integration). Each piece is
 compiled alone, vmapped over B lanes, repeated K times inside one ``lax.fori_loop`` (each
 repetition depends on the last, so nothing is hoisted) and timed best of --repeats; us per call
 of the B lanes and the share of a step (Jacobian + solve + one trial) are printed.
@@ -71,7 +72,6 @@ import numpy as np
 
 import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
 from jaxugv.models.dynamics import THESIS
-from jaxugv.ocp import linalg
 from jaxugv.ocp import multishoot as ms
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -285,58 +285,74 @@ def cost_split(segments, batch_sizes, repeats):
         f"residual {float(sol.residual):.1e}):"
     )
 
-    def jacobian(X):
+    def flows(X):  # what both solves start from: segment Jacobians, residual, terminal row
         Z0 = ms._unpack(X, s0, segments)
         Z_end, Jac = ms.segment_flows(Z0, r, d, cp, **kw)
-        A = ms._jacobian(Z_end, Jac, r, cp)
-        G = ms._residual(Z0, Z_end, r, cp)
+        C = jax.jacfwd(ms._terminal)(Z_end[-1], r, cp)
+        return Jac, ms._residual(Z0, Z_end, r, cp), C
+
+    def dense(Jac, G, C):  # the baseline: dG/dX assembled densely, [A | -G, e_lam] solved
+        A = _dense_jacobian(Jac, C)
         rhs = jnp.concatenate([-G[:, None], jnp.eye(n, nx, -n + nx)], 1)
-        return A, rhs
+        return jnp.linalg.solve(A, rhs)
 
     trial = partial(
         ms._full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw
     )  # one line-search trial
-    A1, rhs1 = jax.jit(jacobian)(X)
-    x_lapack = jnp.linalg.solve(A1, rhs1)
-    err = float(jnp.abs(x_lapack - linalg.eliminate(A1, rhs1)).max() / jnp.abs(x_lapack).max())
+    Jac1, G1, C1 = jax.jit(flows)(X)
+    x_dense = dense(Jac1, G1, C1)[:, 0]
+    x_sweep = ms._riccati_sweep(Jac1, G1, C1)[0]
+    err = float(jnp.abs(x_dense - x_sweep).max() / jnp.abs(x_dense).max())
+    cond = float(jnp.linalg.cond(_dense_jacobian(Jac1, C1)))
     rows = []
     for b in batch_sizes:
         Xb = jnp.broadcast_to(X, (b, n))
-        Ab, rb = jnp.broadcast_to(A1, (b, n, n)), jnp.broadcast_to(rhs1, (b, *rhs1.shape))
+        args = tuple(jnp.broadcast_to(a, (b, *a.shape)) for a in (Jac1, G1, C1))
         t = {}
-        t["jacobian (jacfwd + assembly)"] = _time_piece(jax.vmap(jacobian), (Xb,), repeats)
-        t["solve: jnp.linalg.solve (LAPACK)"] = _time_piece(
-            jax.vmap(jnp.linalg.solve), (Ab, rb), repeats
-        )
-        t["solve: linalg.eliminate (XLA)"] = _time_piece(
-            jax.vmap(linalg.eliminate), (Ab, rb), repeats
+        t["jacobian (segment_flows)"] = _time_piece(jax.vmap(flows), (Xb,), repeats)
+        t["solve: dense LAPACK (before)"] = _time_piece(jax.vmap(dense), args, repeats)
+        t["solve: Riccati sweep (jaxugv)"] = _time_piece(
+            jax.vmap(lambda *a: ms._riccati_sweep(*a)[0]), args, repeats
         )
         t["line-search trial (residual)"] = _time_piece(jax.vmap(trial), (Xb,), repeats)
-        jac, lap, xla, tri = (v[0] for v in t.values())
+        jac, den, swp, tri = (v[0] for v in t.values())
         for name, (us, k) in t.items():
             rows.append(dict(B=b, piece=name, us_per_call=us, us_per_lane=us / b, k=k))
-        rows.append(dict(B=b, piece="step (LAPACK)", us_per_call=jac + lap + tri))
-        rows.append(dict(B=b, piece="step (XLA)", us_per_call=jac + xla + tri))
+        rows.append(dict(B=b, piece="step (dense)", us_per_call=jac + den + tri))
+        rows.append(dict(B=b, piece="step (sweep)", us_per_call=jac + swp + tri))
         for row in rows[-6:]:
-            row["share_lapack_step"] = row["us_per_call"] / (jac + lap + tri)
-            row["share_xla_step"] = row["us_per_call"] / (jac + xla + tri)
+            row["share_dense_step"] = row["us_per_call"] / (jac + den + tri)
+            row["share_sweep_step"] = row["us_per_call"] / (jac + swp + tri)
             row["us_per_lane"] = row["us_per_call"] / b
-    print("\n| B | piece | us per call (B lanes) | us per lane | share of LAPACK step "
-          "| share of XLA step |")  # fmt: skip
+    print("\n| B | piece | us per call (B lanes) | us per lane | share of dense step "
+          "| share of sweep step |")  # fmt: skip
     print("|---:|---|---:|---:|---:|---:|")
     for row in rows:
         print(
             f"| {row['B']} | {row['piece']} | {row['us_per_call']:.1f} | "
-            f"{row['us_per_lane']:.2f} | {row['share_lapack_step']:.0%} | "
-            f"{row['share_xla_step']:.0%} |"
+            f"{row['us_per_lane']:.2f} | {row['share_dense_step']:.0%} | "
+            f"{row['share_sweep_step']:.0%} |"
         )
     print(
         f"step = jacobian + solve + one trial (the line search takes >= 1 trial per step); "
-        f"LAPACK vs XLA solutions agree to {err:.1e} (relative to max |x|), cond(A) = "
-        f"{float(jnp.linalg.cond(A1)):.1e}. A block-structured (condensing) solve would "
-        "replace the solve row only: it pays at most that row's share."
+        f"the sweep's step equals the dense one to {err:.1e} (relative to max |dX|), "
+        f"cond(dG/dX) = {cond:.1e}."
     )
     return rows
+
+
+def _dense_jacobian(Jac, C):
+    """``dG/dX`` assembled densely (the solver's layout before the Riccati sweep): identity on
+    ``z_j``, ``-J_j`` on ``z_{j-1}`` (only ``lam0``'s columns of ``z_0``), ``C J_M`` last."""
+    M, n2, _ = Jac.shape
+    nx = n2 // 2
+    m = (M - 1) * n2
+    eye = jnp.eye(M - 1, dtype=Jac.dtype)
+    sub = jnp.einsum("ij,iab->iajb", eye, -Jac[:-1]).reshape(m, m)
+    cont = jnp.concatenate([sub, jnp.zeros((m, n2), Jac.dtype)], 1)
+    cont = cont + jnp.concatenate([jnp.zeros((m, n2), Jac.dtype), jnp.eye(m, dtype=Jac.dtype)], 1)
+    term = jnp.concatenate([jnp.zeros((nx, m), Jac.dtype), C @ Jac[-1]], 1)
+    return jnp.concatenate([cont, term])[:, nx:]
 
 
 def ints(text):

@@ -254,3 +254,49 @@ def test_segments_must_divide_horizon():
         ms.solve_multiple_shooting(
             S_FIRST, R_REF, ZERO3, ZERO3, cp, segments=3, horizon_steps=20, model=THESIS
         )
+
+
+@pytest.mark.parametrize("segments", [1, 4, 20])
+def test_riccati_sweep_is_the_dense_newton_step(segments):
+    """The Newton step of the block sweep equals the dense elimination of ``dG/dX`` (assembled
+    here from the segment Jacobians and solved by numpy's LAPACK) to rounding, at the thesis'
+    first sample, Tp = 1 (u1 saturated: the stiff theta mode), from a guess off the root on
+    the costates and the nodes (every continuity gap nonzero); ``jac_inv`` likewise."""
+    cp = thesis_controller(tp=1.0)
+    kw = dict(horizon_steps=200, model=THESIS)
+    lam = jnp.array([-2.0e3, -300.0, -80.0])
+    nodes = ms.initial_nodes(S_FIRST, lam, R_REF, ZERO3, cp, segments=segments, **kw)
+    X = ms.pack(lam, nodes * (1.0 + 0.01 * jnp.cos(jnp.arange(nodes.size)).reshape(nodes.shape)))
+    dX, jac_inv, G = ms._newton_system(X, S_FIRST, R_REF, ZERO3, cp, segments=segments, kw=kw)
+    Z0 = ms._unpack(X, S_FIRST, segments)
+    Z_end, J = ms.segment_flows(Z0, R_REF, ZERO3, cp, **kw)
+    A = _dense_jacobian(np.asarray(J), np.asarray(jax.jacfwd(ms._terminal)(Z_end[-1], R_REF, cp)))
+    want = np.linalg.solve(A, -np.asarray(G))
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(np.asarray(dX), want, rtol=0, atol=1e-9 * scale)
+    inverse = np.linalg.inv(A)[:3, -3:]  # lam0 rows, terminal columns
+    np.testing.assert_allclose(
+        np.asarray(jac_inv), inverse, rtol=0, atol=1e-9 * np.abs(inverse).max()
+    )
+
+
+def _dense_jacobian(J: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``dG/dX`` of the module docstring, assembled block by block (columns: lam0, z_1..)."""
+    M, n2, _ = J.shape
+    nx = n2 // 2
+    n = nx + (M - 1) * n2
+    A = np.zeros((n, n))
+    col = lambda j: slice(nx + (j - 1) * n2, nx + j * n2)  # z_j, j >= 1
+    for j in range(1, M):  # G_j = z_j - Phi_j(z_{j-1})
+        rows = slice((j - 1) * n2, j * n2)
+        A[rows, col(j)] = np.eye(n2)
+        if j == 1:
+            A[rows, :nx] = -J[0][:, nx:]  # only lam0 of z_0 is unknown
+        else:
+            A[rows, col(j - 1)] = -J[j - 1]
+    CJ = C @ J[-1]  # G_M = C-linearised terminal on Phi_M(z_{M-1})
+    if M == 1:
+        A[-nx:, :nx] = CJ[:, nx:]
+    else:
+        A[-nx:, col(M - 1)] = CJ
+    return A

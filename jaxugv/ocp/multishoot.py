@@ -17,11 +17,10 @@ end points and state-transition Jacobians ``J_j = dPhi_j/dz`` come from one forw
 vmapped over segments (:func:`segment_flows`), so a Newton step costs about one horizon
 integration with its ``2 nx`` tangents, plus one plain integration per trial step. ``dG/dX`` is
 block-bidiagonal (identity on ``z_j``, ``-J_j`` on ``z_{j-1}``, only the ``lam`` columns of the
-first block since ``s0`` is fixed; the terminal row is ``dG_M/dz_M J_M``); it is assembled
-densely and solved by :func:`jaxugv.ocp.linalg.solve` (pivoted elimination in XLA operations: see
-there why not LAPACK): at ``M 2 nx <= ~100`` this is cheaper than anything
-clever. For large ``M`` the alternative is block elimination (condensing: eliminate the nodes
-segment by segment, ``O(M nx^3)``). The short segments are what helps at long horizons: each
+first block since ``s0`` is fixed; the terminal row is ``dG_M/dz_M J_M``); it is never formed:
+a backward Riccati sweep over the segments solves it in ``O(M nx^3)`` with ``nx x nx`` solves
+(:func:`_riccati_sweep`), where a dense elimination costs ``O((M 2 nx)^3)``, LAPACK-free. The
+short segments are what helps at long horizons: each
 ``J_j`` is well conditioned where the single-shooting Jacobian (their product) is not. Measured
 on the thesis first sample at Tp = 1 (200 steps, :func:`continuation_solve`, 10 stages): M = 20
 converges (4 Newton steps per stage), M = 10 stalls from Tp = 0.8 on: with ``u1`` saturated,
@@ -141,18 +140,61 @@ _traced_full_residual = jax.jit(
 )
 
 
-def _jacobian(Z_end: Array, J: Array, r: Array, cp: ControllerParams) -> Array:
-    """Dense ``dG/dX`` from the segment Jacobians (rows as ``G``, columns as ``X``)."""
+def _blocks(J: Array) -> tuple[Array, Array, Array, Array]:
+    """``J [.., 2nx, 2nx] -> (J_ss, J_sl, J_ls, J_ll)``, the state / costate blocks."""
+    nx = J.shape[-1] // 2
+    return J[..., :nx, :nx], J[..., :nx, nx:], J[..., nx:, :nx], J[..., nx:, nx:]
+
+
+def _riccati_sweep(J: Array, G: Array, C: Array) -> tuple[Array, Array]:
+    """The Newton step ``dX = -(dG/dX)^-1 G`` by a backward Riccati sweep over the segments,
+    ``O(M nx^3)`` with ``nx x nx`` solves only (pivoted elimination in XLA operations,
+    :func:`jaxugv.ocp.linalg.eliminate`: no LAPACK call, safe on split programs), and
+    ``jac_inv``, the ``lam0``-rows / terminal-columns block of ``(dG/dX)^-1``.
+
+    The linearised TPBVP is ``dz_j = J_j dz_{j-1} - G_j`` (``dz_0 = (0, dlam0)``) with the
+    terminal row ``C dz_M = -G_M``, ``C = [C_s, I]``. Backward, the costate is an affine
+    feedback of the state at every node, ``dlam_j = K_j ds_j + k_j``: at the end of the last
+    segment ``K = -C_s``, ``k = -G_M``; a node's relation holds at the end of the segment
+    before it as ``(K, k + G_l - K G_s)`` (its continuity gap ``G_j = (G_s, G_l)``), and
+    through segment ``j`` (blocks ``J_ss, J_sl, J_ls, J_ll``)
+
+        A_j = J_ll - K J_sl,   K_{j-1} = A_j^-1 (K J_ss - J_ls),   k_{j-1} = A_j^-1 k.
+
+    Forward, ``dlam0 = k_0`` (``ds_0 = 0``), then ``ds_j = J_ss ds_{j-1} + J_sl dlam_{j-1} - G_s``
+    and ``dlam_j = K_j ds_j + k_j``: the states run through the stable closed-loop map, never
+    the product of the ``J_j`` (the ill-conditioned single-shooting sensitivity). ``jac_inv =
+    A_1^-1 ... A_M^-1``: for ``M = 1``, single shooting's ``(dF/dlam0)^-1``. Equal to the
+    dense elimination of ``dG/dX`` to rounding (``tests/test_multishoot.py``).
+    """
     M, n2, _ = J.shape
     nx = n2 // 2
-    m = (M - 1) * n2
-    eye = jnp.eye(M - 1, dtype=J.dtype)
-    sub = jnp.einsum("ij,iab->iajb", eye, -J[:-1]).reshape(m, m)  # -J_j on z_{j-1}
-    cont = jnp.concatenate([sub, jnp.zeros((m, n2), J.dtype)], 1)
-    cont = cont + jnp.concatenate([jnp.zeros((m, n2), J.dtype), jnp.eye(m, dtype=J.dtype)], 1)
-    C = jax.jacfwd(_terminal)(Z_end[-1], r, cp)  # dG_M / dz_M  [nx, 2nx]
-    term = jnp.concatenate([jnp.zeros((nx, m), J.dtype), C @ J[-1]], 1)
-    return jnp.concatenate([cont, term])[:, nx:]  # s0 is fixed: drop its columns
+    G_nodes = G[: (M - 1) * n2].reshape(M - 1, n2)
+    gaps = jnp.concatenate([G_nodes, jnp.zeros((1, n2), G.dtype)])  # segment j's end gap
+
+    def back(carry, segment):
+        K, k, T = carry
+        (jss, jsl, jls, jll), gap = segment
+        k = k + gap[nx:] - K @ gap[:nx]
+        rhs = jnp.concatenate([K @ jss - jls, k[:, None], T], axis=1)
+        X = linalg.eliminate(jll - K @ jsl, rhs)
+        K, k, T = X[:, :nx], X[:, nx], X[:, nx + 1 :]
+        return (K, k, T), (K, k)
+
+    start = (-C[:, :nx], -G[(M - 1) * n2 :], jnp.eye(nx, dtype=G.dtype))
+    (_, k0, jac_inv), (K, k) = lax.scan(back, start, (_blocks(J), gaps), reverse=True)
+
+    def forward(carry, segment):
+        ds, dlam = carry
+        (jss, jsl, _, _), gap, K, k = segment
+        ds = jss @ ds + jsl @ dlam - gap[:nx]
+        dlam = K @ ds + k
+        return (ds, dlam), jnp.concatenate([ds, dlam])
+
+    blocks = jax.tree.map(lambda a: a[:-1], _blocks(J))
+    segments = (blocks, G_nodes, K[1:], k[1:])
+    _, nodes = lax.scan(forward, (jnp.zeros(nx, G.dtype), k0), segments)
+    return jnp.concatenate([k0, nodes.ravel()]), jac_inv
 
 
 def initial_nodes(
@@ -201,15 +243,14 @@ def _healthy(state: _State, s0: Array, segments: int, lam_max: float) -> Array:
 
 def _newton_system(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Array]:
     """``(dX, jac_inv, G)``: the Newton step ``dX = -(dG/dX)^-1 G`` and the ``lam0``-rows /
-    terminal-columns block of ``(dG/dX)^-1``, from one pass of :func:`segment_flows`."""
-    nx = s0.shape[-1]
+    terminal-columns block of ``(dG/dX)^-1`` (:func:`_riccati_sweep`), from one pass of
+    :func:`segment_flows`."""
     Z0 = _unpack(X, s0, segments)
     Z_end, J = segment_flows(Z0, r, d, cp, **kw)
-    A = _jacobian(Z_end, J, r, cp)
     G = _residual(Z0, Z_end, r, cp)
-    rhs = jnp.concatenate([-G[:, None], jnp.eye(G.shape[0], nx, -G.shape[0] + nx)], 1)
-    sol = linalg.solve(A, rhs)
-    return sol[:, 0], sol[:nx, 1:], G
+    C = jax.jacfwd(_terminal)(Z_end[-1], r, cp)  # dG_M / dz_M  [nx, 2nx]
+    dX, jac_inv = _riccati_sweep(J, G, C)
+    return dX, jac_inv, G
 
 
 def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int):
