@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
+from jaxugv.sim import rollout
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_reference import simulate_numpy  # noqa: E402
@@ -107,7 +108,7 @@ def bench_jax(
     chunks = [scenario_params(w[i * chunk : (i + 1) * chunk], tp) for i in range(n_chunks)]
     t0 = time.perf_counter()
     shared = (False,) * len(chunks[0])  # every field batched (see scenario_params)
-    lowered = J.rollout._simulate_batch.lower(problem, chunks[0], shared)
+    lowered = rollout._simulate_batch.lower(problem, chunks[0], shared)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     best = np.inf

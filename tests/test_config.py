@@ -6,6 +6,7 @@ import pytest
 from conftest import ROOT
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from tests_support import base_config
 
 from jaxugv.studies.config import ConfigError, validate
 
@@ -173,3 +174,23 @@ def test_the_shared_checks_name_key_and_value():
         with pytest.raises(ConfigError) as info:
             check()
         assert named in str(info.value) and why in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize(
+    "Tp, horizon_steps, want",
+    [(0.1, 20, 1), (0.3, 60, 3), (0.5, 100, 20), (1.0, 200, 40), ([0.1, 1.0], 200, 40)],
+)
+def test_auto_segments_follow_the_longest_horizon(Tp, horizon_steps, want):
+    """``solver.segments: auto``: single shooting at the thesis' Tp = 0.1, then segments of at
+    most 0.1 s, and 0.025 s from Tp = 0.5 (a sweep: its longest Tp), dividing horizon_steps."""
+    study = validate(base_config(Tp=Tp, horizon_steps=horizon_steps))
+    assert study.solver.segments == want
+    steps = study.solver.horizon_steps
+    assert steps % want == 0 and max(study.axes["Tp"]) / want <= (0.1 if want < 10 else 0.025)
+
+
+def test_segments_other_than_auto_or_an_integer_are_named():
+    cfg = base_config()
+    cfg["solver"]["segments"] = "many"
+    with pytest.raises(ConfigError, match="'solver.segments' = 'many': expected auto or an"):
+        validate(cfg)

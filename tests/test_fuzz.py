@@ -105,8 +105,8 @@ def test_single_shooting_at_a_long_horizon_is_warned_before_compiling(no_compile
     validate(composed("config", ["Tp=[0.1,0.4]", "t_stop=0.5"]))
     assert "solver.segments" not in caplog.text
     long = 1.25 * SINGLE_SHOOTING_MAX_TP
-    validate(composed("config", [f"Tp={long}", "t_stop=0.5"]))
-    assert f"Tp = {long} with single shooting" in caplog.text and "solver.segments=" in caplog.text
-    caplog.clear()
-    validate(composed("config", [f"Tp={long}", "t_stop=0.5", "solver.segments=10"]))
-    assert "single shooting" not in caplog.text
+    study = validate(composed("config", [f"Tp={long}", "t_stop=0.5"]))
+    assert study.solver.segments > 1 and "single shooting" not in caplog.text  # auto: multiple
+    validate(composed("config", [f"Tp={long}", "t_stop=0.5", "solver.segments=1"]))
+    assert f"Tp = {long} with single shooting" in caplog.text
+    assert "solver.segments=auto (here 20," in caplog.text  # 0.625 s of 20 steps: 1 a segment

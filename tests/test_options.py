@@ -83,8 +83,9 @@ def test_bad_keys_stop_before_anything_runs(entry, no_compile, tmp_path):
 # ------------------------------------------------------------------ the options objects
 OPTIONS = [SolverOptions, FormationOptions, ApfOptions, DisturbanceOptions, FailureOptions]
 # where the yaml's default is not the field's, and why: a Problem's APF is off (placement None)
-# unless a study turns it on, which it does at the yaml's placement
-NOT_THE_FIELD_DEFAULT = {("apf", "placement"): "prediction"}
+# unless a study turns it on, which it does at the yaml's placement; a Problem is shot singly
+# (segments 1) unless told, a study chooses its segments from its Tp (auto)
+NOT_THE_FIELD_DEFAULT = {("apf", "placement"): "prediction", ("solver", "segments"): "auto"}
 
 
 @pytest.mark.parametrize("cls", OPTIONS, ids=lambda c: c.__name__)
@@ -109,8 +110,13 @@ def test_every_option_is_checked_and_named_by_its_config_key(cls, name):
     names the field's config key; the default config builds every options object."""
     key = cls.key(name)
     with pytest.raises(ConfigError, match=re.escape(f"config key '{key}' = 'nonsense'")):
-        cls.from_config(_set(base_config(), key, "nonsense"))
-    cls.from_config(base_config())  # the yaml's values pass
+        cls.from_config(_set(_config(), key, "nonsense"))
+    cls.from_config(_config())  # the yaml's values pass
+
+
+def _config() -> dict:
+    """The default config with its segments given (``auto`` is the study's to resolve)."""
+    return _set(base_config(), "solver.segments", 1)
 
 
 def _set(cfg: dict, key: str, value) -> dict:

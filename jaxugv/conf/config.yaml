@@ -48,8 +48,9 @@ solver:
   rtol: 0.0            # > 0: stop at tol + rtol max|lam| (relative to the costate; e.g. 1e-12)
   warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
   line_search: 0       # > 0: safeguarded Broyden + Newton damped by up to this many halvings
-  segments: 1          # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
-                       # 1 = single shooting (the thesis). Long horizons (Tp >= 0.5) need M > 1
+  segments: auto       # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
+                       # 1 = single shooting (the thesis); auto: 1 up to Tp = 0.1, then the fewest
+                       # of <= 0.1 s (<= 0.025 s from Tp = 0.5, where u1 saturates) for the longest Tp
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
   lanes_last: false    # true: residual batches on [nx, B] arrays, faster on the CPU;
                        # rounds apart (~1e-13), which moves chaotic edges (critical gamma)

@@ -2,12 +2,42 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from jaxugv.options import Options, fail, integer, option
 
 METHODS = ("broyden", "newton")  # single shooting's root finder
 WARM_STARTS = ("previous", "linear", "quadratic")  # the costate guess, by extrapolation order
+
+
+#: Single shooting diverges from this horizon on (s) with the thesis weights (SPEC §11).
+SINGLE_SHOOTING_MAX_TP = 0.5
+#: The longest multiple-shooting segment that converges from the thesis' starts (s, issue 10),
+#: and the one for long horizons, whose starts saturate ``u1`` (theta a stiff mode, up to
+#: ~250/s): measured from the single UGV's start (5, 0, 0) to (20, 0, pi/6), nominal seed 42,
+#: 4 s, 5 ms RK4 steps, 0.05 s segments leave unconverged samples at Tp = 1 and diverge at
+#: Tp = 2, 0.025 s segments converge at every sample of both.
+SEGMENT_MAX = 0.1
+SATURATED_SEGMENT_MAX = 0.025
+
+
+def fewest_segments(tp: float, horizon_steps: int, segment_max: float) -> int:
+    """The fewest segments of at most ``segment_max`` seconds that divide ``horizon_steps``
+    (every segment the same number of RK4 steps of ``tp / horizon_steps``); a segment per step
+    where even that is longer."""
+    fewest = max(1, math.ceil(tp / segment_max - 1e-9))
+    divisors = (m for m in range(fewest, horizon_steps + 1) if horizon_steps % m == 0)
+    return next(divisors, horizon_steps)
+
+
+def auto_segments(tp: float, horizon_steps: int) -> int:
+    """``solver.segments: auto``: single shooting up to ``Tp`` = :data:`SEGMENT_MAX` (the
+    thesis), then :func:`fewest_segments` of :data:`SEGMENT_MAX` below
+    :data:`SINGLE_SHOOTING_MAX_TP` and of :data:`SATURATED_SEGMENT_MAX` from there on (the
+    rule issue 10 measured, about 0.1 s a segment, tightened where ``u1`` saturates)."""
+    long = tp >= SINGLE_SHOOTING_MAX_TP * (1 - 1e-12)
+    return fewest_segments(tp, horizon_steps, SATURATED_SEGMENT_MAX if long else SEGMENT_MAX)
 
 
 def segments_of(horizon_steps: int, value, key: str = "solver.segments") -> int:

@@ -37,7 +37,13 @@ from jaxugv.models.model import (
     model_names,
     plugin_names,
 )
-from jaxugv.ocp.options import SolverOptions, segments_of
+from jaxugv.ocp.options import (
+    SATURATED_SEGMENT_MAX,
+    SINGLE_SHOOTING_MAX_TP,
+    SolverOptions,
+    auto_segments,
+    segments_of,
+)
 from jaxugv.ocp.pmp import reachable_tolerance
 from jaxugv.options import ConfigError, boolean, choice, integer, lookup, number
 from jaxugv.options import fail as fail
@@ -257,7 +263,21 @@ def _weights(cfg: dict, model: Model, name: str) -> dict:
     )
 
 
-def _options(cfg: dict, model: Model, name: str) -> dict:
+def _segments(cfg: dict, axes: dict):
+    """``solver.segments``: an integer (checked by :class:`SolverOptions`) or ``auto``, resolved
+    here for the longest ``Tp`` of the study (:func:`jaxugv.ocp.options.auto_segments`; the
+    segments are static, one value for every point)."""
+    value = lookup(cfg, "solver.segments", SolverOptions.segments)
+    if isinstance(value, str) and value != "auto":
+        fail("solver.segments", value, "expected auto or an integer >= 1 dividing horizon_steps")
+    if value != "auto":
+        return value
+    key = SolverOptions.key("horizon_steps")
+    steps = integer(key, lookup(cfg, key, SolverOptions.horizon_steps), minimum=1)
+    return auto_segments(max(axes["Tp"]), steps)
+
+
+def _options(cfg: dict, model: Model, name: str, axes: dict) -> dict:
     """The options objects, each read from its keys (:meth:`jaxugv.options.Options.
     from_config`), and what only a config can get wrong: an ``apf.placement`` of null (the APF
     of a point with an intensity must enter somewhere), a ``sequence`` disturbance (an array,
@@ -267,7 +287,7 @@ def _options(cfg: dict, model: Model, name: str) -> dict:
     disturbance = DisturbanceOptions.from_config(cfg)
     if disturbance.kind == "sequence":
         fail("disturbance.kind", "sequence", "a sequence is an array given in Python (see README)")
-    solver = SolverOptions.from_config(cfg)
+    solver = SolverOptions.from_config(cfg, segments=_segments(cfg, axes))
     if solver.lanes_last and not model.lanes_last:
         fail("solver.lanes_last", True, f"model {name!r} does not declare lanes_last")
     return dict(
@@ -285,16 +305,10 @@ def validate(cfg: dict) -> Study:
     axes, swept = ax.parse_axes(cfg)
     _apf_radius_given(cfg, axes)
     n_agents = integer("n_agents", cfg.get("n_agents"), minimum=1)
-    settings = {**_timing(cfg), **_weights(cfg, model, name), **_options(cfg, model, name)}
+    settings = {**_timing(cfg), **_weights(cfg, model, name), **_options(cfg, model, name, axes)}
     study = Study(model=name, axes=axes, swept=swept, n_agents=n_agents, **settings)
     _check_solvable(study, model)
     return study
-
-
-#: Single shooting diverges from this horizon on (s) with the thesis weights (SPEC §11).
-SINGLE_SHOOTING_MAX_TP = 0.5
-#: The longest multiple-shooting segment that converges from the thesis' starts (s, issue 10).
-SEGMENT_MAX = 0.1
 
 
 def _check_solvable(study: Study, model: Model) -> None:
@@ -318,12 +332,13 @@ def _check_solvable(study: Study, model: Model) -> None:
         )
     long = [tp for tp in study.axes["Tp"] if tp >= SINGLE_SHOOTING_MAX_TP]
     if long and study.solver.segments == 1:
-        segments = math.ceil(max(long) / SEGMENT_MAX)
+        segments = auto_segments(max(long), study.solver.horizon_steps)
         log.warning(
             "Tp = %s with single shooting (solver.segments=1): it diverges from Tp = %g s with "
-            "the thesis weights (SPEC §11); set solver.segments so that Tp / segments <= %g s "
-            "(e.g. solver.segments=%d, a divisor of horizon_steps)",
-            ", ".join(map(str, long)), SINGLE_SHOOTING_MAX_TP, SEGMENT_MAX, segments,
+            "the thesis weights (SPEC §11); use solver.segments=auto (here %d, segments of "
+            "<= %g s)",
+            ", ".join(map(str, long)), SINGLE_SHOOTING_MAX_TP, segments,
+            SATURATED_SEGMENT_MAX,
         )  # fmt: skip
 
 

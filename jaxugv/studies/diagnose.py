@@ -17,9 +17,9 @@ import logging
 import numpy as np
 
 import jaxugv
+from jaxugv.ocp.options import SATURATED_SEGMENT_MAX, SINGLE_SHOOTING_MAX_TP
 from jaxugv.results import store
 from jaxugv.studies.build import StudyBatch
-from jaxugv.studies.config import SEGMENT_MAX, SINGLE_SHOOTING_MAX_TP
 
 
 def lane_diagnoses(lanes: store.StudyResults, batch: StudyBatch) -> list[tuple[int, str]]:
@@ -93,8 +93,8 @@ def _escape_remedy(lanes: np.ndarray, m: dict, batch: StudyBatch) -> str:
         segments = batch.problem.solver.segments
         hints.append(
             f"{long.sum()} with Tp >= {SINGLE_SHOOTING_MAX_TP:g} (Tp {_values(tp, long)}): "
-            f"multiple shooting, solver.segments (now {segments}; Tp / segments <= "
-            f"{SEGMENT_MAX:g} s, horizon_steps a multiple of it)"
+            f"multiple shooting, solver.segments=auto (now {segments}; Tp / segments <= "
+            f"{SATURATED_SEGMENT_MAX:g} s, horizon_steps a multiple of it)"
         )
     below = _gamma_remedy(lanes, m, batch)
     if "raise gamma" in below:

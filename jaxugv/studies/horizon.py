@@ -56,6 +56,7 @@ from omegaconf import DictConfig
 import jaxugv
 from jaxugv.formation.shapes import formation_references
 from jaxugv.models.model import get_model
+from jaxugv.ocp.options import fewest_segments
 from jaxugv.ocp.robust import (
     channel_matrices,
     closed_loop_bracket,
@@ -105,8 +106,7 @@ def discretise(tp: float, rk4_step: float, segment_max: float) -> tuple[int, int
     """``(horizon_steps, segments)`` of horizon ``tp``: steps of ``rk4_step`` (``tp`` must be a
     multiple of it) and the fewest segments of at most ``segment_max`` that divide the steps."""
     steps = config.multiple_of("horizon.Tp", tp, rk4_step, "horizon.rk4_step")
-    fewest = max(1, math.ceil(tp / segment_max - 1e-9))
-    return steps, next(m for m in range(fewest, steps + 1) if steps % m == 0)
+    return steps, fewest_segments(tp, steps, segment_max)
 
 
 def grids(tps, rk4_step: float, segment_max: float, *, share: bool = False) -> list[Grid]:
