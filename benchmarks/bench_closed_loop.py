@@ -18,10 +18,10 @@ function, to bound memory). Numpy at B=1 is Python-loop bound, so it runs only -
 
 Long horizons (SPEC §11): --tp, --horizon-steps and --segments time the same workload with
 another horizon (``ScenarioParams.tp``), RK4 step count and multiple-shooting segment count
-(``Problem(segments=M)``; M > 1 always takes exact Newton steps, so --methods collapses to one
-row labelled ``ms M=..``, and the numpy reference, single shooting only, is skipped). E.g. Tp = 1
-with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 20. Defaults (0.1, 20, 1)
-are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
+(``Problem(solver={"segments": M})``; M > 1 always takes exact Newton steps, so --methods
+collapses to one row labelled ``ms M=..``, and the numpy reference, single shooting only, is
+skipped). E.g. Tp = 1 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 40.
+Defaults (0.1, 20, 1) are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
 
 One core (``--cores 1``, the default): the process is pinned to one CPU before JAX starts its CPU
 client, whose intra-op thread pool is sized by the affinity mask. With both cores of this 2-core
@@ -229,12 +229,12 @@ def main():
         "--layouts",
         default="default,lanes_last",
         help="residual batch layouts to time: default (vmap, lanes first) and/or lanes_last "
-        "(Problem(lanes_last=True), jaxugv/lanes.py)",
+        '(Problem(solver={"lanes_last": True}), jaxugv/ocp/lanes.py)',
     )
     ap.add_argument(
         "--rtols",
         default="0",
-        help="relative tolerances to time (Problem(rtol=...), jaxugv.ocp.pmp.tolerance; 0: the "
+        help="relative tolerances to time (solver.rtol, jaxugv.ocp.pmp.tolerance; 0: the "
         "absolute tol = 1e-10 only)",
     )
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")

@@ -94,7 +94,7 @@ class ScenarioParams(NamedTuple):
     apf_radius: Array = 1.0  # [] APF influence radius r
     apf_intensity: Array = 0.0  # [] APF intensity m (0 = no force)
     topology_radius: Array = 10.0  # [] link radius of the time-varying topology
-    # time-varying plant disturbances (Problem.disturbance, jaxugv.sim.disturbance; SPEC §12)
+    # time-varying plant disturbances (Problem.disturbance.kind, jaxugv.sim.disturbance; SPEC §12)
     w_bar: Array = 0.0  # [nw] bound of the drawn disturbance (0 in the ideal scenario)
     dist_seed: Array = 0  # [] seed of the in-loop draws (piecewise, gauss_markov)
     dist_period: Array = 1.0  # [] piecewise: seconds between draws
