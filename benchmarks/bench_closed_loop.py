@@ -21,7 +21,8 @@ another horizon (``ScenarioParams.tp``), RK4 step count and multiple-shooting se
 (``Problem(solver={"segments": M})``; M > 1 always takes exact Newton steps, so --methods
 collapses to one row labelled ``ms M=..``, and the numpy reference, single shooting only, is
 skipped). E.g. Tp = 1 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 40.
-Defaults (0.1, 20, 1) are the thesis problem above. benchmarks/bench_horizon.py tabulates several horizons in one run.
+Defaults (0.1, 20, 1) are the thesis problem above. benchmarks/bench_horizon.py tabulates several
+horizons in one run.
 
 One core (``--cores 1``, the default): the process is pinned to one CPU before JAX starts its CPU
 client, whose intra-op thread pool is sized by the affinity mask. With both cores of this 2-core
