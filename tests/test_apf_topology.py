@@ -121,9 +121,10 @@ def test_prediction_placement_pushes_the_bvp_model_with_the_force_at_t_k():
     ref = formation_references(params.s0, params.master_ref, params.formation_radius, model=THESIS)
     cp = jax.tree.map(lambda a: a[1], controller_params(params))
     push = jnp.array([force_on_1[0], 0.0, 0.0])
-    sol = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), push, cp, model=THESIS)
+    kw = dict(model=THESIS, **problem.solver.shooting_kwargs)  # the closed loop's stopping rule
+    sol = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), push, cp, **kw)
     np.testing.assert_allclose(np.asarray(traj.u[0, 1]), np.asarray(sol.u0), rtol=1e-10)
-    bare = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), jnp.zeros(3), cp, model=THESIS)
+    bare = jaxugv.solve_shooting(params.s0[1], ref[1], jnp.zeros(3), jnp.zeros(3), cp, **kw)
     assert np.max(np.abs(np.asarray(sol.u0 - bare.u0))) > 1e-3  # the push changes the control
 
 

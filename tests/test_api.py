@@ -35,9 +35,12 @@ def test_the_readme_example_runs(capsys):
 
 def test_run_study_writes_what_run_py_writes(tmp_path):
     api_dir, cli_dir = tmp_path / "api", tmp_path / "cli"
-    results = jaxugv.run_study(AXES, out_dir=api_dir, plots=False, progress=False, **KEYS)
+    # the command line's process sees both cores as devices, this one one: the absolute stop
+    # (tests_support.EXACT) makes the two programs agree to the last bit
+    exact = {"solver.rtol": 0.0}
+    results = jaxugv.run_study(AXES, out_dir=api_dir, plots=False, progress=False, **exact, **KEYS)
     overrides = [f"{k}=[{','.join(map(str, v))}]" for k, v in AXES.items()]
-    overrides += [f"{k}={v}" for k, v in KEYS.items()]
+    overrides += [f"{k}={v}" for k, v in {**KEYS, **exact}.items()]
     cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), *overrides, "plots=false"]
     cmd += ["progress=false", f"hydra.run.dir={cli_dir}"]
     subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True, timeout=600)

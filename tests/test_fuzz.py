@@ -52,9 +52,9 @@ CASES = [  # (script, overrides, key named, text the message shows)
     # values that cannot give the model's answer
     ("run.py", ["Ts=0.5", "t_stop=1"], "Ts", "Tp = 0.1"),
     ("run.py", ["Ts=0.05", "t_stop=1", "Tp=[0.1,0.02]"], "Ts", "Tp = 0.02"),
-    ("run.py", ["solver.tol=1e-300"], "solver.tol", "float64"),
+    ("run.py", ["solver.tol=1e-300", "solver.rtol=0"], "solver.tol", "float64"),
     ("worstcase.py", ["Ts=0.5", "t_stop=1"], "Ts", "0.5"),
-    ("tune.py", ["solver.tol=1e-300"], "solver.tol", "1e-300"),
+    ("tune.py", ["solver.tol=1e-300", "solver.rtol=0"], "solver.tol", "1e-300"),
     ("montecarlo.py", ["seeds=0"], "seeds", "0"),
     ("montecarlo.py", ["seed_list=[1,1]"], "seed_list", "[1, 1]"),
 ]

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 from scenarios import ROBUST_REF, scenario, stack
+from tests_support import EXACT
 
 import jaxugv
 from jaxugv.analysis import gradients as G
@@ -29,7 +30,7 @@ from jaxugv.models.dynamics import THESIS
 from jaxugv.ocp.pmp import ControllerParams, implicit_root, shooting_residual, solve_shooting
 
 APF = dict(apf_radius=jnp.array(1.0), apf_intensity=jnp.array(5.0))
-PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf={"placement": "prediction"})
+PROBLEM = jaxugv.Problem(n_agents=2, n_steps=40, apf={"placement": "prediction"}, solver=EXACT)
 OBJECTIVE = G.Objective(consumption_weight=1.0, safety_weight=100.0, safety_radius=0.5)
 
 

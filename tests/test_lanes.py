@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scenarios import ROBUST_REF, scenario, stack
+from tests_support import EXACT
 
 import jaxugv
 from jaxugv.models.model import get_model, model_names
@@ -111,7 +112,7 @@ def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_mode
         scenario(3, master_ref=ROBUST_REF),
         scenario(3, w=jaxugv.thesis_disturbance(1), master_ref=ROBUST_REF, inv_gamma=0.1),
     ]
-    default = jaxugv.Problem(n_agents=3, n_steps=120)
+    default = jaxugv.Problem(n_agents=3, n_steps=120, solver=EXACT)
     fast, ref = (
         jaxugv.simulate_batch(problem, stack(items))
         for problem in (default.replace(solver={"lanes_last": True}), default)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scenarios import scenario
+from tests_support import EXACT
 
 import jaxugv
 from jaxugv.formation import neighbors as nb
@@ -146,9 +147,8 @@ def _spread_formation() -> ScenarioParams:
 @pytest.mark.parametrize("topology, placement", [("radius", "cost"), ("star", "prediction")])
 def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placement):
     params = _spread_formation()
-    dense = jaxugv.Problem(
-        n_agents=6, n_steps=30, apf={"placement": placement, "topology": topology}
-    )
+    apf = {"placement": placement, "topology": topology}
+    dense = jaxugv.Problem(n_agents=6, n_steps=30, apf=apf, solver=EXACT)
     a = simulate(dense, params)
     b = simulate(dense.replace(apf={"max_neighbors": 5, "cell_capacity": 6}), params)
     assert float(jnp.max(jnp.abs(a.apf_force))) > 1.0  # the APF acts

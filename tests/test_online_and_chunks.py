@@ -5,13 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scenarios import ROBUST_REF, scenario, stack
+from tests_support import EXACT
 
 import jaxugv
 from jaxugv.models.dynamics import THESIS
 from jaxugv.runtime.chunks import run_chunked
 
 W = jaxugv.thesis_disturbance(42)
-PROBLEM = jaxugv.Problem(n_agents=3, n_steps=250, apf={"placement": "prediction"})
+PROBLEM = jaxugv.Problem(n_agents=3, n_steps=250, apf={"placement": "prediction"}, solver=EXACT)
 
 
 def _lanes():

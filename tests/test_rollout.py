@@ -30,8 +30,10 @@ def test_single_ugv_ideal_reaches_reference(single_ideal):
     # SPEC §8: ideal converges to below 1e-6 in every component at t = 40.
     assert np.all(np.abs(err) < 1e-6), err
     assert int(m["status"][0]) == jaxugv.CONVERGED
-    # every sample's TPBVP was solved to the Newton tolerance
-    assert float(np.max(single_ideal.residual)) <= 1e-10
+    # every sample's TPBVP was solved to the stopping rule: max |F| <= tol + rtol max |lam(t_k)|
+    solver = jaxugv.Problem(n_agents=1, n_steps=1).solver
+    lam = np.max(np.abs(np.asarray(single_ideal.lam)), axis=-1)
+    assert np.all(np.asarray(single_ideal.residual) <= solver.tol + solver.rtol * lam)
     # the controls tend to zero (thesis fig. 3.11-3.12)
     assert np.max(np.abs(np.asarray(single_ideal.u[-100:]))) < 1e-6
 

@@ -33,7 +33,7 @@ lanes = [
     scenario(2),
 ]
 params = stack(lanes)
-problem = jaxugv.Problem(n_agents=2, n_steps=60)
+problem = jaxugv.Problem(n_agents=2, n_steps=60, solver={{"rtol": 0.0}})
 out = {{"devices": jax.local_device_count()}}
 for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
     m, _ = run_chunked(problem, params, devices=devices, chunk_size=chunk)
@@ -42,7 +42,7 @@ for name, devices, chunk in [("one", 1, None), ("two", 2, 2)]:
 seven = stack([scenario(7, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF)._replace(
     apf_radius=2.0, apf_intensity=10.0)])
 apf = {{"placement": "prediction", "topology": "radius"}}
-problem = jaxugv.Problem(n_agents=7, n_steps=40, apf=apf)
+problem = jaxugv.Problem(n_agents=7, n_steps=40, apf=apf, solver={{"rtol": 0.0}})
 for name, shards in [("whole", 1), ("split", 2)]:
     m, traj = run_chunked(problem.replace(agent_shards=shards), seven, metrics_only=False)
     out[name] = {{k: np.asarray(v, float).tolist() for k, v in m.items()}}

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
+from tests_support import EXACT
 
 import jaxugv
 from jaxugv.models.dynamics import THESIS
@@ -13,7 +14,7 @@ from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
 
 W42 = jaxugv.thesis_disturbance(42)
 GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0, "robust7": 7.0, "robust8": 8.0}
-SIX = jaxugv.Problem(n_agents=6, n_steps=4000)
+SIX = jaxugv.Problem(n_agents=6, n_steps=4000, solver=EXACT)  # batch vs solo to rounding
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tests_support import base_config
+from tests_support import EXACT, base_config
 
 import jaxugv
 from jaxugv.analysis import worstcase as wc
@@ -46,6 +46,7 @@ def config(**overrides):
         progress=False,
         worstcase=dict(ATTACK),
     )
+    cfg["solver"] = {**cfg["solver"], **EXACT}  # replays and differences to the rounding floor
     cfg.update(overrides)
     return cfg
 

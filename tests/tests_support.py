@@ -13,3 +13,11 @@ def base_config(**overrides) -> dict:
     cfg["compilation_cache"] = None  # tests stay hermetic: no persistent cache writes
     cfg.update(overrides)
     return cfg
+
+
+#: Solver options of a test that compares two paths (batch and solo, dense and neighbour lists,
+#: chunk sizes, device counts, a hand solve) or finite differences: the absolute stop of SPEC
+#: §2 (``solver.rtol = 0``). The default relative stop ends a solve anywhere below
+#: ``tol + rtol |lam|``, so two paths that round apart may stop one iteration apart, ~1e-10
+#: apart; with ``rtol = 0`` both reach the rounding floor and agree to it.
+EXACT = {"rtol": 0.0}

@@ -45,7 +45,7 @@ solver:
   method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
-  rtol: 0.0            # > 0: stop at tol + rtol max|lam| (relative to the costate; e.g. 1e-12)
+  rtol: 1.0e-12        # stop at tol + rtol max|lam| (relative to the costate); 0: absolute, SPEC
   warm_start: quadratic  # costate guess: quadratic | linear | previous (extrapolated solutions)
   line_search: 0       # > 0: safeguarded Broyden + Newton damped by up to this many halvings
   segments: auto       # multiple shooting (SPEC §11): M segments, horizon_steps a multiple of M;
@@ -81,7 +81,9 @@ max_animations: 4      # at most this many points get a GIF
 record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
 devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
                        # see jaxugv/runtime/host.py; JAXUGV_CPU_DEVICES=1 turns that off)
-compilation_cache: ~/.cache/jaxugv/xla  # persistent XLA compile cache (null = off)
+# persistent XLA compile cache (null = off); the environment variable JAXUGV_COMPILATION_CACHE
+# moves it (a node-local disk on a cluster; the test suite's own session directory)
+compilation_cache: ${oc.env:JAXUGV_COMPILATION_CACHE,'~/.cache/jaxugv/xla'}
 
 hydra:
   job:

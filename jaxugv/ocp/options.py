@@ -56,14 +56,23 @@ class SolverOptions(Options):
     Single shooting (``segments = 1``, the thesis) by :func:`jaxugv.ocp.pmp.solve_shooting`,
     multiple shooting over ``segments`` equal pieces by
     :func:`jaxugv.ocp.multishoot.solve_multiple_shooting`. A solve stops when
-    ``max |F| <= tol + rtol max |lam|`` (:func:`jaxugv.ocp.pmp.tolerance`)."""
+    ``max |F| <= tol + rtol max |lam|`` (:func:`jaxugv.ocp.pmp.tolerance`).
+
+    Accuracy of the default ``tol = 1e-10, rtol = 1e-12``: the terminal residual is within
+    ``1e-10 + 1e-12 max |lam|`` (about 4e-10 at the thesis' first sample, where ``|lam| ~ 300``;
+    ``1e-10`` once the costate is small), so the costate is within ``|J^-1|`` times that and
+    the applied control within ``|B| / (2 R)`` times the costate's error: about 1e-12 N and
+    rad/s on the thesis problem, five orders below the contract's 1e-7 relative. It saves the
+    Broyden steps that chase the rounding floor of a large costate (2.45 against 3.5 steps per
+    sample on the thesis transient; benchmarks/bench_closed_loop.py). ``rtol = 0`` is the
+    absolute rule of SPEC §2's reference."""
 
     GROUP = "solver"
     horizon_steps: int = option(20, key="horizon_steps")  # RK4 steps over Tp in the prediction
     method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
     max_iter: int = 20  # Newton iteration cap per sample
     tol: float = 1e-10  # absolute tolerance on max |F|
-    rtol: float = 0.0  # plus rtol max |lam|; 0: absolute, the reference
+    rtol: float = 1e-12  # plus rtol max |lam| (0: absolute, SPEC §2's reference rule)
     warm_start: str = "quadratic"  # costate guess: "previous" | "linear" | "quadratic"
     line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
     segments: int = 1  # multiple shooting: M segments dividing horizon_steps; 1 = single
