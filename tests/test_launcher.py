@@ -1,4 +1,6 @@
-"""Scale-out: a two-job hydra multirun on the submitit local launcher, merged by the store."""
+"""Scale-out: a Monte-Carlo study split into 4 shards, run as a hydra multirun on the submitit
+local launcher (the SLURM recipe with ``hydra/launcher=submitit_local``), merged by the store
+with ``--stats``: the same files as the single job."""
 
 import os
 import subprocess
@@ -8,51 +10,48 @@ from conftest import ROOT
 
 from jaxugv.results.store import read_csv
 
+STUDY = [
+    "scenario=[nominal,robust]",
+    "gamma=[10,25]",
+    "n_agents=1",
+    "t_stop=0.2",
+    "seeds=3",
+    "seed_start=5",
+    "apf.radius=[1.0]",
+    "apf.intensity=[5.0]",
+    "n_boot=200",
+    "mc_plots=false",
+    "progress=false",
+    "chunk_size=2",
+]  # 12 points, 9 distinct lanes (nominal x 3 seeds, robust x 2 gammas x 3 seeds)
 
-def test_submitit_local_two_job_sweep_and_merge(tmp_path):
-    sweep = tmp_path / "sweep"
-    cmd = [
-        sys.executable,
-        str(ROOT / "experiments" / "run.py"),
-        "-m",
-        "hydra/launcher=submitit_local",
-        "hydra.launcher.timeout_min=5",
-        "gamma=[2,4],[10,25]",  # two jobs, each one vectorised sub-grid of two gammas
-        "scenario=robust",
-        "n_agents=1",
-        "t_stop=0.2",
-        "plots=false",
-        f"hydra.sweep.dir={sweep}",
-    ]
+
+def _run(args, cwd, env, timeout=500):
+    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_four_submitit_shards_merged_with_stats_are_the_single_job(tmp_path):
+    montecarlo = [sys.executable, str(ROOT / "experiments" / "montecarlo.py")]
+    sweep, single, merged = tmp_path / "sweep", tmp_path / "single", tmp_path / "merged"
     # the jobs unpickle their task in fresh processes: make the repository importable there
     env = dict(
         os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
     )
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=500)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    jobs = [sweep / "0", sweep / "1"]
-    gammas = []
-    for job in jobs:
-        rows = read_csv(job / "metrics.csv")
-        assert len(rows) == 2 and {r["status"] for r in rows} <= {"converged", "not_converged"}
-        gammas.append([float(r["gamma"]) for r in rows])
-        assert (job / "results.npz").exists() and (job / "study.json").exists()
-    assert gammas == [[2.0, 4.0], [10.0, 25.0]]
+    _run([*montecarlo, *STUDY, f"hydra.run.dir={single}"], tmp_path, env)
+    shards = ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=5"]
+    shards += ["shard=range(0,4)", "num_shards=4", f"hydra.sweep.dir={sweep}"]
+    _run([*montecarlo, "-m", *STUDY, *shards], tmp_path, env)
     assert list((sweep / ".submitit").iterdir())  # the launcher's own job folders
+    jobs = [sweep / str(k) for k in range(4)]
+    sizes = [len(read_csv(job / "metrics.csv")) for job in jobs]
+    # 9 lanes in blocks of 3, 2, 2, 2; job 0's three nominal lanes are also its gamma=25 rows
+    assert sizes == [6, 2, 2, 2], sizes
+    for job in jobs:
+        assert (job / "results.npz").exists() and not (job / "montecarlo.csv").exists()
 
-    merged = tmp_path / "merged"
-    proc = subprocess.run(
-        [sys.executable, "-m", "jaxugv.results.store", "merge", str(merged), *map(str, jobs)],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = read_csv(merged / "metrics.csv")
-    assert [float(r["gamma"]) for r in rows] == [2.0, 4.0, 10.0, 25.0]
-    assert [r["point"] for r in rows] == ["0", "1", "2", "3"]
-    for i, (job, part) in enumerate(zip(jobs, (rows[:2], rows[2:]))):
-        for a, b in zip(read_csv(job / "metrics.csv"), part):
-            assert {**a, "point": b["point"], "run": str(i)} == b  # `run`: which job
+    merge = [sys.executable, "-m", "jaxugv.results.store", "merge", str(merged)]
+    _run([*merge, str(sweep / "*"), "--stats"], tmp_path, env, timeout=120)
+    for name in ("metrics.csv", "montecarlo.csv"):
+        assert (merged / name).read_bytes() == (single / name).read_bytes(), name

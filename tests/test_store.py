@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from tests_support import base_config
@@ -39,7 +40,7 @@ from jaxugv.studies.build import (
     study_points,
     unique_points,
 )
-from jaxugv.studies.config import validate
+from jaxugv.studies.config import ConfigError, validate
 from jaxugv.studies.run import run
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
@@ -542,3 +543,80 @@ def test_a_run_dir_hydra_cannot_write_is_one_line_naming_it(tmp_path):
     other = app("writable", "nosuch=1")  # any other error: reported by hydra, as before
     assert other.returncode == 1 and "Traceback" not in other.stderr
     assert "Could not override 'nosuch'" in other.stderr and "HYDRA_FULL_ERROR" in other.stderr
+
+
+def _load_arrays(run_dir: Path) -> dict:
+    with np.load(run_dir / "results.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_shards_merge_into_the_unsharded_study_and_each_resumes(
+    reference, tmp_path, monkeypatch, count_calls
+):
+    """``shard=k num_shards=3``: job k runs the k-th block of the 6 distinct lanes (2 each);
+    ``merge`` of the three is the unsharded study, bit for bit (rows, arrays, point numbers).
+    A shard interrupted after its first chunk resumes it: one chunk computed on the rerun."""
+    ref_dir, ref = reference
+    dirs = [tmp_path / f"shard{k}" for k in range(3)]
+    for k, d in enumerate(dirs):
+        part = run(_cfg(gamma=SIX_GAMMAS, shard=k, num_shards=3), d)
+        assert [p.gamma for p in part["points"]] == SIX_GAMMAS[2 * k : 2 * k + 2]
+    assert count_calls == [2, 2, 2]  # every lane computed once, in its own shard
+    out = tmp_path / "merged"
+    assert store.main(["merge", str(out), str(tmp_path / "shard*")]) == 0  # a glob, quoted
+    assert (out / "metrics.csv").read_bytes() == (ref_dir / "metrics.csv").read_bytes()
+    merged, single = _load_arrays(out), _load_arrays(ref_dir)
+    assert sorted(merged) == sorted(single)
+    for key, value in single.items():
+        np.testing.assert_array_equal(merged[key], value, err_msg=key)
+
+    # job 1 of 2 (lanes 3..5: chunks of 2 + 1) is killed after its first chunk, then rerun
+    save = store.RunStore.save
+
+    def save_then_interrupt(self, index, lanes, metrics):
+        save(self, index, lanes, metrics)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store.RunStore, "save", save_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=2), tmp_path / "half1")
+    monkeypatch.setattr(store.RunStore, "save", save)
+    count_calls.clear()
+    resumed = run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=2), tmp_path / "half1")
+    assert (resumed["computed_chunks"], resumed["resumed_chunks"]) == (1, 1)
+    assert len(count_calls) == 1  # the unfinished chunk only (padded to the shared width)
+    run(_cfg(gamma=SIX_GAMMAS, shard=0, num_shards=2), tmp_path / "half0")
+    halves = store.merge([tmp_path / "half1", tmp_path / "half0"])  # any order
+    for key, value in ref["results"].metrics.items():
+        np.testing.assert_array_equal(halves.metrics[key], value, err_msg=key)
+    assert halves.coords["point"].tolist() == list(range(6)) and "run" not in halves.coords
+
+
+def test_a_merge_of_shards_names_the_missing_the_repeated_and_another_study(tmp_path):
+    dirs = [tmp_path / f"s{k}" for k in range(3)]
+    for k in (0, 2):
+        run(_cfg(gamma=SIX_GAMMAS, shard=k, num_shards=3), dirs[k])
+    run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=3, t_stop=0.1), dirs[1])  # another study
+    with pytest.raises(store.StoreError, match=r"shard 1 of 3 of the study in .*s0 is missing"):
+        store.merge([dirs[0], dirs[2]])
+    with pytest.raises(store.StoreError, match=r"shard 0 of 3 is given twice"):
+        store.merge([dirs[0], dirs[0], dirs[2]])
+    another = r"is missing; shards of another study: .*s1 \(.*t_stop"
+    with pytest.raises(store.StoreError, match=another):
+        store.merge(dirs)
+
+
+@pytest.mark.parametrize(
+    ("keys", "message"),
+    [
+        ({"shard": 3, "num_shards": 3}, "config key 'shard' = 3: must be < num_shards = 3"),
+        ({"num_shards": 0}, "config key 'num_shards' = 0: must be >= 1"),
+        ({"shard": 0, "num_shards": 7}, "'num_shards' = 7: must be <= the study's 6 distinct"),
+    ],
+)
+def test_bad_shards_are_refused_before_compiling(keys, message, tmp_path, request):
+    jax.clear_caches()  # no executable cached by an earlier test: every compile is seen
+    request.getfixturevalue("no_compile")
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        run(_cfg(gamma=SIX_GAMMAS, **keys), tmp_path)
+    assert not list(tmp_path.iterdir())  # nothing written

@@ -79,6 +79,8 @@ max_plots: 12          # at most this many study points get figures
 animate: false         # GIF of the formation in the plane for the first study points
 max_animations: 4      # at most this many points get a GIF
 record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
+shard: 0               # job k of num_shards: this job runs the k-th block of the distinct lanes
+num_shards: 1          # (1 = the whole study); merge: python -m jaxugv.store merge OUT 'DIR/*'
 devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
                        # see jaxugv/runtime/host.py; JAXUGV_CPU_DEVICES=1 turns that off)
 # persistent XLA compile cache (null = off); the environment variable JAXUGV_COMPILATION_CACHE

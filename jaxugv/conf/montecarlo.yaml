@@ -5,7 +5,8 @@ defaults:
   - config
   - _self_
 
-seeds: 100             # seeds 0..seeds-1 (thesis_disturbance(seed, w_bar)); ignored with seed_list
+seeds: 100             # seeds seed_start..seed_start+seeds-1 (thesis_disturbance(seed, w_bar))
+seed_start: 0          # the first seed of seeds=n (seed_list: explicit seeds instead)
 seed_list: null        # explicit seeds, e.g. [1, 7, 42]
 scenario: [ideal, nominal, robust]
 gamma: [2.0, 4.0, 10.0, 25.0]

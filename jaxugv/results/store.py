@@ -47,6 +47,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
+import glob
 import hashlib
 import json
 import logging
@@ -674,11 +675,88 @@ def merge(run_dirs: Iterable) -> StudyResults:
     ``run`` tells which directory each came from. The runs must share their metrics. Runs with
     fewer agents are padded to the largest count (``nan`` / ``-1``), and the coordinate
     ``n_agents`` records each point's own count (:meth:`StudyResults.to_rows` stops there).
+
+    The jobs of one sharded study (``shard=k num_shards=K``: their manifests equal but for
+    ``shard``) are first joined into that study, its points in study order with their own
+    ``point`` numbers: every shard must be there exactly once (:func:`join_shards`). A study
+    whose shards are all given merges as one run; with a single study the result is what the
+    unsharded job writes.
     """
-    run_dirs = list(run_dirs)
-    parts = [load(d) for d in run_dirs]
-    if not parts:
+    run_dirs = [Path(d) for d in run_dirs]
+    if not run_dirs:
         raise StoreError("merge: no run directories given")
+    labels, parts, sharded = join_shards(run_dirs)
+    if len(parts) == 1 and sharded[0]:
+        return parts[0]  # one sharded study: the unsharded job's results
+    return _concatenate(labels, parts)
+
+
+def _shard(run_dir: Path) -> tuple[tuple[int, int] | None, str]:
+    """``((k, K) or None, the study's key)`` from a run's manifest: the canonical JSON of its
+    fingerprinted config without ``shard`` and without the digest of the shard's own lanes
+    (``params``; the study's config, which they are built from, stays in the key)."""
+    manifest = _read_manifest(run_dir) or {}
+    config = dict(manifest.get("config", {}))
+    shard = config.pop("shard", None)
+    if shard is not None:
+        config.pop("params", None)
+    return (None if shard is None else (int(shard[0]), int(shard[1]))), canonical_json(config)
+
+
+def _differing_keys(a: str, b: str) -> str:
+    return _keys(_diff(json.loads(a), json.loads(b)))
+
+
+def join_shards(run_dirs: list[Path]) -> tuple[list[Path], list[StudyResults], list[bool]]:
+    """``(labels, parts, sharded)``: each unsharded run as it is (label: its directory), each
+    sharded study joined from its shards (label: its first shard's directory), in the order
+    first given. A shard missing or given twice, or shards of one study with different
+    ``num_shards``, raise :class:`StoreError` naming them (a missing shard also names the
+    other sharded studies given, with the keys that differ: a job run with another key)."""
+    groups: dict[str, list] = {}
+    labels, parts, position = [], [], {}
+    for d in run_dirs:
+        shard, key = _shard(d)
+        if shard is None:
+            labels.append(d), parts.append(load(d))
+            continue
+        if key not in groups:
+            groups[key], position[key] = [], len(parts)
+            labels.append(d), parts.append(None)  # joined below
+        groups[key].append((shard, d))
+    for key, members in groups.items():
+        total = members[0][0][1]
+        seen: dict[int, Path] = {}
+        for (k, K), d in members:
+            if K != total:
+                raise StoreError(f"merge: {d} is shard {k} of {K}, {members[0][1]} of {total}")
+            if k in seen:
+                raise StoreError(f"merge: shard {k} of {K} is given twice: {seen[k]} and {d}")
+            seen[k] = d
+        missing = sorted(set(range(total)) - set(seen))
+        if missing:
+            others = [
+                f"{m[0][1]} ({_differing_keys(key, g)})" for g, m in groups.items() if g != key
+            ]
+            hint = f"; shards of another study: {', '.join(others)}" if others else ""
+            raise StoreError(
+                f"merge: shard{'s' * (len(missing) > 1)} {', '.join(map(str, missing))} of "
+                f"{total} of the study in {members[0][1]} "
+                f"{'are' if len(missing) > 1 else 'is'} missing{hint}"
+            )
+        shards = [load(seen[k]) for k in range(total)]
+        joined = StudyResults(
+            {c: np.concatenate([p.coords[c] for p in shards]) for c in shards[0].coords},
+            {m: np.concatenate([p.metrics[m] for p in shards]) for m in shards[0].metrics},
+            shards[0].axes,
+        )
+        parts[position[key]] = joined.take(np.argsort(joined.coords["point"], kind="stable"))
+    sharded = [i in position.values() for i in range(len(parts))]
+    return labels, parts, sharded
+
+
+def _concatenate(run_dirs: list, parts: list[StudyResults]) -> StudyResults:
+    """Join finished runs: points concatenated and renumbered, ``run`` the run's position."""
     for d, part in zip(run_dirs, parts):
         if set(part.metrics) != set(parts[0].metrics):
             raise StoreError(
@@ -739,32 +817,81 @@ def write_csv(path, rows: list[dict], columns) -> None:
         atomic_write(Path(path), write, binary=False)
 
 
+def write_json(path, obj) -> None:
+    """Write ``obj`` as canonical JSON to ``path`` atomically (as :func:`write_csv`)."""
+    with _writing(path):
+        atomic_write(Path(path), lambda fh: fh.write(canonical_json(obj)), binary=False)
+
+
 def read_csv(path) -> list[dict]:
     """Read a ``metrics.csv`` (or any table :func:`write_csv` wrote) back, values as strings."""
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
 
 
+def _run_dirs(patterns: list[str]) -> list[Path]:
+    """The run directories of the command line: each argument a directory or a glob
+    (``'DIR/*'``, expanded here, sorted, so a shell that passes it quoted gets the same)."""
+    dirs: list[Path] = []
+    for pattern in patterns:
+        if glob.has_magic(pattern):
+            found = sorted(Path(p) for p in glob.glob(pattern) if Path(p).is_dir())
+            if not found:
+                raise StoreError(f"{pattern!r} matches no directory")
+            dirs += found
+        else:
+            dirs.append(Path(pattern))
+    return dirs
+
+
+def _statistics(out: Path, merged: StudyResults, run_dirs: list[Path]) -> str:
+    """``--stats``: the Monte-Carlo statistics of the merged runs (``montecarlo.csv``), with
+    the options every run recorded (``montecarlo.json``; they must agree)."""
+    from jaxugv.studies import montecarlo
+
+    options = []
+    for d in run_dirs:
+        path = d / montecarlo.STATISTICS
+        if not path.exists():
+            raise StoreError(f"--stats: {d} is not a Monte-Carlo run (no {path.name})")
+        options.append((d, json.loads(path.read_text())))
+    for d, opts in options[1:]:
+        if opts != options[0][1]:
+            raise StoreError(
+                f"--stats: {d} has statistics options {opts}, {options[0][0]} {options[0][1]}"
+            )
+    montecarlo.write_statistics(out, merged, options[0][1])
+    return str(out / "montecarlo.csv")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m jaxugv.results.store merge OUT_DIR RUN_DIR...``: merged results.npz and
-    metrics.csv
-    (a :class:`StoreError`: its message, exit status 1)."""
-    argv = sys.argv[1:] if argv is None else argv
+    """``python -m jaxugv.results.store merge OUT_DIR RUN_DIR... [--stats]``: merged
+    ``results.npz`` and ``metrics.csv``. A RUN_DIR may be a glob (``'outputs/mc/*'``); the shards
+    of a sharded study (``shard=k num_shards=K``) are joined into it. ``--stats``: also the
+    Monte-Carlo statistics, ``montecarlo.csv``, as the single job writes them. A
+    :class:`StoreError` prints its message, exit status 1."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    stats = "--stats" in argv
+    argv = [a for a in argv if a != "--stats"]
     if len(argv) < 3 or argv[0] != "merge":
         print(main.__doc__, file=sys.stderr)
         return 2
     out = Path(argv[1])
     try:
+        run_dirs = _run_dirs(argv[2:])
+        merged = merge(run_dirs)
         with _writing(out):
             out.mkdir(parents=True, exist_ok=True)
-        merged = merge(argv[2:])
         write_results(out, merged)
         write_csv(out / CSV_NAME, merged.to_rows(), merged.columns)
+        extra = f", {_statistics(out, merged, run_dirs)}" if stats else ""
     except StoreError as err:
-        print(f"merge: {err}", file=sys.stderr)
+        message = str(err)
+        print(message if message.startswith("merge:") else f"merge: {message}", file=sys.stderr)
         return 1
     print(
-        f"merged {len(argv) - 2} runs: {merged.n_points} points x {merged.n_agents} agents -> {out}"
+        f"merged {len(run_dirs)} runs: {merged.n_points} points x {merged.n_agents} agents -> "
+        f"{out}{extra}"
     )
     return 0
 

@@ -16,9 +16,11 @@ Every entry point (run, thesis, montecarlo, tune, the benchmarks) goes through
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -214,6 +216,34 @@ class StudyBatch:
     inverse: np.ndarray  # [P] the lane of every point
     params: jaxugv.ScenarioParams  # [L, ...]
     columns: tuple[str, ...]  # coordinate columns of the tables
+
+
+def shard_lanes(n_lanes: int, shard: int, num_shards: int) -> np.ndarray:
+    """The distinct lanes of job ``shard`` of ``num_shards``: the ``shard``-th of
+    ``num_shards`` contiguous blocks of ``0..n_lanes-1``, sizes differing by at most one
+    (``np.array_split``); the blocks are disjoint and their union is every lane."""
+    return np.array_split(np.arange(n_lanes, dtype=np.int64), num_shards)[shard]
+
+
+def shard_batch(batch: StudyBatch, shard: int, num_shards: int) -> StudyBatch:
+    """The share of job ``shard`` of ``num_shards`` of ``batch``: its distinct lanes
+    (:func:`shard_lanes`) and the points that are those lanes, in study order, each keeping its
+    study-wide ``index`` (so the shards' tables merge back into the unsharded one). A job whose
+    block is empty (more jobs than lanes) has no points. ``num_shards = 1``: ``batch`` itself."""
+    if num_shards == 1:
+        return batch
+    lanes = shard_lanes(len(batch.first), shard, num_shards)
+    local = np.full(len(batch.first), -1, dtype=np.int64)
+    local[lanes] = np.arange(len(lanes))
+    keep = np.flatnonzero(local[batch.inverse] >= 0)
+    take = lambda a: a[lanes]
+    return dataclasses.replace(
+        batch,
+        points=[batch.points[i] for i in keep],
+        first=np.searchsorted(keep, batch.first[lanes]),
+        inverse=local[batch.inverse[keep]],
+        params=jax.tree.map(take, batch.params),
+    )
 
 
 def study_batch(study: Study) -> StudyBatch:

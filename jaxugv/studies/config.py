@@ -356,6 +356,8 @@ class RunOptions:
     compilation_cache: str | None = None  # persistent XLA cache directory (None: off)
     animate: bool = False  # GIF of the formation for the first points (jaxugv.viz.animation)
     max_animations: int = 4  # at most this many points get a GIF
+    shard: int = 0  # this job's share of the distinct lanes (jaxugv.studies.build.shard_batch)
+    num_shards: int = 1  # of this many (1: the whole study)
 
 
 def validate_options(cfg: dict) -> RunOptions:
@@ -376,7 +378,17 @@ def validate_options(cfg: dict) -> RunOptions:
         compilation_cache=cache,
         animate=flag(cfg, "animate", False),
         max_animations=integer("max_animations", cfg.get("max_animations", 4), minimum=1),
+        **_shard(cfg),
     )
+
+
+def _shard(cfg: dict) -> dict:
+    """``shard`` (0 by default) of ``num_shards`` (1): job k of K, ``0 <= k < K``."""
+    num_shards = integer("num_shards", cfg.get("num_shards", 1), minimum=1)
+    shard = integer("shard", cfg.get("shard", 0), minimum=0)
+    if shard >= num_shards:
+        fail("shard", shard, f"must be < num_shards = {num_shards} (jobs 0..{num_shards - 1})")
+    return {"shard": shard, "num_shards": num_shards}
 
 
 @dataclass(frozen=True)
@@ -391,7 +403,8 @@ class MonteCarloOptions:
 
 
 def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
-    """``seed_list`` (explicit seeds) or ``seeds`` (a count: seeds 0..n-1), bootstrap keys."""
+    """``seed_list`` (explicit seeds) or ``seeds`` (a count: seeds ``seed_start`` ..
+    ``seed_start + seeds - 1``), bootstrap keys."""
     seed_list = cfg.get("seed_list")
     if seed_list is not None:
         if not isinstance(seed_list, list | tuple) or not seed_list:
@@ -400,7 +413,8 @@ def validate_montecarlo(cfg: dict) -> MonteCarloOptions:
         if len(set(seeds)) != len(seeds):
             fail("seed_list", seed_list, "must not repeat a seed")
     else:
-        seeds = tuple(range(integer("seeds", cfg.get("seeds"), minimum=1)))
+        start = integer("seed_start", cfg.get("seed_start", 0), minimum=0)
+        seeds = tuple(range(start, start + integer("seeds", cfg.get("seeds"), minimum=1)))
     for s in seeds:
         if s > MAX_SEED:
             fail("seed_list" if seed_list is not None else "seeds", s, f"must be <= {MAX_SEED}")

@@ -77,7 +77,7 @@ from jaxugv.studies.build import (
     stack_params,
 )
 from jaxugv.studies.config import Study, validate, validate_options
-from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
+from jaxugv.studies.overrides import SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import figure_list, markdown_table, render_template
 from jaxugv.studies.run import STUDIES, check_devices, run_study
 
@@ -1129,6 +1129,7 @@ KEYS = Keys(
     unread={
         **dict.fromkeys((*_HORIZON_KEYS, "master_ref", "w_bound"), _HORIZON_OWN),
         **WORSTCASE_UNREAD,
+        **SHARDS_UNREAD,
     },
 )
 

@@ -24,22 +24,46 @@ from jaxugv.results import store
 from jaxugv.results.store import StudyResults
 from jaxugv.runtime.host import run_job
 from jaxugv.studies import run as run_study
-from jaxugv.studies.config import validate_montecarlo
+from jaxugv.studies.config import MonteCarloOptions, validate_montecarlo, validate_options
 from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
 
 log = logging.getLogger(__name__)
 
 
+STATISTICS = "montecarlo.json"  # a run's statistics options, read by ``merge --stats``
+
+
+def statistics_options(mc: MonteCarloOptions) -> dict:
+    """The keys the statistics of :func:`write_statistics` depend on."""
+    return {"n_boot": mc.n_boot, "confidence": mc.confidence, "boot_seed": mc.boot_seed}
+
+
+def write_statistics(out_dir: Path, results: StudyResults, options: dict) -> list[dict]:
+    """``montecarlo.csv``: :func:`jaxugv.analysis.montecarlo.statistics_table` of ``results``
+    with ``options`` (:func:`statistics_options`); returns its rows."""
+    table = statistics_table(results, **options)
+    columns = [c for c in results.coords if c in ax.BY_COLUMN]
+    store.write_csv(Path(out_dir) / "montecarlo.csv", table, mc_columns(columns))
+    return table
+
+
 def run(cfg: dict, out_dir: Path) -> dict:
-    """Validate ``cfg``, run the grid over the seeds, write ``montecarlo.csv`` and figures."""
+    """Validate ``cfg``, run the grid over the seeds, write ``montecarlo.csv`` and figures.
+
+    A shard (``num_shards > 1``) writes its per-rollout results and ``montecarlo.json`` (the
+    statistics options) only: the statistics are those of the merged shards
+    (``python -m jaxugv.results.store merge OUT 'DIR/*' --stats``)."""
     mc = validate_montecarlo(cfg)  # before anything is compiled (the study keys: in run)
+    sharded = validate_options(cfg).num_shards > 1
     study_cfg = dict(cfg, seed=list(mc.seeds), plots=False)
     result = run_study.run(study_cfg, out_dir)
-    table = statistics_table(
-        result["results"], n_boot=mc.n_boot, confidence=mc.confidence, boot_seed=mc.boot_seed
-    )
+    options = statistics_options(mc)
+    store.write_json(Path(out_dir) / STATISTICS, options)
+    if sharded:
+        log.info("shard: statistics after the merge (python -m jaxugv.results.store merge --stats)")
+        return {**result, "table": None, "montecarlo": mc}
+    table = write_statistics(Path(out_dir), result["results"], options)
     columns = [c for c in result["results"].coords if c in ax.BY_COLUMN]
-    store.write_csv(Path(out_dir) / "montecarlo.csv", table, mc_columns(columns))
     lanes = result["results"].take(result["lanes"])  # each distinct run once
     diverged = np.any(lanes.metrics["status"] == DIVERGED, axis=1)
     log.info(
@@ -96,7 +120,7 @@ KEYS = Keys(
         "seed": "its seeds are seeds=n (0..n-1) or seed_list=[...]",
         **WORSTCASE_UNREAD,
     },
-    exclusive=(("seeds", "seed_list"),),
+    exclusive=(("seeds", "seed_list"), ("seed_start", "seed_list")),
 )
 
 

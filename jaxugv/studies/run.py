@@ -35,7 +35,7 @@ from jaxugv.runtime.host import enable_compilation_cache, export_dir, run_job
 from jaxugv.runtime.progress import Progress
 from jaxugv.sim.metrics import MetricOptions, metric_names
 from jaxugv.studies import diagnose
-from jaxugv.studies.build import StudyBatch, point_coords, study_batch
+from jaxugv.studies.build import StudyBatch, point_coords, shard_batch, study_batch
 from jaxugv.studies.config import ConfigError, validate, validate_options
 from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
 
@@ -44,12 +44,15 @@ MAX_LOGGED_ROWS = 60
 STUDIES = "studies"  # sub-directory of a run dir: one results store per compiled call
 
 
-def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
-    """What :class:`jaxugv.results.store.RunStore` records; ``config`` is fingerprinted."""
+def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int, shard=(0, 1)) -> dict:
+    """What :class:`jaxugv.results.store.RunStore` records; ``config`` is fingerprinted (with
+    ``shard = [k, K]`` for job ``k`` of ``K``; an unsharded study's manifest is unchanged)."""
     study = batch.study
     lane = {int(i): k for k, i in enumerate(batch.first)}
+    sharded = {"shard": list(shard)} if shard[1] > 1 else {}
     return {
         "config": {
+            **sharded,
             "study": dataclasses.asdict(study),
             "chunk_size": chunk,
             "metrics": options._asdict(),
@@ -65,7 +68,7 @@ def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int) -> dict:
         "model": study.model,
         "axes": {ax.BY_KEY[k].column: list(v) for k, v in study.axes.items()},
         "points": [
-            {**p.columns, "lane": lane.get(p.index)} for p in batch.points
+            {**p.columns, "lane": lane.get(i)} for i, p in enumerate(batch.points)
         ],  # lane: null for a duplicate (its values are those of the first equal point)
     }
 
@@ -153,7 +156,7 @@ def run_study(
     planned, n_devices, chunk = _plan_chunks(batch, opts, metrics_only=metrics_only)
     run_store = store.RunStore(
         out_dir,
-        _manifest(batch, options, chunk),
+        _manifest(batch, options, chunk, (opts.shard, opts.num_shards)),
         resume=opts.resume,
         record_every=opts.record_every,
     )
@@ -202,6 +205,12 @@ def run(cfg: dict, out_dir: Path) -> dict:
     enable_compilation_cache(opts.compilation_cache)
     out_dir = Path(out_dir)
     batch = study_batch(study)
+    if opts.num_shards > len(batch.first):
+        raise ConfigError(
+            f"config key 'num_shards' = {opts.num_shards}: must be <= the study's "
+            f"{len(batch.first)} distinct lanes (a job with no lane would compute nothing)"
+        )
+    batch = shard_batch(batch, opts.shard, opts.num_shards)
     figures = opts.plots or opts.animate
     results, traj, run_store, wall = run_study(batch, out_dir, opts, metrics_only=not figures)
     rows = results.to_rows()
@@ -264,9 +273,10 @@ def _write_figures(out_dir: Path, points, batch: StudyBatch, traj, ts: float) ->
     model = batch.problem.model
     s, u = np.asarray(traj.s), np.asarray(traj.u)
     t = ts * np.arange(s.shape[1])
+    position = {p.index: i for i, p in enumerate(batch.points)}  # a shard's points: a subset
     for point in points:
         title = point.label.rsplit("_p", 1)[0].replace("_", " ")
-        lane = batch.inverse[point.index]
+        lane = batch.inverse[position[point.index]]
         plotting.save(
             plotting.plot_trajectories(s[lane], title, model=model),
             out_dir / f"trajectory_{point.label}.png",
@@ -283,8 +293,9 @@ def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int
     model = batch.problem.model
     p = np.asarray(model.position(traj.s))  # [L, T, N, 2]
     refs = np.asarray(model.position(traj.ref))
+    position = {p.index: i for i, p in enumerate(batch.points)}
     for point in points:
-        lane = batch.inverse[point.index]
+        lane = batch.inverse[position[point.index]]
         path = out_dir / f"formation_{point.label}.gif"
         title = point.label.rsplit("_p", 1)[0].replace("_", " ")
         animate_formation(

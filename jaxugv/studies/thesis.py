@@ -48,7 +48,7 @@ from jaxugv.studies.build import (
     stack_params,
 )
 from jaxugv.studies.config import Study, validate, validate_options
-from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
+from jaxugv.studies.overrides import SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import write_figures, write_report
 from jaxugv.studies.run import STUDIES, check_devices, run_study
 
@@ -311,6 +311,7 @@ KEYS = Keys(
         **dict.fromkeys(("scenario", "gamma", "apf.radius", "apf.intensity"), _OWN_AXES),
         "master_ref": "the thesis job sets thesis.single_ref and thesis.robust_ref",
         **WORSTCASE_UNREAD,
+        **SHARDS_UNREAD,
     },
 )
 
