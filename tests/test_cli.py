@@ -3,6 +3,7 @@ wheel, and an import that leaves the JAX backend unstarted (so the entry points 
 expose the host cores as devices)."""
 
 import ast
+import os
 import subprocess
 import sys
 import tomllib
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from jaxugv import cli
+from jaxugv.runtime.host import HOST_FLAG, OWNER_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,3 +67,33 @@ def test_the_wheel_ships_the_configs_and_templates(tmp_path):
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
     assert all(f"jaxugv-{n} = jaxugv.cli:{n}" in text for n in cli.ENTRY_POINTS)
+
+
+@pytest.mark.parametrize(
+    ("env", "devices"),
+    [
+        # a launcher's job: the submitting process set the flag (its pid): the job's own cores
+        ({"XLA_FLAGS": f"{HOST_FLAG}=5", OWNER_ENV: "1", "SLURM_CPUS_PER_TASK": "3"}, 3),
+        ({"XLA_FLAGS": f"{HOST_FLAG}=5", OWNER_ENV: "1"}, 1),  # pinned to one core (below)
+        ({"XLA_FLAGS": f"{HOST_FLAG}=5"}, 5),  # set by the user: it wins
+        ({"SLURM_CPUS_PER_TASK": "3", "JAXUGV_CPU_DEVICES": "2"}, 2),  # the explicit count wins
+    ],
+)
+def test_a_job_sizes_its_devices_from_its_own_cores(env, devices):
+    code = (
+        "from jaxugv.runtime.host import use_host_cores\n"
+        "n = use_host_cores()\n"
+        "import jax; print(n, jax.local_device_count())\n"
+    )
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", OWNER_ENV)}
+    base = {k: v for k, v in base.items() if k not in ("SLURM_CPUS_PER_TASK", "JAXUGV_CPU_DEVICES")}
+    pin = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # os.cpu_count(): all
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**base, **env},
+        capture_output=True,
+        text=True,
+        preexec_fn=pin,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(devices), str(devices)]

@@ -2,9 +2,11 @@
 JAX backend starts.
 
 - :func:`use_host_cores`: on a CPU, XLA runs one vmapped loop on one thread, so the entry points
-  expose every core as a JAX device (``--xla_force_host_platform_device_count``) and
-  :func:`jaxugv.run_chunked` shards each chunk over them. ``JAXUGV_CPU_DEVICES=n`` sets the
-  count (1 turns it off); an ``XLA_FLAGS`` that already sets it wins. On a GPU machine the flag
+  expose every core of the process (its CPU affinity, or ``SLURM_CPUS_PER_TASK``) as a JAX
+  device (``--xla_force_host_platform_device_count``) and :func:`jaxugv.run_chunked` shards
+  each chunk over them. ``JAXUGV_CPU_DEVICES=n`` sets the count (1 turns it off); an
+  ``XLA_FLAGS`` that already sets it wins. A job a launcher starts sizes itself in
+  :func:`run_job`, from its own cores. On a GPU machine the flag
   only concerns the (unused) host platform. XLA reads the flag when the first backend starts,
   not at ``import jax``, and importing jaxugv starts none (``tests/test_cli.py``).
 - :func:`lean_locations`: MLIR locations without Python tracebacks
@@ -28,20 +30,47 @@ from pathlib import Path
 LOCATIONS_ENV = "JAX_TRACEBACK_IN_LOCATIONS_LIMIT"
 
 HOST_FLAG = "--xla_force_host_platform_device_count"
+OWNER_ENV = "JAXUGV_HOST_DEVICES_BY"  # the pid whose use_host_cores set HOST_FLAG
 EXPORTED = "exported"  # sub-folder of the compilation cache: serialized programs
 
 
+def host_core_count() -> int:
+    """The cores this process may use: ``SLURM_CPUS_PER_TASK`` inside a SLURM job, else the
+    size of its CPU affinity mask (``os.sched_getaffinity``: a job pinned to 8 of a node's 64
+    cores gets 8), else ``os.cpu_count()`` where the platform has no affinity."""
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "").strip()
+    if slurm.isdigit() and int(slurm) >= 1:
+        return int(slurm)
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _without_host_flag(flags: str) -> str:
+    return " ".join(f for f in flags.split() if not f.startswith(HOST_FLAG))
+
+
 def use_host_cores() -> int:
-    """Expose the CPU cores as JAX host devices (before JAX is imported); return the count."""
+    """Expose this process's cores (:func:`host_core_count`, or ``JAXUGV_CPU_DEVICES``) as JAX
+    host devices, before the first backend starts; return the count.
+
+    An ``XLA_FLAGS`` that sets the count wins, unless it was set by this function in another
+    process (``JAXUGV_HOST_DEVICES_BY`` names the process): a job that a launcher started
+    (submitit on SLURM or locally) inherits the submitting process's environment, and sizes
+    itself afresh from its own cores."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if HOST_FLAG in flags:
+    owner = os.environ.get(OWNER_ENV)
+    if HOST_FLAG in flags and owner is not None and owner != str(os.getpid()):
+        flags = _without_host_flag(flags)  # the submitting process's count, not this job's
+    elif HOST_FLAG in flags:
         return int(flags.split(HOST_FLAG + "=", 1)[1].split()[0])
     wanted = os.environ.get("JAXUGV_CPU_DEVICES")
-    count = int(wanted) if wanted else (os.cpu_count() or 1)
+    count = int(wanted) if wanted else host_core_count()
     if count < 1:
         raise ValueError(f"JAXUGV_CPU_DEVICES = {wanted!r}: must be >= 1")
-    if count > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} {HOST_FLAG}={count}".strip()
+    os.environ["XLA_FLAGS"] = f"{flags} {HOST_FLAG}={count}".strip() if count > 1 else flags
+    os.environ[OWNER_ENV] = str(os.getpid())
     return count
 
 
@@ -189,10 +218,13 @@ def run_job(run, cfg, log: logging.Logger, keys=None):
     (:class:`jaxugv.studies.overrides.Keys`: none ignored), then ``run(plain config, hydra's run
     directory)`` inside :func:`reported_errors`; returns what ``run`` returns."""
     from hydra.core.hydra_config import HydraConfig
+    from jax._src import xla_bridge
     from omegaconf import OmegaConf
 
     from jaxugv.studies.overrides import Keys, check_hydra_job
 
+    if not xla_bridge.backends_are_initialized():  # a launcher's job process: size it here
+        use_host_cores()
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     with reported_errors(log, out_dir):
         check_hydra_job(keys or Keys(entry=Path(sys.argv[0]).name))
