@@ -1,6 +1,7 @@
 """Formation shapes as data: each shape's slots, any N, turned with the master's heading."""
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -134,3 +135,52 @@ def test_thesis_polygon_is_spec_section_5_to_rounding():
         dx, dth = _rounding_bound(7.3, 0.31, k, 5, 3.0)
         assert abs(ref[k, 0] - xr) <= dx and ref[k, 1] == 0.0 and abs(ref[k, 2] - thr) <= dth
     np.testing.assert_array_equal(ref[0], [10.0, 0.0, 0.5])
+
+
+@pytest.mark.parametrize("model", [THESIS, UNICYCLE], ids=lambda m: m.name)
+@pytest.mark.parametrize("shape", ["polygon", "grid"])
+def test_start_on_the_slots_has_no_formation_error_at_t0(model, shape):
+    """``start=slots``: the master at the model's start, each follower on its slot, so its
+    reference at ``t_0`` (eq. 3.1 around the master) is its own state."""
+    from tests_support import base_config
+
+    from jaxugv.studies.build import point_params, study_points
+    from jaxugv.studies.config import validate
+
+    cfg = base_config(model=model.name, n_agents=7, start="slots", formation={"shape": shape})
+    cfg.update(scenario="ideal", formation_radius=2.5, master_ref=list(model.master_ref))
+    study = validate(cfg)
+    s0 = np.asarray(point_params(study, study_points(study)[0]).s0)
+    np.testing.assert_array_equal(s0[0], model.initial_states(7)[0])
+    ref = formation_references(jnp.asarray(s0), jnp.asarray(model.master_ref), 2.5, model, shape)
+    np.testing.assert_allclose(np.asarray(ref[1:]), s0[1:], rtol=0, atol=1e-12)
+    moved = np.abs(s0[1:] - model.initial_states(7)[1:]).max()
+    assert moved > 0.5  # not the model's start
+
+
+@pytest.mark.parametrize("model", [THESIS, UNICYCLE], ids=lambda m: m.name)
+def test_start_on_a_grid_keeps_every_pair_at_least_the_spacing_apart(model):
+    from jaxugv.formation.shapes import start_states
+
+    s0 = start_states(model, 30, "grid", 3.0, "polygon", 1.5)
+    p = np.asarray(model.position(jnp.asarray(s0)))
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)[np.triu_indices(30, 1)]
+    assert abs(d.min() - 1.5) < 1e-9  # neighbours at the spacing, none closer
+    np.testing.assert_array_equal(s0[0], model.initial_states(30)[0])
+
+
+@pytest.mark.parametrize(
+    ("keys", "message"),
+    [
+        ({"start": "circle"}, "config key 'start' = 'circle'"),
+        ({"start": "grid", "start_spacing": 0}, "config key 'start_spacing' = 0.0: must be > 0"),
+    ],
+)
+def test_bad_start_keys_are_refused_by_name(keys, message):
+    from tests_support import base_config
+
+    from jaxugv.options import ConfigError
+    from jaxugv.studies.config import validate
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        validate(base_config(**keys))

@@ -29,6 +29,9 @@ Q: null               # diagonal weights in state / control order; null = the mo
 R: null               # (thesis: Q = [10000, 500, 200], R = [15, 15], P = [30, 50, 50])
 P: null
 formation_radius: 3.0  # the formation's scale: polygon radius, spacing of the other shapes
+start: model           # where the agents start: model (its initial_states, the thesis line) |
+                       # slots (every follower on its slot around the master) | grid
+start_spacing: 1.0     # start=grid: metres between grid neighbours (behind the master)
 formation:
   shape: polygon       # polygon (thesis pentagon) | line | column | wedge | grid (jaxugv/formation/shapes.py)
 apf:                   # artificial potential field (thesis 3.3, SPEC §6)

@@ -24,6 +24,26 @@ class FormationOptions(Options):
         self._choice("shape", SHAPES)
 
 
+START = ("model", "slots", "grid")  # where the agents start (StartOptions.start)
+
+
+@dataclass(frozen=True)
+class StartOptions(Options):
+    """Where the agents start (:func:`jaxugv.formation.shapes.start_states`): ``model``, the
+    model's ``initial_states`` (the thesis line, 0.1 m apart: the default); ``slots``, the
+    master there and every follower on its formation slot around it (no formation error at
+    ``t_0``); ``grid``, the followers on a square grid of ``spacing`` behind the master. Data
+    of the scenario (``s0``), not of the compiled problem."""
+
+    GROUP = "start"
+    start: str = option("model", key="start")
+    spacing: float = option(1.0, key="start_spacing")  # grid: metres between neighbours
+
+    def __post_init__(self):
+        self._choice("start", START)
+        self._number("spacing", positive=True)
+
+
 @dataclass(frozen=True)
 class ApfOptions(Options):
     """Where the artificial potential field enters, which pairs it links and how they are

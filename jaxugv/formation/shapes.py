@@ -89,3 +89,30 @@ def formation_references(
         return master_ref[None]
     followers = model.slot_reference(slot_positions(s, radius, model, shape), s[0])
     return jnp.concatenate([master_ref[None], followers])
+
+
+def grid_offsets(n_agents: int, spacing: float) -> np.ndarray:
+    """Offsets ``[N-1, 2]`` of the followers from the master on a square grid of ``spacing``:
+    agent ``k`` in row ``k // c`` behind the master and column ``k % c`` to its left, ``c =
+    ceil(sqrt(N))`` (the master is cell 0), so every pair is at least ``spacing`` apart."""
+    side = max(int(np.ceil(np.sqrt(n_agents))), 1)
+    row, col = np.divmod(np.arange(1, n_agents), side)
+    return spacing * np.stack([-row, col], axis=-1).astype(np.float64)
+
+
+def start_states(model: Model, n_agents: int, start: str, radius: float, shape: str,
+                 spacing: float) -> np.ndarray:  # fmt: skip
+    """Initial states ``[N, nx]``: ``start = "model"``, ``model.initial_states``; ``"slots"``,
+    the master there and the followers at their slots of ``shape`` and scale ``radius`` around
+    it (``model.slot_reference``: their reference states at ``t_0``); ``"grid"``, the followers
+    at :func:`grid_offsets` from the master (also by ``model.slot_reference``)."""
+    s = np.asarray(model.initial_states(n_agents), dtype=np.float64)
+    if start == "model" or n_agents == 1:
+        return s
+    master = jnp.asarray(s[0])
+    if start == "slots":
+        slots = slot_positions(jnp.asarray(s), radius, model, shape)
+    else:
+        slots = model.position(master)[None] + grid_offsets(n_agents, spacing)
+    followers = np.asarray(model.slot_reference(jnp.asarray(slots), master))
+    return np.concatenate([s[:1], followers])

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxugv
+from jaxugv.formation.shapes import start_states
 from jaxugv.models.model import get_model
 from jaxugv.results import axes as ax
 from jaxugv.sim.disturbance import constant_draw
@@ -152,9 +153,19 @@ def _value(point: StudyPoint, name: str, default):
     return default if value is None else value
 
 
+def _start(study: Study, point: StudyPoint, model) -> np.ndarray:
+    """The point's initial states from ``start`` / ``start_spacing`` (slots at its scale)."""
+    radius = _value(point, "formation_radius", study.values("formation_radius")[0])
+    start = study.start
+    return start_states(
+        model, study.n_agents, start.start, radius, study.formation.shape, start.spacing
+    )
+
+
 def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioParams:
     """:class:`jaxugv.ScenarioParams` of one study point: the study's settings with the point's
-    axis values (``s0``: initial states, default the model's)."""
+    axis values (``s0``: initial states, default those of the study's ``start``,
+    :func:`jaxugv.formation.shapes.start_states`)."""
     model = get_model(study.model)
     n = study.n_agents
     per_agent = lambda v: np.tile(np.asarray(v, dtype=np.float64), (n, 1))
@@ -171,7 +182,7 @@ def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioPar
         w, w_bar = np.zeros((n, model.nw)), np.zeros(model.nw)
     w_bound = np.full(model.nw, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
     return jaxugv.ScenarioParams(
-        s0=model.initial_states(n) if s0 is None else np.asarray(s0, dtype=np.float64),
+        s0=_start(study, point, model) if s0 is None else np.asarray(s0, dtype=np.float64),
         master_ref=np.asarray(study.master_ref, dtype=np.float64),
         Q=per_agent(study.Q),
         R=per_agent(study.R),

@@ -28,7 +28,7 @@ import numpy as np
 
 from jaxugv.analysis.worstcase import DAMAGES, Attack
 from jaxugv.formation.apf import PLACEMENTS
-from jaxugv.formation.options import ApfOptions, FormationOptions
+from jaxugv.formation.options import ApfOptions, FormationOptions, StartOptions
 from jaxugv.models.model import (
     PLUGIN_GROUP,
     Model,
@@ -96,6 +96,7 @@ class Study:
     apf: ApfOptions = ApfOptions(placement="prediction")  # placement: where the APF enters when on
     disturbance: DisturbanceOptions = DisturbanceOptions()
     failure: FailureOptions = FailureOptions()
+    start: StartOptions = StartOptions()  # where the agents start (the points' s0)
 
     def values(self, key: str) -> tuple:
         """The values of axis ``key``."""
@@ -296,6 +297,7 @@ def _options(cfg: dict, model: Model, name: str, axes: dict) -> dict:
         apf=apf,
         disturbance=disturbance,
         failure=FailureOptions.from_config(cfg),
+        start=StartOptions.from_config(cfg),
     )
 
 
