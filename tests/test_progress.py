@@ -32,22 +32,45 @@ def test_format_duration():
 
 def test_rate_and_eta_exclude_the_compile_of_the_first_chunk(caplog):
     clock = FakeClock()
-    p = Progress(5, steps_per_lane=6 * 4000, clock=clock, log=logging.getLogger("t.progress"))
+    log = logging.getLogger("t.progress")
+    p = Progress(5, steps_per_lane=6 * 4000, clock=clock, log=log, interval=0.0)
     assert p.eta != p.eta  # unknown before the first chunk
     with caplog.at_level(logging.INFO, logger="t.progress"):
         clock.t += 30.0  # first chunk: 20 s of compile + 10 s of work
         p(0, range(10))
         assert p.eta == pytest.approx(4 * 30.0)  # only the first chunk to go by
+        assert p.rate == pytest.approx(10 * 24000 / 30.0)  # all there is: compile included
+        assert "UGV-steps/s (compile included) |" in p.line()
         clock.t += 10.0
         p(1, range(10))
         clock.t += 12.0
         p(2, range(10))
-    # 30 lanes x 24000 UGV-steps in 52 s; ETA: 2 chunks left x mean(10, 12) s
-    assert p.rate == pytest.approx(30 * 24000 / 52.0)
+    # the chunks after the first: 20 lanes x 24000 UGV-steps in 22 s; ETA: 2 left x mean(10, 12)
+    assert p.rate == pytest.approx(20 * 24000 / 22.0)
     assert p.eta == pytest.approx(2 * 11.0)
-    assert p.line() == "chunk 3/5 (60%) | 1.38e+04 UGV-steps/s | elapsed 52s | ETA 22s"
+    assert p.line() == "chunk 3/5 (60%) | 2.18e+04 UGV-steps/s | elapsed 52s | ETA 22s"
     assert [r.getMessage() for r in caplog.records][-1] == p.line()
     assert len(caplog.records) == 3
+
+
+def test_the_log_gets_a_line_every_interval_and_the_last_chunk():
+    """100 chunks of 0.25 s: a log line once 5 s have passed since the last one (the first and
+    the last chunk always: 1, 21, 41, 61, 81, 100), the terminal line redrawn at every chunk."""
+    clock, tty = FakeClock(), Terminal()
+    records = []
+    log = logging.getLogger("t.throttle")
+    handler = logging.Handler()
+    handler.emit = records.append
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    p = Progress(100, 1, clock=clock, log=log, stream=tty, interval=5.0)
+    for k in range(100):
+        clock.t += 0.25
+        p(k, [k])
+    log.removeHandler(handler)
+    logged = [int(r.getMessage().split()[1].split("/")[0]) for r in records]
+    assert logged == [1, 21, 41, 61, 81, 100]
+    assert tty.getvalue().count("\r") == 100
 
 
 def test_resumed_chunks_count_as_done_but_not_in_the_rate():

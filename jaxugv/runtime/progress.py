@@ -2,11 +2,15 @@
 
 :class:`Progress` is an ``on_chunk`` callback of :func:`jaxugv.runtime.chunks.run_chunked`. Each
 finished
-chunk gives one line, e.g. ``chunk 3/47 (6%) | 1.2e+05 UGV-steps/s | elapsed 1m02s | ETA 14m20s``:
-written to ``logging`` (so it lands in the hydra log) and, only if ``stream`` is a terminal, as a
-single line redrawn in place. ``enabled=False`` silences both. The rate counts computed lanes only
-(``lanes x steps_per_lane`` over the elapsed time); the ETA multiplies the chunks left by the mean
-time of the computed chunks after the first, whose time includes the compile.
+chunk updates the line, e.g. ``chunk 3/47 (6%) | 1.2e+05 UGV-steps/s | elapsed 1m02s | ETA
+14m20s``: redrawn in place only if ``stream`` is a terminal, and written to ``logging`` (so it
+lands in the hydra log) at most once every ``interval`` seconds (default 5; the first and the last
+chunk always). ``enabled=False`` silences both.
+
+The first computed chunk's time includes the compile, so neither the rate nor the ETA uses it
+once a second chunk is done: the rate is the lanes of the later chunks (``lanes x
+steps_per_lane``) over the time since the first one ended, and the ETA multiplies the chunks left
+by their mean time. After the first chunk alone the line says ``compile included``.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class Progress:
         log: logging.Logger | None = _log,
         enabled: bool = True,
         clock: Callable[[], float] = time.monotonic,
+        interval: float = 5.0,
     ):
         self.total, self.steps_per_lane, self.done = int(total), int(steps_per_lane), int(done)
         self.resumed = int(done)
@@ -54,17 +59,21 @@ class Progress:
         self.log = log if enabled else None
         self.clock = clock
         self.start = clock()
-        self.lanes = 0
+        self.lanes: list[int] = []  # lanes of each computed chunk
         self.stamps: list[float] = []  # clock at the end of each computed chunk
+        self.interval = float(interval)
+        self.logged_at = -float("inf")
 
     def __call__(self, index: int, lanes, metrics=None) -> None:
         """``on_chunk(index, lanes, metrics)``: one more finished chunk."""
         self.done += 1
-        self.lanes += len(lanes)
+        self.lanes.append(len(lanes))
         self.stamps.append(self.clock())
         line = self.line()
-        if self.log is not None:
+        due = self.stamps[-1] - self.logged_at >= self.interval or self.done >= self.total
+        if self.log is not None and due:
             self.log.info("%s", line)
+            self.logged_at = self.stamps[-1]
         if self.stream is not None:
             self.stream.write("\r" + line + "\x1b[K" + ("\n" if self.done >= self.total else ""))
             self.stream.flush()
@@ -79,9 +88,19 @@ class Progress:
         return (self.stamps[-1] if self.stamps else self.clock()) - self.start
 
     @property
+    def steady(self) -> bool:
+        """Whether a computed chunk after the first (no compile in its time) is done."""
+        return len(self.stamps) >= 2
+
+    @property
     def rate(self) -> float:
-        """UGV-steps per second over the computed chunks (compile included)."""
-        return self.lanes * self.steps_per_lane / self.elapsed if self.elapsed > 0 else 0.0
+        """UGV-steps per second: over the computed chunks after the first once there is one,
+        else over the first (its compile included)."""
+        if self.steady:
+            seconds, lanes = self.stamps[-1] - self.stamps[0], sum(self.lanes[1:])
+        else:
+            seconds, lanes = self.elapsed, sum(self.lanes)
+        return lanes * self.steps_per_lane / seconds if seconds > 0 else 0.0
 
     @property
     def eta(self) -> float:
@@ -98,9 +117,10 @@ class Progress:
     def line(self) -> str:
         pct = 100.0 * self.done / self.total if self.total else 100.0
         resumed = f" ({self.resumed} resumed)" if self.resumed else ""
+        compile = "" if self.steady or not self.stamps else " (compile included)"
         return (
             f"chunk {self.done}/{self.total} ({pct:.0f}%){resumed} | {self.rate:.3g} UGV-steps/s"
-            f" | elapsed {format_duration(self.elapsed)} | ETA {format_duration(self.eta)}"
+            f"{compile} | elapsed {format_duration(self.elapsed)} | ETA {format_duration(self.eta)}"
         )
 
 
