@@ -718,11 +718,13 @@ def join_shards(run_dirs: list[Path]) -> tuple[list[Path], list[StudyResults], l
     for d in run_dirs:
         shard, key = _shard(d)
         if shard is None:
-            labels.append(d), parts.append(load(d))
+            labels.append(d)
+            parts.append(load(d))
             continue
         if key not in groups:
             groups[key], position[key] = [], len(parts)
-            labels.append(d), parts.append(None)  # joined below
+            labels.append(d)
+            parts.append(None)  # joined below
         groups[key].append((shard, d))
     for key, members in groups.items():
         total = members[0][0][1]
