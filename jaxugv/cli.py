@@ -15,6 +15,8 @@ from jaxugv.runtime.host import entry_point
 
 # console script / experiments script -> the study module whose ``main`` it runs
 ENTRY_POINTS = ("run", "thesis", "montecarlo", "worstcase", "tune", "horizon")
+# console scripts of the tools around the studies (no experiments script, no hydra)
+TOOLS = ("merge",)
 
 
 def main(name: str):
@@ -52,3 +54,11 @@ def tune():
 def horizon():
     """``jaxugv-horizon``: the horizon study (long horizons, multiple shooting)."""
     return main("horizon")
+
+
+def merge():
+    """``jaxugv-merge OUT DIR... [--stats]``: run directories (shards, multirun jobs) merged,
+    with ``--stats`` their Monte-Carlo statistics (no JAX: nothing to set up)."""
+    from jaxugv.studies.merge import main as merge_main
+
+    return merge_main()

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_console_scripts_and_experiment_scripts_cover_every_entry_point():
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
-    assert scripts == {f"jaxugv-{n}": f"jaxugv.cli:{n}" for n in cli.ENTRY_POINTS}
+    names = (*cli.ENTRY_POINTS, *cli.TOOLS)
+    assert scripts == {f"jaxugv-{n}": f"jaxugv.cli:{n}" for n in names}
     for name in cli.ENTRY_POINTS:
         assert callable(getattr(cli, name))
         tree = ast.parse((ROOT / "experiments" / f"{name}.py").read_text())
@@ -28,6 +29,18 @@ def test_console_scripts_and_experiment_scripts_cover_every_entry_point():
         assert calls == [name], f"experiments/{name}.py must call cli.{name}()"
     with pytest.raises(ValueError, match="'runn'"):
         cli.main("runn")
+
+
+def test_the_merge_script_prints_its_usage_and_names_a_bad_directory(tmp_path):
+    merge = ROOT / "jaxugv" / "studies" / "merge.py"
+    usage = subprocess.run([sys.executable, str(merge)], capture_output=True, text=True)
+    assert usage.returncode == 2 and "jaxugv-merge OUT_DIR RUN_DIR" in usage.stderr
+    bad = subprocess.run(
+        [sys.executable, "-m", "jaxugv.studies.merge", str(tmp_path / "o"), str(tmp_path / "x*")],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 1 and "matches no directory" in bad.stderr
 
 
 def test_importing_the_package_and_its_pipelines_starts_no_backend():

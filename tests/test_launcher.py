@@ -51,7 +51,7 @@ def test_four_submitit_shards_merged_with_stats_are_the_single_job(tmp_path):
     for job in jobs:
         assert (job / "results.npz").exists() and not (job / "montecarlo.csv").exists()
 
-    merge = [sys.executable, "-m", "jaxugv.results.store", "merge", str(merged)]
+    merge = [sys.executable, "-m", "jaxugv.studies.merge", str(merged)]
     _run([*merge, str(sweep / "*"), "--stats"], tmp_path, env, timeout=120)
     for name in ("metrics.csv", "montecarlo.csv"):
         assert (merged / name).read_bytes() == (single / name).read_bytes(), name

@@ -138,7 +138,8 @@ def _same(a, b, skip=()):
 def _cfg(**kw):
     cfg = base_config(
         scenario=["nominal", "robust"],
-        gamma=[0.01, 10.0],  # gamma 0.01 diverges within the first samples
+        gamma=[0.001, 10.0],  # gamma 0.001: every solve fails, so the lanes diverge at patience
+        # (0.01 is on the edge: it diverged or converged with the stopping rule and the jax build)
         n_agents=1,
         t_stop=0.2,
         chunk_size=2,
@@ -163,7 +164,7 @@ def test_montecarlo_run_counts_and_excludes_diverged_runs(mc_run):
     rows = read_csv(out / "montecarlo.csv")
     metrics = read_csv(out / "metrics.csv")
     assert len(metrics) == 2 * 2 * 3  # scenario x gamma x seed, 1 agent
-    diverged = [r for r in rows if r["gamma"] == "0.01"]
+    diverged = [r for r in rows if r["gamma"] == "0.001"]
     assert diverged and all(
         (r["n_total"], r["n_diverged"], r["n_used"], r["mean"]) == ("3", "3", "0", "nan")
         for r in diverged

@@ -102,3 +102,57 @@ def test_terminal_line_only_on_a_tty_and_quiet_when_disabled(caplog):
     text = tty.getvalue()
     assert text.count("\r") == 2 and text.endswith("\n") and text.count("\n") == 1  # redrawn
     assert "chunk 2/2 (100%)" in text.split("\r")[-1]
+
+
+def test_in_scan_reports_give_samples_rate_and_eta_of_the_running_chunk(caplog):
+    """A chunk of 2 lanes x 50 agents, 101 samples: reports at 10 and 30 samples 4 s apart are
+    5 samples/s = 500 UGV-steps/s; the 71 samples left of this chunk and 101 of the next take
+    172 / 5 = 34.4 s."""
+    clock = FakeClock()
+    log = logging.getLogger("t.scan")
+    p = Progress(2, 50 * 100, clock=clock, log=log, interval=0.0, samples=101, chunk_lanes=2)
+    with caplog.at_level(logging.INFO, logger="t.scan"):
+        clock.t += 20.0  # the compile
+        p.sample(10)
+        clock.t += 4.0
+        p.sample(30)
+        p.sample(30)  # the same count from a second device: ignored
+    assert len(caplog.messages) == 2
+    assert caplog.messages[-1] == (
+        "chunk 1/2 | sample 30/101 | 500 UGV-steps/s | elapsed 24s | ETA 34s"
+    )
+    p(0, range(2))  # the chunk ends: the next chunk's first report starts a new rate
+    clock.t += 1.0
+    p.sample(5)
+    assert p.in_chunk == (clock.t, 5, 5)
+
+
+def test_the_scan_reports_its_samples_and_keeps_the_results():
+    """``report_every = 3`` over 11 samples reports 3, 6, 9 (vmapped: once per call, the
+    counter is not batched) and the metrics are bit for bit those without reports."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxugv
+    from jaxugv.sim.online import simulate_metrics
+    from jaxugv.sim.reporting import listening
+
+    problem, params = jaxugv.scenario(n_agents=2, t_stop=0.1, scenario="nominal", seed=3)
+    assert problem.n_steps == 10
+    batch = jax.tree.map(lambda a: jnp.stack([a, a]), params)
+    heard = []
+    run = lambda every: jax.jit(
+        jax.vmap(lambda p: simulate_metrics(problem, p, report_every=every))
+    )(batch)
+    with listening(heard.append):
+        reported = jax.block_until_ready(run(3))
+        jax.effects_barrier()
+    plain = run(0)
+    assert sorted(heard) == [3, 6, 9]
+    for name, value in plain.items():
+        np.testing.assert_array_equal(np.asarray(reported[name]), np.asarray(value), err_msg=name)
+    with listening(None):  # no listener: the reports are dropped
+        run(3)
+        jax.effects_barrier()
+    assert sorted(heard) == [3, 6, 9]

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -33,6 +34,7 @@ from jaxugv.runtime import chunks as study
 from jaxugv.runtime import host as runtime
 from jaxugv.runtime.chunks import run_chunked
 from jaxugv.sim.metrics import MetricOptions
+from jaxugv.studies import merge as merge_cli
 from jaxugv.studies.build import (
     make_problem,
     point_params,
@@ -170,7 +172,7 @@ def test_merge_joins_runs(reference, tmp_path):
     assert merged.coords["gamma"].tolist() == [*SIX_GAMMAS, 3.0, 7.0]
     assert merged.axes["gamma"] == [*SIX_GAMMAS, 3.0, 7.0]
     # the command line writes the merged table
-    assert store.main(["merge", str(tmp_path / "m"), str(ref_dir), str(tmp_path / "b")]) == 0
+    assert merge_cli.main([str(tmp_path / "m"), str(ref_dir), str(tmp_path / "b")]) == 0
     rows = read_csv(tmp_path / "m" / "metrics.csv")
     b_rows = read_csv(tmp_path / "b" / "metrics.csv")
     expected = [{**r, "point": str(6 + i), "run": "1"} for i, r in enumerate(b_rows)]
@@ -356,6 +358,7 @@ def test_a_chunk_of_another_study_is_recomputed(tmp_path):
 _HOLDER = """
 import json, sys, time
 from jaxugv.results import store
+from jaxugv.studies import merge as merge_cli
 held = store.RunStore(sys.argv[1], json.loads(sys.argv[2]))
 print("locked", flush=True)
 time.sleep(120)
@@ -433,8 +436,8 @@ def test_only_own_or_old_temporary_files_are_removed(tmp_path, monkeypatch):
     assert left == {(tmp_path, "other"), (tmp_path / store.CHUNKS, "other")}
 
 
-def _no_space(fh, *args, **kwargs):
-    if fh is not None:
+def _no_space(fh=None, *args, **kwargs):
+    if hasattr(fh, "write"):
         fh.write(b"half a file")
     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
@@ -453,9 +456,11 @@ def test_a_full_disk_is_a_store_error_and_leaves_nothing_half_written(tmp_path, 
             run_store.save(0, run_store.lanes(0), _metrics(run_store.lanes(0)))
         with pytest.raises(store.StoreError, match=r"results\.npz: " + advice):
             store.write_results(tmp_path, results)
-        monkeypatch.setattr(csv.DictWriter, "writeheader", lambda self: _no_space(None))
+        monkeypatch.setattr(csv, "writer", lambda fh: SimpleNamespace(writerow=_no_space))
         with pytest.raises(store.StoreError, match=r"metrics\.csv: " + advice):
             store.write_csv(tmp_path / "metrics.csv", [], ["a"])
+        with pytest.raises(store.StoreError, match=r"metrics\.csv: " + advice):
+            store.write_metrics_csv(tmp_path / "metrics.csv", results)
         assert _temp_files(tmp_path) == [] and run_store.finished() == []
     assert not (tmp_path / store.RESULTS).exists() and not (tmp_path / "metrics.csv").exists()
 
@@ -563,7 +568,7 @@ def test_shards_merge_into_the_unsharded_study_and_each_resumes(
         assert [p.gamma for p in part["points"]] == SIX_GAMMAS[2 * k : 2 * k + 2]
     assert count_calls == [2, 2, 2]  # every lane computed once, in its own shard
     out = tmp_path / "merged"
-    assert store.main(["merge", str(out), str(tmp_path / "shard*")]) == 0  # a glob, quoted
+    assert merge_cli.main([str(out), str(tmp_path / "shard*")]) == 0  # a glob, quoted
     assert (out / "metrics.csv").read_bytes() == (ref_dir / "metrics.csv").read_bytes()
     merged, single = _load_arrays(out), _load_arrays(ref_dir)
     assert sorted(merged) == sorted(single)

@@ -22,7 +22,10 @@ from tests_support import EXACT, base_config
 
 import jaxugv
 from jaxugv.analysis import worstcase as wc
+from jaxugv.results import store
+from jaxugv.results.store import read_csv as read_csv_rows
 from jaxugv.runtime.chunks import take_lanes
+from jaxugv.studies import merge as merge_cli
 from jaxugv.studies import worstcase
 from jaxugv.studies.build import study_batch
 from jaxugv.studies.config import ConfigError, validate, validate_worstcase
@@ -359,6 +362,50 @@ def test_outputs_and_resume(grid, monkeypatch, caplog):
         np.testing.assert_array_equal(resumed["table"][key], value, err_msg=key)
     assert resumed["rows"] == result["rows"]
     assert (out / "worstcase.csv").read_bytes() == table_csv
+
+
+def test_shards_merge_into_the_single_jobs_tables(grid, tmp_path):
+    """``shard=k num_shards=2`` (2 of the 4 distinct points each), merged by ``jaxugv-merge``:
+    ``worstcase.csv`` byte for byte, every array of ``worst_disturbance.npz`` bit for bit."""
+    _, out = grid
+    dirs = [tmp_path / f"shard{k}" for k in range(2)]
+    for k, d in enumerate(dirs):
+        part = worstcase.run(config(shard=k, num_shards=2), d)
+        assert len(part["batch"].first) == 2
+    merged = tmp_path / "merged"
+    assert merge_cli.main([str(merged), str(tmp_path / "shard*")]) == 0
+    table = worstcase.TABLE
+    assert (merged / table).read_bytes() == (out / table).read_bytes()
+    with np.load(out / worstcase.PROFILES) as single, np.load(merged / worstcase.PROFILES) as m:
+        assert sorted(m.files) == sorted(single.files)
+        for key in single.files:
+            np.testing.assert_array_equal(m[key], single[key], err_msg=key)
+    assert merge_cli.main([str(tmp_path / "half"), str(dirs[0])]) == 1  # shard 1 is missing
+
+
+def test_a_worst_case_merge_puts_the_points_back_in_study_order(tmp_path):
+    """Shards hold interleaved points (a duplicate point is in its lane's shard): the merge
+    sorts rows by (point, agent) and the per-point arrays by point; ``t_start`` is shared."""
+    points = {0: [0, 2, 3], 1: [1, 4]}
+    for k, mine in points.items():
+        d = tmp_path / f"s{k}"
+        d.mkdir()
+        manifest = {"config": {"kind": "worstcase", "shard": [k, 2], "study": {}, "params": k}}
+        (d / "study.json").write_text(json.dumps(manifest))
+        rows = [{"point": p, "agent": a, "damage": 10 * p + a} for p in mine for a in (1, 0)]
+        store.write_csv(d / worstcase.TABLE, rows, ["point", "agent", "damage"])
+        arrays = {"coord__point": np.asarray(mine), "worst": np.asarray(mine) * 1.5}
+        np.savez(d / worstcase.PROFILES, **arrays, t_start=np.arange(3.0))
+    out = tmp_path / "m"
+    assert merge_cli.merge_worst_case(out, [tmp_path / "s1", tmp_path / "s0"]) == 5
+    table = read_csv_rows(out / worstcase.TABLE)
+    assert [(r["point"], r["agent"]) for r in table] == [(str(p), str(a)) for p in range(5)
+                                                         for a in (0, 1)]  # fmt: skip
+    assert [r["damage"] for r in table][:4] == ["0", "1", "10", "11"]
+    with np.load(out / worstcase.PROFILES) as m:
+        np.testing.assert_array_equal(m["coord__point"], np.arange(5))
+        np.testing.assert_array_equal(m["worst"], np.arange(5) * 1.5)
+        np.testing.assert_array_equal(m["t_start"], np.arange(3.0))
 
 
 @pytest.mark.parametrize(

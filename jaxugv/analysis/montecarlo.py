@@ -4,11 +4,15 @@ A *group* is the set of points whose coordinates agree except ``seed`` (and the 
 ``point``, ``run``). For every group, agent and metric the values over the group's seeds are
 summarised: ``n_total`` seeds, ``n_diverged`` (status ``diverged``: excluded from every statistic
 and counted), ``n_used``, mean, sample std (``ddof=1``), quantiles (linear interpolation, as
-``numpy.quantile``) and a percentile-bootstrap confidence interval of the mean. The bootstrap draws
-``n_boot`` resamples of the ``n_used`` valid values with replacement, all at once, from
-``numpy.random.default_rng([boot_seed, group])``: reproducible, and independent of the other
-groups. Failure rates: ``failure_rate`` per agent, ``point_failure_rate`` = share of seeds where
-any agent diverged.
+``numpy.quantile``) and a percentile-bootstrap confidence interval of the mean
+(:func:`bootstrap_mean_ci`). The bootstrap of a group draws ``n_boot`` resamples with replacement
+from ``numpy.random.default_rng([boot_seed, group])``, one set of uniform draws shared by all the
+group's metrics and agents (each resamples its own valid values): reproducible, independent of
+the other groups, and in batches whose memory does not grow with the seeds. Failure rates:
+``failure_rate`` per agent, ``point_failure_rate`` = share of seeds where any agent diverged.
+
+Everything is grouped by index arrays (:func:`jaxugv.results.axes.unique_rows`): the cost is
+that of the arrays, with a Python loop over groups only, never over points.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import warnings
 import numpy as np
 
 from jaxugv._types import DIVERGED
-from jaxugv.results.axes import SPEC_COLUMNS, csv_coordinates
+from jaxugv.results.axes import SPEC_COLUMNS, csv_coordinates, unique_rows
 from jaxugv.results.store import StudyResults
 
 #: Metrics summarised by default besides every ``err_*`` the results hold (the model's).
@@ -63,36 +67,52 @@ _NOT_GROUPED = ("seed", "point", "run", "n_agents")
 def group_points(coords: dict[str, np.ndarray]) -> list[np.ndarray]:
     """Point indices of each group (coordinates equal but for the seed), first-seen order.
 
-    A group keeps one point per distinct seed: the ideal scenario (no seed) is one sample, not
-    one copy per seed of the study.
+    A group keeps one point per distinct seed (its first): the ideal scenario (no seed) is one
+    sample, not one copy per seed of the study.
     """
     names = [k for k in coords if k not in _NOT_GROUPED]
-    groups: dict[tuple, dict[int, int]] = {}
-    for i in range(len(coords["seed"])):
-        # repr: nan == nan for the APF-off coordinate
-        key = tuple(repr(coords[k][i].item()) for k in names)
-        groups.setdefault(key, {}).setdefault(int(coords["seed"][i]), i)
-    return [np.asarray(list(g.values())) for g in groups.values()]
+    _, group = unique_rows([coords[k] for k in names])  # every point's group, first-seen order
+    kept, _ = unique_rows([group, coords["seed"]])  # the first point of each (group, seed)
+    kept = kept[np.argsort(group[kept], kind="stable")]  # by group, first-seen within it
+    return np.split(kept, np.flatnonzero(np.diff(group[kept])) + 1)
+
+
+#: Most uniform draws held at once by :func:`bootstrap_mean_ci` (8 bytes each: 128 MiB).
+BOOT_BATCH = 2**24
 
 
 def bootstrap_mean_ci(
-    values: np.ndarray, valid: np.ndarray, *, n_boot: int, confidence: float, rng
+    values: np.ndarray,
+    valid: np.ndarray,
+    *,
+    n_boot: int,
+    confidence: float,
+    rng,
+    max_draws: int = BOOT_BATCH,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Percentile-bootstrap CI ``(low [C], high [C])`` of the mean of each column of ``[S, C]``.
 
-    Column ``c`` resamples its ``k_c`` valid values: indices ``floor(U k_c)`` into the valid
-    values packed first, ``U ~ U[0, 1)`` of shape ``[n_boot, S, C]``; draws ``j >= k_c`` are masked.
+    Resample ``b`` uses the uniform draws ``U_b [S]`` (``rng.random``, row ``b`` of
+    ``[n_boot, S]``), shared by the columns: column ``c`` with ``k_c`` valid values (packed
+    first) takes the values ``floor(U_bj k_c)``, ``j < k_c``, and its resample mean is
+    ``counts_b @ packed_c / k_c``. The rows are drawn ``max_draws // S`` at a time (the same
+    stream as one draw), so the memory is bounded whatever ``S`` and ``n_boot``.
     """
     S, C = values.shape
     order = np.argsort(~valid, axis=0, kind="stable")  # valid rows first, per column
-    packed = np.take_along_axis(values, order, axis=0)
+    packed = np.take_along_axis(np.where(valid, values, 0.0), order, axis=0)
     k = valid.sum(axis=0)
-    idx = np.floor(rng.random((n_boot, S, C)) * k).astype(np.int64)
-    idx = np.minimum(idx, np.maximum(k - 1, 0))
-    draws = packed[idx, np.arange(C)[None, None, :]]  # [n_boot, S, C]
-    used = np.arange(S)[None, :, None] < k[None, None, :]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        means = np.where(used, draws, 0.0).sum(axis=1) / k  # [n_boot, C]
+    means = np.empty((n_boot, C))
+    rows = max(1, max_draws // max(S, 1))
+    for start in range(0, n_boot, rows):
+        u = rng.random((min(rows, n_boot - start), S))
+        for size in np.unique(k[k > 0]):
+            cols = np.flatnonzero(k == size)
+            idx = np.minimum((u[:, :size] * size).astype(np.int64), size - 1)
+            offset = np.arange(len(u))[:, None] * size
+            counts = np.bincount((idx + offset).ravel(), minlength=len(u) * size)
+            counts = counts.reshape(len(u), size).astype(np.float64)
+            means[start : start + len(u), cols] = counts @ packed[:size, cols] / size
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(means, [alpha, 1.0 - alpha], axis=0)
     none = k == 0
@@ -139,30 +159,31 @@ def statistics_table(
 ) -> list[dict]:
     """Tidy rows (:func:`mc_columns`): one per group, agent and metric (``metrics``: default
     :func:`stat_metrics`)."""
-    metrics = stat_metrics(results) if metrics is None else metrics
+    metrics = stat_metrics(results) if metrics is None else tuple(metrics)
     status = np.asarray(results.metrics["status"])
-    present = np.arange(status.shape[1])[None, :] < results.agent_counts[:, None]  # not padding
+    N, M = status.shape[1], len(metrics)
+    present = np.arange(N)[None, :] < results.agent_counts[:, None]  # not padding
     rows = []
     for g, points in enumerate(group_points(results.coords)):
         diverged = status[points] == DIVERGED  # [S, N]
         n_total = len(points)
         point_failure = float(np.mean(diverged.any(axis=1)))
-        rng = np.random.default_rng([boot_seed, g])
-        first = results.points[points[0]]
-        for metric in metrics:
-            stats = seed_statistics(
-                results.metrics[metric][points],
-                ~diverged & present[points],
-                n_boot=n_boot,
-                confidence=confidence,
-                rng=rng,
-            )
-            for agent in range(status.shape[1]):
-                coords = csv_coordinates(first)
-                del coords["seed"]  # the statistics run across the seeds
+        values = np.stack([results.metrics[m][points] for m in metrics], axis=1)  # [S, M, N]
+        valid = np.broadcast_to((~diverged & present[points])[:, None, :], values.shape)
+        stats = seed_statistics(
+            values.reshape(n_total, M * N),
+            valid.reshape(n_total, M * N),
+            n_boot=n_boot,
+            confidence=confidence,
+            rng=np.random.default_rng([boot_seed, g]),
+        )
+        first = results.take(points[:1]).points[0]
+        coords = {**csv_coordinates(first), "study": first.get("study", "")}
+        del coords["seed"]  # the statistics run across the seeds
+        for m, metric in enumerate(metrics):
+            for agent in range(N):
                 row = {
                     **coords,
-                    "study": first.get("study", ""),
                     "agent": agent,
                     "metric": metric,
                     "n_total": n_total,
@@ -171,6 +192,7 @@ def statistics_table(
                     "point_failure_rate": point_failure,
                 }
                 for name, value in stats.items():
-                    row[name] = int(value[agent]) if name == "n_used" else float(value[agent])
+                    v = value[m * N + agent]
+                    row[name] = int(v) if name == "n_used" else float(v)
                 rows.append(row)
     return rows

@@ -20,6 +20,7 @@ arrays ``None`` is ``-1`` (integers), ``nan`` (floats) or ``""`` (strings); in c
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -99,6 +100,7 @@ class Axis:
     parse: Callable[[str, Any], Any]  # (key, one value) -> canonical value or ConfigError
     applies: Callable[[dict, dict], bool] = _always  # (point, study settings) -> bool
     missing: Any = None  # the point's value where the axis does not apply
+    reads: tuple[str, ...] = ()  # the point keys ``applies`` reads (:func:`normalise_arrays`)
 
     @property
     def column(self) -> str:
@@ -126,17 +128,17 @@ class Axis:
 #: The registry, in cross-product (row) order.
 AXES: tuple[Axis, ...] = (
     Axis("scenario", "str", _scenario),
-    Axis("gamma", "float", _positive, _robust, math.inf),
-    Axis("seed", "int", _seed, _disturbed, None),
-    Axis("apf.radius", "float", _radius, _apf_on, None),
+    Axis("gamma", "float", _positive, _robust, math.inf, ("scenario",)),
+    Axis("seed", "int", _seed, _disturbed, None, ("scenario",)),
+    Axis("apf.radius", "float", _radius, _apf_on, None, ("apf.intensity",)),
     Axis("apf.intensity", "float", _intensity),
     Axis("Tp", "float", _positive),
     Axis("u_max", "float", _positive),
     Axis("formation_radius", "float", _positive, _formation, None),
-    Axis("topology_radius", "float", _positive, _radius_links, None),
-    Axis("w_scale", "float", _nonneg, _disturbed, None),
-    Axis("disturbance.period", "float", _positive, _kind_is("piecewise"), None),
-    Axis("disturbance.tau", "float", _positive, _kind_is("gauss_markov"), None),
+    Axis("topology_radius", "float", _positive, _radius_links, None, ("apf.intensity",)),
+    Axis("w_scale", "float", _nonneg, _disturbed, None, ("scenario",)),
+    Axis("disturbance.period", "float", _positive, _kind_is("piecewise"), None, ("scenario",)),
+    Axis("disturbance.tau", "float", _positive, _kind_is("gauss_markov"), None, ("scenario",)),
 )
 BY_KEY = {axis.key: axis for axis in AXES}
 BY_COLUMN = {axis.column: axis for axis in AXES}
@@ -175,6 +177,54 @@ def normalise(point: dict, settings: dict) -> dict:
         axis.key: point[axis.key] if axis.applies(point, settings) else axis.missing
         for axis in AXES
     }
+
+
+def product_arrays(values: dict[str, tuple], settings: dict) -> dict[str, np.ndarray]:
+    """The cross product of ``values`` (``{key: values}`` of every axis, registry order: the
+    last axis varies fastest), normalised, as coordinate arrays ``{key: [P]}`` (missing values
+    as :meth:`Axis.to_array` writes them): :func:`normalise` of every point, without a Python
+    loop over the points. An axis' ``applies`` is evaluated once per combination of the values
+    of the keys it ``reads`` (a few), then broadcast to the points."""
+    shape = tuple(len(values[axis.key]) for axis in AXES)
+    index = {  # the position of every point's value along each axis, [P]
+        axis.key: np.broadcast_to(
+            np.arange(n).reshape([n if j == i else 1 for j in range(len(shape))]), shape
+        ).ravel()
+        for i, (axis, n) in enumerate(zip(AXES, shape))
+    }
+    out = {}
+    for axis in AXES:
+        raw = axis.to_array(values[axis.key])[index[axis.key]]
+        if axis.applies is _always:
+            out[axis.key] = raw
+            continue
+        read = [BY_KEY[k] for k in axis.reads]
+        combos = itertools.product(*(values[r.key] for r in read))
+        table = np.asarray(
+            [axis.applies(dict(zip(axis.reads, c)), settings) for c in combos], dtype=bool
+        ).reshape([len(values[r.key]) for r in read])
+        applies = table[tuple(index[r.key] for r in read)]
+        out[axis.key] = np.where(applies, raw, axis.to_array([axis.missing]))
+    return out
+
+
+def unique_rows(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, inverse)`` of the rows of equal-length ``columns`` in first-seen order: the
+    first row of each distinct row, and every row's position among them (``nan == nan``)."""
+    codes, sizes = [], []
+    for column in columns:
+        distinct, code = np.unique(column, return_inverse=True)  # equal_nan: one nan
+        codes.append(code.ravel())
+        sizes.append(len(distinct))
+    if math.prod(sizes) < 2**62:
+        key = np.ravel_multi_index(codes, sizes) if codes else np.zeros(0, dtype=np.int64)
+    else:  # too many combinations for one int64: distinct rows of the code matrix
+        key = np.unique(np.stack(codes, axis=1), axis=0, return_inverse=True)[1].ravel()
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # the distinct rows in first-seen order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order].astype(np.int64), rank[inverse.ravel()].astype(np.int64)
 
 
 def columns(swept: tuple[str, ...] | list[str]) -> tuple[str, ...]:

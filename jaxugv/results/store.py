@@ -47,7 +47,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
-import glob
 import hashlib
 import json
 import logging
@@ -55,12 +54,11 @@ import math
 import os
 import shutil
 import socket
-import sys
 import tempfile
 import threading
 import time
 import weakref
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,7 +71,6 @@ except ImportError:  # not POSIX: run directories are not locked
 
 from jaxugv._types import FAILURE_NAMES, STATUS_NAMES
 from jaxugv.results import axes
-from jaxugv.results.axes import csv_coordinates
 
 #: Metrics stored as codes and written to ``metrics.csv`` by name.
 NAMED_METRICS = {"status": STATUS_NAMES, "failure": FAILURE_NAMES}
@@ -186,6 +183,15 @@ def _writing(path):
         if message is None:
             raise
         raise StoreError(message) from err
+
+
+def make_dir(path) -> Path:
+    """``mkdir -p path``; a directory that cannot be made for want of space or permission is
+    a :class:`StoreError` naming it."""
+    path = Path(path)
+    with _writing(path):
+        path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def canonical_json(obj) -> str:
@@ -358,7 +364,7 @@ class RunStore:
 
     def _open(self, resume: bool) -> None:
         """Resume the stored run (checked), or start afresh; remove stale temporary files."""
-        old = _read_manifest(self.run_dir)
+        old = read_manifest(self.run_dir)
         if old is not None and resume:
             self._check_resumable(old)
         with _writing(self.run_dir):
@@ -476,7 +482,7 @@ class RunStore:
         return sorted(int(p.stem[6:]) for p in self.chunk_dir.glob("chunk_*.npz"))
 
 
-def _read_manifest(run_dir: Path) -> dict | None:
+def read_manifest(run_dir: Path) -> dict | None:
     """The stored manifest of ``run_dir`` (None: none); :class:`StoreError` when unreadable."""
     path = Path(run_dir) / MANIFEST
     if not path.exists():
@@ -571,22 +577,28 @@ class StudyResults:
         """The points whose coordinates equal ``where``, e.g. ``select(scenario="robust")``."""
         return self.take(self.mask(**where))
 
+    def _columns(self, points: slice) -> tuple[np.ndarray, dict[str, list], dict[str, list]]:
+        """The ``metrics.csv`` values of ``points`` as columns: ``(the point of every row,
+        {coordinate: one value per point}, {agent and metrics: one value per row})``; a row per
+        agent of a point, padding left out, a missing coordinate ``""``. :meth:`to_rows` and
+        :func:`write_metrics_csv` both read these."""
+        present = np.arange(self.n_agents)[None, :] < self.agent_counts[points, None]
+        point, agent = np.nonzero(present)
+        coords = {k: _plain_column(k, v[points]) for k, v in self.coords.items() if k != "n_agents"}
+        rows: dict[str, list] = {"agent": agent.tolist()}
+        for name, metric in self.metrics.items():
+            names = NAMED_METRICS.get(name)
+            flat = metric[points][present]
+            rows[name] = flat.tolist() if names is None else [names[int(v)] for v in flat]
+        return point, coords, rows
+
     def to_rows(self) -> list[dict]:
         """Tidy rows (one per point and agent) with the values of ``metrics.csv``."""
-        rows = []
-        counts = self.agent_counts
-        for p, point in enumerate(self.points):
-            for agent in range(counts[p]):
-                row = {
-                    **csv_coordinates(point),
-                    "agent": agent,
-                    **{k: v for k, v in point.items() if k not in (*axes.BY_COLUMN, "n_agents")},
-                }
-                for k, v in self.metrics.items():
-                    names = NAMED_METRICS.get(k)
-                    row[k] = float(v[p, agent]) if names is None else names[int(v[p, agent])]
-                rows.append(row)
-        return rows
+        return list(self.rows())
+
+    def rows(self, block: int = 8192) -> Rows:
+        """The rows of :meth:`to_rows` as a lazy sequence (made ``block`` points at a time)."""
+        return Rows(self, block)
 
     def to_dataframe(self):
         """The ``metrics.csv`` rows as a pandas ``DataFrame`` (the same columns, in order;
@@ -624,6 +636,66 @@ def _plain(name: str, value):
         return int(value)
     value = float(value)
     return None if math.isnan(value) else value
+
+
+class Rows(Sequence):
+    """The ``metrics.csv`` rows of :class:`StudyResults` (dicts), made on access a block of
+    points at a time: a study of 10^6 rows is iterated, indexed and counted without holding
+    them."""
+
+    def __init__(self, results: StudyResults, block: int = 8192):
+        self.results, self.block = results, block
+        self._ends = np.cumsum(results.agent_counts)  # the row after each point's last
+
+    def __len__(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    def __eq__(self, other) -> bool:  # equal to any sequence of the same rows (a list)
+        return isinstance(other, Sequence) and len(self) == len(other) and list(self) == list(other)
+
+    __hash__ = None
+
+    def __add__(self, other) -> list[dict]:  # concatenated as lists are
+        return list(self) + list(other)
+
+    def __radd__(self, other) -> list[dict]:
+        return list(other) + list(self)
+
+    def __repr__(self) -> str:
+        return f"Rows({len(self)} rows of {self.results.n_points} points)"
+
+    def _block(self, start: int) -> list[dict]:
+        point, coords, rows = self.results._columns(slice(start, start + self.block))
+        return [
+            {**{k: v[p] for k, v in coords.items()}, **{k: v[r] for k, v in rows.items()}}
+            for r, p in enumerate(point.tolist())
+        ]
+
+    def __iter__(self):
+        for start in range(0, self.results.n_points, self.block):
+            yield from self._block(start)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i %= len(self)
+        p = int(np.searchsorted(self._ends, i, side="right"))  # the point of row i
+        start = p - p % self.block  # the first point of its block
+        before = int(self._ends[start - 1]) if start else 0  # the rows of earlier blocks
+        return self._block(start)[i - before]
+
+
+def _plain_column(name: str, values: np.ndarray) -> list:
+    """The plain values of a coordinate array (``metrics.csv``'s: a missing value is ``""``)."""
+    if name in axes.BY_COLUMN:
+        axis = axes.BY_COLUMN[name]
+        missing = np.isnan(values) if axis.dtype == "float" else values == axis.to_array([None])[0]
+        return ["" if m else v for v, m in zip(values.tolist(), missing.tolist())]
+    if values.dtype.kind == "f":
+        return [None if math.isnan(v) else v for v in values.tolist()]
+    return values.tolist()
 
 
 def write_results(run_dir, results: StudyResults) -> Path:
@@ -695,7 +767,7 @@ def _shard(run_dir: Path) -> tuple[tuple[int, int] | None, str]:
     """``((k, K) or None, the study's key)`` from a run's manifest: the canonical JSON of its
     fingerprinted config without ``shard`` and without the digest of the shard's own lanes
     (``params``; the study's config, which they are built from, stays in the key)."""
-    manifest = _read_manifest(run_dir) or {}
+    manifest = read_manifest(run_dir) or {}
     config = dict(manifest.get("config", {}))
     shard = config.pop("shard", None)
     if shard is not None:
@@ -707,25 +779,24 @@ def _differing_keys(a: str, b: str) -> str:
     return _keys(_diff(json.loads(a), json.loads(b)))
 
 
-def join_shards(run_dirs: list[Path]) -> tuple[list[Path], list[StudyResults], list[bool]]:
-    """``(labels, parts, sharded)``: each unsharded run as it is (label: its directory), each
-    sharded study joined from its shards (label: its first shard's directory), in the order
-    first given. A shard missing or given twice, or shards of one study with different
-    ``num_shards``, raise :class:`StoreError` naming them (a missing shard also names the
-    other sharded studies given, with the keys that differ: a job run with another key)."""
+def shard_groups(run_dirs: list[Path]) -> list[tuple[Path, list[Path] | None]]:
+    """``[(label, shards)]`` in the order first given: each unsharded run as it is (``shards``
+    None, label its directory), each sharded study with its shards' directories in shard order
+    (label: its first shard given). A shard missing or given twice, or shards of one study with
+    different ``num_shards``, raise :class:`StoreError` naming them (a missing shard also names
+    the other sharded studies given, with the keys that differ: a job run with another key)."""
     groups: dict[str, list] = {}
-    labels, parts, position = [], [], {}
+    order: list[tuple[Path, str | None]] = []
     for d in run_dirs:
         shard, key = _shard(d)
         if shard is None:
-            labels.append(d)
-            parts.append(load(d))
+            order.append((d, None))
             continue
         if key not in groups:
-            groups[key], position[key] = [], len(parts)
-            labels.append(d)
-            parts.append(None)  # joined below
+            groups[key] = []
+            order.append((d, key))
         groups[key].append((shard, d))
+    joined = {}
     for key, members in groups.items():
         total = members[0][0][1]
         seen: dict[int, Path] = {}
@@ -746,14 +817,27 @@ def join_shards(run_dirs: list[Path]) -> tuple[list[Path], list[StudyResults], l
                 f"{total} of the study in {members[0][1]} "
                 f"{'are' if len(missing) > 1 else 'is'} missing{hint}"
             )
-        shards = [load(seen[k]) for k in range(total)]
+        joined[key] = [seen[k] for k in range(total)]
+    return [(d, None if key is None else joined[key]) for d, key in order]
+
+
+def join_shards(run_dirs: list[Path]) -> tuple[list[Path], list[StudyResults], list[bool]]:
+    """``(labels, parts, sharded)``: each unsharded run as it is, each sharded study joined
+    from its shards (:func:`shard_groups`), its points in study order."""
+    labels, parts, sharded = [], [], []
+    for label, shards in shard_groups(run_dirs):
+        labels.append(label)
+        sharded.append(shards is not None)
+        if shards is None:
+            parts.append(load(label))
+            continue
+        loaded = [load(d) for d in shards]
         joined = StudyResults(
-            {c: np.concatenate([p.coords[c] for p in shards]) for c in shards[0].coords},
-            {m: np.concatenate([p.metrics[m] for p in shards]) for m in shards[0].metrics},
-            shards[0].axes,
+            {c: np.concatenate([p.coords[c] for p in loaded]) for c in loaded[0].coords},
+            {m: np.concatenate([p.metrics[m] for p in loaded]) for m in loaded[0].metrics},
+            loaded[0].axes,
         )
-        parts[position[key]] = joined.take(np.argsort(joined.coords["point"], kind="stable"))
-    sharded = [i in position.values() for i in range(len(parts))]
+        parts.append(joined.take(np.argsort(joined.coords["point"], kind="stable")))
     return labels, parts, sharded
 
 
@@ -810,10 +894,33 @@ def write_csv(path, rows: list[dict], columns) -> None:
     directory: :class:`StoreError`, nothing half-written)."""
 
     def write(fh):
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _format(row[k]) for k in columns})
+        writer = csv.writer(fh)
+        writer.writerow(columns)
+        writer.writerows([_format(row[k]) for k in columns] for row in rows)
+
+    with _writing(path):
+        atomic_write(Path(path), write, binary=False)
+
+
+#: Points written per block by :func:`write_metrics_csv` (memory: the block's rows only).
+CSV_BLOCK = 8192
+
+
+def write_metrics_csv(path, results: StudyResults, block: int = CSV_BLOCK) -> None:
+    """``metrics.csv`` of ``results`` (:attr:`StudyResults.columns`), the rows of
+    :meth:`StudyResults.to_rows` as :func:`write_csv` writes them, written from the arrays
+    ``block`` points at a time: no dict per row, memory independent of the study's size."""
+    columns = results.columns
+
+    def write(fh):
+        writer = csv.writer(fh)
+        writer.writerow(columns)
+        for start in range(0, results.n_points, block):
+            point, coords, rows = results._columns(slice(start, start + block))
+            per_point = {k: [_format(v) for v in coords[k]] for k in columns if k in coords}
+            text = {k: [per_point[k][p] for p in point.tolist()] for k in per_point}
+            text.update({k: [_format(v) for v in rows[k]] for k in columns if k in rows})
+            writer.writerows(zip(*(text[k] for k in columns)))
 
     with _writing(path):
         atomic_write(Path(path), write, binary=False)
@@ -829,74 +936,3 @@ def read_csv(path) -> list[dict]:
     """Read a ``metrics.csv`` (or any table :func:`write_csv` wrote) back, values as strings."""
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
-
-
-def _run_dirs(patterns: list[str]) -> list[Path]:
-    """The run directories of the command line: each argument a directory or a glob
-    (``'DIR/*'``, expanded here, sorted, so a shell that passes it quoted gets the same)."""
-    dirs: list[Path] = []
-    for pattern in patterns:
-        if glob.has_magic(pattern):
-            found = sorted(Path(p) for p in glob.glob(pattern) if Path(p).is_dir())
-            if not found:
-                raise StoreError(f"{pattern!r} matches no directory")
-            dirs += found
-        else:
-            dirs.append(Path(pattern))
-    return dirs
-
-
-def _statistics(out: Path, merged: StudyResults, run_dirs: list[Path]) -> str:
-    """``--stats``: the Monte-Carlo statistics of the merged runs (``montecarlo.csv``), with
-    the options every run recorded (``montecarlo.json``; they must agree)."""
-    from jaxugv.studies import montecarlo
-
-    options = []
-    for d in run_dirs:
-        path = d / montecarlo.STATISTICS
-        if not path.exists():
-            raise StoreError(f"--stats: {d} is not a Monte-Carlo run (no {path.name})")
-        options.append((d, json.loads(path.read_text())))
-    for d, opts in options[1:]:
-        if opts != options[0][1]:
-            raise StoreError(
-                f"--stats: {d} has statistics options {opts}, {options[0][0]} {options[0][1]}"
-            )
-    montecarlo.write_statistics(out, merged, options[0][1])
-    return str(out / "montecarlo.csv")
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m jaxugv.results.store merge OUT_DIR RUN_DIR... [--stats]``: merged
-    ``results.npz`` and ``metrics.csv``. A RUN_DIR may be a glob (``'outputs/mc/*'``); the shards
-    of a sharded study (``shard=k num_shards=K``) are joined into it. ``--stats``: also the
-    Monte-Carlo statistics, ``montecarlo.csv``, as the single job writes them. A
-    :class:`StoreError` prints its message, exit status 1."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    stats = "--stats" in argv
-    argv = [a for a in argv if a != "--stats"]
-    if len(argv) < 3 or argv[0] != "merge":
-        print(main.__doc__, file=sys.stderr)
-        return 2
-    out = Path(argv[1])
-    try:
-        run_dirs = _run_dirs(argv[2:])
-        merged = merge(run_dirs)
-        with _writing(out):
-            out.mkdir(parents=True, exist_ok=True)
-        write_results(out, merged)
-        write_csv(out / CSV_NAME, merged.to_rows(), merged.columns)
-        extra = f", {_statistics(out, merged, run_dirs)}" if stats else ""
-    except StoreError as err:
-        message = str(err)
-        print(message if message.startswith("merge:") else f"merge: {message}", file=sys.stderr)
-        return 1
-    print(
-        f"merged {len(run_dirs)} runs: {merged.n_points} points x {merged.n_agents} agents -> "
-        f"{out}{extra}"
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

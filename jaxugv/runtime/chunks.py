@@ -42,6 +42,7 @@ from jaxugv.runtime.sharding import LANES, agent_mesh, lane_mesh, over_devices
 from jaxugv.sim.metrics import MetricOptions
 from jaxugv.sim.online import simulate_metrics, simulate_recorded
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
+from jaxugv.sim.reporting import listening
 
 exported.serializable(ScenarioParams, Trajectory)  # the chunk function's argument and result
 
@@ -59,22 +60,26 @@ def compiled_batch(
     record_every: int = 1,
     options: MetricOptions = MetricOptions(),
     export_dir: str | None = None,
+    report_every: int = 0,
 ):
     """The jitted chunk function ``params [C, ...] -> metrics`` (or ``(metrics, traj)``).
 
     Cached per static configuration: every chunk of every call with the same structure reuses
     one compiled executable (values never recompile). With ``export_dir``, the program is
     serialized there (:func:`jaxugv.runtime.exported.cached_export`): a later process with the same
-    structure, code and environment loads it instead of tracing.
+    structure, code and environment loads it instead of tracing. ``report_every > 0``: the
+    samples done are reported from inside the scan (:mod:`jaxugv.sim.reporting`); such a program
+    holds a host callback, which ``jax.export`` cannot serialize, so it is never exported.
     """
+    report = {"options": options, "report_every": report_every}
     if metrics_only:
-        one = partial(simulate_metrics, problem, options=options)
+        one = partial(simulate_metrics, problem, **report)
     else:
-        one = partial(simulate_recorded, problem, every=record_every, options=options)
+        one = partial(simulate_recorded, problem, every=record_every, **report)
     batch = jax.vmap(one, in_axes=(_axes(shared),))
     specs = ScenarioParams(*(P() if is_shared else P(LANES) for is_shared in shared))
     fn = over_devices(batch, n_devices, (specs,))
-    if export_dir is None:
+    if export_dir is None or report_every:
         return fn
     static = {
         "function": "jaxugv.runtime.chunks.compiled_batch",
@@ -199,6 +204,8 @@ def run_chunked(
     on_chunk: Callable[[int, np.ndarray, dict], None] | None = None,
     skip: Callable[[int], dict | None] | None = None,
     export_dir: str | None = None,
+    on_sample: Callable[[int], None] | None = None,
+    report_every: int = 0,
 ):
     """Run a batch in chunks; return ``(metrics {name: [B, N]}, trajectory or None)``.
 
@@ -208,22 +215,26 @@ def run_chunked(
     when trajectories are recorded; that chunk is not recomputed. Trajectories (recorded every
     ``record_every`` samples) are gathered on the host. ``export_dir`` (default: off) keeps the
     serialized chunk program there, so a repeated run skips tracing (:mod:`jaxugv.runtime.exported`;
-    results are bitwise the same).
+    results are bitwise the same). ``on_sample(done)`` hears the samples done of the running
+    chunk after every ``report_every``-th, from inside its scan (:mod:`jaxugv.sim.reporting`).
     """
     n = batch_size(params)
     problem, n_devices = device_plan(problem, n, device_count(devices))
     chunk = chunk_plan(n, chunk_size, n_devices)
     shared = shared_fields(params)
+    report_every = report_every if on_sample is not None else 0
     fn = compiled_batch(
-        problem, shared, n_devices, metrics_only, record_every, metric_options, export_dir
-    )
+        problem, shared, n_devices, metrics_only, record_every, metric_options, export_dir,
+        report_every,
+    )  # fmt: skip
 
     def stored(index, lanes, out):
         if on_chunk is not None:
             extra = {} if metrics_only else {"traj": out[1]}
             on_chunk(index, lanes, out if metrics_only else out[0], **extra)
 
-    outs = map_chunks(fn, lambda lanes: take_lanes(params, lanes), n, chunk, stored, skip)
+    with listening(on_sample):
+        outs = map_chunks(fn, lambda lanes: take_lanes(params, lanes), n, chunk, stored, skip)
     metrics = outs if metrics_only else [out[0] for out in outs]
     trajs = [] if metrics_only else [out[1] for out in outs]
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}

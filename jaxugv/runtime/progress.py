@@ -11,6 +11,11 @@ The first computed chunk's time includes the compile, so neither the rate nor th
 once a second chunk is done: the rate is the lanes of the later chunks (``lanes x
 steps_per_lane``) over the time since the first one ended, and the ETA multiplies the chunks left
 by their mean time. After the first chunk alone the line says ``compile included``.
+
+A chunk that runs long (a big formation) also reports from inside its scan
+(:meth:`Progress.sample`, fed by :mod:`jaxugv.sim.reporting`): ``chunk 1/1 | sample 400/1001 |
+3.1e+05 UGV-steps/s | elapsed 41s | ETA 1m01s``, the rate over the samples since the chunk's first
+report (the compile is over by then), the ETA the samples left at that rate.
 """
 
 from __future__ import annotations
@@ -52,6 +57,8 @@ class Progress:
         enabled: bool = True,
         clock: Callable[[], float] = time.monotonic,
         interval: float = 5.0,
+        samples: int = 0,
+        chunk_lanes: int = 1,
     ):
         self.total, self.steps_per_lane, self.done = int(total), int(steps_per_lane), int(done)
         self.resumed = int(done)
@@ -63,19 +70,45 @@ class Progress:
         self.stamps: list[float] = []  # clock at the end of each computed chunk
         self.interval = float(interval)
         self.logged_at = -float("inf")
+        self.samples, self.chunk_lanes = int(samples), int(chunk_lanes)  # of a lane, a chunk
+        self.in_chunk: tuple[float, int, int] | None = None  # (first report: clock, done), last
 
     def __call__(self, index: int, lanes, metrics=None) -> None:
         """``on_chunk(index, lanes, metrics)``: one more finished chunk."""
         self.done += 1
         self.lanes.append(len(lanes))
         self.stamps.append(self.clock())
-        line = self.line()
-        due = self.stamps[-1] - self.logged_at >= self.interval or self.done >= self.total
-        if self.log is not None and due:
+        self.in_chunk = None
+        self._show(self.line(), self.stamps[-1], last=self.done >= self.total)
+
+    def sample(self, done: int) -> None:
+        """In-scan report of the running chunk: ``done`` of its :attr:`samples` are finished
+        (a repeat of the last count, from another device of the same call, is ignored)."""
+        now = self.clock()
+        if self.in_chunk is None:
+            self.in_chunk = (now, done, done)
+        elif done <= self.in_chunk[2]:
+            return
+        first_at, first, _ = self.in_chunk
+        self.in_chunk = (first_at, first, done)
+        rate = (done - first) / (now - first_at) if now > first_at else 0.0  # samples / s
+        steps = rate * self.chunk_lanes * self.steps_per_lane / max(self.samples - 1, 1)
+        left = (self.samples - done) + (self.total - self.done - 1) * self.samples
+        eta = left / rate if rate > 0 else float("nan")
+        line = (
+            f"chunk {self.done + 1}/{self.total} | sample {done}/{self.samples} | "
+            f"{steps:.3g} UGV-steps/s | elapsed {format_duration(now - self.start)} | "
+            f"ETA {format_duration(eta)}"
+        )
+        self._show(line, now, last=False)
+
+    def _show(self, line: str, now: float, *, last: bool) -> None:
+        """The line to the log (at most every :attr:`interval` s, and the last) and terminal."""
+        if self.log is not None and (now - self.logged_at >= self.interval or last):
             self.log.info("%s", line)
-            self.logged_at = self.stamps[-1]
+            self.logged_at = now
         if self.stream is not None:
-            self.stream.write("\r" + line + "\x1b[K" + ("\n" if self.done >= self.total else ""))
+            self.stream.write("\r" + line + "\x1b[K" + ("\n" if last else ""))
             self.stream.flush()
 
     def skipped(self, index: int) -> None:

@@ -48,13 +48,31 @@ def validate_kind(kind: str) -> str:
 
 def thesis_disturbance(seed: int, w_bar=(0.2, 0.2)) -> np.ndarray:
     """Constant disturbance ``w ~ U(-w_bar, w_bar) [2]`` drawn as the thesis' MATLAB code does."""
-    rng = np.random.RandomState(int(seed))
-    val = np.array([-1.0 + 2.0 * rng.random_sample() for _ in range(len(w_bar))])
-    return np.asarray(w_bar, dtype=np.float64) * val
+    return np.asarray(w_bar, dtype=np.float64) * _thesis_draws([seed], len(w_bar))[0]
+
+
+def _thesis_draws(seeds, nw: int) -> np.ndarray:
+    """``val [S, nw]``: ``-1 + 2 rand`` ``nw`` times from ``RandomState(seed)`` for each seed.
+    One generator, reseeded (``RandomState(s)`` seeds as ``.seed(s)`` does: 40x cheaper than a
+    new generator per seed)."""
+    rng = np.random.RandomState()
+    out = np.empty((len(seeds), nw))
+    for row, seed in zip(out, seeds):
+        rng.seed(int(seed))
+        row[:] = [-1.0 + 2.0 * rng.random_sample() for _ in range(nw)]
+    return out
 
 
 def constant_draw(kind: str, seed: int, n_agents: int, w_bar) -> np.ndarray:
-    """Host draw ``w_const [N, nw]`` of the time-constant kinds.
+    """Host draw ``w_const [N, nw]`` of the time-constant kinds (one seed of
+    :func:`constant_draws`)."""
+    w_bar = np.asarray(w_bar, dtype=np.float64)
+    return constant_draws(kind, np.asarray([seed]), n_agents, w_bar[None])[0]
+
+
+def constant_draws(kind: str, seeds: np.ndarray, n_agents: int, w_bar: np.ndarray) -> np.ndarray:
+    """Host draws ``w_const [S, N, nw]`` of the time-constant kinds, for ``seeds [S]`` with the
+    bounds ``w_bar [S, nw]``; each seed is drawn once however often it repeats.
 
     ``constant``: every row is :func:`thesis_disturbance` ``(seed, w_bar)`` (SPEC §4).
     ``per_agent``: row ``i = w_bar * U(-1, 1)`` from ``np.random.default_rng([seed, i])``, a
@@ -63,15 +81,20 @@ def constant_draw(kind: str, seed: int, n_agents: int, w_bar) -> np.ndarray:
     """
     validate_kind(kind)
     w_bar = np.asarray(w_bar, dtype=np.float64)
+    S, nw = w_bar.shape
+    if kind not in ("constant", "per_agent") or S == 0:
+        return np.zeros((S, n_agents, nw))
+    distinct, which = np.unique(np.asarray(seeds, dtype=np.int64), return_inverse=True)
     if kind == "constant":
-        return np.tile(thesis_disturbance(seed, w_bar), (n_agents, 1))
-    if kind == "per_agent":
-        rows = [
-            w_bar * np.random.default_rng([int(seed), i]).uniform(-1.0, 1.0, w_bar.shape[0])
-            for i in range(n_agents)
+        val = _thesis_draws(distinct, nw)[which]  # [S, nw]
+        return np.broadcast_to((w_bar * val)[:, None, :], (S, n_agents, nw)).copy()
+    val = np.stack(
+        [
+            [np.random.default_rng([int(seed), i]).uniform(-1.0, 1.0, nw) for i in range(n_agents)]
+            for seed in distinct
         ]
-        return np.stack(rows).reshape(n_agents, w_bar.shape[0])
-    return np.zeros((n_agents, w_bar.shape[0]))
+    ).reshape(len(distinct), n_agents, nw)[which]
+    return w_bar[:, None, :] * val
 
 
 def _per_agent(seed, n_agents: int, shared: bool, draw):

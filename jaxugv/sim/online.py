@@ -31,10 +31,15 @@ def _metrics_fold(problem: Problem, params: ScenarioParams, options: MetricOptio
 
 
 def simulate_metrics(
-    problem: Problem, params: ScenarioParams, options: MetricOptions = MetricOptions()
+    problem: Problem,
+    params: ScenarioParams,
+    options: MetricOptions = MetricOptions(),
+    report_every: int = 0,
 ) -> dict:
-    """Closed loop of one scenario returning only its metrics ``{name: [N]}`` (no trajectory)."""
-    m, _ = fold_samples(problem, params, *_metrics_fold(problem, params, options))
+    """Closed loop of one scenario returning only its metrics ``{name: [N]}`` (no trajectory;
+    ``report_every``: :func:`jaxugv.sim.rollout.fold_samples`)."""
+    fold = _metrics_fold(problem, params, options)
+    m, _ = fold_samples(problem, params, *fold, report_every=report_every)
     return metrics.finalize(m, params, options, model=problem.model)
 
 
@@ -43,11 +48,15 @@ def simulate_recorded(
     params: ScenarioParams,
     every: int = 1,
     options: MetricOptions = MetricOptions(),
+    report_every: int = 0,
 ) -> tuple[dict, Trajectory]:
     """Metrics of every sample and the trajectory recorded at samples ``0, every, 2 every, ...``
     (memory ``O(T / every)``, :func:`jaxugv.sim.rollout.fold_samples`). ``every = 1`` is
     :func:`jaxugv.simulate` plus :func:`jaxugv.summarise`, in one pass.
     """
     update, m0 = _metrics_fold(problem, params, options)
-    m, logs = fold_samples(problem, params, update, m0, record=lambda log: log, every=every)
+    m, logs = fold_samples(
+        problem, params, update, m0, record=lambda log: log, every=every,
+        report_every=report_every,
+    )  # fmt: skip
     return metrics.finalize(m, params, options, model=problem.model), logs

@@ -21,6 +21,7 @@ from jax import lax
 
 from jaxugv._types import Array
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
+from jaxugv.sim.reporting import after_sample
 from jaxugv.sim.stages import SOLVER_OUTPUT, initial_state, loop_context, sample_step
 
 
@@ -66,6 +67,7 @@ def fold_samples(
     every: int = 1,
     differentiable: bool = False,
     lam_init: Array | None = None,
+    report_every: int = 0,
 ):
     """The one fold over the ``T = n_steps + 1`` samples of a scenario's closed loop, which the
     recording (:func:`simulate`), the metrics-only (:func:`jaxugv.sim.online.simulate_metrics`)
@@ -78,27 +80,35 @@ def fold_samples(
     not divide ``T``) keeping the first log of each. ``differentiable``: the loop of
     :func:`closed_loop` ``(differentiable=True)``, each sample ``jax.checkpoint``-ed keeping only
     the carry and the solver's outputs (:data:`jaxugv.sim.stages.SOLVER_OUTPUT`), so the
-    backward pass never re-runs a solve.
+    backward pass never re-runs a solve. ``report_every = K > 0``: the samples done are reported
+    after every ``K``-th (:mod:`jaxugv.sim.reporting`; the results are unchanged).
     """
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"every = {every!r}: must be an integer >= 1")
     step, init = closed_loop(problem, params, lam_init, differentiable)
 
     def fold(carry, _):
-        state, acc = carry
+        state, acc = carry[:2]
         state, log = step(state, None)
         acc = acc if update is None else update(acc, log)
-        return (state, acc), None if record is None else record(log)
+        if report_every:
+            return (state, acc, after_sample(carry[2], report_every)), _kept(record, log)
+        return (state, acc), _kept(record, log)
 
     if differentiable:
         policy = jax.checkpoint_policies.save_only_these_names(SOLVER_OUTPUT)
         fold = jax.checkpoint(fold, policy=policy)
     n_samples = problem.n_steps + 1
+    carry = (init, acc0, jnp.int32(0)) if report_every else (init, acc0)
     if record is None or every == 1:
-        (_, acc), kept = lax.scan(fold, (init, acc0), None, length=n_samples)
-        return acc, kept
-    (_, acc), kept = _grouped_scan(fold, (init, acc0), n_samples, every)
-    return acc, kept
+        carry, kept = lax.scan(fold, carry, None, length=n_samples)
+    else:
+        carry, kept = _grouped_scan(fold, carry, n_samples, every)
+    return carry[1], kept
+
+
+def _kept(record: Callable | None, log):
+    return None if record is None else record(log)
 
 
 def _grouped_scan(fold, carry, n_samples: int, every: int):

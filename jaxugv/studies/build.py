@@ -17,7 +17,7 @@ Every entry point (run, thesis, montecarlo, tune, the benchmarks) goes through
 from __future__ import annotations
 
 import dataclasses
-import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import jax
@@ -28,7 +28,7 @@ import jaxugv
 from jaxugv.formation.shapes import start_states
 from jaxugv.models.model import get_model
 from jaxugv.results import axes as ax
-from jaxugv.sim.disturbance import constant_draw
+from jaxugv.sim.disturbance import constant_draws
 from jaxugv.studies.config import Study
 
 
@@ -68,6 +68,56 @@ class StudyPoint:
         return "_".join(parts) + f"_p{self.index}"
 
 
+class PointTable(Sequence):
+    """Study points as columns: ``arrays {axis key: [P]}`` (normalised, missing values as
+    :meth:`jaxugv.results.axes.Axis.to_array` writes them), their study-wide ``index [P]`` and
+    ``study [P]`` names. A sequence of :class:`StudyPoint` (made on access), so a study of 10^6
+    points holds a few arrays, not 10^6 objects."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], index=None, study=None):
+        n = len(next(iter(arrays.values())))
+        self.arrays = arrays
+        self.index = np.arange(n, dtype=np.int64) if index is None else np.asarray(index)
+        self.study = np.full(n, "", dtype=str) if study is None else np.asarray(study, dtype=str)
+
+    @classmethod
+    def of(cls, points) -> PointTable:
+        """The table of ``points`` (a table, or a sequence of :class:`StudyPoint`)."""
+        if isinstance(points, PointTable):
+            return points
+        arrays = {
+            a.key: a.to_array([p.coords.get(a.key, a.missing) for p in points]) for a in ax.AXES
+        }
+        index = np.asarray([p.index for p in points], dtype=np.int64)
+        return cls(arrays, index, [p.study for p in points])
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice | np.ndarray | list):
+            return self.take(np.arange(len(self))[i] if isinstance(i, slice) else i)
+        coords = {a.key: a.from_array(self.arrays[a.key][i]) for a in ax.AXES}
+        return StudyPoint(int(self.index[i]), coords, str(self.study[i]))
+
+    def take(self, indices) -> PointTable:
+        """The points ``indices`` (an index array or a boolean mask)."""
+        arrays = {k: v[indices] for k, v in self.arrays.items()}
+        return PointTable(arrays, self.index[indices], self.study[indices])
+
+    def named(self, study: str) -> PointTable:
+        """The points, of study ``study``."""
+        return PointTable(self.arrays, self.index, np.full(len(self), study, dtype=str))
+
+    def column(self, name: str) -> np.ndarray:
+        """The coordinate array ``[P]`` of column ``name`` (``point``: the index)."""
+        if name == "point":
+            return self.index
+        if name == "study":
+            return self.study
+        return self.arrays[ax.BY_COLUMN[name].key]
+
+
 def make_point(index: int, study: Study, name: str = "", **coords) -> StudyPoint:
     """A point of ``study`` from coordinates by column name (``scenario="robust", gamma=4.0,
     seed=42, apf_radius=1.0``), named ``name`` (the ``study`` column); every axis not given
@@ -84,14 +134,10 @@ def make_point(index: int, study: Study, name: str = "", **coords) -> StudyPoint
     return StudyPoint(index, ax.normalise(raw, study.settings), name)
 
 
-def study_points(study: Study) -> list[StudyPoint]:
-    """The cross product of the study axes, in row order."""
-    keys = [axis.key for axis in ax.AXES]
-    product = itertools.product(*(study.values(k) for k in keys))
-    return [
-        StudyPoint(i, ax.normalise(dict(zip(keys, values)), study.settings))
-        for i, values in enumerate(product)
-    ]
+def study_points(study: Study) -> PointTable:
+    """The cross product of the study axes, in row order
+    (:func:`jaxugv.results.axes.product_arrays`)."""
+    return PointTable(ax.product_arrays(study.axes, study.settings))
 
 
 def point_key(point: StudyPoint) -> tuple:
@@ -99,22 +145,16 @@ def point_key(point: StudyPoint) -> tuple:
     return tuple(point.coords.get(axis.key, axis.missing) for axis in ax.AXES)
 
 
-def unique_points(points: list[StudyPoint]) -> tuple[np.ndarray, np.ndarray]:
+def unique_points(points) -> tuple[np.ndarray, np.ndarray]:
     """``(first, inverse)``: indices of the first point of each distinct key (in order), and
     for every point the position of its key in ``first`` (``points[i]`` is lane ``inverse[i]``).
 
     Plain-NMPC points repeat across ``gamma`` (it is ``inf`` for them), ideal points across
     ``seed`` (``None``) and APF-off points across ``apf.radius``: only the distinct ones run.
+    Vectorised (:func:`jaxugv.results.axes.unique_rows` of the axis columns).
     """
-    lane_of: dict[tuple, int] = {}
-    first, inverse = [], []
-    for i, point in enumerate(points):
-        key = point_key(point)
-        if key not in lane_of:
-            lane_of[key] = len(first)
-            first.append(i)
-        inverse.append(lane_of[key])
-    return np.asarray(first, dtype=np.int64), np.asarray(inverse, dtype=np.int64)
+    table = PointTable.of(points)
+    return ax.unique_rows([table.arrays[axis.key] for axis in ax.AXES])
 
 
 def coordinate_columns(study: Study) -> tuple[str, ...]:
@@ -122,15 +162,10 @@ def coordinate_columns(study: Study) -> tuple[str, ...]:
     return ax.columns(study.swept)
 
 
-def point_coords(points: list[StudyPoint], columns=ax.SPEC_COLUMNS) -> dict[str, np.ndarray]:
+def point_coords(points, columns=ax.SPEC_COLUMNS) -> dict[str, np.ndarray]:
     """Coordinate arrays ``[P]`` of the points (missing values: -1, nan, "")."""
-    coords = {}
-    for name in columns:
-        axis = ax.BY_COLUMN[name]
-        coords[name] = axis.to_array([getattr(p, name) for p in points])
-    coords["study"] = np.asarray([p.study for p in points], dtype=str)
-    coords["point"] = np.asarray([p.index for p in points], dtype=np.int64)
-    return coords
+    table = PointTable.of(points)
+    return {name: table.column(name) for name in (*columns, "study", "point")}
 
 
 def make_problem(study: Study) -> jaxugv.Problem:
@@ -148,61 +183,101 @@ def make_problem(study: Study) -> jaxugv.Problem:
     )
 
 
-def _value(point: StudyPoint, name: str, default):
-    value = getattr(point, name)
-    return default if value is None else value
-
-
-def _start(study: Study, point: StudyPoint, model) -> np.ndarray:
-    """The point's initial states from ``start`` / ``start_spacing`` (slots at its scale)."""
-    radius = _value(point, "formation_radius", study.values("formation_radius")[0])
+def _start(study: Study, radius: np.ndarray, model) -> np.ndarray:
+    """Initial states ``[L, N, nx]`` from ``start`` / ``start_spacing``, for the formation
+    radius of every lane (``nan``: the study's first; one computation per distinct radius)."""
+    radius = np.where(np.isnan(radius), study.values("formation_radius")[0], radius)
+    distinct, which = np.unique(radius, return_inverse=True)
     start = study.start
-    return start_states(
-        model, study.n_agents, start.start, radius, study.formation.shape, start.spacing
-    )
+    states = [
+        start_states(model, study.n_agents, start.start, r, study.formation.shape, start.spacing)
+        for r in distinct
+    ]
+    return np.stack(states)[which.ravel()]
 
 
-def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioParams:
-    """:class:`jaxugv.ScenarioParams` of one study point: the study's settings with the point's
-    axis values (``s0``: initial states, default those of the study's ``start``,
-    :func:`jaxugv.formation.shapes.start_states`)."""
+def _check_points(points: PointTable) -> None:
+    """A disturbed point needs a seed, an APF intensity a radius (the first offender named)."""
+    a = points.arrays
+    bad = (a["scenario"] != "ideal") & (a["seed"] == -1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        scenario = str(a["scenario"][i])
+        raise ValueError(f"point {points.index[i]}: scenario {scenario!r} needs a seed")
+    bad = ~np.isnan(a["apf.intensity"]) & np.isnan(a["apf.radius"])
+    if bad.any():
+        raise ValueError(
+            f"point {points.index[np.flatnonzero(bad)[0]]}: apf_intensity set without apf_radius"
+        )
+
+
+def lane_params(study: Study, points, s0=None) -> jaxugv.ScenarioParams:
+    """:class:`jaxugv.ScenarioParams` ``[L, ...]`` (numpy) of study points: the study's
+    settings with each point's axis values (``s0 [L, N, nx]``: initial states, default those
+    of the study's ``start``, :func:`jaxugv.formation.shapes.start_states`). Vectorised over
+    the points: the same values, bit for bit, as one point at a time."""
+    points = PointTable.of(points)
+    _check_points(points)
+    a, L = points.arrays, len(points)
     model = get_model(study.model)
-    n = study.n_agents
-    per_agent = lambda v: np.tile(np.asarray(v, dtype=np.float64), (n, 1))
-    unused = lambda key: study.values(key)[0]  # a value the point does not depend on
-    if point.scenario != "ideal" and point.seed is None:
-        raise ValueError(f"point {point.index}: scenario {point.scenario!r} needs a seed")
-    if point.apf_intensity is not None and point.apf_radius is None:
-        raise ValueError(f"point {point.index}: apf_intensity set without apf_radius")
-    disturbed = point.seed is not None
-    w_bar = np.asarray(study.w_bar, dtype=np.float64) * _value(point, "w_scale", 1.0)
-    if disturbed:
-        w = constant_draw(study.disturbance.kind, point.seed, n, w_bar)
-    else:
-        w, w_bar = np.zeros((n, model.nw)), np.zeros(model.nw)
-    w_bound = np.full(model.nw, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
+    n, nw = study.n_agents, model.nw
+    value = lambda key, default: np.where(np.isnan(a[key]), default, a[key])  # noqa: E731
+    unused = lambda key: value(key, study.values(key)[0])  # noqa: E731  (not depended on)
+    per_agent = lambda v: np.broadcast_to(np.asarray(v, np.float64), (L, n, len(v))).copy()  # noqa: E731
+    disturbed = a["seed"] != -1
+    scale = value("w_scale", 1.0)[:, None]
+    w_bar = np.where(disturbed[:, None], np.asarray(study.w_bar, np.float64) * scale, 0.0)
+    w = np.zeros((L, n, nw))
+    w[disturbed] = constant_draws(study.disturbance.kind, a["seed"][disturbed], n, w_bar[disturbed])
+    w_bound = np.full(nw, np.inf) if study.w_bound is None else np.asarray(study.w_bound)
+    robust = a["scenario"] == "robust"
+    with np.errstate(divide="ignore"):
+        inv_gamma = np.where(robust, 1.0 / a["gamma"], 0.0)
+    scalar = lambda v: np.full(L, v, dtype=np.float64)  # noqa: E731
+    start = (
+        _start(study, a["formation_radius"], model) if s0 is None else np.asarray(s0, np.float64)
+    )
     return jaxugv.ScenarioParams(
-        s0=_start(study, point, model) if s0 is None else np.asarray(s0, dtype=np.float64),
-        master_ref=np.asarray(study.master_ref, dtype=np.float64),
+        s0=start,
+        master_ref=np.broadcast_to(
+            np.asarray(study.master_ref, np.float64), (L, len(study.master_ref))
+        ),
         Q=per_agent(study.Q),
         R=per_agent(study.R),
         P=per_agent(study.P),
         w=w,
-        inv_gamma=np.float64(0.0 if point.scenario != "robust" else 1.0 / point.gamma),
-        w_bound=w_bound,
-        u_max=np.float64(point.u_max),
-        tp=np.float64(point.Tp),
-        ts=np.float64(study.Ts),
-        formation_radius=np.float64(_value(point, "formation_radius", unused("formation_radius"))),
-        apf_radius=np.float64(_value(point, "apf_radius", 1.0)),
-        apf_intensity=np.float64(_value(point, "apf_intensity", 0.0)),
-        topology_radius=np.float64(_value(point, "topology_radius", unused("topology_radius"))),
+        inv_gamma=inv_gamma,
+        w_bound=np.broadcast_to(w_bound, (L, nw)),
+        u_max=a["u_max"].astype(np.float64),
+        tp=a["Tp"].astype(np.float64),
+        ts=scalar(study.Ts),
+        formation_radius=unused("formation_radius"),
+        apf_radius=value("apf.radius", 1.0),
+        apf_intensity=value("apf.intensity", 0.0),
+        topology_radius=unused("topology_radius"),
         w_bar=w_bar,
-        dist_seed=np.int64(0 if point.seed is None else point.seed),
-        dist_period=np.float64(_value(point, "disturbance_period", 1.0)),
-        dist_tau=np.float64(_value(point, "disturbance_tau", 1.0)),
-        w_sequence=np.float64(0.0),
+        dist_seed=np.where(disturbed, a["seed"], 0).astype(np.int64),
+        dist_period=value("disturbance.period", 1.0),
+        dist_tau=value("disturbance.tau", 1.0),
+        w_sequence=scalar(0.0),
     )
+
+
+def point_params(study: Study, point: StudyPoint, s0=None) -> jaxugv.ScenarioParams:
+    """:class:`jaxugv.ScenarioParams` of one study point (:func:`lane_params` of it alone)."""
+    s0 = None if s0 is None else np.asarray(s0, dtype=np.float64)[None]
+    return jax.tree.map(lambda v: v[0], lane_params(study, [point], s0))
+
+
+def as_batch(params: jaxugv.ScenarioParams) -> jaxugv.ScenarioParams:
+    """Stacked numpy params as the ``jnp`` batch of the closed loop (float64 but for the
+    integer seed)."""
+
+    def convert(v):
+        integral = np.asarray(v).dtype.kind in "iu"
+        return jnp.asarray(v, dtype=jnp.int64 if integral else jnp.float64)
+
+    return jax.tree.map(convert, params)
 
 
 def stack_params(params: list[jaxugv.ScenarioParams]) -> jaxugv.ScenarioParams:
@@ -222,7 +297,7 @@ class StudyBatch:
 
     study: Study
     problem: jaxugv.Problem
-    points: list[StudyPoint]
+    points: PointTable | list[StudyPoint]
     first: np.ndarray  # [L] the first point of each distinct lane
     inverse: np.ndarray  # [P] the lane of every point
     params: jaxugv.ScenarioParams  # [L, ...]
@@ -250,7 +325,7 @@ def shard_batch(batch: StudyBatch, shard: int, num_shards: int) -> StudyBatch:
     take = lambda a: a[lanes]
     return dataclasses.replace(
         batch,
-        points=[batch.points[i] for i in keep],
+        points=PointTable.of(batch.points).take(keep),
         first=np.searchsorted(keep, batch.first[lanes]),
         inverse=local[batch.inverse[keep]],
         params=jax.tree.map(take, batch.params),
@@ -261,6 +336,6 @@ def study_batch(study: Study) -> StudyBatch:
     """The config-to-batch builder: points, de-duplicated lanes, problem and stacked params."""
     points = study_points(study)
     first, inverse = unique_points(points)
-    params = stack_params([point_params(study, points[i]) for i in first])
+    params = as_batch(lane_params(study, points.take(first)))
     columns = coordinate_columns(study)
     return StudyBatch(study, make_problem(study), points, first, inverse, params, columns)

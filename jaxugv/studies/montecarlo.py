@@ -11,6 +11,7 @@ and counted: :mod:`jaxugv.analysis.montecarlo`) and figures against gamma
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import hydra
@@ -52,7 +53,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
 
     A shard (``num_shards > 1``) writes its per-rollout results and ``montecarlo.json`` (the
     statistics options) only: the statistics are those of the merged shards
-    (``python -m jaxugv.results.store merge OUT 'DIR/*' --stats``)."""
+    (``jaxugv-merge OUT 'DIR/*' --stats``)."""
     mc = validate_montecarlo(cfg)  # before anything is compiled (the study keys: in run)
     sharded = validate_options(cfg).num_shards > 1
     study_cfg = dict(cfg, seed=list(mc.seeds), plots=False)
@@ -60,9 +61,11 @@ def run(cfg: dict, out_dir: Path) -> dict:
     options = statistics_options(mc)
     store.write_json(Path(out_dir) / STATISTICS, options)
     if sharded:
-        log.info("shard: statistics after the merge (python -m jaxugv.results.store merge --stats)")
+        log.info("shard: statistics after the merge (jaxugv-merge --stats)")
         return {**result, "table": None, "montecarlo": mc}
+    start = time.perf_counter()
     table = write_statistics(Path(out_dir), result["results"], options)
+    phases = {**result["phases"], "statistics": time.perf_counter() - start}
     columns = [c for c in result["results"].coords if c in ax.BY_COLUMN]
     lanes = result["results"].take(result["lanes"])  # each distinct run once
     diverged = np.any(lanes.metrics["status"] == DIVERGED, axis=1)
@@ -76,8 +79,11 @@ def run(cfg: dict, out_dir: Path) -> dict:
         lanes.n_points,
     )
     if mc.mc_plots:
+        start = time.perf_counter()
         write_figures(Path(out_dir), lanes)
-    return {**result, "table": table, "montecarlo": mc}
+        phases["figures"] = time.perf_counter() - start
+    log.info("phases: %s", ", ".join(f"{k} {v:.2f} s" for k, v in phases.items()))
+    return {**result, "table": table, "montecarlo": mc, "phases": phases}
 
 
 def _abs_valid(results: StudyResults, metric: str) -> np.ndarray:

@@ -23,9 +23,11 @@ from jaxugv.options import ConfigError
 
 #: The ``worstcase`` section of the shared config, which only the worst-case entry points read.
 WORSTCASE_UNREAD = {"worstcase": "the worst-case search is experiments/worstcase.py"}
-#: the entry points that do not split their study into jobs yet (run.py and montecarlo.py do)
+#: the entry points that do not split their study into jobs (run.py, montecarlo.py and
+#: worstcase.py do)
 SHARDS_UNREAD = dict.fromkeys(
-    ("shard", "num_shards"), "only run.py and montecarlo.py split a study into shards"
+    ("shard", "num_shards"),
+    "only run.py, montecarlo.py and worstcase.py split a study into shards",
 )
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import logging
 import sys
 import time
@@ -28,14 +29,19 @@ from omegaconf import DictConfig
 import jaxugv
 from jaxugv.results import axes as ax
 from jaxugv.results import store
-from jaxugv.results.store import write_csv
 from jaxugv.runtime import memory
 from jaxugv.runtime.chunks import device_plan, run_chunked
 from jaxugv.runtime.host import enable_compilation_cache, export_dir, run_job
 from jaxugv.runtime.progress import Progress
 from jaxugv.sim.metrics import MetricOptions, metric_names
 from jaxugv.studies import diagnose
-from jaxugv.studies.build import StudyBatch, point_coords, shard_batch, study_batch
+from jaxugv.studies.build import (
+    PointTable,
+    StudyBatch,
+    point_coords,
+    shard_batch,
+    study_batch,
+)
 from jaxugv.studies.config import ConfigError, validate, validate_options
 from jaxugv.studies.overrides import WORSTCASE_UNREAD, Keys
 
@@ -44,11 +50,15 @@ MAX_LOGGED_ROWS = 60
 STUDIES = "studies"  # sub-directory of a run dir: one results store per compiled call
 
 
+#: Above this many points the manifest records a digest of the points, not their list (a
+#: study of 10^6 points would write a manifest of 4 GB; the points follow from its config).
+MANIFEST_POINTS = 10_000
+
+
 def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int, shard=(0, 1)) -> dict:
     """What :class:`jaxugv.results.store.RunStore` records; ``config`` is fingerprinted (with
     ``shard = [k, K]`` for job ``k`` of ``K``; an unsharded study's manifest is unchanged)."""
     study = batch.study
-    lane = {int(i): k for k, i in enumerate(batch.first)}
     sharded = {"shard": list(shard)} if shard[1] > 1 else {}
     return {
         "config": {
@@ -67,10 +77,23 @@ def _manifest(batch: StudyBatch, options: MetricOptions, chunk: int, shard=(0, 1
         "n_steps": study.n_steps,
         "model": study.model,
         "axes": {ax.BY_KEY[k].column: list(v) for k, v in study.axes.items()},
-        "points": [
-            {**p.columns, "lane": lane.get(i)} for i, p in enumerate(batch.points)
-        ],  # lane: null for a duplicate (its values are those of the first equal point)
+        "points": _manifest_points(batch),
     }
+
+
+def _manifest_points(batch: StudyBatch):
+    """Every point's columns and lane (null for a duplicate: its values are those of the first
+    equal point); above :data:`MANIFEST_POINTS` points, their number and a sha256 of the same."""
+    table = PointTable.of(batch.points)
+    lane = np.full(len(table), -1, dtype=np.int64)
+    lane[batch.first] = np.arange(len(batch.first))
+    if len(table) > MANIFEST_POINTS:
+        columns = [a.column for a in ax.AXES] + ["study", "point"]
+        arrays = [table.column(c) for c in columns] + [lane]
+        return {"n": len(table), "sha256": params_digest(arrays)}
+    return [
+        {**p.columns, "lane": None if lane[i] < 0 else int(lane[i])} for i, p in enumerate(table)
+    ]
 
 
 def params_digest(params) -> str:
@@ -110,6 +133,21 @@ def _plan_chunks(batch: StudyBatch, opts, *, metrics_only: bool):
     return planned, n_devices, chunk
 
 
+#: A chunk of at least this many agents (lanes x agents) reports its samples from inside the
+#: scan (:mod:`jaxugv.sim.reporting`), about :data:`IN_SCAN_REPORTS` times: it runs long, and
+#: its program is then traced in each process (a host callback is not exported).
+IN_SCAN_AGENTS = 1000
+IN_SCAN_REPORTS = 100
+
+
+def in_scan_reports(chunk_agents: int, n_steps: int) -> int:
+    """``report_every`` of a chunk of ``chunk_agents`` agents: 0 (chunk-level progress only)
+    below :data:`IN_SCAN_AGENTS`, else every ``(n_steps + 1) / IN_SCAN_REPORTS`` samples."""
+    if chunk_agents < IN_SCAN_AGENTS:
+        return 0
+    return max(1, (n_steps + 1) // IN_SCAN_REPORTS)
+
+
 def _chunk_callbacks(run_store: store.RunStore, progress: Progress, *, metrics_only: bool):
     """``(skip, on_chunk)`` of :func:`jaxugv.runtime.chunks.run_chunked`: a finished chunk is
     read back from the store, a computed one saved; both reported to ``progress``."""
@@ -129,9 +167,9 @@ def _chunk_callbacks(run_store: store.RunStore, progress: Progress, *, metrics_o
 
 def _point_results(batch: StudyBatch, lane_metrics, axes: dict, name: str) -> store.StudyResults:
     """The lanes' metrics expanded to every study point (``name``: the points' study)."""
-    points = batch.points
+    points = PointTable.of(batch.points)
     if name:
-        points = [dataclasses.replace(p, study=name) for p in points]
+        points = points.named(name)
     names = metric_names(batch.problem.model)  # the model's order (jax sorts dict keys)
     metrics = {k: np.asarray(lane_metrics[k])[batch.inverse] for k in names}
     return store.StudyResults(point_coords(points, batch.columns), metrics, axes)
@@ -166,7 +204,10 @@ def run_study(
         stream=sys.stderr,
         log=_progress_log(),
         enabled=opts.progress,
+        samples=study.n_steps + 1,
+        chunk_lanes=chunk,
     )
+    report_every = in_scan_reports(chunk * study.n_agents, study.n_steps) if opts.progress else 0
     skip, on_chunk = _chunk_callbacks(run_store, progress, metrics_only=metrics_only)
     t0 = time.perf_counter()
     lane_metrics, traj = run_chunked(
@@ -180,12 +221,25 @@ def run_study(
         on_chunk=on_chunk,
         skip=skip,
         export_dir=export_dir(opts.compilation_cache),
+        on_sample=progress.sample if report_every else None,
+        report_every=report_every,
     )
     wall = time.perf_counter() - t0
     results = _point_results(batch, lane_metrics, run_store.manifest["axes"], name)
     store.write_results(out_dir, results)
     _log_diagnoses(results, batch, out_dir, name)
     return results, traj, run_store, wall
+
+
+def job_share(batch: StudyBatch, opts) -> StudyBatch:
+    """The share of ``batch`` of job ``shard`` of ``num_shards`` (:func:`shard_batch`; the
+    whole batch for one job); more jobs than distinct lanes is a :class:`ConfigError`."""
+    if opts.num_shards > len(batch.first):
+        raise ConfigError(
+            f"config key 'num_shards' = {opts.num_shards}: must be <= the study's "
+            f"{len(batch.first)} distinct lanes (a job with no lane would compute nothing)"
+        )
+    return shard_batch(batch, opts.shard, opts.num_shards)
 
 
 def check_devices(opts) -> None:
@@ -199,23 +253,19 @@ def check_devices(opts) -> None:
 def run(cfg: dict, out_dir: Path) -> dict:
     """Validate ``cfg``, run its distinct points in chunks through the results store of
     ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
+    start = time.perf_counter()
     study = validate(cfg)  # before anything is compiled
     opts = validate_options(cfg)
     check_devices(opts)
     enable_compilation_cache(opts.compilation_cache)
     out_dir = Path(out_dir)
-    batch = study_batch(study)
-    if opts.num_shards > len(batch.first):
-        raise ConfigError(
-            f"config key 'num_shards' = {opts.num_shards}: must be <= the study's "
-            f"{len(batch.first)} distinct lanes (a job with no lane would compute nothing)"
-        )
-    batch = shard_batch(batch, opts.shard, opts.num_shards)
+    batch = job_share(study_batch(study), opts)
     figures = opts.plots or opts.animate
+    setup = time.perf_counter() - start
     results, traj, run_store, wall = run_study(batch, out_dir, opts, metrics_only=not figures)
-    rows = results.to_rows()
+    rows = results.rows()
     columns = results.columns
-    write_csv(out_dir / "metrics.csv", rows, columns)
+    store.write_metrics_csv(out_dir / store.CSV_NAME, results)
     log.info(
         "%d study points (%d distinct lanes computed in %d chunks of %d, %d resumed) x %d agents"
         " x %d steps in %.2f s (compile included)",
@@ -229,6 +279,11 @@ def run(cfg: dict, out_dir: Path) -> dict:
         wall,
     )
     _log_rows(results, rows, batch)
+    # the simulation is run_chunked's wall time; "results" the store's set-up, results.npz,
+    # metrics.csv and the log (everything of run_study but the simulation, and after it)
+    phases = {"setup": setup, "simulation": wall}
+    phases["results"] = time.perf_counter() - start - setup - wall
+    log.info("phases: %s", ", ".join(f"{k} {v:.2f} s" for k, v in phases.items()))
     shown = batch.points[: opts.max_plots]
     if opts.plots:
         _write_figures(out_dir, shown, batch, traj, study.Ts * opts.record_every)
@@ -244,14 +299,15 @@ def run(cfg: dict, out_dir: Path) -> dict:
         "results": results,
         "trajectory": traj,
         "wall_s": wall,
+        "phases": phases,
         "computed_chunks": run_store.n_chunks - len(run_store.resumed),
         "resumed_chunks": len(run_store.resumed),
     }
 
 
-def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) -> None:
+def _log_rows(results: store.StudyResults, rows, batch: StudyBatch) -> None:
     errors = [k for k in results.metrics if k.startswith("err_")]
-    for row in rows[:MAX_LOGGED_ROWS]:
+    for row in itertools.islice(rows, MAX_LOGGED_ROWS):
         e = ", ".join(f"{row[k]:+.4f}" for k in errors)
         log.info(
             "%-8s gamma=%-5s seed=%-4s agent %d: e=(%s) consumption %.2f %s",
@@ -267,13 +323,18 @@ def _log_rows(results: store.StudyResults, rows: list[dict], batch: StudyBatch) 
         log.info("... %d more rows in metrics.csv", len(rows) - MAX_LOGGED_ROWS)
 
 
+def _positions(batch: StudyBatch) -> dict[int, int]:
+    """``{point index: position in batch.points}`` (a shard's points: a subset of the study's)."""
+    return {int(k): i for i, k in enumerate(PointTable.of(batch.points).index)}
+
+
 def _write_figures(out_dir: Path, points, batch: StudyBatch, traj, ts: float) -> None:
     from jaxugv.viz import plotting
 
     model = batch.problem.model
     s, u = np.asarray(traj.s), np.asarray(traj.u)
     t = ts * np.arange(s.shape[1])
-    position = {p.index: i for i, p in enumerate(batch.points)}  # a shard's points: a subset
+    position = _positions(batch)
     for point in points:
         title = point.label.rsplit("_p", 1)[0].replace("_", " ")
         lane = batch.inverse[position[point.index]]
@@ -293,7 +354,7 @@ def _write_animations(out_dir: Path, points, batch: StudyBatch, traj, every: int
     model = batch.problem.model
     p = np.asarray(model.position(traj.s))  # [L, T, N, 2]
     refs = np.asarray(model.position(traj.ref))
-    position = {p.index: i for i, p in enumerate(batch.points)}
+    position = _positions(batch)
     for point in points:
         lane = batch.inverse[position[point.index]]
         path = out_dir / f"formation_{point.label}.gif"
@@ -310,5 +371,6 @@ KEYS = Keys("run.py", unread=WORSTCASE_UNREAD)
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     result = run_job(run, cfg, log, KEYS)
-    errors = [k for k in result["columns"] if k.startswith("err_")]
-    return float(max(sum(abs(r[k]) for k in errors) for r in result["rows"]))  # for sweepers
+    metrics = result["results"].metrics
+    errors = sum(np.abs(v) for k, v in metrics.items() if k.startswith("err_"))  # [P, N]
+    return float(np.nanmax(errors))  # the sweepers' objective: the largest summed |error|

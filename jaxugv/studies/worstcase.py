@@ -70,8 +70,8 @@ from jaxugv.studies.config import (
     validate_options,
     validate_worstcase,
 )
-from jaxugv.studies.overrides import SHARDS_UNREAD, Keys
-from jaxugv.studies.run import check_devices, params_digest
+from jaxugv.studies.overrides import Keys
+from jaxugv.studies.run import check_devices, job_share, params_digest
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,10 @@ REFERENCES = ("undisturbed", "thesis_seed", "game_wstar")
 SOURCES = ("undisturbed", "thesis_seed", "mc_worst", "game_wstar", "attack")
 DAMAGE_COLUMNS = ("worst", "attack", "mc_worst", "mc_median", *REFERENCES)
 COUNT_COLUMNS = ("iterations", "restarts", "restarts_diverged", "mc_diverged", "status")
+TABLE = "worstcase.csv"
+PROFILES = "worst_disturbance.npz"
+#: The arrays of PROFILES that are not per point (a merge of shards takes them from one).
+PROFILES_SHARED = ("t_start",)
 #: Chunk outputs of this layout (in the store's fingerprint: older run dirs are not resumed).
 CHUNK_FORMAT = 2
 
@@ -379,9 +383,11 @@ def csv_rows(batch: StudyBatch, table: dict, restarts: int) -> list[dict]:
 
 
 # --------------------------------------------------------------------- the study
-def _manifest(batch: StudyBatch, opts: WorstCaseOptions, chunk: int) -> dict:
+def _manifest(batch: StudyBatch, opts: WorstCaseOptions, chunk: int, shard=(0, 1)) -> dict:
+    sharded = {"shard": list(shard)} if shard[1] > 1 else {}  # as run.py's
     return {
         "config": {
+            **sharded,
             "study": dataclasses.asdict(batch.study),
             "worstcase": {**dataclasses.asdict(opts), "attack": opts.attack._asdict()},
             "chunk_size": chunk,
@@ -453,18 +459,20 @@ def run(cfg: dict, out_dir: Path) -> dict:
     check_devices(run_opts)
     enable_compilation_cache(run_opts.compilation_cache)
     out_dir = Path(out_dir)
-    batch = study_batch(study)
+    batch = job_share(study_batch(study), run_opts)
     n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
     chunk = store.chunk_lanes(len(batch.first), run_opts.chunk_size)
     _check_memory(batch, opts, chunk, n_devices)
-    run_store = store.RunStore(out_dir, _manifest(batch, opts, chunk), resume=run_opts.resume)
+    shard = (run_opts.shard, run_opts.num_shards)
+    manifest = _manifest(batch, opts, chunk, shard)
+    run_store = store.RunStore(out_dir, manifest, resume=run_opts.resume)
     _log_plan(batch, opts, run_store.n_chunks)
     t0 = time.perf_counter()
     out = attack_in_chunks(batch, opts, chunk, n_devices, run_store)
     wall = time.perf_counter() - t0
     table = point_table(out)
     rows = csv_rows(batch, table, opts.restarts)
-    store.write_csv(out_dir / "worstcase.csv", rows, csv_columns(batch.columns))
+    store.write_csv(out_dir / TABLE, rows, csv_columns(batch.columns))
     _write_profiles(out_dir, batch, out, table)
     _log_summary(batch, table, out, wall, run_store)
     if run_opts.plots:
@@ -504,7 +512,7 @@ def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) ->
         point_damage_attack=table["point_damage_attack"][lanes],
         t_start=np.arange(K) * (batch.problem.n_steps + 1) / K * batch.study.Ts,
     )
-    store.atomic_write(out_dir / "worst_disturbance.npz", lambda fh: np.savez(fh, **arrays))
+    store.atomic_write(out_dir / PROFILES, lambda fh: np.savez(fh, **arrays))
 
 
 def _warn_attack(table: dict, out: dict) -> None:
@@ -650,7 +658,7 @@ def _damage_vs_gamma(batch: StudyBatch, table: dict):
     return fig
 
 
-KEYS = Keys("worstcase.py", unread=SHARDS_UNREAD)
+KEYS = Keys("worstcase.py")
 
 
 @hydra.main(config_path="../conf", config_name="worstcase", version_base="1.3")
