@@ -158,6 +158,8 @@ def _results(n_points=7, n_agents=3, seed=0):
     metrics = {m: rng.normal(size=(n_points, n_agents)) for m in names}
     metrics["consumption"][0, 0] = np.inf
     metrics["consumption"][1, 1] = 1e-17
+    metrics["close_samples"] = rng.integers(0, 9, (n_points, n_agents))  # counts: 3.0 in csv
+    metrics["saturated"] = rng.random((n_points, n_agents)) > 0.5  # flags: 0.0 / 1.0
     metrics["status"] = rng.integers(0, 3, (n_points, n_agents))
     metrics["failure"] = rng.integers(0, 3, (n_points, n_agents))
     return store.StudyResults(coords, metrics)
@@ -169,6 +171,11 @@ def test_metrics_csv_from_the_arrays_equals_the_rows(tmp_path, block):
     rows = results.to_rows()
     assert len(rows) == 3 + 2 + 3 + 1 + 3 + 3 + 2  # the padding agents are not rows
     store.write_csv(tmp_path / "rows.csv", rows, results.columns)
+    reference = [  # the rows as metrics.csv always wrote them: every metric a float or a name
+        {**row, **{k: float(row[k]) for k in results.metrics if k not in store.NAMED_METRICS}}
+        for row in rows
+    ]
+    assert rows == reference and all(type(r["saturated"]) is float for r in rows)
     store.write_metrics_csv(tmp_path / "arrays.csv", results, block=block)
     assert (tmp_path / "arrays.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
     with open(tmp_path / "arrays.csv", newline="") as fh:

@@ -589,7 +589,10 @@ class StudyResults:
         for name, metric in self.metrics.items():
             names = NAMED_METRICS.get(name)
             flat = metric[points][present]
-            rows[name] = flat.tolist() if names is None else [names[int(v)] for v in flat]
+            # every metric but the named ones as a float (35.0, 0.0 for False), as csv has them
+            rows[name] = (
+                flat.astype(np.float64).tolist() if names is None else [names[int(v)] for v in flat]
+            )
         return point, coords, rows
 
     def to_rows(self) -> list[dict]:
