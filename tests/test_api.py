@@ -2,11 +2,13 @@
 writes, ``scenario`` + ``simulate`` give the metrics of that study's point, and every key a
 user can give is either used or refused by name."""
 
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -35,15 +37,19 @@ def test_the_readme_example_runs(capsys):
 
 def test_run_study_writes_what_run_py_writes(tmp_path):
     api_dir, cli_dir = tmp_path / "api", tmp_path / "cli"
-    # the command line's process sees both cores as devices, this one one: the absolute stop
-    # (tests_support.EXACT) makes the two programs agree to the last bit
+    # the command line's process would see both cores as devices, this one sees one: the device
+    # count changes the program (a sharded chunk), whose results agree to ~1e-16, not bitwise
+    # (tests/test_sharding.py holds that to its tolerance); so the command line gets one device,
+    # and the property here is exact: the API writes what run.py writes
     exact = {"solver.rtol": 0.0}
     results = jaxugv.run_study(AXES, out_dir=api_dir, plots=False, progress=False, **exact, **KEYS)
     overrides = [f"{k}=[{','.join(map(str, v))}]" for k, v in AXES.items()]
     overrides += [f"{k}={v}" for k, v in {**KEYS, **exact}.items()]
     cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), *overrides, "plots=false"]
     cmd += ["progress=false", f"hydra.run.dir={cli_dir}"]
-    subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True, timeout=600)
+    env = {**os.environ, "JAXUGV_CPU_DEVICES": "1"}
+    subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True, timeout=600, env=env)
+    assert jax.local_device_count() == 1
     assert (api_dir / "metrics.csv").read_text() == (cli_dir / "metrics.csv").read_text()
     frame = results.to_dataframe()
     import pandas as pd

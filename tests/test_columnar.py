@@ -231,3 +231,22 @@ def test_a_big_study_records_a_digest_of_its_points(monkeypatch):
     assert other == digest  # the lanes are those of first: inverse is derived
     moved = batch.__class__(**{**batch.__dict__, "first": batch.first[::-1].copy()})
     assert run_study._manifest(moved, options, 8)["points"] != digest
+
+
+def test_metrics_parquet_holds_the_csv_rows_typed(tmp_path, monkeypatch):
+    pq = pytest.importorskip("pyarrow.parquet")
+    results = _results()
+    store.write_metrics_parquet(tmp_path / "m.parquet", results, block=2)
+    table = pq.read_table(tmp_path / "m.parquet")
+    assert table.column_names == list(results.columns)
+    assert str(table.schema.field("seed").type) == "int64"
+    assert str(table.schema.field("status").type) == "string"
+    expected = [{k: None if v == "" else v for k, v in row.items()} for row in results.to_rows()]
+    assert table.to_pylist() == expected
+    import importlib.util
+
+    from jaxugv.studies.config import ConfigError, validate_options
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(ConfigError, match=r"config key 'parquet' = True: needs pyarrow"):
+        validate_options(base_config(parquet=True))

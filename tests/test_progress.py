@@ -104,6 +104,17 @@ def test_terminal_line_only_on_a_tty_and_quiet_when_disabled(caplog):
     assert "chunk 2/2 (100%)" in text.split("\r")[-1]
 
 
+def test_the_terminal_is_redrawn_at_most_every_redraw_seconds_and_at_the_end():
+    clock, tty = FakeClock(), Terminal()
+    p = Progress(100, 1, clock=clock, stream=tty, log=None, redraw=0.2)
+    for k in range(100):  # a chunk every 20 ms: 2 s in all
+        clock.t += 0.02
+        p(k, [k])
+    text = tty.getvalue()
+    assert 9 <= text.count("\r") <= 11  # every 0.2 s, the last chunk included
+    assert "chunk 100/100 (100%)" in text.split("\r")[-1] and text.endswith("\n")
+
+
 def test_in_scan_reports_give_samples_rate_and_eta_of_the_running_chunk(caplog):
     """A chunk of 2 lanes x 50 agents, 101 samples: reports at 10 and 30 samples 4 s apart are
     5 samples/s = 500 UGV-steps/s; the 71 samples left of this chunk and 101 of the next take

@@ -83,7 +83,9 @@ animate: false         # GIF of the formation in the plane for the first study p
 max_animations: 4      # at most this many points get a GIF
 record_every: 1        # figures: keep every k-th sample of the trajectories (metrics see all)
 shard: 0               # job k of num_shards: this job runs the k-th block of the distinct lanes
-num_shards: 1          # (1 = the whole study); merge: python -m jaxugv.store merge OUT 'DIR/*'
+num_shards: 1          # (1 = the whole study); merge: jaxugv-merge OUT 'DIR/*'
+parquet: false         # also metrics.parquet: the rows of metrics.csv, typed (needs pyarrow:
+                       # pip install "jaxugv[analysis]"); run.py and montecarlo.py
 devices: null          # devices a chunk is sharded over (null = all; the CPU cores are devices,
                        # see jaxugv/runtime/host.py; JAXUGV_CPU_DEVICES=1 turns that off)
 # persistent XLA compile cache (null = off); the environment variable JAXUGV_COMPILATION_CACHE

@@ -929,6 +929,48 @@ def write_metrics_csv(path, results: StudyResults, block: int = CSV_BLOCK) -> No
         atomic_write(Path(path), write, binary=False)
 
 
+def write_metrics_parquet(path, results: StudyResults, block: int = CSV_BLOCK) -> None:
+    """``metrics.parquet``: the rows of ``metrics.csv`` (the same columns and order), typed:
+    coordinates and counts as numbers (a missing coordinate null), the named metrics as
+    strings. One row group per ``block`` points, written atomically; needs pyarrow."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    columns = results.columns
+    kinds = {"str": pa.string(), "float": pa.float64(), "int": pa.int64()}
+    schema = pa.schema(
+        [
+            (k, kinds[axes.BY_COLUMN[k].dtype])
+            if k in axes.BY_COLUMN
+            else (k, pa.string() if k in NAMED_METRICS or k == "study" else pa.float64())
+            if k in results.metrics or k == "study"
+            else (k, pa.int64())  # agent, point, run
+            for k in columns
+        ]
+    )
+
+    def table(start: int):
+        point, coords, rows = results._columns(slice(start, start + block))
+        data = {}
+        for k in columns:
+            if k in coords:
+                values = [coords[k][p] for p in point.tolist()]
+                if k in axes.BY_COLUMN:  # missing: null, not ""
+                    values = [None if v == "" else v for v in values]
+                data[k] = values
+            else:
+                data[k] = rows[k]
+        return pa.table(data, schema=schema)
+
+    def write(fh):
+        with pq.ParquetWriter(fh, schema) as writer:
+            for start in range(0, max(results.n_points, 1), block):
+                writer.write_table(table(start))
+
+    with _writing(path):
+        atomic_write(Path(path), write)
+
+
 def write_json(path, obj) -> None:
     """Write ``obj`` as canonical JSON to ``path`` atomically (as :func:`write_csv`)."""
     with _writing(path):

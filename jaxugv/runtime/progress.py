@@ -5,7 +5,9 @@ finished
 chunk updates the line, e.g. ``chunk 3/47 (6%) | 1.2e+05 UGV-steps/s | elapsed 1m02s | ETA
 14m20s``: redrawn in place only if ``stream`` is a terminal, and written to ``logging`` (so it
 lands in the hydra log) at most once every ``interval`` seconds (default 5; the first and the last
-chunk always). ``enabled=False`` silences both.
+chunk always); the terminal line is redrawn at most every ``redraw`` seconds (default 0.2: a study
+of 10^4 chunks of 20 ms would otherwise redraw 50 times a second). ``enabled=False`` silences
+both.
 
 The first computed chunk's time includes the compile, so neither the rate nor the ETA uses it
 once a second chunk is done: the rate is the lanes of the later chunks (``lanes x
@@ -59,6 +61,7 @@ class Progress:
         interval: float = 5.0,
         samples: int = 0,
         chunk_lanes: int = 1,
+        redraw: float = 0.2,
     ):
         self.total, self.steps_per_lane, self.done = int(total), int(steps_per_lane), int(done)
         self.resumed = int(done)
@@ -69,7 +72,8 @@ class Progress:
         self.lanes: list[int] = []  # lanes of each computed chunk
         self.stamps: list[float] = []  # clock at the end of each computed chunk
         self.interval = float(interval)
-        self.logged_at = -float("inf")
+        self.logged_at = self.drawn_at = -float("inf")
+        self.redraw = float(redraw)
         self.samples, self.chunk_lanes = int(samples), int(chunk_lanes)  # of a lane, a chunk
         self.in_chunk: tuple[float, int, int] | None = None  # (first report: clock, done), last
 
@@ -107,9 +111,10 @@ class Progress:
         if self.log is not None and (now - self.logged_at >= self.interval or last):
             self.log.info("%s", line)
             self.logged_at = now
-        if self.stream is not None:
+        if self.stream is not None and (now - self.drawn_at >= self.redraw or last):
             self.stream.write("\r" + line + "\x1b[K" + ("\n" if last else ""))
             self.stream.flush()
+            self.drawn_at = now
 
     def skipped(self, index: int) -> None:
         """A chunk finished by an earlier run (resumed): done, but not in the rate."""

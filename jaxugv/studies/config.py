@@ -19,6 +19,7 @@ itself) and :func:`fixed_value` (the one value a study is defined for).
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import logging
 import math
 from dataclasses import dataclass
@@ -360,6 +361,7 @@ class RunOptions:
     max_animations: int = 4  # at most this many points get a GIF
     shard: int = 0  # this job's share of the distinct lanes (jaxugv.studies.build.shard_batch)
     num_shards: int = 1  # of this many (1: the whole study)
+    parquet: bool = False  # also metrics.parquet (jaxugv.results.store.write_metrics_parquet)
 
 
 def validate_options(cfg: dict) -> RunOptions:
@@ -380,8 +382,21 @@ def validate_options(cfg: dict) -> RunOptions:
         compilation_cache=cache,
         animate=flag(cfg, "animate", False),
         max_animations=integer("max_animations", cfg.get("max_animations", 4), minimum=1),
+        parquet=_parquet(cfg),
         **_shard(cfg),
     )
+
+
+def _parquet(cfg: dict) -> bool:
+    """``parquet`` (false by default); true needs pyarrow, checked here (before compiling)."""
+    wanted = flag(cfg, "parquet", False)
+    if wanted and importlib.util.find_spec("pyarrow") is None:
+        fail(
+            "parquet",
+            wanted,
+            'needs pyarrow, which is not installed: pip install "jaxugv[analysis]"',
+        )
+    return wanted
 
 
 def _shard(cfg: dict) -> dict:

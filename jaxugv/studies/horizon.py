@@ -77,7 +77,7 @@ from jaxugv.studies.build import (
     stack_params,
 )
 from jaxugv.studies.config import Study, validate, validate_options
-from jaxugv.studies.overrides import SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
+from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import figure_list, markdown_table, render_template
 from jaxugv.studies.run import STUDIES, check_devices, run_study
 
@@ -1130,6 +1130,7 @@ KEYS = Keys(
         **dict.fromkeys((*_HORIZON_KEYS, "master_ref", "w_bound"), _HORIZON_OWN),
         **WORSTCASE_UNREAD,
         **SHARDS_UNREAD,
+        **PARQUET_UNREAD,
     },
 )
 

@@ -31,6 +31,10 @@ SHARDS_UNREAD = dict.fromkeys(
 )
 
 
+#: ``parquet``, which only the entry points that write metrics.csv from a study read
+PARQUET_UNREAD = {"parquet": "only run.py and montecarlo.py write metrics.parquet"}
+
+
 @dataclass(frozen=True)
 class Keys:
     """What an entry point does with the keys of its composed config."""

@@ -266,6 +266,8 @@ def run(cfg: dict, out_dir: Path) -> dict:
     rows = results.rows()
     columns = results.columns
     store.write_metrics_csv(out_dir / store.CSV_NAME, results)
+    if opts.parquet:
+        store.write_metrics_parquet(out_dir / "metrics.parquet", results)
     log.info(
         "%d study points (%d distinct lanes computed in %d chunks of %d, %d resumed) x %d agents"
         " x %d steps in %.2f s (compile included)",

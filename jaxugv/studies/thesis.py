@@ -48,7 +48,7 @@ from jaxugv.studies.build import (
     stack_params,
 )
 from jaxugv.studies.config import Study, validate, validate_options
-from jaxugv.studies.overrides import SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
+from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import write_figures, write_report
 from jaxugv.studies.run import STUDIES, check_devices, run_study
 
@@ -312,6 +312,7 @@ KEYS = Keys(
         "master_ref": "the thesis job sets thesis.single_ref and thesis.robust_ref",
         **WORSTCASE_UNREAD,
         **SHARDS_UNREAD,
+        **PARQUET_UNREAD,
     },
 )
 

@@ -65,7 +65,7 @@ from jaxugv.runtime.chunks import take_lanes
 from jaxugv.runtime.host import run_job
 from jaxugv.studies import robust_tuning
 from jaxugv.studies.build import point_params, stack_params, study_batch
-from jaxugv.studies.overrides import SHARDS_UNREAD, Keys
+from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, Keys
 from jaxugv.studies.tune_config import TuneOptions, validate_tune
 from jaxugv.studies.tuning_loop import (
     descend,
@@ -410,6 +410,7 @@ KEYS = Keys(
     unread={
         "seed": "it trains on seeds 0..train_seeds-1 and holds out seeds from 1000",
         **SHARDS_UNREAD,
+        **PARQUET_UNREAD,
     },
 )
 

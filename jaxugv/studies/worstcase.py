@@ -70,7 +70,7 @@ from jaxugv.studies.config import (
     validate_options,
     validate_worstcase,
 )
-from jaxugv.studies.overrides import Keys
+from jaxugv.studies.overrides import PARQUET_UNREAD, Keys
 from jaxugv.studies.run import check_devices, job_share, params_digest
 
 log = logging.getLogger(__name__)
@@ -658,7 +658,7 @@ def _damage_vs_gamma(batch: StudyBatch, table: dict):
     return fig
 
 
-KEYS = Keys("worstcase.py")
+KEYS = Keys("worstcase.py", unread=PARQUET_UNREAD)
 
 
 @hydra.main(config_path="../conf", config_name="worstcase", version_base="1.3")
