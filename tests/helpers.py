@@ -56,6 +56,16 @@ def thesis_controller(**overrides) -> jaxugv.ControllerParams:
     return jaxugv.ControllerParams(**{k: jnp.asarray(v, jnp.float64) for k, v in fields.items()})
 
 
+def theta_offset(w2, gamma=None, Tp=0.1, Q33=200.0, R22=15.0, P33=50.0):
+    """SPEC §8's steady heading error under a constant disturbance ``w2``: at rest ``u2 = -w2``,
+    so ``lam3 = 2 R22 w2``; on the linear theta channel ``lam3 = 2 S(0) e3``, hence
+    ``err_theta = -R22 w2 / S(0)``, with ``S(0)`` of ``-Sdot = Q33 - S^2 (1/R22 - 1/gamma)``,
+    ``S(Tp) = P33`` (:func:`riccati_S0`; ``gamma`` None: plain NMPC)."""
+    Dw = None if gamma is None else [[1.0]]
+    S0 = riccati_S0([[0.0]], [[1.0]], [Q33], [R22], [P33], Tp, Dw=Dw, gamma=gamma)
+    return -R22 * np.asarray(w2, dtype=float) / float(S0[0, 0])
+
+
 def riccati_S0(A, B, Q, R, P, T, Dw=None, gamma=None) -> np.ndarray:
     """``S(0)`` of the differential Riccati equation on ``[0, T]`` (scipy, rtol = atol = 1e-12).
 

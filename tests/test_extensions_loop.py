@@ -1,12 +1,11 @@
-"""Closed-loop properties of the issue-9 extensions: per-agent disturbances against the analytic
-offsets, which agent failed first and when, saturation as its own flag, the unicycle's lateral
-residual (Brockett)."""
+"""Closed-loop properties of the issue-9 extensions: which agent failed first and when,
+saturation as its own flag, the unicycle's lateral residual (Brockett). (Per-agent disturbances
+against the analytic offsets: tests/test_rollout.py's offset test, one lane per draw.)"""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import riccati_S0
 from scenarios import ROBUST_REF, scenario, simulate, stack
 from test_metrics import _trajectory
 
@@ -14,22 +13,6 @@ import jaxugv
 from jaxugv.models.dynamics import THESIS
 from jaxugv.models.unicycle import UNICYCLE
 from jaxugv.sim import metrics
-from jaxugv.sim.disturbance import constant_draw
-
-
-def test_per_agent_disturbance_gives_each_agent_its_own_analytic_offset():
-    # SPEC §8 per agent: at rest u2 = -w2_i, so err_theta_i = -R22 w2_i / S(0), S(0) from the
-    # theta channel's Riccati equation; three single UGVs (no formation coupling) in one batch.
-    w = constant_draw("per_agent", 11, 3, (0.2, 0.2))
-    assert len({tuple(row) for row in w}) == 3
-    problem = jaxugv.Problem(n_agents=1, n_steps=4000, disturbance={"kind": "per_agent"})
-    params = stack([scenario(1, w=row) for row in w])
-    traj = jaxugv.simulate_batch(problem, params)
-    m = jax.vmap(lambda t, p: jaxugv.summarise(t, p, model=THESIS))(traj, params)
-    S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
-    expected = -15.0 * w[:, 1] / S0
-    # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) (as in test_rollout)
-    np.testing.assert_allclose(np.asarray(m["err_theta"][:, 0]), expected, atol=5e-4)
 
 
 def test_failed_agent_and_time_of_a_diverged_lane():

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import riccati_S0
+from helpers import riccati_S0, theta_offset
 from scenarios import scenario, stack
 
 import jaxugv
@@ -102,7 +102,7 @@ def test_steady_offsets_at_one_second_are_the_riccati_ones():
     # err_theta = -R22 w2 / S(0), S from -Sdot = Q33 - S^2 / R22, S(Tp) = P33 over Tp = 1
     S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 1.0)[0, 0])
     assert abs(S0 - np.sqrt(200.0 * 15.0)) < 0.1  # near the infinite-horizon value 54.77
-    expected = -15.0 * W[1] / S0
+    expected = theta_offset(W[1], Tp=1.0)
     # 5e-4 as at Tp = 0.1 (tests/test_rollout.py): the x-v channel couples in at second order
     # through lam2 u1 sin(theta), u1 = -w1 / cos(theta); the Tp = 0.1 value (52.4) is 4 % off
     assert abs(float(m["err_theta"][0]) - expected) < 5e-4, (float(m["err_theta"][0]), expected)

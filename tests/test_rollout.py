@@ -4,12 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import riccati_S0
+from helpers import theta_offset
 from scenarios import ROBUST_REF, scenario, simulate, stack
 
 import jaxugv
 from jaxugv.models.dynamics import THESIS
 from jaxugv.sim import rollout
+from jaxugv.sim.disturbance import constant_draw
 
 W42 = jaxugv.thesis_disturbance(42)
 
@@ -19,9 +20,24 @@ def single_ideal():
     return simulate(jaxugv.Problem(n_agents=1, n_steps=4000), scenario(1))
 
 
+#: Constant disturbances of single UGVs: the thesis draw, and three per-agent draws
+#: (``disturbance.kind = per_agent`` of three agents: one row each, all different)
+SINGLE_W = {"thesis_seed_42": W42}
+SINGLE_W.update(
+    (f"per_agent_{i}", row) for i, row in enumerate(constant_draw("per_agent", 11, 3, (0.2, 0.2)))
+)
+
+
 @pytest.fixture(scope="module")
-def single_nominal():
-    return simulate(jaxugv.Problem(n_agents=1, n_steps=4000), scenario(1, w=W42))
+def single_nominal_batch():
+    """Single UGVs, one lane per disturbance of :data:`SINGLE_W`, in one batch of 4000 steps."""
+    params = stack([scenario(1, w=w) for w in SINGLE_W.values()])
+    return jaxugv.simulate_batch(jaxugv.Problem(n_agents=1, n_steps=4000), params), params
+
+
+@pytest.fixture(scope="module")
+def single_nominal(single_nominal_batch):
+    return jax.tree.map(lambda a: a[0], single_nominal_batch[0])  # the thesis draw's lane
 
 
 def test_single_ugv_ideal_reaches_reference(single_ideal):
@@ -38,17 +54,22 @@ def test_single_ugv_ideal_reaches_reference(single_ideal):
     assert np.max(np.abs(np.asarray(single_ideal.u[-100:]))) < 1e-6
 
 
-def test_single_ugv_nominal_steady_offsets(single_nominal):
-    # SPEC §8: at rest u2 = -w2, so lam3(t_k) = 2 R22 w2; the linear theta channel gives
-    # lam3 = 2 S(0) (theta - thr), hence err_theta = thr - theta = -R22 w2 / S(0) (~ -0.0516).
-    S0 = float(riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1)[0, 0])
-    expected = -15.0 * W42[1] / S0
-    m = jaxugv.summarise(single_nominal, scenario(1, w=W42), model=THESIS)
+@pytest.mark.parametrize("lane, name", list(enumerate(SINGLE_W)))
+def test_steady_theta_offset_is_minus_r22_w2_over_s0(single_nominal_batch, lane, name):
+    """SPEC §8 (:func:`helpers.theta_offset`), for the thesis draw and each per-agent draw."""
+    traj, params = single_nominal_batch
+    one = lambda tree: jax.tree.map(lambda a: a[lane], tree)  # noqa: E731
+    m = jaxugv.summarise(one(traj), one(params), model=THESIS)
+    expected = theta_offset(SINGLE_W[name][1])
     # 5e-4: the x-v channel couples in through lam2 u1 sin(theta) with u1 ~ -w1/cos(theta)
     assert abs(float(m["err_theta"][0]) - expected) < 5e-4, (float(m["err_theta"][0]), expected)
-    assert abs(expected + 0.0516) < 1e-3
     # at rest xdot = v forces v = 0 (the thesis' -0.0051 cannot come from the model)
     assert abs(float(m["err_v"][0])) < 1e-6
+
+
+def test_single_ugv_nominal_rests_where_the_control_cancels_the_disturbance(single_nominal):
+    assert abs(theta_offset(W42[1]) + 0.0516) < 1e-3  # SPEC §8's -0.0516 for seed 42
+    assert len({tuple(w) for w in SINGLE_W.values()}) == len(SINGLE_W)  # distinct draws
     # the control at rest cancels the disturbance exactly: u2 = -w2, u1 cos(theta) = -w1
     s_end, u_end = np.asarray(single_nominal.s[-1, 0]), np.asarray(single_nominal.u[-1, 0])
     assert abs(u_end[1] + W42[1]) < 1e-6

@@ -3,7 +3,7 @@
 import jax
 import numpy as np
 import pytest
-from helpers import riccati_S0
+from helpers import theta_offset
 from scenarios import ROBUST_REF, scenario, simulate, stack
 from tests_support import EXACT
 
@@ -34,13 +34,6 @@ def robust_batch():
     return names, items, traj, metrics
 
 
-def _theta_offset(gamma):
-    """-R22 w2 / S(0) from the scalar game Riccati -Sdot = Q33 - S^2 (1/R22 - 1/gamma)."""
-    Dw = None if gamma is None else [[1.0]]
-    S0 = riccati_S0([[0.0]], [[1.0]], [200.0], [15.0], [50.0], 0.1, Dw=Dw, gamma=gamma)
-    return -15.0 * W42[1] / float(S0[0, 0])
-
-
 def test_steady_state_offsets_of_all_six_agents(robust_batch):
     names, _, _, m = robust_batch
     for name, gamma in [("nominal", None), ("robust10", 10.0)]:
@@ -49,7 +42,7 @@ def test_steady_state_offsets_of_all_six_agents(robust_batch):
         # SPEC §8: identical theta offset for every agent (the offset depends only on w2 and
         # the theta-channel weights), v error 0 at rest
         assert np.ptp(theta) < 1e-4, theta
-        assert abs(np.mean(theta) - _theta_offset(gamma)) < 5e-4
+        assert abs(np.mean(theta) - theta_offset(W42[1], gamma)) < 5e-4
         assert np.max(np.abs(m["err_v"][b])) < 1e-6
     # the game moves the offset towards zero: |robust 10| < |nominal|
     assert abs(m["err_theta"][names.index("robust10")][0]) < abs(m["err_theta"][1][0])

@@ -28,6 +28,8 @@ import jaxugv
 from jaxugv.results.store import read_csv
 from jaxugv.studies.thesis import run_thesis
 
+pytestmark = pytest.mark.slow  # thesis-scale: the whole thesis job runs once for the module
+
 THESIS_MD = ROOT.parent / "shared" / "thesis.md"
 STATUS_ORDER = ("converged", "not_converged", "diverged")  # jaxugv.STATUS_NAMES, worst last
 HALF_UNIT = 0.5e-4 * (1 + 1e-9)  # a value printed with 4 decimals is within this of the number

@@ -32,6 +32,8 @@ from jaxugv.studies.config import ConfigError
 from jaxugv.studies.tune_config import HELDOUT_START, validate_tune
 from jaxugv.studies.tuning_loop import descend, learning_rate, make_optimizer
 
+pytestmark = pytest.mark.slow  # thesis-scale: tune.py runs end to end (a subprocess and in-process)
+
 REQUIRED = (
     "objective_initial",
     "objective_final",

@@ -30,6 +30,8 @@ from jaxugv.studies import worstcase
 from jaxugv.studies.build import study_batch
 from jaxugv.studies.config import ConfigError, validate, validate_worstcase
 
+pytestmark = pytest.mark.slow  # thesis-scale: attacks, restarts and Monte-Carlo draws per point
+
 ATTACK = dict(
     intervals=4, restarts=3, iterations=6, learning_rate=0.5, mc_samples=8, init_from_mc=False,
     eval_batch=16,
