@@ -150,6 +150,22 @@ def test_tune_writes_complete_results(tuned):
     assert not list(out.glob(".tuning.json.*"))  # the temporary file was replaced
 
 
+def test_the_first_step_is_adams_and_the_history_holds_the_weights(tuned):
+    """Adam's first step from a zero state is ``-lr m/(sqrt(v) + eps) = -lr g/(|g| + eps)``:
+    every tuned log-weight moves by the learning rate 0.05, to ``eps/|g|`` relative (``eps =
+    1e-8``: 1e-4 holds for any |g| >= 1e-4), and the untuned gamma and m do not move. The history's weights are those reported:
+    iteration 0 the initial ones, the last accepted the final ones."""
+    _, result = tuned
+    train = result["history"]["train"]
+    assert train[0]["weights"] == result["weights_initial"]
+    assert train[-1]["weights"] == result["weights_final"]
+    w0, w1 = train[0]["weights"], train[1]["weights"]
+    for key in ("Q", "R", "P"):
+        step = np.log(np.asarray(w1[key])) - np.log(np.asarray(w0[key]))
+        np.testing.assert_allclose(np.abs(step), 0.05, rtol=1e-4, err_msg=key)
+    assert (w1["gamma"], w1["apf_intensity"]) == (w0["gamma"], w0["apf_intensity"])
+
+
 def test_adam_iterations_decrease_training_objective(tuned):
     _, result = tuned
     values = [h["value"] for h in result["history"]["train"]]  # J(w_0), ..., J(w_3)

@@ -10,7 +10,8 @@ gradient runs first on a short problem (``grad_check_seeds`` seeds, ``grad_check
 
 Writes ``tuning.json`` (atomically) into the hydra run directory: initial / final / best
 objectives (training and held-out), the weights in natural units, the gradient-check error, the
-per-iteration history and timings; and, unless ``plots=false``, ``objective_history.png`` and
+per-iteration history (each training evaluation's objective, weights, gradient norm, learning
+rate) and timings; and, unless ``plots=false``, ``objective_history.png`` and
 ``closed_loop.png`` (state errors of the master and one follower for the first held-out seed,
 thesis weights against the final weights).
 
@@ -187,7 +188,8 @@ class _SeedTuner:
         n_excl = int(np.sum(excluded))
         row = {"iteration": k, "value": finite(value), "excluded": n_excl,
                "grad_norm": float(optax.tree.norm(grad)),
-               "learning_rate": learning_rate(opt_state)}  # fmt: skip
+               "learning_rate": learning_rate(opt_state),
+               "weights": natural(weights)}  # fmt: skip
         kept = n_excl == 0 and math.isfinite(value)
         return _Evaluated(kept, value, n_excl, row, (new, new_state))
 
