@@ -153,8 +153,9 @@ def test_tune_writes_complete_results(tuned):
 def test_the_first_step_is_adams_and_the_history_holds_the_weights(tuned):
     """Adam's first step from a zero state is ``-lr m/(sqrt(v) + eps) = -lr g/(|g| + eps)``:
     every tuned log-weight moves by the learning rate 0.05, to ``eps/|g|`` relative (``eps =
-    1e-8``: 1e-4 holds for any |g| >= 1e-4), and the untuned gamma and m do not move. The history's weights are those reported:
-    iteration 0 the initial ones, the last accepted the final ones."""
+    1e-8``: 1e-4 holds for any |g| >= 1e-4), and the untuned gamma and m do not move. The
+    history's weights are those reported: iteration 0 the initial ones, the last accepted the
+    final ones."""
     _, result = tuned
     train = result["history"]["train"]
     assert train[0]["weights"] == result["weights_initial"]

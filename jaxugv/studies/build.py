@@ -140,11 +140,6 @@ def study_points(study: Study) -> PointTable:
     return PointTable(ax.product_arrays(study.axes, study.settings))
 
 
-def point_key(point: StudyPoint) -> tuple:
-    """The coordinates that fix a point's parameters (equal keys: identical lanes)."""
-    return tuple(point.coords.get(axis.key, axis.missing) for axis in ax.AXES)
-
-
 def unique_points(points) -> tuple[np.ndarray, np.ndarray]:
     """``(first, inverse)``: indices of the first point of each distinct key (in order), and
     for every point the position of its key in ``first`` (``points[i]`` is lane ``inverse[i]``).
@@ -281,14 +276,9 @@ def as_batch(params: jaxugv.ScenarioParams) -> jaxugv.ScenarioParams:
 
 
 def stack_params(params: list[jaxugv.ScenarioParams]) -> jaxugv.ScenarioParams:
-    """Stack per-point params on a leading batch axis ``B`` (``jnp`` arrays, float64 but for
-    the integer seed)."""
-
-    def stack(*values):
-        integral = np.asarray(values[0]).dtype.kind in "iu"
-        return jnp.asarray(np.stack(values), dtype=jnp.int64 if integral else jnp.float64)
-
-    return jaxugv.ScenarioParams(*(stack(*field) for field in zip(*params)))
+    """Stack per-point params on a leading batch axis ``B`` (:func:`as_batch` of them)."""
+    stacked = (np.stack([np.asarray(v) for v in field]) for field in zip(*params))
+    return as_batch(jaxugv.ScenarioParams(*stacked))
 
 
 @dataclass(frozen=True)
