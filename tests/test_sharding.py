@@ -56,7 +56,7 @@ print(json.dumps(out))
 """
 
 
-@pytest.mark.slow  # six device counts, each its own compile
+@pytest.mark.slow  # a subprocess compiling four programs: 1 and 2 devices, agents whole and split
 def test_results_are_identical_across_device_counts():
     code = CHILD.format(root=str(ROOT), tests=str(ROOT / "tests"))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
