@@ -184,6 +184,9 @@ def test_metrics_csv_from_the_arrays_equals_the_rows(tmp_path, block):
     lazy = results.rows(block=block)
     assert len(lazy) == len(rows) and lazy == rows and list(lazy) == rows
     assert [lazy[i] for i in (0, 5, -1, len(rows) - 4)] == [rows[i] for i in (0, 5, -1, -4)]
+    assert lazy[3:9] == rows[3:9] and lazy[::-2] == rows[::-2] and lazy[:] == rows
+    lazy[0]["agent"] = 99  # a row handed out is a copy: the lazy rows stay the results'
+    assert lazy[0] == rows[0]
     with pytest.raises(IndexError):
         lazy[len(rows)]
 

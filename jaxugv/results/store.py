@@ -649,6 +649,7 @@ class Rows(Sequence):
     def __init__(self, results: StudyResults, block: int = 8192):
         self.results, self.block = results, block
         self._ends = np.cumsum(results.agent_counts)  # the row after each point's last
+        self._last: tuple[int, list[dict]] | None = None
 
     def __len__(self) -> int:
         return int(self._ends[-1]) if len(self._ends) else 0
@@ -668,11 +669,17 @@ class Rows(Sequence):
         return f"Rows({len(self)} rows of {self.results.n_points} points)"
 
     def _block(self, start: int) -> list[dict]:
+        """The rows of the points ``start, start + 1, ...`` (one block; the last block made is
+        kept, so indexing or slicing within a block makes it once)."""
+        if self._last is not None and self._last[0] == start:
+            return self._last[1]
         point, coords, rows = self.results._columns(slice(start, start + self.block))
-        return [
+        made = [
             {**{k: v[p] for k, v in coords.items()}, **{k: v[r] for k, v in rows.items()}}
             for r, p in enumerate(point.tolist())
         ]
+        self._last = (start, made)
+        return made
 
     def __iter__(self):
         for start in range(0, self.results.n_points, self.block):
@@ -687,7 +694,7 @@ class Rows(Sequence):
         p = int(np.searchsorted(self._ends, i, side="right"))  # the point of row i
         start = p - p % self.block  # the first point of its block
         before = int(self._ends[start - 1]) if start else 0  # the rows of earlier blocks
-        return self._block(start)[i - before]
+        return dict(self._block(start)[i - before])  # a copy: the block is kept
 
 
 def _plain_column(name: str, values: np.ndarray) -> list:
