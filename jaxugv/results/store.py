@@ -541,7 +541,8 @@ class StudyResults:
     @property
     def points(self) -> list[dict]:
         """The coordinates of every point as plain values (``None`` where missing)."""
-        return [{k: _plain(k, v[i]) for k, v in self.coords.items()} for i in range(self.n_points)]
+        columns = {k: _plain_column(k, v, missing=None) for k, v in self.coords.items()}
+        return [{k: c[i] for k, c in columns.items()} for i in range(self.n_points)]
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -630,17 +631,6 @@ class StudyResults:
         return xr.Dataset(data, coords=coords, attrs={"axes": canonical_json(self.axes)})
 
 
-def _plain(name: str, value):
-    if name in axes.BY_COLUMN:
-        return axes.BY_COLUMN[name].from_array(value)
-    if isinstance(value, np.str_ | str):
-        return str(value)
-    if np.issubdtype(type(value), np.integer):
-        return int(value)
-    value = float(value)
-    return None if math.isnan(value) else value
-
-
 class Rows(Sequence):
     """The ``metrics.csv`` rows of :class:`StudyResults` (dicts), made on access a block of
     points at a time: a study of 10^6 rows is iterated, indexed and counted without holding
@@ -697,12 +687,14 @@ class Rows(Sequence):
         return dict(self._block(start)[i - before])  # a copy: the block is kept
 
 
-def _plain_column(name: str, values: np.ndarray) -> list:
-    """The plain values of a coordinate array (``metrics.csv``'s: a missing value is ``""``)."""
+def _plain_column(name: str, values: np.ndarray, missing="") -> list:
+    """The plain values of a coordinate array: Python numbers and strings, an axis' missing
+    value (:meth:`jaxugv.results.axes.Axis.to_array`) as ``missing`` (``""``: as
+    ``metrics.csv`` writes it; ``None``: :attr:`StudyResults.points`), a non-axis ``nan`` None."""
     if name in axes.BY_COLUMN:
         axis = axes.BY_COLUMN[name]
-        missing = np.isnan(values) if axis.dtype == "float" else values == axis.to_array([None])[0]
-        return ["" if m else v for v, m in zip(values.tolist(), missing.tolist())]
+        absent = np.isnan(values) if axis.dtype == "float" else values == axis.to_array([None])[0]
+        return [missing if m else v for v, m in zip(values.tolist(), absent.tolist())]
     if values.dtype.kind == "f":
         return [None if math.isnan(v) else v for v in values.tolist()]
     return values.tolist()
