@@ -14,7 +14,7 @@ import importlib
 from jaxugv.runtime.host import entry_point
 
 # console script / experiments script -> the study module whose ``main`` it runs
-ENTRY_POINTS = ("run", "thesis", "montecarlo", "worstcase", "tune", "horizon")
+ENTRY_POINTS = ("run", "thesis", "montecarlo", "worstcase", "tune", "horizon", "falsify")
 # console scripts of the tools around the studies (no experiments script, no hydra)
 TOOLS = ("merge",)
 
@@ -54,6 +54,11 @@ def tune():
 def horizon():
     """``jaxugv-horizon``: the horizon study (long horizons, multiple shooting)."""
     return main("horizon")
+
+
+def falsify():
+    """``jaxugv-falsify``: requirements falsified by the ARCH-COMP protocol, every method."""
+    return main("falsify")
 
 
 def merge():
