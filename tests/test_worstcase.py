@@ -479,3 +479,36 @@ def test_worst_case_tuning_writes_both_players(grid, tmp_path):
     at_final = attack(w_final, train0.z).history[:, 0]
     assert np.max(at_final) < history[0]["defended_damage"], (at_final, history[0])
     assert wc_result["heldout_final"] < wc_result["heldout_initial"], wc_result
+
+
+def test_the_pareto_front_is_the_non_dominated_rows(grid):
+    """Against the definition by a double loop, on integer costs (ties) with a NaN row; then
+    the figure's front line is the grid's non-dominated controllers, sorted by x."""
+    rng = np.random.default_rng(5)
+    costs = rng.integers(0, 6, (40, 2)).astype(float)
+    costs[3, 1] = np.nan
+    valid = ~np.isnan(costs).any(axis=1)
+    expected = [
+        valid[i] and not any(
+            valid[j] and np.all(costs[j] <= costs[i]) and np.any(costs[j] < costs[i])
+            for j in range(len(costs))
+        )
+        for i in range(len(costs))
+    ]  # fmt: skip
+    got = np.asarray(wc.non_dominated(costs))
+    np.testing.assert_array_equal(got, expected)
+    assert 0 < got.sum() < len(costs) - 1
+    result, _ = grid
+    table = result["table"]
+    x, y = table["point_damage_undisturbed"], table["point_damage_worst"]
+    fig = worstcase._pareto(result["batch"], table)
+    (line,) = [ln for ln in fig.axes[0].lines if ln.get_label() == "Pareto front"]
+    front = [i for i in range(len(x)) if np.isfinite(y[i]) and not any(
+        np.isfinite(y[j]) and x[j] <= x[i] and y[j] <= y[i] and (x[j] < x[i] or y[j] < y[i])
+        for j in range(len(x)))]  # fmt: skip
+    order = sorted(front, key=lambda i: x[i])
+    np.testing.assert_array_equal(line.get_xdata(), x[order])
+    np.testing.assert_array_equal(line.get_ydata(), y[order])
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

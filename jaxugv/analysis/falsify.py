@@ -359,6 +359,29 @@ class _Account:
         return out
 
 
+def _serve(call, kind: str, requests: dict, accounts: list, cost: float) -> tuple[dict, set]:
+    """Answer the requests of one kind (trial -> :class:`Request`) in one batched call, each
+    cut to what its trial can afford; also the trials to stop (falsified or out of budget)."""
+    rows = {t: accounts[t].affordable(len(r.z), cost) for t, r in requests.items()}
+    stopped = {t for t, r in requests.items() if rows[t] < len(r.z)}
+    asked = [t for t in requests if rows[t] > 0]
+    answers = {}
+    if not asked:
+        return answers, stopped
+    Z = [np.asarray(requests[t].z)[: rows[t]] for t in asked]
+    out = call(np.concatenate(Z))
+    split = np.cumsum([len(z) for z in Z])[:-1]
+    if kind == "gradient":
+        parts = list(zip(*(np.split(o, split) for o in out)))
+    else:
+        parts = np.split(out, split)
+    for t, z, part in zip(asked, Z, parts):
+        if accounts[t].record(part[0] if kind == "gradient" else part, cost, z):
+            stopped.add(t)
+        answers[t] = part
+    return answers, stopped
+
+
 def run_trials(
     box: BlackBox,
     name: str,
@@ -370,51 +393,36 @@ def run_trials(
     """``trials`` independent trials of method ``name`` on ``box`` within ``budget``
     simulations each, in lock-step (module docstring)."""
     make = method(name, gradient_cost)
-    cost = {"evaluate": 1.0, "gradient": float(gradient_cost)}
+    calls = {"evaluate": (box.evaluate, 1.0), "gradient": (box.gradient, float(gradient_cost))}
     accounts = [_Account(budget, box.dim) for _ in range(trials)]
-    gens = [
-        make(np.random.default_rng([seed, t]), box.dim, box.search, budget) for t in range(trials)
-    ]
+    rngs = [np.random.default_rng([seed, t]) for t in range(trials)]
+    gens = [make(rng, box.dim, box.search, budget) for rng in rngs]
     pending = {t: next(g) for t, g in enumerate(gens)}
     t0 = time.perf_counter()
     try:
         while pending:
             answers, stopped = {}, set()
-            for kind, call in (("evaluate", box.evaluate), ("gradient", box.gradient)):
-                ts = [t for t in sorted(pending) if pending[t].kind == kind]
-                rows = {t: accounts[t].affordable(len(pending[t].z), cost[kind]) for t in ts}
-                stopped |= {t for t in ts if rows[t] < len(pending[t].z)}
-                asked = [t for t in ts if rows[t] > 0]
-                if not asked:
-                    continue
-                Z = np.concatenate([np.asarray(pending[t].z)[: rows[t]] for t in asked])
-                out = call(Z)
-                split = np.cumsum([rows[t] for t in asked])[:-1]
-                parts = (
-                    zip(*(np.split(o, split) for o in out))
-                    if kind == "gradient"
-                    else (np.split(out, split))
-                )
-                for t, part in zip(asked, parts):
-                    z = np.asarray(pending[t].z)[: rows[t]]
-                    rho = part[0] if kind == "gradient" else part
-                    if accounts[t].record(rho, cost[kind], z):
-                        stopped.add(t)
-                    answers[t] = part
+            for kind, (call, cost) in calls.items():
+                requests = {t: r for t, r in sorted(pending.items()) if r.kind == kind}
+                got, stop = _serve(call, kind, requests, accounts, cost)
+                answers.update(got)
+                stopped |= stop
             for t in sorted(pending):
-                if t in stopped:
+                try:
+                    if t in stopped:
+                        raise StopIteration
+                    pending[t] = gens[t].send(answers[t])
+                except StopIteration:  # stopped here, or the method ended by itself
                     accounts[t].wall = time.perf_counter() - t0
                     gens[t].close()
                     del pending[t]
-                else:
-                    try:
-                        pending[t] = gens[t].send(answers[t])
-                    except StopIteration:  # the method ended by itself
-                        accounts[t].wall = time.perf_counter() - t0
-                        del pending[t]
     finally:
         for g in gens:
             g.close()
+    return _trials(accounts)
+
+
+def _trials(accounts: list[_Account]) -> Trials:
     return Trials(
         falsified=np.array([np.isfinite(a.at) for a in accounts]),
         simulations_to_falsify=np.array([a.at for a in accounts]),

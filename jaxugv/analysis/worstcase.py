@@ -224,3 +224,15 @@ def random_starts(seed: int, restarts: int, shape: tuple[int, ...]) -> Array:
         jax.random.fold_in(jax.random.PRNGKey(seed), r), shape, jnp.float64, -1.0, 1.0
     )
     return jax.vmap(draw)(jnp.arange(restarts))
+
+
+def non_dominated(costs) -> Array:
+    """The Pareto front of ``costs [n, k]`` (every column a cost, lower is better): row ``i``
+    is on it unless some row ``j`` is ``<=`` it in every column and ``<`` in one. A row with a
+    NaN is never on it (and dominates nothing)."""
+    c = jnp.asarray(costs, jnp.float64)
+    valid = ~jnp.any(jnp.isnan(c), axis=1)
+    le = jnp.all(c[:, None, :] <= c[None, :, :], axis=-1)  # [j, i]: j <= i everywhere
+    lt = jnp.any(c[:, None, :] < c[None, :, :], axis=-1)
+    dominated = jnp.any(le & lt & valid[:, None], axis=0)
+    return valid & ~dominated

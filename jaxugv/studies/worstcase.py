@@ -36,7 +36,8 @@ strictly more than every other).
 ``status`` (``diverged`` when the worst known disturbance made the controller diverge). Also
 ``worst_disturbance.npz`` (the worst known profile, at sample resolution and over the
 intervals, its source; every restart's profile, histories) and, unless ``plots=false``,
-``worst_disturbance.png`` and ``damage_vs_gamma.png``.
+``worst_disturbance.png``, ``damage_vs_gamma.png`` and ``pareto.png`` (undisturbed against
+worst-known damage per controller, the Pareto front marked).
 """
 
 from __future__ import annotations
@@ -579,7 +580,7 @@ def _log_summary(batch: StudyBatch, table: dict, out: dict, wall: float, run_sto
 
 def _write_figures(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> None:
     """``worst_disturbance.png`` (agent 0's worst known disturbance of the first points, at
-    sample resolution) and ``damage_vs_gamma.png``."""
+    sample resolution), ``damage_vs_gamma.png`` and ``pareto.png``."""
     import matplotlib.pyplot as plt
 
     from jaxugv.viz import plotting
@@ -605,6 +606,36 @@ def _write_figures(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> 
     plotting.save(fig, out_dir / "worst_disturbance.png")
 
     plotting.save(_damage_vs_gamma(batch, table), out_dir / "damage_vs_gamma.png")
+    plotting.save(_pareto(batch, table), out_dir / "pareto.png")
+
+
+def _pareto(batch: StudyBatch, table: dict):
+    """Undisturbed against worst-known damage, one point per controller (distinct lane), the
+    Pareto front (:func:`jaxugv.analysis.worstcase.non_dominated`: no other controller is at
+    least as good in both and better in one) joined and ringed. A diverged worst case (``inf``)
+    is drawn at the top, marked ``x``."""
+    import matplotlib.pyplot as plt
+
+    x, y = table["point_damage_undisturbed"], table["point_damage_worst"]
+    front = np.asarray(wc.non_dominated(np.stack([x, np.where(np.isfinite(y), y, np.nan)], 1)))
+    top = np.nanmax(np.where(np.isfinite(y), y, np.nan)) if np.isfinite(y).any() else 1.0
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for lane, i in enumerate(batch.first):
+        name = batch.points[int(i)].label.rsplit("_p", 1)[0].replace("_", " ")
+        finite = np.isfinite(y[lane])
+        ax.plot(x[lane], y[lane] if finite else top, "o" if finite else "x", ms=6)
+        ax.annotate(name, (x[lane], y[lane] if finite else top), fontsize=7,
+                    textcoords="offset points", xytext=(4, 3))  # fmt: skip
+    order = np.argsort(x[front])
+    ax.plot(x[front][order], y[front][order], "k--", lw=1, label="Pareto front")
+    ax.plot(x[front], y[front], "o", mfc="none", mec="k", ms=11)
+    ax.set_xlabel("undisturbed damage")
+    ax.set_ylabel("worst known damage")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("performance against worst case, one point per controller")
+    fig.tight_layout()
+    return fig
 
 
 def _damage_vs_gamma(batch: StudyBatch, table: dict):
