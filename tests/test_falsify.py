@@ -195,3 +195,13 @@ def test_a_method_without_its_package_is_refused(tmp_path, no_compile, monkeypat
     monkeypatch.setattr(study, "_installed", lambda package: package != "cma")
     with pytest.raises(ConfigError, match=r"jaxugv\[falsify\]"):
         study.run(composed(*SMALL, "falsify.methods=[cma]"), tmp_path)
+
+
+@pytest.mark.parametrize("override", ["worstcase.restarts=2", "chunk_size=4", "shard=1",
+                                      "parquet=true", "falsify.budgt=5"])  # fmt: skip
+def test_keys_it_does_not_read_are_refused(override):
+    from jaxugv.studies import overrides
+
+    key = override.split("=")[0]
+    with pytest.raises(ConfigError, match=re.escape(f"'{key}'")):
+        overrides.check([override], composed(), study.KEYS, groups=("model",))
