@@ -45,6 +45,7 @@ reproduces from its seed.
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import time
@@ -97,13 +98,15 @@ def robustness_under(
     sequence,
     tau: float = 0.0,
     *,
+    threshold=None,
     differentiable: bool = False,
 ):
     """``(rho, rho_tau)`` of one closed loop whose plant disturbance is ``sequence [K, Na, nw]``:
-    the exact and the smooth robustness from one pass (``-inf`` both where it diverged)."""
+    the exact and the smooth robustness from one pass (``-inf`` both where it diverged);
+    ``threshold`` (traced) replaces ``req.threshold``."""
     n, model = problem.n_agents, problem.model
-    exact = running(req, model, n, ts)
-    smooth = running(req, model, n, ts, tau) if tau > 0 else exact
+    exact = running(req, model, n, ts, threshold=threshold)
+    smooth = running(req, model, n, ts, tau, threshold=threshold) if tau > 0 else exact
     update = lambda acc, log: (exact[1](acc[0], log), smooth[1](acc[1], log))
     p = params._replace(w_sequence=jnp.asarray(sequence, jnp.float64))
     (acc, diverged) = fold_closed_loop(
@@ -115,26 +118,29 @@ def robustness_under(
 
 @lru_cache(maxsize=32)
 def _programs(problem: Problem, req: Requirement, ts: float, search: Search, n_devices: int):
-    """The compiled ``(params, Z [b, D]) -> rho [b]`` and ``-> (rho [b], grad [b, D])``."""
+    """The compiled ``(params, threshold, Z [b, D]) -> rho [b]`` and ``-> (rho [b], grad [b,
+    D])`` of a requirement's name and settle time (its threshold is an argument: every
+    threshold shares them)."""
     shape = profile_dim(search, problem)
 
-    def rho_of(p, z, differentiable):
+    def rho_of(p, threshold, z, differentiable):
         w = disturbance_of(p, z.reshape(shape))
-        return robustness_under(problem, p, req, ts, w, search.tau, differentiable=differentiable)
+        return robustness_under(problem, p, req, ts, w, search.tau, threshold=threshold,
+                                differentiable=differentiable)  # fmt: skip
 
-    def evaluate(p, z):
-        return rho_of(p, z, False)[0]
+    def evaluate(p, threshold, z):
+        return rho_of(p, threshold, z, False)[0]
 
-    def gradient(p, z):
+    def gradient(p, threshold, z):
         def smooth(z):  # the smooth value to differentiate, the exact one along
-            exact, soft = rho_of(p, z, True)
+            exact, soft = rho_of(p, threshold, z, True)
             return soft, exact
 
         (_, exact), grad = jax.value_and_grad(smooth, has_aux=True)(z)
         return exact, grad
 
-    specs = (P(), P(LANES))
-    batched = lambda fn: over_devices(jax.vmap(fn, in_axes=(None, 0)), n_devices, specs)
+    specs = (P(), P(), P(LANES))
+    batched = lambda fn: over_devices(jax.vmap(fn, in_axes=(None, None, 0)), n_devices, specs)
     return batched(evaluate), batched(gradient)
 
 
@@ -145,7 +151,9 @@ class BlackBox:
     def __init__(self, problem, params, req, ts, search: Search = Search(), n_devices: int = 1):
         self.dim = int(np.prod(profile_dim(search, problem)))
         self.params, self.search, self.n_devices = params, search, n_devices
-        self._evaluate, self._gradient = _programs(problem, req, float(ts), search, n_devices)
+        self.threshold = np.float64(req.threshold)
+        shape = dataclasses.replace(req, threshold=1.0)  # the programs' key: name, settle time
+        self._evaluate, self._gradient = _programs(problem, shape, float(ts), search, n_devices)
 
     def rows_per_call(self, rows: int) -> int:
         """Rows of a call: the next power of two, a multiple of the devices, at most
@@ -157,7 +165,8 @@ class BlackBox:
     def _call(self, fn, Z: np.ndarray):
         Z = np.asarray(Z, np.float64).reshape(-1, self.dim)
         rows = self.rows_per_call(len(Z))
-        outs = map_chunks(lambda z: fn(self.params, z), lambda i: Z[i], len(Z), rows)
+        call = lambda z: fn(self.params, self.threshold, z)
+        outs = map_chunks(call, lambda i: Z[i], len(Z), rows)
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
     def evaluate(self, Z: np.ndarray) -> np.ndarray:

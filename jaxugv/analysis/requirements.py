@@ -86,9 +86,13 @@ def sample_value(req: Requirement, log, model: Model) -> Array:
     return jnp.abs(log.s[..., theta] - log.ref[..., theta])
 
 
-def running(req: Requirement, model: Model, n_agents: int, ts: float, tau: float = 0.0):
+def running(
+    req: Requirement, model: Model, n_agents: int, ts: float, tau: float = 0.0, threshold=None
+):
     """``(acc0, update, finish)`` of the requirement's fold over the samples: ``acc = (k,
-    reduced [N])``; ``finish(acc)`` is ``rho`` (module docstring)."""
+    reduced [N])``; ``finish(acc)`` is ``rho`` (module docstring). ``threshold`` (a traced
+    number) replaces ``req.threshold``, so one compiled fold serves every threshold."""
+    threshold = req.threshold if threshold is None else threshold
     safety = req.name == "safety"
     empty = jnp.inf if safety else -jnp.inf  # the reduction's identity: no sample yet
     acc0 = (jnp.int32(0), jnp.full(n_agents, empty))
@@ -104,8 +108,8 @@ def running(req: Requirement, model: Model, n_agents: int, ts: float, tau: float
     def finish(acc):
         reduced = acc[1]
         if safety:
-            return _soft_min(reduced, tau) - req.threshold
-        return req.threshold - _soft_max(reduced, tau)
+            return _soft_min(reduced, tau) - threshold
+        return threshold - _soft_max(reduced, tau)
 
     return acc0, update, finish
 
