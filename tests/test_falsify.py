@@ -96,6 +96,8 @@ def test_every_method_stays_in_the_box_and_the_budget(method):
     curve = trials.best_so_far
     assert np.all(curve[:, 1:] <= curve[:, :-1])  # best so far never rises (inf: none yet)
     np.testing.assert_array_equal(trials.best_so_far[:, -1], trials.best)
+    if method == "gradient":  # it descends: well below its first iterate's value
+        assert np.all(trials.best < curve[:, int(cost) - 1] - 1e-3), (trials.best, curve[:, 2])
     # the best profile found is the best value, re-simulated
     for z, best in zip(trials.z_best, trials.best):
         assert np.max(np.abs(z)) <= 1.0
