@@ -48,7 +48,7 @@ from jaxugv.analysis.requirements import REQUIREMENTS, Requirement
 from jaxugv.options import Options, boolean, choice, fail, integer, number
 from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
-from jaxugv.runtime.chunks import take_lanes
+from jaxugv.runtime.chunks import device_count, take_lanes
 from jaxugv.runtime.host import enable_compilation_cache, run_job
 from jaxugv.studies.build import StudyBatch, study_batch
 from jaxugv.studies.config import Study, validate, validate_options
@@ -373,7 +373,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     enable_compilation_cache(run_opts.compilation_cache)
     out_dir = Path(out_dir)
     batch = study_batch(study)
-    n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
+    n_devices = device_count(run_opts.devices)
     run_store = store.RunStore(out_dir, _manifest(batch, opts), resume=run_opts.resume)
     log.info("falsification: %d requirement(s) x %d controller(s) x %d method(s), %d trials of"
              " at most %d simulations", len(opts.requirement_list()), len(batch.first),

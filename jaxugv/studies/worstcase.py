@@ -58,7 +58,7 @@ from jaxugv.analysis import worstcase as wc
 from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
 from jaxugv.runtime import memory
-from jaxugv.runtime.chunks import map_chunks, take_lanes
+from jaxugv.runtime.chunks import device_count, map_chunks, take_lanes
 from jaxugv.runtime.host import enable_compilation_cache, run_job
 from jaxugv.runtime.sharding import over_devices
 from jaxugv.sim.disturbance import constant_draw
@@ -461,7 +461,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     enable_compilation_cache(run_opts.compilation_cache)
     out_dir = Path(out_dir)
     batch = job_share(study_batch(study), run_opts)
-    n_devices = jax.local_device_count() if run_opts.devices is None else run_opts.devices
+    n_devices = device_count(run_opts.devices)
     chunk = store.chunk_lanes(len(batch.first), run_opts.chunk_size)
     _check_memory(batch, opts, chunk, n_devices)
     shard = (run_opts.shard, run_opts.num_shards)
