@@ -14,7 +14,7 @@ import importlib
 from jaxugv.runtime.host import entry_point
 
 # console script / experiments script -> the study module whose ``main`` it runs
-ENTRY_POINTS = ("run", "thesis", "montecarlo", "worstcase", "tune", "horizon", "falsify")
+ENTRY_POINTS = ("run", "thesis", "montecarlo", "worstcase", "tune", "horizon", "falsify", "minmax")
 # console scripts of the tools around the studies (no experiments script, no hydra)
 TOOLS = ("merge",)
 
@@ -59,6 +59,11 @@ def horizon():
 def falsify():
     """``jaxugv-falsify``: requirements falsified by the ARCH-COMP protocol, every method."""
     return main("falsify")
+
+
+def minmax():
+    """``jaxugv-minmax``: where the min-max game pays against the worst case, regime by regime."""
+    return main("minmax")
 
 
 def merge():

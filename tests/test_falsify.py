@@ -79,6 +79,31 @@ def test_the_ledger_counts_in_order_and_stops_at_the_first_violation():
     np.testing.assert_array_equal(curve[7:], [-0.4, -0.4, -0.4])
 
 
+@pytest.mark.parametrize("patience", [0, 3])
+def test_a_stuck_gradient_restart_starts_afresh_after_its_patience(patience):
+    """Restart 0 finds a new best every step, restart 1 never after its first: with patience 3,
+    restart 1's fifth request (after its first value and 3 without a new best) is the trial
+    generator's next uniform profile and restart 0 goes
+    on descending; with patience 0 both descend to the box's face and stay."""
+    dim, replica = 6, np.random.default_rng(5)
+    start = replica.uniform(-1, 1, (2, dim))
+    gen = fz.projected_gradient(np.random.default_rng(5), dim, fz.Search(restarts=2,
+                                patience=patience), budget=1000)  # fmt: skip
+    z = next(gen).z
+    np.testing.assert_array_equal(z, start)
+    grad = np.ones((2, dim))  # descent lowers every coordinate
+    for step in range(1, 8):
+        new = np.asarray(gen.send((np.array([10.0 - step, 5.0]), grad)).z)
+        assert np.all(new[0] <= z[0]) and np.all(new[0] < z[0] + 1e-12)
+        if patience and step == patience + 1:
+            np.testing.assert_array_equal(new[1], replica.uniform(-1, 1, dim))  # afresh
+        else:
+            assert np.all(new[1] <= z[1])  # a projected Adam step on the same gradient
+        z = new
+    if not patience:
+        np.testing.assert_array_equal(z, -1.0)  # both on the face, never restarted
+
+
 @pytest.mark.parametrize("method", fz.METHODS)
 def test_every_method_stays_in_the_box_and_the_budget(method):
     for package in fz.NEEDS.get(method, "").split():

@@ -26,7 +26,11 @@ values, so the trials of a study run in lock-step and their requests go into one
   ``max``, which picks the extreme sample and agent): ``R`` restarts from uniform random
   profiles, batched, each an Adam step (``learning_rate`` in units of the bound, cosine-decayed
   to a tenth over the budget) followed by ``z <- clip(z, -1, 1)``; the exact ``rho`` of every
-  iterate decides. The gradient is the implicit-costate one of :mod:`jaxugv.analysis.gradients`.
+  iterate decides. A restart whose best ``rho`` has not dropped for ``patience`` steps is stuck
+  (the sub-gradient follows one sample and pair, and a bang-bang corner is a fixed point of the
+  projection): it starts again from a fresh uniform profile with a fresh Adam state and
+  schedule (``patience = 0``: never). The gradient is the implicit-costate one of
+  :mod:`jaxugv.analysis.gradients`.
 - ``random``: uniform random search in the box, ``random_batch`` profiles a round.
 - ``cma``: CMA-ES (the ``cma`` package, bounds ``[-1, 1]`` by its ``BoundTransform``, its own
   default population, a fresh start from a uniform point when it stops by itself); a population
@@ -79,6 +83,7 @@ class Search(NamedTuple):
     restarts: int = 1  # gradient: profiles descended together
     learning_rate: float = 1.0  # gradient: Adam step in units of the bound (1: the first step
     # reaches the box's faces along every coordinate the gradient moves: bang-bang worst cases)
+    patience: int = 4  # gradient: steps without a new best before a restart starts afresh
     random_batch: int = 50  # random: profiles drawn a round
     cma_sigma: float = 0.5  # cma: initial step size, in units of the bound
     eval_batch: int = 64  # rows per compiled call at most
@@ -215,19 +220,30 @@ def random_search(rng, dim: int, search: Search, budget: int):
 
 
 def projected_gradient(rng, dim: int, search: Search, budget: int, gradient_cost: float = 1.0):
-    """Projected Adam descent of ``rho_tau`` from ``restarts`` uniform profiles (module
+    """Projected Adam descent of ``rho_tau`` from ``restarts`` uniform profiles, each restart
+    with its own Adam state, started afresh after ``patience`` steps without a new best (module
     docstring); the learning rate decays over the steps the budget affords."""
     import optax
 
     steps = max(int(budget // (search.restarts * gradient_cost)), 1)
     optimizer = optax.adam(optax.cosine_decay_schedule(search.learning_rate, steps, alpha=0.1))
     z = rng.uniform(-1.0, 1.0, (search.restarts, dim))
-    state = optimizer.init(z)
+    states = [optimizer.init(row) for row in z]
+    best = np.full(search.restarts, np.inf)
+    stale = np.zeros(search.restarts, dtype=int)  # steps since each restart's last new best
     while True:
-        _, grad = yield Request("gradient", z)
+        rho, grad = yield Request("gradient", z)
+        better = np.asarray(rho) < best
+        best, stale = np.where(better, rho, best), np.where(better, 0, stale + 1)
         grad = np.where(np.isfinite(grad), grad, 0.0)
-        updates, state = optimizer.update(grad, state)
-        z = np.clip(z + np.asarray(updates), -1.0, 1.0)  # the projection onto the box
+        z = z.copy()  # the driver may keep the rows it was sent (the best profile)
+        for r in range(search.restarts):
+            if search.patience and stale[r] >= search.patience:  # stuck: start afresh
+                z[r] = rng.uniform(-1.0, 1.0, dim)
+                states[r], best[r], stale[r] = optimizer.init(z[r]), np.inf, 0
+                continue
+            update, states[r] = optimizer.update(grad[r], states[r])
+            z[r] = np.clip(z[r] + np.asarray(update), -1.0, 1.0)  # the projection onto the box
 
 
 def cma_es(rng, dim: int, search: Search, budget: int):

@@ -37,6 +37,7 @@ falsify:
   learning_rate: 1.0   # gradient: Adam step in units of the bound (cosine decay to a tenth);
                        # 1: the first step goes to the box's faces (the worst cases are bang-bang)
   tau: 0.0             # gradient: smoothing of the min / max (0: the exact sub-gradient)
+  patience: 4          # gradient: steps without a new best before a restart starts afresh (0: never)
   random_batch: 50     # random: profiles drawn a round
   cma_sigma: 0.5       # cma: initial step size in units of the bound
 hydra:

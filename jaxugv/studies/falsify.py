@@ -93,6 +93,7 @@ class FalsifyOptions(Options):
     shared: bool = _SEARCH["shared"]
     tau: float = _SEARCH["tau"]
     restarts: int = _SEARCH["restarts"]
+    patience: int = _SEARCH["patience"]
     learning_rate: float = _SEARCH["learning_rate"]
     random_batch: int = _SEARCH["random_batch"]
     cma_sigma: float = _SEARCH["cma_sigma"]
@@ -103,6 +104,7 @@ class FalsifyOptions(Options):
         for name in ("trials", "budget", "intervals", "restarts", "random_batch", "eval_batch"):
             self._set(name, integer(key(name), getattr(self, name), minimum=1))
         self._set("seed", integer(key("seed"), self.seed, minimum=0))
+        self._set("patience", integer(key("patience"), self.patience, minimum=0))
         for name in ("methods", "requirements"):
             value = getattr(self, name)
             allowed = fz.METHODS if name == "methods" else REQUIREMENTS

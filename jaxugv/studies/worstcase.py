@@ -89,7 +89,7 @@ PROFILES = "worst_disturbance.npz"
 #: The arrays of PROFILES that are not per point (a merge of shards takes them from one).
 PROFILES_SHARED = ("t_start",)
 #: Chunk outputs of this layout (in the store's fingerprint: older run dirs are not resumed).
-CHUNK_FORMAT = 2
+CHUNK_FORMAT = 3
 
 
 def csv_columns(coordinates) -> tuple[str, ...]:
@@ -215,7 +215,8 @@ def run_ascents(batch, lanes, z0: np.ndarray, opts: WorstCaseOptions, n_devices:
 def replay_profiles(batch, lanes, replay, found, opts: WorstCaseOptions, n_devices: int):
     """Score the game's clipped ``w*`` replay ``[L, T, N, nw]`` and every restart's found
     profile ``[L, R, T, Na, nw]`` (absolute, sample resolution): per-agent ``[L, 1 + R, N]`` and
-    point ``[L, 1 + R]`` damages, the replay first."""
+    point ``[L, 1 + R]`` damages, the replay first, and the game's ``w* [L, 1 + R, T, N, nw]``
+    recorded on each of those runs."""
     L, R, T = found.shape[:3]
     n, nw = replay.shape[2:]
 
@@ -224,11 +225,11 @@ def replay_profiles(batch, lanes, replay, found, opts: WorstCaseOptions, n_devic
         best = np.broadcast_to(found[lane, np.maximum(which - 1, 0)], (len(idx), T, n, nw))
         return np.where((which == 0)[:, None, None, None], replay[lane], best)
 
-    per, tot, _ = pairs(
+    per, tot, _, w_star = pairs(
         evaluator(batch.problem, opts.attack, n_devices), batch.params, np.repeat(lanes, 1 + R),
-        payload, opts.eval_batch, n_devices, keep=lambda out: out[:3],
+        payload, opts.eval_batch, n_devices,
     )  # fmt: skip
-    return per.reshape(L, 1 + R, n), tot.reshape(L, 1 + R)
+    return per.reshape(L, 1 + R, n), tot.reshape(L, 1 + R), w_star.reshape(L, 1 + R, T, n, nw)
 
 
 def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n_devices: int):
@@ -254,7 +255,7 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
     box = w_bar[:, None, None, :]
     replay = np.clip(w_star, -box, box)  # [L, T, N, nw]: the game's w*, within the bounds
     found = w_bar.reshape(L, 1, 1, 1, -1) * np.asarray(wc.expand(ascent.z, T, axis=2))
-    per2, tot2 = replay_profiles(batch, lanes, replay, found, opts, n_devices)
+    per2, tot2, w_star2 = replay_profiles(batch, lanes, replay, found, opts, n_devices)
     log.info("%d replays: %.1f s (compile included throughout)", L * (1 + opts.restarts),
              time.perf_counter() - t0)  # fmt: skip
     return {
@@ -279,6 +280,8 @@ def attack_chunk(batch: StudyBatch, lanes: np.ndarray, opts: WorstCaseOptions, n
         "w_thesis_seed": constants[:, 1],
         "w_mc_worst": constants[rows, 2 + mc_worst],
         "w_game_wstar": replay,
+        # the game's own w* along the attack's run (its best restart, point_table's choice)
+        "wstar_on_attack": w_star2[rows, 1 + _first_max(tot2[:, 1:])],
         "wstar_clipped": np.mean(np.abs(w_star) > box, axis=(1, 2, 3)),
     }
 
@@ -492,7 +495,9 @@ def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) ->
     """``worst_disturbance.npz``, per point ``P``: the worst known disturbance (the one that
     scored ``point_damage_worst``, named by ``worst_source``) at sample resolution ``worst_sequence
     [P, T, N, nw]`` (what its run evaluated) and over the ``K`` intervals ``worst [P, K, N, nw]``
-    (NaN where it is the game's ``w*``); the attack's best profile ``attack [P, K, Na, nw]``,
+    (NaN where it is the game's ``w*``); the attack's best profile ``attack [P, K, Na, nw]``
+    and the game's own prediction ``w*`` along that run, unclipped, ``wstar_on_attack [P, T, N,
+    nw]`` (zero for plain NMPC),
     every restart's ``[P, R, K, Na, nw]`` and start, the ascent histories, the interval start
     times (all absolute)."""
     lanes, w_bar = batch.inverse, lane_bounds(batch)
@@ -506,6 +511,7 @@ def _write_profiles(out_dir: Path, batch: StudyBatch, out: dict, table: dict) ->
         worst_sequence=source_sequences(out, table, w_bar, table["worst_source"])[lanes],
         worst_source=np.asarray(SOURCES)[table["worst_source"]][lanes],
         attack=profiles[np.arange(len(profiles)), table["attack_restart"]][lanes],
+        wstar_on_attack=out["wstar_on_attack"][lanes],
         restarts=profiles[lanes],
         history=out["ascent_history"][lanes],
         start=out["z0"][lanes] * scale[lanes],
@@ -609,29 +615,34 @@ def _write_figures(out_dir: Path, batch: StudyBatch, out: dict, table: dict) -> 
     plotting.save(_pareto(batch, table), out_dir / "pareto.png")
 
 
-def _pareto(batch: StudyBatch, table: dict):
-    """Undisturbed against worst-known damage, one point per controller (distinct lane), the
-    Pareto front (:func:`jaxugv.analysis.worstcase.non_dominated`: no other controller is at
-    least as good in both and better in one) joined and ringed. A diverged worst case (``inf``)
-    is drawn at the top, marked ``x``."""
-    import matplotlib.pyplot as plt
-
-    x, y = table["point_damage_undisturbed"], table["point_damage_worst"]
-    front = np.asarray(wc.non_dominated(np.stack([x, np.where(np.isfinite(y), y, np.nan)], 1)))
-    top = np.nanmax(np.where(np.isfinite(y), y, np.nan)) if np.isfinite(y).any() else 1.0
-    fig, ax = plt.subplots(figsize=(7, 5))
-    for lane, i in enumerate(batch.first):
-        name = batch.points[int(i)].label.rsplit("_p", 1)[0].replace("_", " ")
-        finite = np.isfinite(y[lane])
-        ax.plot(x[lane], y[lane] if finite else top, "o" if finite else "x", ms=6)
-        ax.annotate(name, (x[lane], y[lane] if finite else top), fontsize=7,
-                    textcoords="offset points", xytext=(4, 3))  # fmt: skip
+def draw_pareto(ax, x: np.ndarray, y: np.ndarray, names) -> None:
+    """Undisturbed ``x [n]`` against worst-known damage ``y [n]`` on ``ax``, one point per
+    controller named by ``names``, the Pareto front (:func:`jaxugv.analysis.worstcase.
+    non_dominated`: no other controller is at least as good in both and better in one) joined
+    and ringed. A diverged worst case (``inf``) is drawn at the top, marked ``x``."""
+    finite = np.isfinite(y)
+    front = np.asarray(wc.non_dominated(np.stack([x, np.where(finite, y, np.nan)], 1)))
+    top = np.max(y[finite]) if finite.any() else 1.0
+    right = np.max(x[np.isfinite(x)]) if np.isfinite(x).any() else 0.0
+    for xi, yi, ok, name in zip(x, y, finite, names):
+        at = (xi if np.isfinite(xi) else right, yi if ok else top)
+        ax.plot(*at, "o" if ok else "x", ms=6)
+        ax.annotate(name, at, fontsize=7, textcoords="offset points", xytext=(4, 3))
     order = np.argsort(x[front])
     ax.plot(x[front][order], y[front][order], "k--", lw=1, label="Pareto front")
     ax.plot(x[front], y[front], "o", mfc="none", mec="k", ms=11)
     ax.set_xlabel("undisturbed damage")
     ax.set_ylabel("worst known damage")
     ax.grid(True, alpha=0.3)
+
+
+def _pareto(batch: StudyBatch, table: dict):
+    """:func:`draw_pareto` of every controller (distinct lane) of the study."""
+    import matplotlib.pyplot as plt
+
+    names = [batch.points[int(i)].label.rsplit("_p", 1)[0].replace("_", " ") for i in batch.first]
+    fig, ax = plt.subplots(figsize=(7, 5))
+    draw_pareto(ax, table["point_damage_undisturbed"], table["point_damage_worst"], names)
     ax.legend(fontsize=8)
     ax.set_title("performance against worst case, one point per controller")
     fig.tight_layout()
