@@ -161,10 +161,14 @@ def test_the_report_names_where_the_game_pays(small):
     for f in found:
         mine = [row for row in res["rows"] if row["regime"] == f["regime"]]
         games = [row["worst"] for row in mine if row["controller"] == "game"]
-        assert f["best_game"] == min(games) and f["pays"] == (min(games) < mine[0]["worst"])
+        change = min(games) / mine[0]["worst"] - 1
+        want = "pays" if change <= -0.01 else "costs" if change >= 0.01 else "even"
+        assert f["best_game"] == min(games) and f["verdict"] == want
         assert text.count(f"| {f['regime']} |") == 1
-    pays = [f["regime"] for f in found if f["pays"]]
-    assert f"below plain NMPC's in {len(pays)} of 4 regimes" in text
+    pays = [f["regime"] for f in found if f["verdict"] == "pays"]
+    assert f"below plain NMPC's) in {len(pays)} of 4 regimes" in text
+    assert [study.verdict(c) for c in (-0.02, -0.005, 0.005, 0.02, np.inf)] == [
+        "pays", "even", "even", "costs", "diverges"]  # fmt: skip
     fig = study.figure(res["rows"])
     assert sum(ax.get_visible() for ax in fig.axes) == 4
 

@@ -165,6 +165,11 @@ def test_the_first_step_is_adams_and_the_history_holds_the_weights(tuned):
         step = np.log(np.asarray(w1[key])) - np.log(np.asarray(w0[key]))
         np.testing.assert_allclose(np.abs(step), 0.05, rtol=1e-4, err_msg=key)
     assert (w1["gamma"], w1["apf_intensity"]) == (w0["gamma"], w0["apf_intensity"])
+    # that step, -lr sign(g), lowers J by lr |g|_1 to first order, and |g|_2 <= |g|_1 <= sqrt(8)
+    # |g|_2 over the 8 tuned log-weights: the logged grad_norm is |g|_2 of the gradient at w_0
+    # (10 % for the second-order term of a 5 % step)
+    drop, lr_g = train[0]["value"] - train[1]["value"], 0.05 * train[0]["grad_norm"]
+    assert 0.9 * lr_g <= drop <= 1.1 * np.sqrt(8) * lr_g, (drop, lr_g)
 
 
 def test_adam_iterations_decrease_training_objective(tuned):

@@ -49,11 +49,11 @@ from jaxugv.options import Options, boolean, choice, fail, integer, number
 from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
 from jaxugv.runtime.chunks import device_count, take_lanes
-from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.runtime.host import run_job
 from jaxugv.studies.build import StudyBatch, study_batch
 from jaxugv.studies.config import Study, validate, validate_options
 from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
-from jaxugv.studies.run import check_devices, params_digest
+from jaxugv.studies.run import params_digest, prepare_host
 from jaxugv.studies.worstcase import all_lanes
 
 log = logging.getLogger(__name__)
@@ -371,8 +371,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     study = validate(cfg)
     opts = validate_falsify(cfg, study)
     run_opts = validate_options(cfg)
-    check_devices(run_opts)
-    enable_compilation_cache(run_opts.compilation_cache)
+    prepare_host(run_opts)
     out_dir = Path(out_dir)
     batch = study_batch(study)
     n_devices = device_count(run_opts.devices)

@@ -67,7 +67,7 @@ from jaxugv.ocp.robust import (
 from jaxugv.results import store
 from jaxugv.results.axes import SPEC_COLUMNS
 from jaxugv.runtime.chunks import device_count
-from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.runtime.host import run_job
 from jaxugv.studies import config
 from jaxugv.studies.build import (
     StudyBatch,
@@ -79,7 +79,7 @@ from jaxugv.studies.build import (
 from jaxugv.studies.config import Study, validate, validate_options
 from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import figure_list, markdown_table, render_template
-from jaxugv.studies.run import STUDIES, check_devices, run_study
+from jaxugv.studies.run import STUDIES, prepare_host, run_study
 
 log = logging.getLogger(__name__)
 COLUMNS = SPEC_COLUMNS + ("Tp",)  # coordinate columns of every call
@@ -435,8 +435,7 @@ def run_horizon(cfg: dict, out_dir: Path) -> dict:
     hz = _validate_horizon(cfg, cfg.get("horizon"))
     ustudy = unicycle_study(cfg, hz)
     opts = validate_options(cfg)
-    check_devices(opts)
-    enable_compilation_cache(opts.compilation_cache)
+    prepare_host(opts)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

@@ -39,7 +39,8 @@ Writes
   attack's worst run (:func:`wstar_alignment`): ``wstar_cosine``, ``wstar_rms_ratio`` and
   ``wstar_clipped`` (NaN for plain NMPC and for a diverged row);
 - ``minmax.md``: per regime, plain NMPC's worst case against the best game's and the tuned
-  weights', the change in per cent, and where the game pays;
+  weights', the change in per cent, and whether the game pays, costs or is even
+  (:func:`verdict`);
 - ``minmax.png`` (unless ``plots=false``): undisturbed against worst-known damage, one point per
   controller, the Pareto front marked, one panel per regime.
 """
@@ -64,11 +65,12 @@ from jaxugv.models.model import get_model
 from jaxugv.ocp.robust import model_critical_gammas
 from jaxugv.options import Options, choice, fail, number
 from jaxugv.results import store
-from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.runtime.host import run_job
 from jaxugv.studies import worstcase
 from jaxugv.studies.config import Study, validate, validate_options, validate_worstcase
 from jaxugv.studies.horizon import formation_headings
 from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, Keys
+from jaxugv.studies.run import prepare_host
 
 log = logging.getLogger(__name__)
 
@@ -328,10 +330,23 @@ def regime_rows(p: Plan, outs: list[dict]) -> list[dict]:
 
 
 # --------------------------------------------------------------------- report and figure
+#: The game pays in a regime when its best worst case is at least this much below plain NMPC's,
+#: and costs when its best is this much above it; within it the two are even (the worst known
+#: case is a lower bound found by a local search: a few per mille are not a difference).
+MARGIN = 0.01
+
+
+def verdict(change: float) -> str:
+    """``pays``, ``even`` or ``costs`` for the best game's ``worst / plain - 1``
+    (:data:`MARGIN`); ``diverges`` where every game diverged."""
+    if not np.isfinite(change):
+        return "diverges"
+    return "pays" if change <= -MARGIN else "costs" if change >= MARGIN else "even"
+
+
 def findings(rows: list[dict]) -> list[dict]:
     """Per regime: plain NMPC's worst case, the best game (the lowest worst case over the
-    gammas), the tuned weights', each change against plain, and whether the game pays (its
-    best worst case below plain's)."""
+    gammas), the tuned weights', each change against plain, and the :func:`verdict`."""
     out = []
     for name in dict.fromkeys(row["regime"] for row in rows):
         mine = [row for row in rows if row["regime"] == name]
@@ -343,7 +358,7 @@ def findings(rows: list[dict]) -> list[dict]:
             "regime": name, "plain": plain["worst"], "best_game": best["worst"],
             "best_factor": best["gamma_factor"], "best_change": best["worst_vs_plain"],
             "diverged_games": sum(row["status"] == "diverged" for row in games),
-            "games": len(games), "pays": bool(best["worst"] < plain["worst"]),
+            "games": len(games), "verdict": verdict(best["worst_vs_plain"]),
             "wstar_cosine": best["wstar_cosine"], "wstar_rms_ratio": best["wstar_rms_ratio"],
             "tuned": tuned["worst"] if tuned else float("nan"),
             "tuned_change": tuned["worst_vs_plain"] if tuned else float("nan"),
@@ -367,20 +382,21 @@ def report(rows: list[dict], opts: MinmaxOptions, study: Study, wall: float) -> 
         f" is the worst known of the worst-case study (the attack, the Monte-Carlo draws, the"
         f" game's w*). Tuned: {opts.tuned or 'none'}. Wall time {wall:.0f} s.",
         "",
-        "| regime | plain worst | best game worst (f) | vs plain | games diverged |"
+        "| regime | plain worst | best game worst (f) | vs plain | the game | games diverged |"
         " w* cosine | w* rms ratio | tuned worst | vs plain |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
     for f in found:
         lines.append(
             f"| {f['regime']} | {f['plain']:.6g} | {f['best_game']:.6g} ({f['best_factor']:g}) |"
-            f" {_pct(f['best_change'])} | {f['diverged_games']}/{f['games']} |"
+            f" {_pct(f['best_change'])} | {f['verdict']} | {f['diverged_games']}/{f['games']} |"
             f" {f['wstar_cosine']:.2f} | {f['wstar_rms_ratio']:.2f} | {f['tuned']:.6g} |"
             f" {_pct(f['tuned_change'])} |"
         )
-    pays = [f["regime"] for f in found if f["pays"]]
-    lines += ["", f"The game's best worst case is below plain NMPC's in {len(pays)} of"
-              f" {len(found)} regimes" + (f": {', '.join(pays)}." if pays else ".")]  # fmt: skip
+    pays = [f["regime"] for f in found if f["verdict"] == "pays"]
+    lines += ["", f"The game pays (its best worst case at least {MARGIN:.0%} below plain NMPC's)"
+              f" in {len(pays)} of {len(found)} regimes" + (f": {', '.join(pays)}." if pays
+              else ".")]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -414,7 +430,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     opts = validate_minmax(cfg)
     run_opts = validate_options(cfg)
     plans = plan(cfg, opts)
-    enable_compilation_cache(run_opts.compilation_cache)
+    prepare_host(run_opts)
     out_dir = Path(out_dir)
     log.info("min-max study: %d regime(s) x (plain + %d games%s)", len(plans),
              len(opts.gamma_factors), " + tuned" if opts.tuned else "")  # fmt: skip

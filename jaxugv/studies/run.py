@@ -250,14 +250,20 @@ def check_devices(opts) -> None:
         )
 
 
+def prepare_host(opts) -> None:
+    """The last step of a study before it compiles: ``devices`` checked against the local
+    devices, the persistent compile cache (``compilation_cache``) switched on."""
+    check_devices(opts)
+    enable_compilation_cache(opts.compilation_cache)
+
+
 def run(cfg: dict, out_dir: Path) -> dict:
     """Validate ``cfg``, run its distinct points in chunks through the results store of
     ``out_dir`` (resuming finished chunks), write ``metrics.csv``, ``results.npz``, figures."""
     start = time.perf_counter()
     study = validate(cfg)  # before anything is compiled
     opts = validate_options(cfg)
-    check_devices(opts)
-    enable_compilation_cache(opts.compilation_cache)
+    prepare_host(opts)
     out_dir = Path(out_dir)
     batch = job_share(study_batch(study), opts)
     figures = opts.plots or opts.animate

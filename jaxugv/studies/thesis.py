@@ -36,7 +36,7 @@ from jaxugv.ocp.robust import closed_loop_bracket, model_critical_gammas, refine
 from jaxugv.results import store
 from jaxugv.results.axes import SPEC_COLUMNS
 from jaxugv.results.store import write_csv
-from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.runtime.host import run_job
 from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
 from jaxugv.studies import config
 from jaxugv.studies.build import (
@@ -50,7 +50,7 @@ from jaxugv.studies.build import (
 from jaxugv.studies.config import Study, validate, validate_options
 from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, WORSTCASE_UNREAD, Keys
 from jaxugv.studies.report import write_figures, write_report
-from jaxugv.studies.run import STUDIES, check_devices, run_study
+from jaxugv.studies.run import STUDIES, prepare_host, run_study
 
 log = logging.getLogger(__name__)
 
@@ -193,8 +193,7 @@ def run_thesis(cfg: dict, out_dir: Path) -> dict:
     _validate_thesis(cfg, th)
     # every sample recorded: the report reads final states and times off the trajectories
     opts = dataclasses.replace(validate_options(cfg), progress=False, record_every=1)
-    check_devices(opts)
-    enable_compilation_cache(opts.compilation_cache)
+    prepare_host(opts)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

@@ -59,7 +59,7 @@ from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
 from jaxugv.runtime import memory
 from jaxugv.runtime.chunks import device_count, map_chunks, take_lanes
-from jaxugv.runtime.host import enable_compilation_cache, run_job
+from jaxugv.runtime.host import run_job
 from jaxugv.runtime.sharding import over_devices
 from jaxugv.sim.disturbance import constant_draw
 from jaxugv.sim.problem import shared_fields
@@ -72,7 +72,7 @@ from jaxugv.studies.config import (
     validate_worstcase,
 )
 from jaxugv.studies.overrides import PARQUET_UNREAD, Keys
-from jaxugv.studies.run import check_devices, job_share, params_digest
+from jaxugv.studies.run import job_share, params_digest, prepare_host
 
 log = logging.getLogger(__name__)
 
@@ -460,8 +460,7 @@ def run(cfg: dict, out_dir: Path) -> dict:
     study = validate(cfg)
     opts = validate_worstcase(cfg, study)
     run_opts = validate_options(cfg)
-    check_devices(run_opts)
-    enable_compilation_cache(run_opts.compilation_cache)
+    prepare_host(run_opts)
     out_dir = Path(out_dir)
     batch = job_share(study_batch(study), run_opts)
     n_devices = device_count(run_opts.devices)
