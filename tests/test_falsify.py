@@ -195,6 +195,8 @@ def test_the_study_writes_a_row_per_trial_and_resumes(tmp_path):
         ("falsify.settle_time=9", "falsify.settle_time"),
         ("falsify.budget=0", "falsify.budget"),
         ("+falsify.budjet=5", "falsify.budjet"),
+        ("+falsify.tau.speed=0.1", "falsify.tau"),
+        ("falsify.tau.safety=-1", "falsify.tau.safety"),
     ],
 )
 def test_bad_options_are_refused_by_name_before_compiling(tmp_path, no_compile, override, names):

@@ -83,7 +83,7 @@ class Search(NamedTuple):
     restarts: int = 1  # gradient: profiles descended together
     learning_rate: float = 1.0  # gradient: Adam step in units of the bound (1: the first step
     # reaches the box's faces along every coordinate the gradient moves: bang-bang worst cases)
-    patience: int = 4  # gradient: steps without a new best before a restart starts afresh
+    patience: int = 15  # gradient: steps without a new best before a restart starts afresh
     random_batch: int = 50  # random: profiles drawn a round
     cma_sigma: float = 0.5  # cma: initial step size, in units of the bound
     eval_batch: int = 64  # rows per compiled call at most

@@ -36,8 +36,11 @@ falsify:
   restarts: 1          # gradient: profiles descended together
   learning_rate: 1.0   # gradient: Adam step in units of the bound (cosine decay to a tenth);
                        # 1: the first step goes to the box's faces (the worst cases are bang-bang)
-  tau: 0.0             # gradient: smoothing of the min / max (0: the exact sub-gradient)
-  patience: 4          # gradient: steps without a new best before a restart starts afresh (0: never)
+  tau:                 # gradient: smoothing of each requirement's min / max, in its units
+    safety: 0.002      # (m: a logsumexp over pairs and samples within a few mm of the closest)
+    settling: 0.0      # 0: the exact sub-gradient (the extreme sample and agent)
+    heading: 0.0
+  patience: 15         # gradient: steps without a new best before a restart starts afresh (0: never)
   random_batch: 50     # random: profiles drawn a round
   cma_sigma: 0.5       # cma: initial step size in units of the bound
 hydra:

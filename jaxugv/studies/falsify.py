@@ -91,7 +91,9 @@ class FalsifyOptions(Options):
     gradient_cost: float | str = "auto"  # simulations a gradient counts as; auto: measured
     intervals: int = _SEARCH["intervals"]
     shared: bool = _SEARCH["shared"]
-    tau: float = _SEARCH["tau"]
+    tau: dict = dataclasses.field(
+        default_factory=lambda: {"safety": 0.002, "settling": 0.0, "heading": 0.0}
+    )  # gradient: smoothing of each requirement's min / max, in its units (0: the sub-gradient)
     restarts: int = _SEARCH["restarts"]
     patience: int = _SEARCH["patience"]
     learning_rate: float = _SEARCH["learning_rate"]
@@ -127,9 +129,13 @@ class FalsifyOptions(Options):
             self._set("gradient_cost", number(key("gradient_cost"), self.gradient_cost))
             if self.gradient_cost < 1:
                 fail(key("gradient_cost"), self.gradient_cost, "must be auto or a number >= 1")
-        for name in ("tau", "learning_rate", "cma_sigma"):
-            positive = name != "tau"
-            self._set(name, number(key(name), getattr(self, name), positive=positive, nonneg=True))
+        for name in ("learning_rate", "cma_sigma"):
+            self._set(name, number(key(name), getattr(self, name), positive=True))
+        if not isinstance(self.tau, dict):
+            fail(key("tau"), self.tau, "must be a mapping {requirement: tau >= 0}")
+        for name, value in self.tau.items():
+            choice(key("tau"), name, REQUIREMENTS)
+            number(f"{key('tau')}.{name}", value, nonneg=True)
         self._set("shared", boolean(key("shared"), self.shared))
         for name, package in fz.NEEDS.items():
             if name in self.methods and not _installed(package):
@@ -137,9 +143,11 @@ class FalsifyOptions(Options):
                      f"method {name!r} needs the {package!r} package: pip install"
                      ' "jaxugv[falsify]" (or leave it out)')  # fmt: skip
 
-    @property
-    def search(self) -> fz.Search:
-        return fz.Search(**{f: getattr(self, f) for f in fz.Search._fields})
+    def search(self, requirement: str) -> fz.Search:
+        """The search settings of ``requirement`` (its ``tau``; a requirement the mapping does
+        not name: the exact sub-gradient)."""
+        fields = {f: getattr(self, f) for f in fz.Search._fields if f != "tau"}
+        return fz.Search(**fields, tau=float(self.tau.get(requirement, 0.0)))
 
     def requirement_list(self) -> list[Requirement]:
         """Every requirement instance: each name, each of its thresholds, in config order."""
@@ -234,8 +242,9 @@ def run_cells(batch, opts: FalsifyOptions, run_store, n_devices: int) -> list[di
     def box_of(index):
         req, lane, _ = todo[index]
         if (req, lane) not in boxes:
-            boxes[(req, lane)] = fz.BlackBox(batch.problem, lane_params(batch, lane), req,
-                                             batch.study.Ts, opts.search, n_devices)  # fmt: skip
+            params, search = lane_params(batch, lane), opts.search(req.name)
+            boxes[(req, lane)] = fz.BlackBox(batch.problem, params, req, batch.study.Ts, search,
+                                             n_devices)  # fmt: skip
         return boxes[(req, lane)]
 
     cost = _gradient_cost(opts, run_store, box_of, len(todo))
