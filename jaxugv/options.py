@@ -76,6 +76,29 @@ def choice(key: str, value, allowed) -> str:
     return value
 
 
+def names(key: str, value, allowed) -> tuple[str, ...]:
+    """A non-empty list of distinct entries of ``allowed``, as a tuple."""
+    if isinstance(value, str) or not isinstance(value, list | tuple) or not value:
+        fail(key, value, f"must be a non-empty list of {', '.join(map(str, allowed))}")
+    for item in value:
+        choice(key, item, allowed)
+    if len(set(value)) < len(value):
+        fail(key, value, "names an entry twice")
+    return tuple(value)
+
+
+def section(cfg: Mapping, name: str, known, config_file: str) -> Mapping:
+    """``cfg[name]``: a mapping whose keys are all in ``known`` (else :class:`ConfigError`
+    naming the first unknown one, ``config_file`` the yaml that shows the section)."""
+    value = cfg.get(name)
+    if not isinstance(value, Mapping):
+        fail(name, value, f"must be a mapping (see conf/{config_file})")
+    for k in value:
+        if k not in known:
+            fail(f"{name}.{k}", value[k], f"unknown key; expected some of {sorted(known)}")
+    return value
+
+
 def boolean(key: str, value) -> bool:
     """``value`` if it is ``True`` or ``False``."""
     if not isinstance(value, bool):

@@ -46,7 +46,7 @@ from jaxugv.ocp.options import (
     segments_of,
 )
 from jaxugv.ocp.pmp import reachable_tolerance
-from jaxugv.options import ConfigError, boolean, choice, integer, lookup, number
+from jaxugv.options import ConfigError, boolean, choice, integer, lookup, number, section
 from jaxugv.options import fail as fail
 from jaxugv.results import axes as ax
 from jaxugv.results.axes import MAX_SEED, SCENARIOS
@@ -468,17 +468,7 @@ WORSTCASE_KEYS = (
 
 def _worstcase_mapping(cfg: dict) -> dict:
     """``cfg["worstcase"]``: a mapping of known keys only."""
-    wc = cfg.get("worstcase")
-    if not isinstance(wc, dict):
-        fail("worstcase", wc, "must be a mapping (see conf/worstcase.yaml)")
-    for key in wc:
-        if key not in WORSTCASE_KEYS:
-            fail(
-                f"worstcase.{key}",
-                wc[key],
-                f"unknown key; expected some of {sorted(WORSTCASE_KEYS)}",
-            )
-    return wc
+    return section(cfg, "worstcase", WORSTCASE_KEYS, "worstcase.yaml")
 
 
 def _damage(wc: dict, study: Study) -> str:

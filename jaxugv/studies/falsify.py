@@ -45,7 +45,7 @@ from omegaconf import DictConfig
 import jaxugv
 from jaxugv.analysis import falsify as fz
 from jaxugv.analysis.requirements import REQUIREMENTS, Requirement
-from jaxugv.options import Options, boolean, choice, fail, integer, number
+from jaxugv.options import Options, boolean, choice, fail, integer, names, number, section
 from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
 from jaxugv.runtime.chunks import device_count, take_lanes
@@ -107,16 +107,8 @@ class FalsifyOptions(Options):
             self._set(name, integer(key(name), getattr(self, name), minimum=1))
         self._set("seed", integer(key("seed"), self.seed, minimum=0))
         self._set("patience", integer(key("patience"), self.patience, minimum=0))
-        for name in ("methods", "requirements"):
-            value = getattr(self, name)
-            allowed = fz.METHODS if name == "methods" else REQUIREMENTS
-            if isinstance(value, str) or not isinstance(value, list | tuple) or not value:
-                fail(key(name), value, f"must be a non-empty list of {', '.join(allowed)}")
-            for item in value:
-                choice(key(name), item, allowed)
-            if len(set(value)) < len(value):
-                fail(key(name), value, "names an entry twice")
-            self._set(name, tuple(value))
+        self._set("methods", names(key("methods"), self.methods, fz.METHODS))
+        self._set("requirements", names(key("requirements"), self.requirements, REQUIREMENTS))
         if not isinstance(self.thresholds, dict):
             fail(key("thresholds"), self.thresholds, "must be a mapping {requirement: threshold}")
         for name in self.requirements:
@@ -168,13 +160,7 @@ def _installed(package: str) -> bool:
 
 def validate_falsify(cfg: dict, study: Study) -> FalsifyOptions:
     """The ``falsify`` options of ``cfg``, checked against the study."""
-    section = cfg.get("falsify")
-    if not isinstance(section, dict):
-        fail("falsify", section, "must be a mapping (see conf/falsify.yaml)")
-    known = {f.name for f in dataclasses.fields(FalsifyOptions)}
-    for k in section:
-        if k not in known:
-            fail(f"falsify.{k}", section[k], f"unknown key; expected some of {sorted(known)}")
+    section(cfg, "falsify", FalsifyOptions.keys(), "falsify.yaml")
     opts = FalsifyOptions.from_config(cfg)
     if "safety" in opts.requirements and study.n_agents < 2:
         fail("falsify.requirements", list(opts.requirements),

@@ -63,11 +63,11 @@ from jaxugv.analysis import worstcase as wc
 from jaxugv.analysis.worstcase import DAMAGES
 from jaxugv.models.model import get_model
 from jaxugv.ocp.robust import model_critical_gammas
-from jaxugv.options import Options, choice, fail, number
+from jaxugv.options import Options, fail, names, section
 from jaxugv.results import store
 from jaxugv.runtime.host import run_job
 from jaxugv.studies import worstcase
-from jaxugv.studies.config import Study, validate, validate_options, validate_worstcase
+from jaxugv.studies.config import Study, numbers, validate, validate_options, validate_worstcase
 from jaxugv.studies.horizon import formation_headings
 from jaxugv.studies.overrides import PARQUET_UNREAD, SHARDS_UNREAD, Keys
 from jaxugv.studies.run import prepare_host
@@ -87,22 +87,6 @@ COLUMNS = (
 )  # fmt: skip
 
 
-def _floats(key: str, value, **checks) -> tuple[float, ...]:
-    if isinstance(value, str) or not isinstance(value, list | tuple) or not value:
-        fail(key, value, "must be a non-empty list of numbers")
-    return tuple(number(key, v, **checks) for v in value)
-
-
-def _names(key: str, value, allowed) -> tuple[str, ...]:
-    if isinstance(value, str) or not isinstance(value, list | tuple) or not value:
-        fail(key, value, f"must be a non-empty list of {', '.join(allowed)}")
-    for v in value:
-        choice(key, v, allowed)
-    if len(set(value)) < len(value):
-        fail(key, value, "names an entry twice")
-    return tuple(value)
-
-
 @dataclass(frozen=True)
 class MinmaxOptions(Options):
     """The ``minmax`` keys (conf/minmax.yaml): the regimes and the controllers."""
@@ -118,16 +102,16 @@ class MinmaxOptions(Options):
 
     def __post_init__(self):
         key = self.key
-        factors = _floats(key("gamma_factors"), self.gamma_factors, positive=True)
+        factors = tuple(numbers(key("gamma_factors"), self.gamma_factors, positive=True))
         if min(factors) <= 1.0:
             fail(key("gamma_factors"), list(factors), "every factor must be > 1: below the"
                  " critical gamma the game has no saddle point")  # fmt: skip
         self._set("gamma_factors", factors)
-        self._set("Tp", _floats(key("Tp"), self.Tp, positive=True))
-        self._set("w_scales", _floats(key("w_scales"), self.w_scales, positive=True))
-        self._set("starts", _names(key("starts"), self.starts, STARTS))
-        self._set("players", _names(key("players"), self.players, PLAYERS))
-        self._set("damages", _names(key("damages"), self.damages, DAMAGES))
+        self._set("Tp", tuple(numbers(key("Tp"), self.Tp, positive=True)))
+        self._set("w_scales", tuple(numbers(key("w_scales"), self.w_scales, positive=True)))
+        self._set("starts", names(key("starts"), self.starts, STARTS))
+        self._set("players", names(key("players"), self.players, PLAYERS))
+        self._set("damages", names(key("damages"), self.damages, DAMAGES))
         if self.tuned is not None and not isinstance(self.tuned, str):
             fail(key("tuned"), self.tuned, "must be the path of a tuning.json, or null")
 
@@ -178,13 +162,7 @@ def read_tuned(path: str | None, key: str = "minmax.tuned") -> Tuned | None:
 
 def validate_minmax(cfg: dict) -> MinmaxOptions:
     """The ``minmax`` options of ``cfg``: every key known, every value checked by name."""
-    section = cfg.get("minmax")
-    if not isinstance(section, dict):
-        fail("minmax", section, "must be a mapping (see conf/minmax.yaml)")
-    known = MinmaxOptions.keys()
-    for k in section:
-        if k not in known:
-            fail(f"minmax.{k}", section[k], f"unknown key; expected some of {sorted(known)}")
+    section(cfg, "minmax", MinmaxOptions.keys(), "minmax.yaml")
     return MinmaxOptions.from_config(cfg)
 
 
