@@ -31,7 +31,7 @@ slower here: at B = 512, 11.4-14.7 us/UGV-step against 7.6-8.2 us pinned (issue 
 states agree with numpy to the same 1.6e-14 either way).
 
 Usage:  python benchmarks/bench_closed_loop.py [--t-stop 40] [--out rows.json]
-        python benchmarks/bench_closed_loop.py --layouts lanes_last   # one layout only
+        python benchmarks/bench_closed_loop.py --layouts default   # one layout only
         python benchmarks/bench_closed_loop.py --batch-sizes 512 --methods broyden --rtols 0,1e-12
         python benchmarks/bench_closed_loop.py --tp 1 --horizon-steps 200 --segments 20
 """
@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxugv as J  # noqa: I001  (enables float64 before jax arrays are made)
+from jaxugv.ocp.options import SolverOptions
 from jaxugv.sim import rollout
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -89,7 +90,15 @@ def scenario_params(w, tp=TP):
 
 
 def bench_jax(
-    method, b, n_steps, repeats, tp=TP, horizon_steps=20, segments=1, lanes_last=False, rtol=0.0
+    method,
+    b,
+    n_steps,
+    repeats,
+    tp=TP,
+    horizon_steps=20,
+    segments=1,
+    lanes_last=None,
+    rtol=SolverOptions.rtol,
 ):
     """Time the compiled closed loop; returns ``(row, lane-0 state path [n_steps+1, 3])``."""
     problem = J.Problem(
@@ -130,8 +139,8 @@ def bench_jax(
     return dict(
         impl="jax",
         method=(method if segments == 1 else f"ms M={segments}")
-        + (" lanes-last" if lanes_last else "")
-        + (f" rtol={rtol:g}" if rtol else ""),
+        + (" vmap-layout" if lanes_last is False else "")
+        + (f" rtol={rtol:g}" if rtol != SolverOptions.rtol else ""),
         B=b,
         n_steps=n_steps,
         tp=tp,
@@ -228,15 +237,15 @@ def main():
     )
     ap.add_argument(
         "--layouts",
-        default="default,lanes_last",
-        help="residual batch layouts to time: default (vmap, lanes first) and/or lanes_last "
-        '(Problem(solver={"lanes_last": True}), jaxugv/ocp/lanes.py)',
+        default="default,vmap",
+        help="residual batch layouts to time: default (lanes last, jaxugv/ocp/lanes.py) and/or "
+        'vmap (lanes first, Problem(solver={"lanes_last": False}))',
     )
     ap.add_argument(
         "--rtols",
-        default="0",
-        help="relative tolerances to time (solver.rtol, jaxugv.ocp.pmp.tolerance; 0: the "
-        "absolute tol = 1e-10 only)",
+        default=str(SolverOptions.rtol),
+        help="relative tolerances to time (solver.rtol, jaxugv.ocp.pmp.tolerance; default: the "
+        "solver's; 0: the absolute tol = 1e-10 only)",
     )
     ap.add_argument("--out", type=Path, default=None, help="write all rows as JSON here")
     ap.add_argument("--tp", type=float, default=TP, help="prediction horizon Tp (s)")
@@ -294,7 +303,7 @@ def main():
                 args.repeats,
                 **horizon,
                 segments=args.segments,
-                lanes_last=layout == "lanes_last",
+                lanes_last=False if layout == "vmap" else None,
                 rtol=rtol,
             )
             nb = b if b in np_rows else min(np_rows, key=lambda x: (abs(x - b), x), default=None)

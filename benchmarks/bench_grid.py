@@ -16,11 +16,11 @@ the grid (the rows a user gets), ``computed`` the distinct ones. Baselines in th
   ".[bench]"``), one UGV, 400 transient samples.
 
 Per UGV-step ratios compare the grid's us/UGV-step (computed lanes) with the baselines'.
-``--layouts default,lanes_last`` runs every device count with each residual layout
-(``solver.lanes_last``, :mod:`jaxugv.ocp.lanes`), one after the other.
+``--layouts default,vmap`` runs every device count with each residual layout (the default
+lanes last, :mod:`jaxugv.ocp.lanes`; ``vmap``: ``solver.lanes_last=false``), one after the other.
 
 Usage:  python benchmarks/bench_grid.py [--devices 1,2] [--t-stop 40] [--out grid.json]
-        python benchmarks/bench_grid.py --devices 2 --layouts default,lanes_last --no-baselines
+        python benchmarks/bench_grid.py --devices 2 --layouts default,vmap --no-baselines
 """
 
 from __future__ import annotations
@@ -72,12 +72,12 @@ def run_batch(batch, chunk_size: int | None) -> dict:
     return metrics
 
 
-def worker(t_stop: float, chunk_size: int | None, lanes_last: bool = False) -> dict:
+def worker(t_stop: float, chunk_size: int | None, vmap_layout: bool = False) -> dict:
     """Run the grid once in this process (JAX configured by the parent's XLA_FLAGS)."""
     import resource
 
     cfg = grid_config(t_stop)
-    cfg["solver"]["lanes_last"] = lanes_last
+    cfg["solver"]["lanes_last"] = False if vmap_layout else None
     import jax
 
     import jaxugv
@@ -90,7 +90,7 @@ def worker(t_stop: float, chunk_size: int | None, lanes_last: bool = False) -> d
     samples = batch.study.n_steps + 1
     return dict(
         devices=jax.local_device_count(),
-        layout="lanes_last" if lanes_last else "default",
+        layout="vmap" if vmap_layout else "default",
         chunk_size=chunk_size,
         points=len(batch.points),
         computed_lanes=len(batch.first),
@@ -148,18 +148,18 @@ def main() -> None:
     parser.add_argument("--devices", default="1,2", help="host device counts to run")
     parser.add_argument("--t-stop", type=float, default=40.0)
     parser.add_argument("--chunk-size", type=int, default=None)
-    parser.add_argument("--layouts", default="default", help="default,lanes_last: residual layouts")
+    parser.add_argument("--layouts", default="default", help="default,vmap: residual layouts")
     parser.add_argument("--no-baselines", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--lanes-last", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--vmap-layout", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(worker(args.t_stop, args.chunk_size, args.lanes_last)))
+        print(json.dumps(worker(args.t_stop, args.chunk_size, args.vmap_layout)))
         return
     layouts = args.layouts.split(",")
-    if not set(layouts) <= {"default", "lanes_last"}:
-        parser.error(f"--layouts {args.layouts!r}: expected default and/or lanes_last")
+    if not set(layouts) <= {"default", "vmap"}:
+        parser.error(f"--layouts {args.layouts!r}: expected default and/or vmap")
     results = {"grid": []}
     runs = [(int(n), layout) for n in args.devices.split(",") for layout in layouts]
     for n, layout in runs:
@@ -167,8 +167,8 @@ def main() -> None:
         cmd = [sys.executable, __file__, "--worker", "--t-stop", str(args.t_stop)]
         if args.chunk_size:
             cmd += ["--chunk-size", str(args.chunk_size)]
-        if layout == "lanes_last":
-            cmd += ["--lanes-last"]
+        if layout == "vmap":
+            cmd += ["--vmap-layout"]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         row = json.loads(out.stdout.strip().splitlines()[-1])
         results["grid"].append(row)

@@ -176,6 +176,8 @@ class Options:
         """Field ``name`` is one of ``allowed``."""
         choice(self.key(name), getattr(self, name), allowed)
 
-    def _boolean(self, name: str) -> None:
-        """Field ``name`` is a bool."""
-        boolean(self.key(name), getattr(self, name))
+    def _boolean(self, name: str, *, optional: bool = False) -> None:
+        """Field ``name`` is a bool (or None, ``optional``)."""
+        value = getattr(self, name)
+        if not (optional and value is None):
+            boolean(self.key(name), value)

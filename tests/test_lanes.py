@@ -18,6 +18,7 @@ import jaxugv
 from jaxugv.models.model import get_model, model_names
 from jaxugv.ocp import pmp
 from jaxugv.ocp.lanes import lanes_last
+from jaxugv.sim.problem import validate_problem
 
 BUILT_IN = [name for name in model_names() if get_model(name).lanes_last]
 
@@ -60,15 +61,14 @@ def test_lanes_last_residual_equals_vmap_nested_and_differentiated(name):
     expected = jax.vmap(plain)(lam, s0, r, d, cp)
     assert float(jnp.max(jnp.abs(expected))) > 1.0  # a residual far from zero: a real check
     got = jax.jit(jax.vmap(lanes))(lam, s0, r, d, cp)
-    np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-10)
+    np.testing.assert_array_equal(got, jax.jit(jax.vmap(plain))(lam, s0, r, d, cp))  # bitwise
+    np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-10)  # eager: other fusions
 
     # nested: agents (inner) of lanes (outer), s0 shared by the lanes of one agent row
     nest = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0, 0, 0, 0)), in_axes=(0, None, 0, 0, 0))
     split = lambda a: a.reshape(3, 4, *a.shape[1:])
     args = (split(lam), s0[:4], split(r), split(d), jax.tree.map(split, cp))
-    np.testing.assert_allclose(
-        jax.jit(nest(lanes))(*args), nest(plain)(*args), rtol=1e-13, atol=1e-10
-    )
+    np.testing.assert_array_equal(jax.jit(nest(lanes))(*args), jax.jit(nest(plain))(*args))
 
     # derivatives are those of the per-lane code (custom_jvp), forward and reverse
     jac = lambda f: jax.vmap(jax.jacfwd(f))(lam, s0, r, d, cp)
@@ -99,28 +99,28 @@ def test_solver_batch_equals_the_lane_first_solve():
     for jac_inv in (None, solve(model).jac_inv):  # Newton, then Broyden from its Jacobian
         fast, ref = solve(model, jac_inv), solve(lane_first, jac_inv)
         assert np.all(np.asarray(ref.status) == jaxugv.CONVERGED)
-        np.testing.assert_array_equal(fast.status, ref.status)
-        np.testing.assert_allclose(fast.lam0, ref.lam0, rtol=1e-10, atol=1e-8)
-        np.testing.assert_allclose(fast.u0, ref.u0, rtol=1e-10, atol=1e-10)
+        for name in ("status", "lam0", "u0", "iterations", "jac_inv"):  # bit for bit
+            np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
 
 
 def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_models():
-    """``Problem(lanes_last=True)``: a robust formation batch equals the default run to the
-    solver's tolerance (the two programs round apart); a model that does not declare
-    ``lanes_last`` is refused, naming it."""
+    """The default (lanes last where the model declares it) and ``lanes_last=True``: a robust
+    formation batch equals the ``vmap`` layout's run (``lanes_last=False``) bit for bit; a
+    model that does not declare ``lanes_last`` is refused with ``True``, naming it, and
+    accepted by default (it runs in the ``vmap`` layout)."""
     items = [
         scenario(3, master_ref=ROBUST_REF),
         scenario(3, w=jaxugv.thesis_disturbance(1), master_ref=ROBUST_REF, inv_gamma=0.1),
     ]
     default = jaxugv.Problem(n_agents=3, n_steps=120, solver=EXACT)
+    assert default.solver.lanes_last is None
     fast, ref = (
         jaxugv.simulate_batch(problem, stack(items))
-        for problem in (default.replace(solver={"lanes_last": True}), default)
+        for problem in (default, default.replace(solver={"lanes_last": False}))
     )
-    np.testing.assert_array_equal(fast.status, ref.status)
-    for name in ("s", "u", "lam"):
-        a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
+    for name in ("status", "s", "u", "lam", "iterations"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
     other = dataclasses.replace(get_model("thesis"), name="thesis-lane-first", lanes_last=False)
     with pytest.raises(ValueError, match="thesis-lane-first"):
         jaxugv.simulate(default.replace(model=other, solver={"lanes_last": True}), items[0])
+    validate_problem(default.replace(model=other))  # no error

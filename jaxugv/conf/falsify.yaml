@@ -10,8 +10,6 @@ scenario: [nominal, robust]
 gamma: 10.0
 n_agents: 6            # the thesis formation from its start line (the closest approach, 0.08 m, at 0.07 s)
 t_stop: 3.0            # simulated time of every run (s)
-solver:
-  lanes_last: true     # 2.7x faster simulations; rounds apart from the default path by ~1e-13
 plots: true            # falsification.png
 falsify:
   trials: 10           # independent trials per (requirement, controller, method)

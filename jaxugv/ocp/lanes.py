@@ -6,7 +6,11 @@ loops over such arrays vectorise poorly, and the shooting residual (a 20-step RK
 handful of scalar equations per lane) is made of exactly such loops. Evaluated on ``[nx, B]``
 arrays instead (a component of all lanes contiguous), the same code runs 1.3-1.7x faster per
 closed-loop step on the CPU at B = 512 (``benchmarks/bench_closed_loop.py --layouts``, issue
-12). The values agree to rounding (~1e-13), not to the bit: the two layouts compile apart.
+12). The two layouts compile apart, so they agree bit for bit only where XLA simplifies both
+alike: a loop invariant such as the RK4 step ``Tp / H`` hoisted out of a ``lax.scan`` had its
+constants folded into the RK4 weights in one layout and not in the other (~1e-13 apart). The
+shooting residual forms it inside the loop (:func:`jaxugv.ocp.pmp.predict`) and is equal bit for
+bit (``tests/test_lanes.py``), so the solver takes this layout by default.
 
 :func:`lanes_last` wraps a per-lane function ``fun(*args)`` whose arguments and results are
 scalars or vectors ``[k]``. Called on one lane it is ``fun``. Under ``vmap`` (any nesting:

@@ -77,10 +77,10 @@ class SolverOptions(Options):
     line_search: int = 0  # safeguarded Broyden + damped Newton (halvings; 0 = plain, SPEC)
     segments: int = 1  # multiple shooting: M segments dividing horizon_steps; 1 = single
     continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
-    # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes; the model must
-    # declare lanes_last): faster on the CPU; rounds apart from the default (~1e-13), which
-    # moves chaotic edges such as the closed-loop critical gamma: the reference keeps it off
-    lanes_last: bool = False
+    # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes), 1.3-1.7x faster
+    # on the CPU and bit for bit vmap's values. None (auto): wherever the model declares
+    # lanes_last; True: required (refused for a model that does not); False: vmap's layout
+    lanes_last: bool | None = None
 
     def __post_init__(self):
         self._integer("horizon_steps", minimum=1)
@@ -94,7 +94,7 @@ class SolverOptions(Options):
         self._integer("line_search", minimum=0)
         self._set("segments", segments_of(self.horizon_steps, self.segments, self.key("segments")))
         self._integer("continuation", minimum=1, optional=True)
-        self._boolean("lanes_last")
+        self._boolean("lanes_last", optional=True)
 
     @property
     def continuation_stages(self) -> int:

@@ -165,12 +165,16 @@ def predict(
     """Integrate ``z = (s, lam)`` from ``(s0, lam0)`` over ``Tp`` with ``horizon_steps`` RK4 steps.
 
     Returns ``z(T) [2 nx]``, or the whole path ``[H + 1, 2 nx]`` when ``keep_path``.
+
+    The step ``dt = Tp / horizon_steps`` is formed inside the loop body: XLA folds its constants
+    into the RK4 weights there (``0.5 dt``, ``dt / 6``) the same way whatever the batch layout,
+    so the lanes-last residual (:mod:`jaxugv.ocp.lanes`) rounds bit for bit like ``vmap``'s.
+    Hoisted out of the loop, ``dt`` is folded in one layout and not in the other.
     """
-    dt = cp.tp / horizon_steps
     z0 = jnp.concatenate([s0, lam0])
 
     def step(z, _):
-        z = rk4_step(augmented_field, z, dt, r, d, cp, model, field)
+        z = rk4_step(augmented_field, z, cp.tp / horizon_steps, r, d, cp, model, field)
         return z, (z if keep_path else None)
 
     zT, path = lax.scan(step, z0, None, length=horizon_steps)
@@ -205,7 +209,7 @@ _traced_residual = jax.jit(shooting_residual, static_argnames=("horizon_steps", 
 def _lanes_last_residual(horizon_steps: int, model: Model):
     """``(lam0, s0, r, d, cp) -> F`` of one lane, evaluated lanes-last under ``vmap``
     (:func:`jaxugv.ocp.lanes.lanes_last`): for a model whose vector field broadcasts over trailing
-    lanes (``Model.lanes_last``) and no APF cost term. The same values to rounding, faster on
+    lanes (``Model.lanes_last``) and no APF cost term. The same values bit for bit, faster on
     the CPU."""
     return lanes.lanes_last(partial(shooting_residual, horizon_steps=horizon_steps, model=model))
 
@@ -398,7 +402,7 @@ def solve_shooting(
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 0,
-    lanes_last: bool = False,
+    lanes_last: bool = True,
     lapack: bool = True,
 ) -> ShootingSolution:
     """Solve the TPBVP at one sample on ``lam(t_k)``, warm-started at ``lam_guess``.
@@ -433,7 +437,8 @@ def solve_shooting(
 
     ``lanes_last`` (batched by ``vmap``): the residual evaluations outside the Jacobian run on
     ``[nx, B]`` arrays (:func:`_lanes_last_residual`) when the model declares ``lanes_last``
-    and no APF cost term is given; faster on the CPU, the same values to rounding.
+    and no APF cost term is given; faster on the CPU, the same values bit for bit
+    (``tests/test_lanes.py``; see :func:`predict` for the one thing that takes).
 
     ``lapack = False``: Newton's ``J^-1 F`` and ``J^-1`` come from one pivoted elimination in
     XLA operations (:func:`jaxugv.ocp.linalg.eliminate` on ``[J | F, I]``) instead of LAPACK, for

@@ -267,11 +267,12 @@ def single_shooting(problem: Problem) -> Solver:
     """:func:`jaxugv.ocp.pmp.solve_shooting`, warm-started by :func:`warm_start_guess` (and the
     carried inverse Jacobian with ``method = "broyden"``)."""
     options = _solver_options(problem)
+    lanes_last = problem.solver.lanes_last is not False  # None: wherever the model declares it
 
     def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
         sol = solve_shooting(
             s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
-            line_search=problem.solver.line_search, lanes_last=problem.solver.lanes_last,
+            line_search=problem.solver.line_search, lanes_last=lanes_last,
             lapack=problem.agent_shards == 1, **options,
         )  # fmt: skip
         return sol_with_nodes(sol, nodes)
