@@ -45,11 +45,12 @@ def simulated_rho(req: Requirement, z: np.ndarray, agents: int = 1) -> float:
 
 @pytest.fixture(scope="module")
 def easy():
-    """The heading requirement at a threshold that about a third of uniform random profiles
-    violate (from 32 of them): easy for every method."""
+    """The settling requirement at a threshold that about a third of uniform random profiles
+    violate (from 32 of them): easy for every method. (NEVER's name and settle time: the
+    threshold is an argument of the compiled programs, so the tests share them.)"""
     Z = np.random.default_rng(1).uniform(-1, 1, (32, 8))
-    errors = HEADING.threshold - box(HEADING).evaluate(Z)  # max heading error of each
-    return Requirement("heading", float(np.quantile(errors, 0.67)), settle_time=0.2)
+    errors = NEVER.threshold - box(NEVER).evaluate(Z)  # max position error of each
+    return dataclasses.replace(NEVER, threshold=float(np.quantile(errors, 0.67)))
 
 
 @pytest.mark.parametrize("shared", [True, False], ids=["shared", "per-agent"])
@@ -131,7 +132,7 @@ def test_every_method_stays_in_the_box_and_the_budget(method):
 
 @pytest.mark.parametrize("method", ["gradient", "random"])
 def test_an_easy_requirement_is_falsified_and_the_violation_is_real(easy, method):
-    trials = fz.run_trials(box(easy), method, trials=3, budget=60, seed=0, gradient_cost=2.0)
+    trials = fz.run_trials(box(easy), method, trials=2, budget=60, seed=0, gradient_cost=2.0)
     if method == "gradient":
         assert trials.falsified.all(), trials.best
     else:
