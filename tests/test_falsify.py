@@ -53,6 +53,7 @@ def easy():
     return dataclasses.replace(NEVER, threshold=float(np.quantile(errors, 0.67)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shared", [True, False], ids=["shared", "per-agent"])
 def test_the_black_box_is_the_closed_loop_under_the_profile(shared):
     agents = 1 if shared else 2
@@ -105,6 +106,7 @@ def test_a_stuck_gradient_restart_starts_afresh_after_its_patience(patience):
         np.testing.assert_array_equal(z, -1.0)  # both on the face, never restarted
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", fz.METHODS)
 def test_every_method_stays_in_the_box_and_the_budget(method):
     for package in fz.NEEDS.get(method, "").split():
@@ -168,6 +170,7 @@ SMALL = ("n_agents=2", "t_stop=0.4", "scenario=nominal", "falsify.trials=2", "fa
          "plots=false")  # fmt: skip
 
 
+@pytest.mark.slow
 def test_the_study_writes_a_row_per_trial_and_resumes(tmp_path):
     cfg = composed(*SMALL)
     study.run(cfg, tmp_path)

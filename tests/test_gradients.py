@@ -66,6 +66,7 @@ def _cp(log_q):
     )
 
 
+@pytest.mark.slow
 def test_implicit_shooting_derivative_equals_unrolled_newton():
     r, d = jnp.array([10.0, 0.0, 0.5]), jnp.zeros(3)
     x = (jnp.array([5.3, 0.7, 0.2]), jnp.log(jnp.array([1e4, 500.0, 200.0])))
@@ -112,6 +113,7 @@ def _n_terms(params) -> int:
     return params.s0.shape[0] * PROBLEM.n_agents * (PROBLEM.n_steps + 1)
 
 
+@pytest.mark.slow
 def test_closed_loop_gradient_matches_central_differences(grad_fn, start):
     params = stack([GOOD_1, GOOD_2, GOOD_2])  # the shape of the other tests: no new compile
     check = G.finite_difference_check(

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 from conftest import ROOT
 
 from jaxugv.results.store import read_csv
@@ -32,6 +33,7 @@ def _run(args, cwd, env, timeout=500):
     return proc
 
 
+@pytest.mark.slow
 def test_four_submitit_shards_merged_with_stats_are_the_single_job(tmp_path):
     montecarlo = [sys.executable, str(ROOT / "experiments" / "montecarlo.py")]
     sweep, single, merged = tmp_path / "sweep", tmp_path / "single", tmp_path / "merged"

@@ -49,6 +49,7 @@ def small(tmp_path_factory):
     return cfg, out, study.run(cfg, out)
 
 
+@pytest.mark.slow
 def test_one_row_per_regime_and_controller(small):
     cfg, out, res = small
     rows = res["rows"]
@@ -68,6 +69,7 @@ def test_one_row_per_regime_and_controller(small):
     assert tuple(table[0]) == study.COLUMNS and len(table) == len(rows)
 
 
+@pytest.mark.slow
 def test_every_row_keeps_the_worst_case_studys_definitions(small):
     rows = small[2]["rows"]
     for row in rows:
@@ -84,6 +86,7 @@ def test_every_row_keeps_the_worst_case_studys_definitions(small):
             assert row["added_vs_plain"] == pytest.approx(row["added"] / plain["added"] - 1, 1e-12)
 
 
+@pytest.mark.slow
 def test_regulation_has_no_undisturbed_damage_and_tracking_has(small):
     """From the reference, at rest, the undisturbed closed loop never leaves it (zero error, zero
     costate, zero control): its damage is exactly 0, for every controller."""
@@ -94,6 +97,7 @@ def test_regulation_has_no_undisturbed_damage_and_tracking_has(small):
             assert row["undisturbed"] > 1e3  # the 5 m transient to the reference
 
 
+@pytest.mark.slow
 def test_the_regimes_configs(small):
     cfg = small[0]
     opts = study.MinmaxOptions.from_config(cfg)
@@ -123,6 +127,7 @@ def test_the_critical_gamma_tends_to_its_closed_form(heading, limit):
     assert study.critical_gamma(s) < 0.5 * limit  # short horizons need far less
 
 
+@pytest.mark.slow
 def test_the_game_predicts_its_w_star_on_the_attacks_worst_run(small):
     """``wstar_on_attack`` is the game's w* of a fresh simulation of the attack's best profile
     (worst_disturbance.npz), and the row's cosine and rms ratio are computed from them."""
@@ -147,12 +152,14 @@ def test_the_game_predicts_its_w_star_on_the_attacks_worst_run(small):
         assert rows[lane]["wstar_rms_ratio"] == pytest.approx(a / b, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_the_bounded_player_predicts_within_the_plants_box(small):
     for row in small[2]["rows"]:
         if row["controller"] == "game" and row["player"] == "bounded":
             assert row["wstar_clipped"] == 0.0
 
 
+@pytest.mark.slow
 def test_the_report_names_where_the_game_pays(small):
     cfg, out, res = small
     text = (out / study.REPORT).read_text()
@@ -173,6 +180,7 @@ def test_the_report_names_where_the_game_pays(small):
     assert sum(ax.get_visible() for ax in fig.axes) == 4
 
 
+@pytest.mark.slow
 def test_a_rerun_resumes_every_regime(small, monkeypatch):
     cfg, out, res = small
     text = (out / study.TABLE).read_text()

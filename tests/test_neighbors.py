@@ -144,6 +144,7 @@ def _spread_formation() -> ScenarioParams:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("topology, placement", [("radius", "cost"), ("star", "prediction")])
 def test_closed_loop_with_k_at_least_n_minus_1_is_the_dense_one(topology, placement):
     params = _spread_formation()

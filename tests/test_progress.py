@@ -138,6 +138,7 @@ def test_in_scan_reports_give_samples_rate_and_eta_of_the_running_chunk(caplog):
     assert p.in_chunk == (clock.t, 5, 5)
 
 
+@pytest.mark.slow
 def test_the_scan_reports_its_samples_and_keeps_the_results():
     """``report_every = 3`` over 11 samples reports 3, 6, 9 (vmapped: once per call, the
     counter is not batched) and the metrics are bit for bit those without reports."""

@@ -71,6 +71,7 @@ def test_smooth_values_are_conservative_within_tau_log_n(traj, req):
         assert exact - bound - 1e-12 <= smooth <= exact + 1e-12, (tau, smooth, exact)
 
 
+@pytest.mark.slow
 def test_the_smooth_value_has_a_gradient_through_the_closed_loop():
     req = Requirement("settling", 1.0, settle_time=0.3)
     acc0, update, finish = running(req, THESIS, 3, TS, tau=1e-2)

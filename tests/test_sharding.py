@@ -111,6 +111,7 @@ def test_chunk_plan_rounds_up_to_the_device_count():
         device_count(9)
 
 
+@pytest.mark.slow
 def test_recording_every_k_samples_keeps_exactly_those_samples():
     problem = jaxugv.Problem(n_agents=2, n_steps=60)
     params = stack([scenario(2, w=W, inv_gamma=1 / 10, master_ref=ROBUST_REF), scenario(2, w=W)])

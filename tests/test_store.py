@@ -264,6 +264,7 @@ def test_chunk_lanes_balances_the_padding():
             assert chunks * k - n < chunks  # padding below one lane per chunk
 
 
+@pytest.mark.slow
 def test_merge_of_jobs_that_set_an_axis_differently_records_it(tmp_path):
     # hydra -m Tp=0.1,0.12: each job has one Tp (no column of its own); the merged results tell
     # the points apart by a Tp coordinate taken from each job's manifest axes, and by `run`
