@@ -103,8 +103,8 @@ def test_solver_batch_equals_the_lane_first_solve():
             np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
 
 
-def test_closed_loop_lanes_last_equals_the_default_and_is_refused_for_other_models():
-    """The default (lanes last where the model declares it) and ``lanes_last=True``: a robust
+def test_closed_loop_default_layout_equals_vmaps_and_true_is_refused_for_other_models():
+    """The default (lanes last where the model declares it): a robust
     formation batch equals the ``vmap`` layout's run (``lanes_last=False``) bit for bit; a
     model that does not declare ``lanes_last`` is refused with ``True``, naming it, and
     accepted by default (it runs in the ``vmap`` layout)."""

@@ -96,6 +96,16 @@ class SolverOptions(Options):
         self._integer("continuation", minimum=1, optional=True)
         self._boolean("lanes_last", optional=True)
 
+    def check_model(self, model) -> None:
+        """``lanes_last = True`` requires a model that declares ``lanes_last``
+        (:class:`jaxugv.models.model.Model`); a ``ConfigError`` naming the model."""
+        if self.lanes_last and not model.lanes_last:
+            fail(
+                self.key("lanes_last"), True,
+                f"model {model.name!r} does not declare lanes_last (a vector field that "
+                "broadcasts over trailing lanes, jaxugv.models.model.Model)",
+            )  # fmt: skip
+
     @property
     def continuation_stages(self) -> int:
         """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.ocp.multishoot.

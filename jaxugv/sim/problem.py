@@ -18,7 +18,7 @@ from jaxugv.models.dynamics import THESIS
 from jaxugv.models.model import Model
 from jaxugv.ocp.options import SolverOptions
 from jaxugv.ocp.pmp import ControllerParams
-from jaxugv.options import fail, integer
+from jaxugv.options import integer
 from jaxugv.sim.options import DisturbanceOptions, FailureOptions
 
 #: The options objects a :class:`Problem` is composed of, by field.
@@ -167,10 +167,4 @@ def validate_problem(problem: Problem) -> None:
         integer(key, getattr(problem, key), minimum=minimum)
     if not isinstance(problem.model, Model):
         raise ValueError(f"model = {problem.model!r}: expected a jaxugv.models.model.Model")
-    if problem.solver.lanes_last and not problem.model.lanes_last:
-        fail(
-            "solver.lanes_last",
-            True,
-            f"model {problem.model.name!r} does not declare lanes_last (a vector field that "
-            "broadcasts over trailing lanes, jaxugv.models.model.Model)",
-        )
+    problem.solver.check_model(problem.model)

@@ -279,7 +279,7 @@ def _segments(cfg: dict, axes: dict):
     return auto_segments(max(axes["Tp"]), steps)
 
 
-def _options(cfg: dict, model: Model, name: str, axes: dict) -> dict:
+def _options(cfg: dict, model: Model, axes: dict) -> dict:
     """The options objects, each read from its keys (:meth:`jaxugv.options.Options.
     from_config`), and what only a config can get wrong: an ``apf.placement`` of null (the APF
     of a point with an intensity must enter somewhere), a ``sequence`` disturbance (an array,
@@ -290,8 +290,7 @@ def _options(cfg: dict, model: Model, name: str, axes: dict) -> dict:
     if disturbance.kind == "sequence":
         fail("disturbance.kind", "sequence", "a sequence is an array given in Python (see README)")
     solver = SolverOptions.from_config(cfg, segments=_segments(cfg, axes))
-    if solver.lanes_last and not model.lanes_last:
-        fail("solver.lanes_last", True, f"model {name!r} does not declare lanes_last")
+    solver.check_model(model)
     return dict(
         solver=solver,
         formation=FormationOptions.from_config(cfg),
@@ -308,7 +307,7 @@ def validate(cfg: dict) -> Study:
     axes, swept = ax.parse_axes(cfg)
     _apf_radius_given(cfg, axes)
     n_agents = integer("n_agents", cfg.get("n_agents"), minimum=1)
-    settings = {**_timing(cfg), **_weights(cfg, model, name), **_options(cfg, model, name, axes)}
+    settings = {**_timing(cfg), **_weights(cfg, model, name), **_options(cfg, model, axes)}
     study = Study(model=name, axes=axes, swept=swept, n_agents=n_agents, **settings)
     _check_solvable(study, model)
     return study
