@@ -3,6 +3,7 @@ point inside a sweep equals its solo run, new values never recompile, columns fo
 
 import numpy as np
 import pytest
+from contracts import ROUNDING, SweepPoint, SweepPointContract, point_metrics
 from tests_support import base_config
 
 from jaxugv.results import axes as ax
@@ -12,7 +13,6 @@ from jaxugv.studies.build import study_batch
 from jaxugv.studies.config import ConfigError, validate
 from jaxugv.studies.run import run
 
-PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 SWEEP = {  # every axis but the SPEC §9 ones and disturbance.tau, two values each
     "Tp": [0.08, 0.12],
     "u_max": [15.0, 20.0],
@@ -70,20 +70,38 @@ def test_every_swept_axis_is_a_column_after_the_spec_columns(sweep):
     assert loaded.select(Tp=0.12, formation_radius=2.0).n_points == 2**4
 
 
-@pytest.mark.parametrize("index", [0, 37, 63])
-def test_a_point_inside_the_sweep_equals_its_solo_run(sweep, tmp_path, index):
-    _, result = sweep
-    point = result["points"][index]
-    solo = run(_cfg(**{k: point.coords[k] for k in SWEEP}), tmp_path)
-    for k in PHYSICS:
-        # the same compiled shape: the axis values alone decide (rounding-level tolerance)
-        np.testing.assert_allclose(
-            solo["results"].metrics[k][0],
-            result["results"].metrics[k][index],
-            rtol=1e-10,
-            atol=1e-10,
-            err_msg=k,
-        )
+GAUSS_MARKOV = {"disturbance.kind": "gauss_markov"}
+
+
+@pytest.fixture(scope="module")
+def tau_sweep(tmp_path_factory):
+    """The Gauss-Markov correlation time, the one axis SWEEP leaves out (another plant)."""
+    return run(
+        _cfg(**GAUSS_MARKOV, **{"disturbance.tau": [0.05, 0.5]}), tmp_path_factory.mktemp("tau")
+    )
+
+
+@pytest.fixture(
+    params=[("registry", 0), ("registry", 37), ("registry", 63), ("tau", 1)],
+    ids=lambda p: f"{p[0]}-{p[1]}",
+)
+def sweep_point(request, sweep, tau_sweep):
+    """Points of the registry sweep and of the tau sweep, alone with the same chunk width (1).
+    The tau point is the sweep's program: bit for bit. A registry point alone is another: its
+    single Tp is the problem's constant, which XLA folds into the RK4 step (swept, Tp is a lane
+    value), so its last bits may move (point 0 by 3e-12)."""
+    axes, index = request.param
+    result, fixed, keys, rtol = {
+        "registry": (sweep[1], {}, SWEEP, ROUNDING),
+        "tau": (tau_sweep, GAUSS_MARKOV, ["disturbance.tau"], 0.0),
+    }[axes]
+    coords = {k: result["points"][index].coords[k] for k in keys}
+    solo = lambda d: point_metrics(run(_cfg(**fixed, **coords), d), 0)
+    return SweepPoint(point_metrics(result, index), solo, rtol)
+
+
+class TestSweepPoint(SweepPointContract):
+    pass
 
 
 def test_new_values_of_every_axis_never_recompile(sweep, tmp_path):
@@ -93,19 +111,10 @@ def test_new_values_of_every_axis_never_recompile(sweep, tmp_path):
     assert study_module.compiled_batch.cache_info().misses == misses
 
 
-def test_gauss_markov_tau_axis_and_its_solo_run(tmp_path):
-    cfg = _cfg(**{"disturbance.kind": "gauss_markov", "disturbance.tau": [0.05, 0.5]})
-    sweep = run(cfg, tmp_path / "sweep")
-    assert [p.coords["disturbance.tau"] for p in sweep["points"]] == [0.05, 0.5]
-    solo = run(_cfg(**{"disturbance.kind": "gauss_markov", "disturbance.tau": 0.5}), tmp_path)
-    for k in PHYSICS:
-        np.testing.assert_allclose(
-            solo["results"].metrics[k][0], sweep["results"].metrics[k][1], rtol=1e-10, atol=1e-10
-        )
-    # tau changes the plant disturbance, so it changes the run
-    assert not np.allclose(
-        sweep["results"].metrics["err_theta"][0], solo["results"].metrics["err_theta"][0]
-    )
+def test_the_tau_axis_is_a_coordinate_and_changes_the_plant(tau_sweep):
+    assert [p.coords["disturbance.tau"] for p in tau_sweep["points"]] == [0.05, 0.5]
+    theta = tau_sweep["results"].metrics["err_theta"]
+    assert not np.allclose(theta[0], theta[1])  # tau changes the plant disturbance: the run
 
 
 def test_axes_that_do_not_apply_collapse_to_one_lane():

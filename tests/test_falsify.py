@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from contracts import Finished, ResumeContract
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from scenarios import ROBUST_REF, scenario
@@ -170,11 +171,17 @@ SMALL = ("n_agents=2", "t_stop=0.4", "scenario=nominal", "falsify.trials=2", "fa
          "plots=false")  # fmt: skip
 
 
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    """The SMALL study: heading 0.01 and 5 rad x random and annealing x 2 trials."""
+    out = tmp_path_factory.mktemp("falsify")
+    return out, study.run(composed(*SMALL), out)
+
+
 @pytest.mark.slow
-def test_the_study_writes_a_row_per_trial_and_resumes(tmp_path):
-    cfg = composed(*SMALL)
-    study.run(cfg, tmp_path)
-    text = (tmp_path / study.TABLE).read_text()
+def test_the_study_writes_a_row_per_trial(small_study):
+    out, _ = small_study
+    text = (out / study.TABLE).read_text()
     rows = list(csv.DictReader(text.splitlines()))
     assert len(rows) == 2 * 2 * 2  # thresholds x methods x trials
     assert [r["threshold"] for r in rows] == ["0.01"] * 4 + ["5.0"] * 4
@@ -184,11 +191,23 @@ def test_the_study_writes_a_row_per_trial_and_resumes(tmp_path):
         assert (r["falsified"] == "True") == (float(r["best_robustness"]) < 0)
         assert (r["simulations_to_falsify"] == "") == (r["falsified"] == "False")
     assert all(r["falsified"] == "False" for r in rows if r["threshold"] == "5.0")  # 5 rad: never
-    table = (tmp_path / study.REPORT).read_text()
+    table = (out / study.REPORT).read_text()
     assert table.count("| heading 0.01 after 0.2 s | nominal") == 2
-    again = study.run(cfg, tmp_path)
-    assert again["resumed"] == [0, 1, 2, 3]  # nothing recomputed
-    assert (tmp_path / study.TABLE).read_text() == text  # the same table, to the wall times
+
+
+@pytest.fixture
+def finished_study(small_study):
+    """Its table holds the trials' wall times: a resumed cell's are read back (the report's
+    total wall time is the rerun's own, so it is not compared)."""
+    out, _ = small_study
+    return Finished(
+        out, (study.TABLE,), lambda d: study.run(composed(*SMALL), d), (fz, "run_trials")
+    )
+
+
+@pytest.mark.slow
+class TestResume(ResumeContract):
+    pass
 
 
 @pytest.mark.parametrize(

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import ROOT
+from contracts import TAKE_LANES, Finished, ResumeContract
 from helpers import riccati_S0
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
@@ -171,16 +172,21 @@ def test_critical_bracket_is_consistent_with_the_diverged_lanes(study):
     assert 6.0 <= brackets[("unbounded", 0.1)][0] < brackets[("unbounded", 0.1)][1] <= 10.0
 
 
+@pytest.fixture
+def finished_study(study):
+    """Every call (the grid and the critical-gamma refinements) is read back from its store."""
+    cfg, out, _ = study
+
+    def check(again):
+        assert "## 3. Nominal" in (again / "horizon_report.md").read_text()
+
+    rerun = lambda d: run_horizon(cfg, d)
+    return Finished(out, ("horizon.csv",), rerun, TAKE_LANES, ("horizon_report.md",), check)
+
+
 @pytest.mark.slow
-def test_rerun_reads_every_call_back_from_the_stores(study):
-    cfg, out, res = study
-    before = read_csv(out / "horizon.csv")
-    (out / "horizon_report.md").unlink()
-    again = run_horizon(cfg, out)
-    assert again["resumed"] == {c.name: c.n_chunks for c in res["calls"]}
-    assert all(c.resumed == c.n_chunks for c in again["calls"])
-    assert read_csv(out / "horizon.csv") == before
-    assert "## 3. Nominal" in (out / "horizon_report.md").read_text()
+class TestResume(ResumeContract):
+    pass
 
 
 @pytest.mark.parametrize(

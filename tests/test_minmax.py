@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from contracts import Finished, ResumeContract
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -180,17 +181,16 @@ def test_the_report_names_where_the_game_pays(small):
     assert sum(ax.get_visible() for ax in fig.axes) == 4
 
 
+@pytest.fixture
+def finished_study(small):
+    """Every regime's worst-case study is resumed: no attack is computed again."""
+    cfg, out, _ = small
+    return Finished(out, (study.TABLE,), lambda d: study.run(cfg, d), (worstcase, "attack_chunk"))
+
+
 @pytest.mark.slow
-def test_a_rerun_resumes_every_regime(small, monkeypatch):
-    cfg, out, res = small
-    text = (out / study.TABLE).read_text()
-
-    def boom(*args, **kwargs):
-        raise AssertionError("a finished regime was computed again")
-
-    monkeypatch.setattr(worstcase, "attack_chunk", boom)
-    study.run(cfg, out)
-    assert (out / study.TABLE).read_text() == text  # the same rows, bit for bit
+class TestResume(ResumeContract):
+    pass
 
 
 @pytest.mark.parametrize(

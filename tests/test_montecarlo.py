@@ -5,12 +5,19 @@ import statistics
 import numpy as np
 import pytest
 import scipy.stats
+from contracts import (
+    PHYSICS,
+    TAKE_LANES,
+    Finished,
+    InterruptContract,
+    SweepPoint,
+    SweepPointContract,
+)
 from tests_support import base_config
 
 import jaxugv
 from jaxugv.analysis.montecarlo import STAT_METRICS, group_points, statistics_table
 from jaxugv.models.dynamics import THESIS
-from jaxugv.results import store
 from jaxugv.results.store import StudyResults, read_csv
 from jaxugv.studies import montecarlo
 
@@ -183,20 +190,34 @@ def test_montecarlo_run_counts_and_excludes_diverged_runs(mc_run):
         assert (out / name).stat().st_size > 1000
 
 
-def test_seed_draws_do_not_depend_on_the_batch(mc_run, tmp_path):
-    out, result = mc_run
-    alone = montecarlo.run(_cfg(seed_list=[1], mc_plots=False), tmp_path)
-    for row in alone["rows"]:
-        twin = next(
-            r
-            for r in result["rows"]
-            if (r["scenario"], r["gamma"], r["seed"]) == (row["scenario"], row["gamma"], 1)
-        )
-        for k in ("err_x", "err_v", "err_theta", "consumption"):
-            np.testing.assert_allclose(row[k], twin[k], rtol=1e-10, atol=1e-10, err_msg=k)
-    seeds = {p.seed for p in alone["points"]}
-    assert seeds == {1}
-    # the draw is the seed's first two MT19937 doubles, whatever else is in the batch
+def _seed_rows(rows, seed=1) -> dict[str, np.ndarray]:
+    """The physical metrics and statuses of ``seed``'s rows, in (scenario, gamma, agent) order."""
+    mine = sorted(
+        (r for r in rows if r["seed"] == seed),
+        key=lambda r: (r["scenario"], r["gamma"], r["agent"]),
+    )
+    return {k: np.array([r[k] for r in mine]) for k in (*PHYSICS, "status")}
+
+
+@pytest.fixture
+def sweep_point(mc_run):
+    """Seed 1's points of the three-seed Monte Carlo, alone (``seed_list=[1]``): a seed's draw
+    does not depend on the batch, and neither does its lane."""
+    _, result = mc_run
+
+    def solo(out_dir):
+        alone = montecarlo.run(_cfg(seed_list=[1], mc_plots=False), out_dir)
+        assert {p.seed for p in alone["points"]} == {1}
+        return _seed_rows(alone["rows"])
+
+    return SweepPoint(_seed_rows(result["rows"]), solo)
+
+
+class TestSweepPoint(SweepPointContract):
+    pass
+
+
+def test_the_seed_draw_is_the_first_two_mt19937_doubles():
     np.testing.assert_allclose(
         jaxugv.thesis_disturbance(1, (0.2, 0.3)),
         [0.2, 0.3] * (2 * np.random.RandomState(1).random_sample(2) - 1),
@@ -205,19 +226,12 @@ def test_seed_draws_do_not_depend_on_the_batch(mc_run, tmp_path):
     )
 
 
-def test_montecarlo_resumes_after_an_interruption(mc_run, tmp_path, monkeypatch):
-    out, result = mc_run
-    save = store.RunStore.save
+@pytest.fixture
+def finished_study(mc_run):
+    out, _ = mc_run
+    files = ("montecarlo.csv", "metrics.csv")
+    return Finished(out, files, lambda d: montecarlo.run(_cfg(), d), TAKE_LANES)
 
-    def save_then_interrupt(self, index, lanes, metrics):
-        save(self, index, lanes, metrics)
-        if index == 1:
-            raise KeyboardInterrupt
 
-    monkeypatch.setattr(store.RunStore, "save", save_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        montecarlo.run(_cfg(mc_plots=False), tmp_path)
-    monkeypatch.setattr(store.RunStore, "save", save)
-    again = montecarlo.run(_cfg(mc_plots=False), tmp_path)
-    assert (again["resumed_chunks"], again["computed_chunks"]) == (2, 3)  # 9 lanes, 5 chunks
-    assert read_csv(tmp_path / "montecarlo.csv") == read_csv(out / "montecarlo.csv")
+class TestResume(InterruptContract):
+    pass

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import theta_offset
-from scenarios import ROBUST_REF, scenario, simulate, stack
+from scenarios import ROBUST_REF, assert_lane_is_its_solo_run, scenario, simulate, stack
 
 import jaxugv
 from jaxugv.models.dynamics import THESIS
@@ -109,15 +109,7 @@ def test_batch_equals_per_item_and_does_not_recompile(monkeypatch):
     assert len(traces) == 1  # new values, same structure: no new trace, no compile
     monkeypatch.setattr(rollout, "simulate", traced_simulate)
     for b, item in enumerate(items):
-        solo = simulate(problem, item)
-        for name in ("s", "u", "lam", "w_star"):
-            np.testing.assert_allclose(
-                np.asarray(getattr(batch, name)[b]),
-                np.asarray(getattr(solo, name)),
-                atol=1e-12,
-                rtol=1e-12,
-                err_msg=name,
-            )
+        assert_lane_is_its_solo_run(problem, batch, b, item, names=("s", "u", "lam", "w_star"))
 
 
 def test_plain_number_fields_are_shared_by_the_batch():
@@ -129,8 +121,7 @@ def test_plain_number_fields_are_shared_by_the_batch():
     params = stacked._replace(apf_radius=1.0, apf_intensity=0.0, topology_radius=10.0)
     traj = jaxugv.simulate_batch(problem, params)
     assert traj.s.shape == (2, 21, 1, 3)
-    solo = simulate(problem, items[1])
-    np.testing.assert_allclose(np.asarray(traj.s[1]), np.asarray(solo.s), atol=1e-12, rtol=0)
+    assert_lane_is_its_solo_run(problem, traj, 1, items[1])
 
 
 def test_diverged_lane_is_flagged_and_isolated():
@@ -157,8 +148,7 @@ def test_diverged_lane_is_flagged_and_isolated():
     for leaf in jax.tree.leaves(batch) + jax.tree.leaves(m):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert not np.any(np.isnan(np.asarray(leaf)))
-    solo = simulate(problem, good)
-    np.testing.assert_allclose(np.asarray(batch.s[1]), np.asarray(solo.s), atol=1e-12, rtol=0)
+    assert_lane_is_its_solo_run(problem, batch, 1, good, names=("s", "u", "status"))
 
 
 def test_formation_converges_to_the_pentagon():

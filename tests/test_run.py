@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import ROOT
+from contracts import SweepPoint, SweepPointContract, point_metrics
 from tests_support import base_config
 
 import jaxugv
@@ -22,18 +23,21 @@ SPEC_COLUMNS = (
 ).split(",")
 
 
+LIST_AXES = dict(n_agents=2, t_stop=0.5, plots=False)
+
+
+@pytest.fixture(scope="module")
+def list_axes(tmp_path_factory):
+    """scenario x gamma x seed: 3 x 2 x 2 points, 2 agents, one batch."""
+    out = tmp_path_factory.mktemp("list_axes")
+    cfg = base_config(scenario=["ideal", "nominal", "robust"], gamma=[10.0, 25.0], seed=[1, 2])
+    return out, run({**cfg, **LIST_AXES}, out)
+
+
 @pytest.mark.slow
-def test_list_axes_are_one_batch_with_one_row_per_point_and_agent(tmp_path):
-    cfg = base_config(
-        scenario=["ideal", "nominal", "robust"],
-        gamma=[10.0, 25.0],
-        seed=[1, 2],
-        n_agents=2,
-        t_stop=0.5,
-        plots=False,
-    )
-    result = run(cfg, tmp_path)
-    rows = read_csv(tmp_path / "metrics.csv")
+def test_list_axes_are_one_batch_with_one_row_per_point_and_agent(list_axes):
+    out, result = list_axes
+    rows = read_csv(out / "metrics.csv")
     assert list(rows[0].keys())[: len(SPEC_COLUMNS)] == SPEC_COLUMNS
     assert set(csv_columns(metric_names(THESIS))) == set(rows[0].keys())  # the thesis model's
     assert len(rows) == 3 * 2 * 2 * 2  # scenario x gamma x seed x agents
@@ -44,18 +48,24 @@ def test_list_axes_are_one_batch_with_one_row_per_point_and_agent(tmp_path):
             assert row["gamma"] == "inf"
         assert (row["seed"] == "") == (row["scenario"] == "ideal")
         assert row["status"] in ("converged", "not_converged", "diverged")
-    # the same point solved alone gives the same numbers (batching changes nothing)
-    solo = run(
-        base_config(scenario="robust", gamma=25.0, seed=2, n_agents=2, t_stop=0.5, plots=False),
-        tmp_path / "solo",
-    )
+
+
+@pytest.fixture
+def sweep_point(list_axes):
+    """robust, gamma 25, seed 2 of the SPEC §9 axes' sweep, alone: a batch of 1, not 12, whose
+    lane takes the same values (gamma and the seed's draw are lane values): bit for bit."""
+    _, result = list_axes
     point = next(
         p for p in result["points"] if p.scenario == "robust" and p.gamma == 25.0 and p.seed == 2
     )
-    batch_rows = [r for r in result["rows"] if r["point"] == point.index]
-    for a, b in zip(batch_rows, solo["rows"]):
-        for key in ("err_x", "err_v", "err_theta", "consumption"):
-            assert abs(a[key] - b[key]) <= 1e-12 * max(1.0, abs(b[key])), key
+    solo_cfg = {**base_config(scenario="robust", gamma=25.0, seed=2), **LIST_AXES}
+    solo = lambda d: point_metrics(run(solo_cfg, d), 0)
+    return SweepPoint(point_metrics(result, point.index), solo)
+
+
+@pytest.mark.slow
+class TestSweepPoint(SweepPointContract):
+    pass
 
 
 def _start_spacing(n_agents: int) -> float:

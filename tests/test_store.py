@@ -25,6 +25,15 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from contracts import (
+    PHYSICS,
+    TAKE_LANES,
+    Finished,
+    InterruptContract,
+    SweepPoint,
+    SweepPointContract,
+    point_metrics,
+)
 from tests_support import base_config
 
 import jaxugv
@@ -44,8 +53,6 @@ from jaxugv.studies.build import (
 )
 from jaxugv.studies.config import ConfigError, validate
 from jaxugv.studies.run import run
-
-PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 
 
 def _cfg(**kw):
@@ -78,38 +85,37 @@ def reference(tmp_path_factory):
     return out, run(_cfg(gamma=SIX_GAMMAS), out)
 
 
-def test_resume_after_interruption_recomputes_nothing_finished(
-    reference, tmp_path, monkeypatch, count_calls
-):
-    ref_dir, ref = reference
-    save = store.RunStore.save
+@pytest.fixture(scope="module")
+def half(tmp_path_factory):
+    """Job 1 of 2 of the six-gamma study, uninterrupted (lanes 3..5: chunks of 2 + 1)."""
+    out = tmp_path_factory.mktemp("half1")
+    return out, run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=2), out)
 
-    def save_then_interrupt(self, index, lanes, metrics):
-        save(self, index, lanes, metrics)
-        if index == 1:
-            raise KeyboardInterrupt  # Ctrl-C right after the second chunk reached the disk
 
-    monkeypatch.setattr(store.RunStore, "save", save_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        run(_cfg(gamma=SIX_GAMMAS), tmp_path)
-    assert count_calls == [2, 2]
-    assert sorted(p.name for p in (tmp_path / "chunks").iterdir()) == [
-        "chunk_00000.npz",
-        "chunk_00001.npz",
-    ]
-    assert not (tmp_path / "metrics.csv").exists()
-    stamps = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "chunks").iterdir()}
+@pytest.fixture(params=["whole", "shard 1 of 2"])
+def finished_study(request, reference, half):
+    """The six-gamma study (3 chunks) and one of its two shards (2 chunks)."""
+    out = (reference if request.param == "whole" else half)[0]
+    shard = {} if request.param == "whole" else {"shard": 1, "num_shards": 2}
+    files = ("metrics.csv", "results.npz")
+    return Finished(out, files, lambda d: run(_cfg(gamma=SIX_GAMMAS, **shard), d), TAKE_LANES)
 
-    monkeypatch.setattr(store.RunStore, "save", save)
-    count_calls.clear()
-    resumed = run(_cfg(gamma=SIX_GAMMAS), tmp_path)
-    assert count_calls == [2]  # only the unfinished third chunk ran
-    assert (resumed["computed_chunks"], resumed["resumed_chunks"]) == (1, 2)
-    for name, stamp in stamps.items():  # finished chunks were read, not rewritten
-        assert (tmp_path / "chunks" / name).stat().st_mtime_ns == stamp
-    # same lanes, same chunk shape: the resumed study equals the uninterrupted one exactly
-    assert read_csv(tmp_path / "metrics.csv") == read_csv(ref_dir / "metrics.csv")
-    assert resumed["rows"] == ref["rows"]
+
+class TestResume(InterruptContract):
+    pass
+
+
+@pytest.fixture
+def sweep_point(reference):
+    """gamma = 25 of the six-gamma sweep, alone: a chunk of 1 lane, not 2, bit for bit."""
+    _, sweep = reference
+    index = next(p.index for p in sweep["points"] if p.gamma == 25.0)
+    solo = lambda d: point_metrics(run(_cfg(gamma=25.0), d), 0)
+    return SweepPoint(point_metrics(sweep, index), solo)
+
+
+class TestSweepPoint(SweepPointContract):
+    pass
 
 
 def test_another_study_in_the_run_dir_is_refused_unless_resume_false(
@@ -237,18 +243,6 @@ def test_dedup_gives_the_rows_of_the_full_computation(tmp_path, count_calls):
         for k in PHYSICS:
             np.testing.assert_allclose(row[k], full[k][b, a], rtol=1e-10, atol=1e-10, err_msg=k)
         assert row["status"] == jaxugv.STATUS_NAMES[int(full["status"][b, a])]
-
-
-def test_point_inside_a_sweep_equals_its_solo_run(reference, tmp_path):
-    _, sweep = reference
-    solo = run(_cfg(gamma=25.0), tmp_path)
-    assert len(solo["rows"]) == 1
-    inside = next(r for r in sweep["rows"] if r["gamma"] == 25.0)
-    # another batch width: XLA may round differently (physics within 1e-10; iteration counts may
-    # differ, see tests/test_online_and_chunks.py)
-    for k in PHYSICS:
-        np.testing.assert_allclose(solo["rows"][0][k], inside[k], rtol=1e-10, atol=1e-10)
-    assert solo["rows"][0]["status"] == inside["status"]
 
 
 def test_chunk_lanes_balances_the_padding():
@@ -556,12 +550,11 @@ def _load_arrays(run_dir: Path) -> dict:
         return {k: data[k] for k in data.files}
 
 
-def test_shards_merge_into_the_unsharded_study_and_each_resumes(
-    reference, tmp_path, monkeypatch, count_calls
-):
+def test_shards_merge_into_the_unsharded_study(reference, half, tmp_path, count_calls):
     """``shard=k num_shards=3``: job k runs the k-th block of the 6 distinct lanes (2 each);
-    ``merge`` of the three is the unsharded study, bit for bit (rows, arrays, point numbers).
-    A shard interrupted after its first chunk resumes it: one chunk computed on the rerun."""
+    ``merge`` of the three is the unsharded study, bit for bit (rows, arrays, point numbers),
+    and so is the merge of the two halves of ``num_shards=2``, in any order. (A shard resumes
+    like the whole study: :class:`TestResume`.)"""
     ref_dir, ref = reference
     dirs = [tmp_path / f"shard{k}" for k in range(3)]
     for k, d in enumerate(dirs):
@@ -576,23 +569,8 @@ def test_shards_merge_into_the_unsharded_study_and_each_resumes(
     for key, value in single.items():
         np.testing.assert_array_equal(merged[key], value, err_msg=key)
 
-    # job 1 of 2 (lanes 3..5: chunks of 2 + 1) is killed after its first chunk, then rerun
-    save = store.RunStore.save
-
-    def save_then_interrupt(self, index, lanes, metrics):
-        save(self, index, lanes, metrics)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(store.RunStore, "save", save_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=2), tmp_path / "half1")
-    monkeypatch.setattr(store.RunStore, "save", save)
-    count_calls.clear()
-    resumed = run(_cfg(gamma=SIX_GAMMAS, shard=1, num_shards=2), tmp_path / "half1")
-    assert (resumed["computed_chunks"], resumed["resumed_chunks"]) == (1, 1)
-    assert len(count_calls) == 1  # the unfinished chunk only (padded to the shared width)
     run(_cfg(gamma=SIX_GAMMAS, shard=0, num_shards=2), tmp_path / "half0")
-    halves = store.merge([tmp_path / "half1", tmp_path / "half0"])  # any order
+    halves = store.merge([half[0], tmp_path / "half0"])  # any order
     for key, value in ref["results"].metrics.items():
         np.testing.assert_array_equal(halves.metrics[key], value, err_msg=key)
     assert halves.coords["point"].tolist() == list(range(6)) and "run" not in halves.coords

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 from helpers import theta_offset
-from scenarios import ROBUST_REF, scenario, simulate, stack
+from scenarios import ROBUST_REF, assert_lane_is_its_solo_run, scenario, simulate, stack
 from tests_support import EXACT
 
 import jaxugv
@@ -14,7 +14,7 @@ from jaxugv.sim.rollout import reformation_tolerance_met, restart_params
 
 W42 = jaxugv.thesis_disturbance(42)
 GAMMAS = {"robust10": 10.0, "robust2": 2.0, "robust3": 3.0, "robust7": 7.0, "robust8": 8.0}
-SIX = jaxugv.Problem(n_agents=6, n_steps=4000, solver=EXACT)  # batch vs solo to rounding
+SIX = jaxugv.Problem(n_agents=6, n_steps=4000, solver=EXACT)  # every solve to the rounding floor
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +64,7 @@ def test_below_critical_gamma_diverges_without_disturbing_the_batch(robust_batch
     assert np.all(m["status"][names.index("robust8")] == jaxugv.CONVERGED)
     b = names.index("robust10")
     assert np.all(m["status"][b] == jaxugv.CONVERGED)
-    solo = simulate(SIX, items[b])
-    np.testing.assert_allclose(np.asarray(traj.s[b]), np.asarray(solo.s), atol=1e-12, rtol=0)
-    solo_m = jaxugv.summarise(solo, items[b], model=THESIS)
-    np.testing.assert_allclose(m["consumption"][b], np.asarray(solo_m["consumption"]), rtol=1e-12)
+    assert_lane_is_its_solo_run(SIX, traj, b, items[b], names=("s", "u", "status"))
     for leaf in jax.tree.leaves(traj):
         if np.issubdtype(leaf.dtype, np.floating):
             assert not np.any(np.isnan(np.asarray(leaf)))

@@ -12,13 +12,12 @@ nothing here settles in 0.5 s, so its SPEC §8 closed-loop targets are tested el
 import io
 import math
 import re
-import shutil
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from conftest import ROOT
+from contracts import TAKE_LANES, Finished, ResumeContract
 from helpers import riccati_S0, theta_critical_gamma_closed_form, xv_critical_gammas
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
@@ -385,16 +384,19 @@ def test_metrics_csv_columns_are_unique(job):
     assert len(job.header) == len(set(job.header)), job.header
 
 
-def test_rerun_reads_every_chunk_back_and_writes_the_same_results(job, tmp_path):
-    # rerun in a copy of the directory (as after an interruption): every chunk is read back,
-    # with its trajectories, and metrics.csv, the report (but its wall times) and every figure
-    # are the same
-    again_dir = tmp_path / "again"
-    shutil.copytree(job.out, again_dir)
-    (again_dir / "report.md").unlink()
-    again = run_thesis(job.cfg, again_dir)
-    assert again["resumed"] == {"main": 1, "second": 1, "single": 1}
-    assert read_csv(again_dir / "metrics.csv") == job.rows
+@pytest.fixture
+def finished_study(job):
+    """The three calls (main, second, single) read back with their trajectories: metrics.csv,
+    every figure and the report but for its wall times are the first run's."""
     without_times = lambda text: [ln for ln in text.splitlines() if not ln.startswith("Wall time")]
-    assert without_times((again_dir / "report.md").read_text()) == without_times(job.report)
-    assert {p.name: p.read_bytes() for p in Path(again_dir).glob("*.png")} == job.pngs
+
+    def check(again):
+        assert without_times((again / "report.md").read_text()) == without_times(job.report)
+
+    files = ("metrics.csv", *sorted(job.pngs))
+    rerun = lambda d: run_thesis(job.cfg, d)
+    return Finished(job.out, files, rerun, TAKE_LANES, ("report.md",), check)
+
+
+class TestResume(ResumeContract):
+    pass

@@ -10,14 +10,13 @@ w* replay's independent check compiles one more, the library's plain ``simulate_
 
 import csv
 import json
-import logging
 import math
-import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from contracts import Finished, ResumeContract, SweepPoint, SweepPointContract
 from tests_support import EXACT, base_config
 
 import jaxugv
@@ -253,15 +252,27 @@ def test_worst_source_ties_divergence_and_negated_distances():
     np.testing.assert_array_equal(table["damage_worst"][1], out["per_undisturbed"][1])
 
 
-def test_seed_reproduces_and_a_grid_point_equals_its_solo_attack(grid, tmp_path):
+def test_the_seed_reproduces_the_study_bit_for_bit(grid, tmp_path):
     result, _ = grid
     again = worstcase.run(config(), tmp_path / "again")["raw"]
     for key, value in result["raw"].items():
         np.testing.assert_array_equal(again[key], value, err_msg=key)
-    solo = worstcase.run(config(scenario="robust", w_scale=1.0), tmp_path / "solo")["raw"]
+
+
+@pytest.fixture
+def sweep_point(grid):
+    """The robust w_scale 1 point of the grid, attacked alone (the same chunk width, 1)."""
+    result, _ = grid
     lane = lane_of(result, "robust", 1.0)
-    for key, value in solo.items():
-        np.testing.assert_allclose(result["raw"][key][lane], value[0], rtol=1e-12, err_msg=key)
+    inside = {key: value[lane] for key, value in result["raw"].items()}
+    solo = lambda d: {
+        k: v[0] for k, v in worstcase.run(config(scenario="robust", w_scale=1.0), d)["raw"].items()
+    }
+    return SweepPoint(inside, solo)
+
+
+class TestSweepPoint(SweepPointContract):
+    pass
 
 
 def test_a_lane_that_diverges_under_attack_is_counted_not_nan(grid):
@@ -328,7 +339,7 @@ def test_game_wstar_replay(grid):
     assert table["point_damage_game_wstar"][lanes[0]] == table["point_damage_undisturbed"][lanes[0]]
 
 
-def test_outputs_and_resume(grid, monkeypatch, caplog):
+def test_the_outputs_hold_every_point_and_the_bounds(grid):
     result, out = grid
     batch = result["batch"]
     header = (out / "worstcase.csv").read_text().splitlines()[0].split(",")
@@ -344,26 +355,17 @@ def test_outputs_and_resume(grid, monkeypatch, caplog):
         ok = np.isfinite(data["point_damage_worst"])
         assert np.all(np.abs(data["worst_sequence"][ok]) <= 0.2 + 1e-12)
         assert np.all(np.abs(data["attack"][ok]) <= 0.2 + 1e-12)
-    # the rerun resumes every chunk: none is computed (computing one raises), the results and
-    # the tables are bitwise those of the first run
-    table_csv = (out / "worstcase.csv").read_bytes()
 
-    def computed(*args, **kwargs):
-        raise AssertionError("a chunk was computed on the rerun")
 
-    monkeypatch.setattr(worstcase, "attack_chunk", computed)
-    with caplog.at_level(logging.INFO, logger=worstcase.log.name):
-        resumed = worstcase.run(config(), out)
-    n_chunks = len(batch.first)  # chunk_size 1: one point per chunk
-    counts = re.findall(r"\((\d+) chunk\(s\), (\d+) resumed\)", caplog.text)
-    assert counts == [(str(n_chunks), str(n_chunks))], counts
-    assert set(resumed["raw"]) == set(result["raw"])
-    for key, value in result["raw"].items():
-        np.testing.assert_array_equal(resumed["raw"][key], value, err_msg=key)
-    for key, value in result["table"].items():
-        np.testing.assert_array_equal(resumed["table"][key], value, err_msg=key)
-    assert resumed["rows"] == result["rows"]
-    assert (out / "worstcase.csv").read_bytes() == table_csv
+@pytest.fixture
+def finished_study(grid):
+    _, out = grid
+    files = ("worstcase.csv", "worst_disturbance.npz")
+    return Finished(out, files, lambda d: worstcase.run(config(), d), (worstcase, "attack_chunk"))
+
+
+class TestResume(ResumeContract):
+    pass
 
 
 def test_shards_merge_into_the_single_jobs_tables(grid, tmp_path):
