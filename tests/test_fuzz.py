@@ -87,15 +87,39 @@ def test_good_overrides_pass_the_check():
     overrides.check(given, base, run.KEYS, groups=["model"])  # no error
 
 
-def test_the_command_line_reports_one_line_and_no_traceback(tmp_path):
-    cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), "gamma=5", "gamma=12"]
+def test_the_base_config_is_composed_only_for_an_addition():
+    # under hydra the base comes as a function: a change of a key the config lacks is hydra's
+    # refusal, so only an addition (+, ++) needs the base's keys
+    composes = []
+
+    def base():
+        composes.append(1)
+        return composed("config", [])
+
+    changes = ["gamma=[4,10]", "model=unicycle", "solver.tol=1e-9", "hydra.run.dir=x"]
+    overrides.check(changes, base, run.KEYS, groups=["model"])
+    assert composes == []
+    with pytest.raises(ConfigError, match=r"'solver\.segmnts'"):
+        overrides.check([*changes, "+solver.segmnts=2"], base, run.KEYS, groups=["model"])
+    assert composes == [1]
+
+
+@pytest.mark.parametrize(
+    "given, message",
+    [
+        (["gamma=5", "gamma=12"], "config key 'gamma' is given twice"),
+        (["+solver.segmnts=2"], "config key 'solver.segmnts' (+solver.segmnts=2) is not a key"),
+    ],
+)
+def test_the_command_line_reports_one_line_and_no_traceback(tmp_path, given, message):
+    cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), *given]
     out = subprocess.run(
         [*cmd, f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120
     )
     assert out.returncode != 0
     assert "Traceback" not in out.stderr + out.stdout
     last = out.stderr.strip().splitlines()[-1]
-    assert last.startswith("config error: config key 'gamma' is given twice"), out.stderr
+    assert last.startswith(f"config error: {message}"), out.stderr
     assert not (tmp_path / "metrics.csv").exists()
 
 

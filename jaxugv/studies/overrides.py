@@ -16,7 +16,7 @@ section, with the reason shown to the user; ``exclusive``: keys that may not be 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from jaxugv.options import ConfigError
@@ -81,13 +81,27 @@ def parse(overrides: Sequence[str]) -> list[tuple[str, str, str]]:
     return [(o.key_or_group, o.type.name.lower(), o.input_line) for o in parsed]
 
 
-def check(overrides: Sequence[str], base: Mapping, keys: Keys, groups: Iterable[str] = ()) -> None:
+def check(
+    overrides: Sequence[str],
+    base: Mapping | Callable[[], Mapping],
+    keys: Keys,
+    groups: Iterable[str] = (),
+) -> None:
     """Refuse an override that would be ignored (see the module docstring).
 
     ``base``: the entry point's config composed without the user's overrides (its config groups'
-    choices kept), whose keys are the ones it knows; ``groups``: the config group names
-    (``model``), which an override may select."""
-    known = config_keys(base) | set(groups)
+    choices kept), whose keys are the ones it knows. Under hydra, which has already refused a
+    change of a key the config lacks, it may be a function that composes it: called only when an
+    addition (``+``, ``++``) needs those keys (0.2 s of a warm run saved otherwise). ``groups``:
+    the config group names (``model``), which an override may select."""
+    known: set[str] | None = None
+
+    def is_known(key: str) -> bool:
+        nonlocal known
+        if known is None:
+            known = config_keys(base() if callable(base) else base) | set(groups)
+        return key in known
+
     given: dict[str, str] = {}
     for key, kind, text in parse(overrides):
         if _is_hydra(key):
@@ -102,7 +116,8 @@ def check(overrides: Sequence[str], base: Mapping, keys: Keys, groups: Iterable[
                 f"config key '{key}' ({text}) cannot be removed: set it to a value (null where "
                 "the key allows it)"
             )
-        if key not in known:
+        hydra_checked = kind == "change" and callable(base)
+        if not hydra_checked and not is_known(key):
             raise _unknown(key, text, known, keys.entry)
         for section, why in keys.unread.items():
             if _under(key, section):
@@ -124,5 +139,7 @@ def check_hydra_job(keys: Keys) -> None:
     hc = HydraConfig.get()
     choices = {g: c for g, c in hc.runtime.choices.items() if not _is_hydra(g) and c is not None}
     overrides = [f"{g}={c}" for g, c in choices.items()]
-    base = compose(config_name=hc.job.config_name, overrides=overrides)
-    check(list(hc.overrides.task), OmegaConf.to_container(base), keys, groups=choices)
+    base = lambda: OmegaConf.to_container(
+        compose(config_name=hc.job.config_name, overrides=overrides)
+    )
+    check(list(hc.overrides.task), base, keys, groups=choices)
