@@ -28,10 +28,6 @@ from jaxugv.runtime import chunks
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 
-# Another chunk width is another XLA program: reassociation moves the last bits of a step, and
-# the contracting closed loop keeps them at this level (compare_metrics' contract is 1e-7).
-ROUNDING = 1e-10
-
 TAKE_LANES = (chunks, "take_lanes")  # run_chunked gathers each chunk it computes, right before
 
 
@@ -39,8 +35,9 @@ TAKE_LANES = (chunks, "take_lanes")  # run_chunked gathers each chunk it compute
 @dataclass(frozen=True)
 class SweepPoint:
     """One point of a finished sweep: its values there (``inside``: name -> array), how to run
-    it alone (``solo(out_dir)``, the same names) and the tolerance: ``0`` where the solo run is
-    the sweep's compiled program (the same chunk width: bit for bit), else :data:`ROUNDING`."""
+    it alone (``solo(out_dir)``, the same names) and the tolerance: ``0`` (bit for bit) where
+    the solo run solves the point as the sweep did, whatever the batch width; else the case's
+    own, derived where it is set."""
 
     inside: Mapping[str, np.ndarray]
     solo: Callable[[Path], Mapping[str, np.ndarray]]
@@ -143,9 +140,12 @@ class InterruptContract(ResumeContract):
         assert not any((tmp_path / name).exists() for name in case.files)
 
         computed: list[int] = []
-        monkeypatch.setattr(
-            store.RunStore, "save", lambda s, i, *a, **k: (computed.append(i), save(s, i, *a, **k))
-        )
+
+        def save_counted(run_store, index, *args, **kwargs):
+            computed.append(index)
+            save(run_store, index, *args, **kwargs)
+
+        monkeypatch.setattr(store.RunStore, "save", save_counted)
         case.run(tmp_path)
         assert sorted(saved + computed) == list(range(n_chunks))  # each chunk computed once
         assert [p.stat().st_mtime_ns for p in paths] == stamps  # read back, not rewritten

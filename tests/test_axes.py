@@ -3,7 +3,7 @@ point inside a sweep equals its solo run, new values never recompile, columns fo
 
 import numpy as np
 import pytest
-from contracts import ROUNDING, SweepPoint, SweepPointContract, point_metrics
+from contracts import SweepPoint, SweepPointContract, point_metrics
 from tests_support import base_config
 
 from jaxugv.results import axes as ax
@@ -71,6 +71,7 @@ def test_every_swept_axis_is_a_column_after_the_spec_columns(sweep):
 
 
 GAUSS_MARKOV = {"disturbance.kind": "gauss_markov"}
+SOLVER_TOL = 1e-10  # solver.tol: two solvers' roots of the same residual agree to it
 
 
 @pytest.fixture(scope="module")
@@ -86,16 +87,19 @@ def tau_sweep(tmp_path_factory):
     ids=lambda p: f"{p[0]}-{p[1]}",
 )
 def sweep_point(request, sweep, tau_sweep):
-    """Points of the registry sweep and of the tau sweep, alone with the same chunk width (1).
-    The tau point is the sweep's program: bit for bit. A registry point alone is another: its
-    single Tp is the problem's constant, which XLA folds into the RK4 step (swept, Tp is a lane
-    value), so its last bits may move (point 0 by 3e-12)."""
+    """Points of the registry sweep and of the tau sweep, alone (chunk width 1 in both). The tau
+    point is solved as in its sweep: bit for bit. A registry point at Tp = 0.08 is not:
+    ``solver.segments: auto`` takes the segments from the study's longest horizon (0.12 s: 2
+    segments), so alone it is single shooting, the same roots to the solver's ``tol`` (1e-10;
+    point 0's states differ by 3e-12). Points 37 and 63 (Tp = 0.12) are bit for bit."""
     axes, index = request.param
     result, fixed, keys, rtol = {
-        "registry": (sweep[1], {}, SWEEP, ROUNDING),
+        "registry": (sweep[1], {}, SWEEP, SOLVER_TOL),
         "tau": (tau_sweep, GAUSS_MARKOV, ["disturbance.tau"], 0.0),
     }[axes]
     coords = {k: result["points"][index].coords[k] for k in keys}
+    if axes == "registry" and coords["Tp"] == max(SWEEP["Tp"]):
+        rtol = 0.0  # the sweep's segments
     solo = lambda d: point_metrics(run(_cfg(**fixed, **coords), d), 0)
     return SweepPoint(point_metrics(result, index), solo, rtol)
 
