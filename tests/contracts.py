@@ -28,7 +28,8 @@ from jaxugv.runtime import chunks
 
 PHYSICS = ("err_x", "err_v", "err_theta", "consumption", "min_distance", "discrepancy")
 
-TAKE_LANES = (chunks, "take_lanes")  # run_chunked gathers each chunk it computes, right before
+#: run_chunked gathers each chunk it computes with this, right before its compiled call
+TAKE_LANES = (chunks, "take_lanes")
 
 
 # ----------------------------------------------------------------- a sweep point, run alone

@@ -51,16 +51,11 @@ def stack(items: list[jaxugv.ScenarioParams]) -> jaxugv.ScenarioParams:
 simulate = jax.jit(jaxugv.simulate, static_argnums=0)
 
 
-def assert_lane_is_its_solo_run(problem, batch, b: int, item, names=("s",), atol=0.0) -> None:
-    """Lane ``b`` of ``simulate_batch(problem, ...)`` is ``item`` simulated alone: the batch is a
-    ``vmap``, so no lane reads another (a diverged or a padded one included). ``atol`` (absolute
-    and relative): ``0`` is bit for bit."""
+def assert_lane_is_its_solo_run(problem, batch, b: int, item, names=("s",)) -> None:
+    """Lane ``b`` of ``simulate_batch(problem, ...)`` is ``item`` simulated alone, bit for bit:
+    the batch is a ``vmap``, so no lane reads another (a diverged or a padded one included)."""
     solo = simulate(problem, item)
     for name in names:
-        np.testing.assert_allclose(
-            np.asarray(getattr(batch, name)[b]),
-            np.asarray(getattr(solo, name)),
-            atol=atol,
-            rtol=atol,
-            err_msg=name,
+        np.testing.assert_array_equal(
+            np.asarray(getattr(batch, name)[b]), np.asarray(getattr(solo, name)), err_msg=name
         )
