@@ -171,6 +171,29 @@ def test_newton_and_broyden_converge_on_thesis_first_sample():
     np.testing.assert_allclose(np.asarray(newton.jac_inv) @ J, np.eye(3), rtol=0, atol=1e-6)
 
 
+def test_a_seeded_solve_is_a_newton_solve_then_broyden_from_its_jacobian():
+    """``seed`` (the closed loop's first sample) replaces the two solves it used to take, bit
+    for bit: Newton from the guess, then Broyden from the same guess with the inverse Jacobian
+    Newton ended with; the ``jac_inv_guess`` given is ignored. A lane of the same batch with
+    ``seed`` false is the plain Broyden solve from its own ``jac_inv_guess``."""
+    cp = thesis_controller()
+    starts = jnp.stack([S_FIRST, S_FIRST + jnp.array([0.3, 0.1, 0.05])])
+    per_lane = lambda f, *axes: jax.vmap(f, in_axes=(0, None, None, *axes))
+    newton = per_lane(newton_fn(20), None)(starts, R_REF, ZERO3, cp)
+    broyden = per_lane(broyden_fn(20), 0, None)(starts, R_REF, ZERO3, newton.jac_inv, cp)
+    seeded = jax.jit(
+        jax.vmap(
+            lambda s, M, seed: pmp.solve_shooting(
+                s, R_REF, ZERO3, ZERO3, cp, jac_inv_guess=M, seed=seed, model=THESIS
+            )
+        )
+    )(starts, jnp.stack([7.0 * jnp.ones((3, 3)), newton.jac_inv[1]]), jnp.array([True, False]))
+    assert np.all(np.asarray(broyden.status) == jaxugv.CONVERGED)
+    assert np.all(np.asarray(broyden.iterations) > 0)
+    for name in pmp.ShootingSolution._fields:
+        np.testing.assert_array_equal(getattr(seeded, name), getattr(broyden, name), err_msg=name)
+
+
 def test_newton_without_lapack_equals_newton_with_it():
     """The elimination path of split agents (no LAPACK, jaxugv.ocp.linalg) is the same Newton."""
     cp = thesis_controller()

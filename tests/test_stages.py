@@ -1,6 +1,7 @@
 """The closed-loop sample's stages (jaxugv.sim.rollout), each alone against an independent value:
 references -> exogenous terms -> warm start -> solve -> plant -> failure -> log -> next state."""
 
+from functools import partial
 from types import SimpleNamespace
 
 import jax
@@ -13,7 +14,7 @@ from scipy.integrate import solve_ivp
 from jaxugv._types import CONVERGED, DIVERGED, FAILURE_CODES, NOT_CONVERGED
 from jaxugv.models.dynamics import THESIS, rk4_step
 from jaxugv.ocp import multishoot as ms
-from jaxugv.ocp.pmp import shooting_residual
+from jaxugv.ocp.pmp import shooting_residual, solve_shooting
 from jaxugv.sim import stages as ro
 from jaxugv.sim.problem import Problem
 
@@ -173,6 +174,41 @@ def test_solve_stage_on_a_linear_quadratic_agent(segments):
     lam_xv = _riccati_costate(np.diag(Q[:2]), R[0], np.diag(P[:2]), 0.1, np.array([-0.1, 0.0]))
     np.testing.assert_allclose(sol.lam0[0, :2], lam_xv, rtol=1e-5)
     assert float(sol.lam0[0, 2]) == 0.0
+
+
+def test_only_the_first_broyden_sample_seeds_its_jacobian_by_a_newton_solve():
+    """Sample 0 (method broyden): Newton from the cold-start guess, then Broyden from the same
+    guess with the inverse Jacobian Newton ended with; sample 1: Broyden from the carried
+    Jacobian. Each agent's solve is recomputed by ``solve_shooting`` alone, bit for bit."""
+    ctx = _ctx(2, method="broyden")
+    states, guesses, refs, sols = jax.jit(partial(_two_samples, ctx.problem))(ctx.params)
+    options = ro._solver_options(ctx.problem)
+    for i in range(2):
+        cp = jax.tree.map(lambda a: a[i], ctx.cps)
+        solve = lambda k, M: solve_shooting(
+            states[k].s[i], refs[k][i], guesses[k][i], jnp.zeros(3), cp, jac_inv_guess=M,
+            **options,
+        )  # fmt: skip
+        seed = solve(0, None).jac_inv  # Newton alone, from the first guess
+        for k, M in ((0, seed), (1, states[1].jac_inv[i])):
+            expect = solve(k, M)
+            assert int(expect.status) == CONVERGED and int(expect.iterations) > 0
+            for name in ("lam0", "u0", "iterations", "jac_inv"):
+                np.testing.assert_array_equal(getattr(sols[k], name)[i], getattr(expect, name))
+
+
+def _two_samples(problem, params):
+    """The states before samples 0 and 1, their guesses, references and solutions."""
+    ctx = ro.loop_context(problem, params)
+    states, guesses, refs, sols = [ro.initial_state(ctx)], [], [], []
+    for _ in range(2):
+        state = states[-1]
+        refs.append(ro.references(problem, params, state.s))
+        exo = ro._exogenous(problem, params, state.s)
+        guesses.append(ctx.solver.guess(problem, state))
+        sols.append(ro.solve_sample(ctx, state, refs[-1], exo, guesses[-1]))
+        states.append(ro.sample_step(ctx, state)[0])
+    return states[:2], guesses, refs, sols
 
 
 def test_frozen_scenario_holds_its_state():

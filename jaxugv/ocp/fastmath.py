@@ -56,7 +56,7 @@ def sincos(x: Array) -> tuple[Array, Array]:
     z = r * r
     s = r + r * z * _horner(z, _S)
     c = 1.0 - 0.5 * z + z * z * _horner(z, _C)
-    q = jnp.mod(n, 4.0)
+    q = n - 4.0 * jnp.floor(0.25 * n)  # n mod 4, exact for integer n (no fmod call)
     sin_x = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos_x = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
     return jnp.clip(sin_x, -1.0, 1.0), jnp.clip(cos_x, -1.0, 1.0)

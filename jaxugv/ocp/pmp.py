@@ -401,6 +401,7 @@ def solve_shooting(
     model: Model,
     field: RepulsiveField | None = None,
     active: Array | bool = True,
+    seed: Array | bool = False,
     line_search: int = 0,
     lanes_last: bool = True,
     lapack: bool = True,
@@ -435,6 +436,11 @@ def solve_shooting(
     The returned ``jac_inv`` seeds the next sample's Broyden solve. ``active = False`` takes no
     step at all (a frozen lane of a batch must not keep the vmapped loop iterating).
 
+    ``seed`` (Broyden only; the first sample's cold start): ``jac_inv_guess`` is replaced by the
+    inverse Jacobian of a Newton solve from ``lam_guess``, and the Broyden solve then starts
+    from ``lam_guess`` with it. Both solves run through one traced body (a loop over the two
+    phases), so a closed loop compiles the solver once, not once more for its first sample.
+
     ``lanes_last`` (batched by ``vmap``): the residual evaluations outside the Jacobian run on
     ``[nx, B]`` arrays (:func:`_lanes_last_residual`) when the model declares ``lanes_last``
     and no APF cost term is given; faster on the CPU, the same values bit for bit
@@ -448,16 +454,33 @@ def solve_shooting(
     residual, evaluate = _residuals(
         s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field, lanes_last=lanes_last
     )
-    nx = lam_guess.shape[-1]
-    M0 = jnp.eye(nx, dtype=lam_guess.dtype) if jac_inv_guess is None else jac_inv_guess
-    state = _SolverState(lam_guess, evaluate(lam_guess), M0, jnp.int32(0), jnp.array(True))
-    if jac_inv_guess is not None:
-        cond = _keep_going(active, max_iter // 2, tol, rtol, lam_max, broyden=True)
-        body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
-        state = lax.while_loop(cond, body, state)
-    cond = _keep_going(active, max_iter, tol, rtol, lam_max)
-    body = partial(
+    eye = jnp.eye(lam_guess.shape[-1], dtype=lam_guess.dtype)
+    F0 = evaluate(lam_guess)
+    newton_body = partial(
         _newton_step, residual=residual, evaluate=evaluate, line_search=line_search, lapack=lapack
     )
-    state = lax.while_loop(cond, body, state)
+    newton = lambda state: lax.while_loop(
+        _keep_going(active, max_iter, tol, rtol, lam_max), newton_body, state
+    )
+    start = lambda M: _SolverState(lam_guess, F0, M, jnp.int32(0), jnp.array(True))
+    if jac_inv_guess is None:
+        state = newton(start(eye))
+    else:
+        broyden_body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
+
+        def solve(M, broyden_steps):
+            cond = _keep_going(active, broyden_steps, tol, rtol, lam_max, broyden=True)
+            return newton(lax.while_loop(cond, broyden_body, start(M)))
+
+        def phase(i, state):
+            """Phase 0 of a seeded solve: Newton alone from the identity; then Broyden from the
+            inverse Jacobian it ends with (``state.M``)."""
+            seeding = seed & (i == 0)
+            return solve(jnp.where(seeding, eye, state.M), jnp.where(seeding, 0, max_iter // 2))
+
+        if seed is False:
+            state = solve(jac_inv_guess, max_iter // 2)
+        else:
+            phases = jnp.where(seed, 2, 1)
+            state = lax.fori_loop(0, phases, phase, start(jac_inv_guess))
     return _solution(state, s0, d, cp, tol=tol, rtol=rtol, lam_max=lam_max, model=model)

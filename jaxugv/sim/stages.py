@@ -237,11 +237,11 @@ class Solver(NamedTuple):
     which see all ``N``; all solutions are :class:`jaxugv.ocp.multishoot.MultipleShootingSolution`
     (single shooting's with empty nodes ``[0, 2nx]``, :func:`sol_with_nodes`)."""
 
-    solve: Callable  # (s, r, lam, nodes, d, cp, field, jac_inv, active) -> solution
+    solve: Callable  # (s, r, lam, nodes, d, cp, field, jac_inv, active, seed) -> solution
     guess: Callable  # (problem, state) -> lam(t_k) guess [N, nx]
     advance: Callable  # (sol, s, r, d, cps, fields, ts) -> (lam guess, nodes guess) for t_{k+1}
     root: Callable  # (lam0, nodes, s, r, d, cp, field) -> X* (X*[:nx] = lam*), implicit derivative
-    broyden_seed: bool  # whether the first sample's Broyden Jacobian comes from one Newton solve
+    broyden_seed: bool  # whether the first sample seeds its Broyden Jacobian by a Newton solve
 
 
 def _solver_options(problem: Problem) -> dict:
@@ -269,9 +269,9 @@ def single_shooting(problem: Problem) -> Solver:
     options = _solver_options(problem)
     lanes_last = problem.solver.lanes_last is not False  # None: wherever the model declares it
 
-    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
+    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):
         sol = solve_shooting(
-            s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active,
+            s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active, seed=seed,
             line_search=problem.solver.line_search, lanes_last=lanes_last,
             lapack=problem.agent_shards == 1, **options,
         )  # fmt: skip
@@ -302,7 +302,7 @@ def multiple_shooting(problem: Problem) -> Solver:
     options = _multiple_shooting_options(problem)
     model = problem.model
 
-    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active):
+    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):
         return ms.solve_multiple_shooting(
             s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **options
         )
@@ -359,13 +359,25 @@ def references(problem: Problem, params: ScenarioParams, s: Array) -> Array:
 
 
 def solve_agents(
-    ctx: LoopContext, s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None
+    ctx: LoopContext, s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None, seed=False
 ):
-    """The ``N`` agents' TPBVPs of a sample, one ``vmap`` (split over ``agent_shards``)."""
+    """The ``N`` agents' TPBVPs of a sample, one ``vmap`` (split over ``agent_shards``);
+    ``seed``: the Broyden Jacobian comes from a Newton solve first (:func:`solve_shooting`)."""
     controller = ctx.cps if controller is None else controller
     per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
-    every = lambda args, active: jax.vmap(partial(ctx.solver.solve, active=active))(*args)
-    return over_agents(every, ctx.problem.agent_shards)(per_agent, jnp.asarray(active))
+    shared = (jnp.asarray(active),) + (() if seed is False else (jnp.asarray(seed),))
+
+    def every(args, shared):
+        seed = False if len(shared) == 1 else shared[1]
+        return jax.vmap(partial(ctx.solver.solve, active=shared[0], seed=seed))(*args)
+
+    return over_agents(every, ctx.problem.agent_shards)(per_agent, shared)
+
+
+def _seed(ctx: LoopContext, state: _LoopState):
+    """Whether this sample seeds the Broyden Jacobian: the first one, under
+    ``Solver.broyden_seed`` (the carried ``jac_inv`` is then a placeholder)."""
+    return state.k == 0 if ctx.solver.broyden_seed else False
 
 
 def _implicit_solve(ctx: LoopContext, state: _LoopState, ref, exo: Exogenous, lam_guess, jac_inv):
@@ -374,7 +386,7 @@ def _implicit_solve(ctx: LoopContext, state: _LoopState, ref, exo: Exogenous, la
     no derivative (not a root)."""
     sg, model = lax.stop_gradient, ctx.problem.model
     inputs = map(sg, (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv))
-    sol = solve_agents(ctx, *inputs, state.alive, sg(ctx.cps))
+    sol = solve_agents(ctx, *inputs, state.alive, sg(ctx.cps), _seed(ctx, state))
     # saved for the backward pass, so its rematerialisation never re-runs the solver
     sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
     X_star = jax.vmap(ctx.solver.root)(
@@ -403,7 +415,7 @@ def solve_sample(
     if differentiable:
         return _implicit_solve(ctx, state, ref, exo, lam_guess, jac_inv)
     args = (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv)
-    return solve_agents(ctx, *args, state.alive)
+    return solve_agents(ctx, *args, state.alive, seed=_seed(ctx, state))
 
 
 def applied_control(state: _LoopState, sol) -> tuple[Array, Array]:
@@ -521,8 +533,8 @@ def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: 
 
 
 def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState:
-    """The carry of ``t_0``: :func:`cold_start` from ``lam_init`` (zeros by default), and with
-    ``Solver.broyden_seed`` the inverse Jacobian of one Newton solve there."""
+    """The carry of ``t_0``: :func:`cold_start` from ``lam_init`` (zeros by default). With
+    ``Solver.broyden_seed`` the first sample computes its Broyden Jacobian (:func:`_seed`)."""
     problem, params = ctx.problem, ctx.params
     s0 = params.s0
     nx = s0.shape[-1]
@@ -531,11 +543,7 @@ def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState
     ref0 = references(problem, params, s0)
     exo0 = _exogenous(problem, params, s0)
     lam0, nodes0 = cold_start(ctx, ref0, exo0, lam0, nodes0)
-    if ctx.solver.broyden_seed:
-        args = (s0, ref0, lam0, nodes0, exo0.d_pred, exo0.fields, None)
-        jac_inv0 = solve_agents(ctx, *args).jac_inv
-    else:
-        jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
+    jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
     return _LoopState(
         s=s0,
         lam=lam0,
