@@ -51,11 +51,11 @@ from jaxugv.ocp.costs import terminal_cost
 from jaxugv.ocp.options import segments_of
 from jaxugv.ocp.pmp import (
     ControllerParams,
-    augmented_field,
     predict,
     saddle_point,
     solve_status,
     tolerance,
+    traced_augmented_field,
 )
 
 
@@ -103,7 +103,7 @@ def _segment_flow(segments, r, d, cp, horizon_steps, model, field):
     dt = cp.tp / horizon_steps
 
     def flow(z):
-        step = lambda z, _: (rk4_step(augmented_field, z, dt, r, d, cp, model, field), None)
+        step = lambda z, _: (rk4_step(traced_augmented_field, z, dt, r, d, cp, model, field), None)
         return lax.scan(step, z, None, length=steps)[0]
 
     return flow
@@ -405,7 +405,7 @@ def shift_nodes(
     one RK4 step of length ``ts`` of the augmented field; the new ``lam0`` guess is the costate
     part of the advanced ``z_0`` (its state part is replaced by the measured next state).
     """
-    step = lambda z: rk4_step(augmented_field, z, ts, r, d, cp, model, field)
+    step = lambda z: rk4_step(traced_augmented_field, z, ts, r, d, cp, model, field)
     z0 = step(jnp.concatenate([s0, lam0]))
     return z0[s0.shape[-1] :], jax.vmap(step)(nodes)
 
