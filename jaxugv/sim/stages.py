@@ -302,7 +302,7 @@ def multiple_shooting(problem: Problem) -> Solver:
     options = _multiple_shooting_options(problem)
     model = problem.model
 
-    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):
+    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):  # Newton: no seed
         return ms.solve_multiple_shooting(
             s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **options
         )
