@@ -151,8 +151,8 @@ def augmented_field(
 
 
 #: :func:`augmented_field` behind a ``jit`` boundary, for the integrators: an RK4 step calls it
-#: four times with the same argument types, and JAX traces it once for all four (tracing time,
-#: 2.4 -> 1.7 s for the robust thesis program; XLA inlines the calls, the program is unchanged).
+#: four times with the same argument types, and JAX traces it once for all four (trace + lower
+#: 2.4 -> 1.7 s for a robust 2 x 3-agent closed loop; XLA inlines the calls: the same program).
 traced_augmented_field = jax.jit(augmented_field, static_argnums=(4,))
 
 
