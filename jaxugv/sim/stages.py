@@ -365,13 +365,14 @@ def solve_agents(
     ``seed``: the Broyden Jacobian comes from a Newton solve first (:func:`solve_shooting`)."""
     controller = ctx.cps if controller is None else controller
     per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
-    shared = (jnp.asarray(active),) + (() if seed is False else (jnp.asarray(seed),))
+    seeds = () if seed is False else (jnp.asarray(seed),)  # a static False traces no phase loop
 
     def every(args, shared):
-        seed = False if len(shared) == 1 else shared[1]
-        return jax.vmap(partial(ctx.solver.solve, active=shared[0], seed=seed))(*args)
+        active, *seed = shared
+        solve = partial(ctx.solver.solve, active=active, seed=seed[0] if seed else False)
+        return jax.vmap(solve)(*args)
 
-    return over_agents(every, ctx.problem.agent_shards)(per_agent, shared)
+    return over_agents(every, ctx.problem.agent_shards)(per_agent, (jnp.asarray(active), *seeds))
 
 
 def _seed(ctx: LoopContext, state: _LoopState):
