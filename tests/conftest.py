@@ -1,10 +1,8 @@
 """Shared test set-up: float64 (via jaxugv), strict rank promotion, repo root importable, a
-compilation cache of the session for its command-line runs, a persistent one for the in-process
-tests, and the ``no_compile`` fixture (XLA's compile entry point raises: "refused before
-compiling")."""
+compilation cache of the session for its command-line runs, and the ``no_compile`` fixture
+(XLA's compile entry point raises: "refused before compiling")."""
 
 import atexit
-import importlib.util
 import os
 import shutil
 import sys
@@ -20,7 +18,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jaxugv  # noqa: E402,F401  (enables float64)
-from jaxugv.runtime.host import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -30,38 +27,15 @@ def _session_compilation_cache() -> None:
     lines this session runs: a fresh directory made by the pytest process, inherited by its
     xdist workers and their subprocesses, removed when it exits. The runs share the programs
     they compile among themselves, and never read or write the user's ``~/.cache/jaxugv``: a
-    run of the suite sees nothing from an earlier one (the tests of cold and warm starts
-    rely on it)."""
+    run of the suite sees nothing from an earlier one. (In-process tests keep no persistent
+    cache: on this machine writing every program costs more than the hits save.)"""
     if "JAXUGV_COMPILATION_CACHE" not in os.environ:
         directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
         os.environ["JAXUGV_COMPILATION_CACHE"] = directory
         atexit.register(shutil.rmtree, directory, ignore_errors=True)
 
 
-#: JAX's persistent compilation cache of the in-process tests, kept from one run of the suite
-#: to the next (``$JAXUGV_TEST_XLA_CACHE``; ``off`` disables it).
-TEST_XLA_CACHE = os.environ.get("JAXUGV_TEST_XLA_CACHE", "~/.cache/jaxugv-tests/xla")
-
-
-def _persistent_test_cache() -> None:
-    """The in-process tests' programs in :data:`TEST_XLA_CACHE`, as the entry points keep theirs
-    (:func:`jaxugv.runtime.host.enable_compilation_cache`: programs of >= 1 s), set before
-    anything compiles; JAX keeps the first directory it opens, so the in-process study runs
-    (which ask for the session's) use it too. A program is found again only if its HLO,
-    compile options, jaxlib and device are the same (JAX's cache key): a change of the code
-    compiles what it changed, a rerun of unchanged code loads what an earlier run compiled
-    (measured on this 2-core machine: test_falsify and test_rollout, 160 s cold, 80 s warm).
-    Never the user's cache; with ``filelock`` (the test extra) at most 2 GiB, the least
-    recently used entries evicted (JAX needs it to cap the size)."""
-    if TEST_XLA_CACHE.lower() in ("", "off", "none", "null"):
-        return
-    enable_compilation_cache(TEST_XLA_CACHE)
-    if importlib.util.find_spec("filelock"):
-        jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)
-
-
 _session_compilation_cache()
-_persistent_test_cache()
 
 
 @pytest.fixture
