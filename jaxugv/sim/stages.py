@@ -368,8 +368,8 @@ def solve_agents(
     seeds = () if seed is False else (jnp.asarray(seed),)  # a static False traces no phase loop
 
     def every(args, shared):
-        active, *seed = shared
-        solve = partial(ctx.solver.solve, active=active, seed=seed[0] if seed else False)
+        active, *traced_seed = shared  # the outer seed, as this shard's argument (if any)
+        solve = partial(ctx.solver.solve, active=active, seed=(*traced_seed, False)[0])
         return jax.vmap(solve)(*args)
 
     return over_agents(every, ctx.problem.agent_shards)(per_agent, (jnp.asarray(active), *seeds))
