@@ -20,7 +20,7 @@ import jaxugv
 from jaxugv.runtime import chunks as study
 from jaxugv.runtime import exported
 from jaxugv.runtime.chunks import run_chunked
-from jaxugv.runtime.host import EXPORTED, export_dir
+from jaxugv.runtime.host import EXPORTED, enable_compilation_cache, export_dir
 from jaxugv.studies import run
 
 # The smallest closed loop that still solves the min-max game (lane 0) and plain NMPC (lane 1):
@@ -212,6 +212,28 @@ def test_entry_points_pass_the_folder_beside_the_compile_cache(monkeypatch, tmp_
     with pytest.raises(KeyError, match="captured"):
         run.run({**cfg, "compilation_cache": None}, tmp_path / "run_off")
     assert seen["export_dir"] is None
+
+
+def test_a_compile_cache_the_process_has_is_kept(tmp_path, caplog):
+    """``enable_compilation_cache`` opens its directory only in a process that has no cache:
+    JAX keeps the directory of its first compile, so a second directory would only change the
+    keys of what follows. The one it keeps keeps its thresholds; the log names the other."""
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    before = {key: getattr(jax.config, key) for key in keys}
+    first, second = tmp_path / "first", tmp_path / "second"
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        enable_compilation_cache(str(first))
+        assert jax.config.jax_compilation_cache_dir == str(first) and first.is_dir()
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
+        with caplog.at_level(logging.INFO, logger="jaxugv.runtime.host"):
+            enable_compilation_cache(str(second))
+        assert jax.config.jax_compilation_cache_dir == str(first) and not second.exists()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        assert f"compilation_cache={second} not opened" in caplog.text
+    finally:
+        for key, value in before.items():
+            jax.config.update(key, value)
 
 
 def test_locations_without_tracebacks_change_no_bit(plain):

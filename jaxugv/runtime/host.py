@@ -33,6 +33,8 @@ HOST_FLAG = "--xla_force_host_platform_device_count"
 OWNER_ENV = "JAXUGV_HOST_DEVICES_BY"  # the pid whose use_host_cores set HOST_FLAG
 EXPORTED = "exported"  # sub-folder of the compilation cache: serialized programs
 
+logger = logging.getLogger(__name__)
+
 
 def host_core_count() -> int:
     """The cores this process may use: ``SLURM_CPUS_PER_TASK`` inside a SLURM job, else the
@@ -95,12 +97,23 @@ def entry_point(main):
 
 
 def enable_compilation_cache(path: str | None) -> None:
-    """Turn on JAX's persistent compilation cache in ``path`` (``None``: leave it off)."""
+    """Turn on JAX's persistent compilation cache in ``path`` (``None``: leave it off).
+
+    A process has one such cache: JAX opens the directory of its first compile and keeps it. So
+    a cache the process already has (one the user set with ``JAX_COMPILATION_CACHE_DIR``, an
+    earlier study's, a test session's) is kept as it is, directory and thresholds, and the log
+    says that ``path`` was not opened. Pointing JAX's config at ``path`` would not move the
+    cache either: it would only change the cache keys of what follows (JAX writes the
+    directory into the compile options it hashes)."""
     if path is None:
         return
     import jax
 
     directory = Path(os.path.expanduser(str(path)))
+    current = jax.config.jax_compilation_cache_dir
+    if current and Path(os.path.expanduser(current)) != directory:
+        logger.info("compilation_cache=%s not opened: the process keeps %s", path, current)
+        return
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
