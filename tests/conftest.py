@@ -1,6 +1,6 @@
 """Shared test set-up: float64 (via jaxugv), strict rank promotion, repo root importable, a
-compilation cache of the session for its command-line runs, a persistent one for the in-process
-tests, and the ``no_compile`` fixture (XLA's compile entry point raises: "refused before
+compilation cache kept from run to run for the in-process tests and the command lines they
+start, and the ``no_compile`` fixture (XLA's compile entry point raises: "refused before
 compiling")."""
 
 import atexit
@@ -19,40 +19,55 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jaxugv  # noqa: E402,F401  (enables float64)
-from jaxugv.runtime.host import enable_compilation_cache  # noqa: E402
+from jaxugv.runtime.host import EXPORTED, enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
-def _session_compilation_cache() -> None:
-    """The entry points' ``compilation_cache`` (``$JAXUGV_COMPILATION_CACHE``) for the command
-    lines this session runs: a fresh directory made by the pytest process, inherited by its
-    xdist workers and their subprocesses, removed when it exits. The runs share the programs
-    they compile among themselves, and never read or write the user's ``~/.cache/jaxugv``: a
-    run of the suite sees nothing from an earlier one (the tests of cold and warm starts rely
-    on it)."""
-    if "JAXUGV_COMPILATION_CACHE" not in os.environ:
-        directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
-        os.environ["JAXUGV_COMPILATION_CACHE"] = directory
-        atexit.register(shutil.rmtree, directory, ignore_errors=True)
-
-
-#: JAX's persistent compilation cache of the in-process tests, kept from one run of the suite
-#: to the next (``$JAXUGV_TEST_XLA_CACHE``; ``off`` disables it).
+#: The suite's persistent compilation cache, kept from one run of the suite to the next
+#: (``$JAXUGV_TEST_XLA_CACHE``; ``off``: none). Never the user's ``~/.cache/jaxugv``.
 TEST_XLA_CACHE = os.environ.get("JAXUGV_TEST_XLA_CACHE", "~/.cache/jaxugv-tests/xla")
+PERSISTENT = TEST_XLA_CACHE.lower() not in ("", "off", "none", "null")
+EXPORTED_CAP = 1024**3  # bytes of serialized programs kept (the oldest go first)
 
 
-def _persistent_test_cache() -> None:
-    """The in-process tests' programs in :data:`TEST_XLA_CACHE`, set before anything compiles:
-    a rerun of unchanged code loads what an earlier run compiled, a change compiles what it
-    changed (JAX's key: the HLO without locations, compile options, jaxlib, device, XLA flags).
-    Every program is kept, the eager ops' too (about 1,100 compiles under 0.1 s, 40 s of a
-    slow file set's 190 s when warm). The in-process study runs keep this cache
+def _command_line_cache() -> None:
+    """The entry points' ``compilation_cache`` (``$JAXUGV_COMPILATION_CACHE``) for the command
+    lines this session runs, set by the pytest process and inherited by its xdist workers and
+    their subprocesses: :data:`TEST_XLA_CACHE`, so a rerun finds their compiled and exported
+    programs (keyed by jaxugv's source: an edit traces again; the oldest beyond
+    :data:`EXPORTED_CAP` removed here), or with it off a fresh directory removed at exit."""
+    if "JAXUGV_COMPILATION_CACHE" in os.environ:
+        return
+    if not PERSISTENT:
+        directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
+        atexit.register(shutil.rmtree, directory, ignore_errors=True)
+    else:
+        directory = os.path.expanduser(TEST_XLA_CACHE)
+        _keep_newest(Path(directory) / EXPORTED, EXPORTED_CAP)
+    os.environ["JAXUGV_COMPILATION_CACHE"] = directory
+
+
+def _keep_newest(folder: Path, cap: int) -> None:
+    """Remove the oldest files of ``folder`` (by modification time) beyond ``cap`` bytes."""
+    files = sorted(folder.glob("*"), key=lambda f: f.stat().st_mtime, reverse=True)
+    total = 0
+    for file in files:
+        total += file.stat().st_size
+        if total > cap:
+            file.unlink(missing_ok=True)
+
+
+def _in_process_cache() -> None:
+    """The in-process tests' programs in :data:`TEST_XLA_CACHE` too, set before anything
+    compiles: a rerun of unchanged code loads what an earlier run compiled, a change compiles
+    what it changed (JAX's key: the HLO without locations, compile options, jaxlib, device,
+    XLA flags). Every program is kept, the eager ops' too (about 1,100 compiles under 0.1 s,
+    40 s of a slow file set's 190 s when warm). The in-process study runs keep this cache
     (:func:`jaxugv.runtime.host.enable_compilation_cache`). Keys stable from run to run need
-    no GPU cache folders in the compile options: JAX writes their paths there. Never the
-    user's cache; at most 2 GiB, the least recently used programs evicted (with ``filelock``,
-    which JAX needs for that)."""
-    if TEST_XLA_CACHE.lower() in ("", "off", "none", "null"):
+    no GPU cache folders in the compile options: JAX writes their paths there. At most 2 GiB,
+    the least recently used programs evicted (with ``filelock``, which JAX needs for that)."""
+    if not PERSISTENT:
         return
     enable_compilation_cache(TEST_XLA_CACHE)
     jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
@@ -60,8 +75,8 @@ def _persistent_test_cache() -> None:
     jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)
 
 
-_session_compilation_cache()
-_persistent_test_cache()
+_command_line_cache()
+_in_process_cache()
 
 
 @pytest.fixture
