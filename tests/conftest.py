@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jaxugv  # noqa: E402,F401  (enables float64)
-from jaxugv.runtime.host import EXPORTED, enable_compilation_cache  # noqa: E402
+from jaxugv.runtime.host import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -28,15 +28,17 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 #: (``$JAXUGV_TEST_XLA_CACHE``; ``off``: none). Never the user's ``~/.cache/jaxugv``.
 TEST_XLA_CACHE = os.environ.get("JAXUGV_TEST_XLA_CACHE", "~/.cache/jaxugv-tests/xla")
 PERSISTENT = TEST_XLA_CACHE.lower() not in ("", "off", "none", "null")
-EXPORTED_CAP = 1024**3  # bytes of serialized programs kept (the oldest go first)
+CACHE_CAP = 3 * 1024**3  # bytes kept at the start of a session (the least recently used go)
 
 
 def _command_line_cache() -> None:
     """The entry points' ``compilation_cache`` (``$JAXUGV_COMPILATION_CACHE``) for the command
     lines this session runs, set by the pytest process and inherited by its xdist workers and
     their subprocesses: :data:`TEST_XLA_CACHE`, so a rerun finds their compiled and exported
-    programs (keyed by jaxugv's source: an edit traces again; the oldest beyond
-    :data:`EXPORTED_CAP` removed here), or with it off a fresh directory removed at exit."""
+    programs (the exported ones are keyed by jaxugv's source: an edit traces again), or with it
+    off a fresh directory removed at exit. The pytest process trims the cache to
+    :data:`CACHE_CAP` here, once per session: JAX's own size cap rescans the whole directory
+    under a lock at every write."""
     if "JAXUGV_COMPILATION_CACHE" in os.environ:
         return
     if not PERSISTENT:
@@ -44,16 +46,18 @@ def _command_line_cache() -> None:
         atexit.register(shutil.rmtree, directory, ignore_errors=True)
     else:
         directory = os.path.expanduser(TEST_XLA_CACHE)
-        _keep_newest(Path(directory) / EXPORTED, EXPORTED_CAP)
+        _keep_recent(Path(directory), CACHE_CAP)
     os.environ["JAXUGV_COMPILATION_CACHE"] = directory
 
 
-def _keep_newest(folder: Path, cap: int) -> None:
-    """Remove the oldest files of ``folder`` (by modification time) beyond ``cap`` bytes."""
-    files = sorted(folder.glob("*"), key=lambda f: f.stat().st_mtime, reverse=True)
+def _keep_recent(folder: Path, cap: int) -> None:
+    """Remove the files under ``folder`` least recently written or read (a read moves the
+    access time at least once a day) beyond ``cap`` bytes in all."""
+    stats = [(file, file.stat()) for file in folder.rglob("*") if file.is_file()]
+    stats.sort(key=lambda item: max(item[1].st_atime, item[1].st_mtime), reverse=True)
     total = 0
-    for file in files:
-        total += file.stat().st_size
+    for file, stat in stats:
+        total += stat.st_size
         if total > cap:
             file.unlink(missing_ok=True)
 
@@ -65,14 +69,12 @@ def _in_process_cache() -> None:
     XLA flags). Every program is kept, the eager ops' too (about 1,100 compiles under 0.1 s,
     40 s of a slow file set's 190 s when warm). The in-process study runs keep this cache
     (:func:`jaxugv.runtime.host.enable_compilation_cache`). Keys stable from run to run need
-    no GPU cache folders in the compile options: JAX writes their paths there. At most 2 GiB,
-    the least recently used programs evicted (with ``filelock``, which JAX needs for that)."""
+    no GPU cache folders in the compile options: JAX writes their paths there."""
     if not PERSISTENT:
         return
     enable_compilation_cache(TEST_XLA_CACHE)
     jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)
 
 
 _command_line_cache()
