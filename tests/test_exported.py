@@ -231,6 +231,9 @@ def test_a_compile_cache_the_process_has_is_kept(tmp_path, caplog):
         assert jax.config.jax_compilation_cache_dir == str(first) and not second.exists()
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
         assert f"compilation_cache={second} not opened" in caplog.text
+        enable_compilation_cache(str(first))  # the same directory: kept as it is, quietly
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        assert caplog.text.count("not opened") == 1
     finally:
         for key, value in before.items():
             jax.config.update(key, value)
