@@ -102,9 +102,9 @@ def enable_compilation_cache(path: str | None) -> None:
     A process has one such cache: JAX opens the directory of its first compile and keeps it. So
     a cache the process already has (one the user set with ``JAX_COMPILATION_CACHE_DIR``, an
     earlier study's, a test session's) is kept as it is, directory and thresholds; where
-    ``path`` is another directory, the log says it was not opened. Pointing JAX's config at ``path`` would not move the
-    cache either: it would only change the cache keys of what follows (JAX writes the
-    directory into the compile options it hashes)."""
+    ``path`` is another directory, the log says it was not opened. Pointing JAX's config at
+    ``path`` would not move the cache either: it would only change the cache keys of what
+    follows (JAX writes the directory into the compile options it hashes)."""
     if path is None:
         return
     import jax
