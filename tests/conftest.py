@@ -31,23 +31,46 @@ PERSISTENT = TEST_XLA_CACHE.lower() not in ("", "off", "none", "null")
 CACHE_CAP = 3 * 1024**3  # bytes kept at the start of a session (the least recently used go)
 
 
-def _command_line_cache() -> None:
-    """The entry points' ``compilation_cache`` (``$JAXUGV_COMPILATION_CACHE``) for the command
-    lines this session runs, set by the pytest process and inherited by its xdist workers and
-    their subprocesses: :data:`TEST_XLA_CACHE`, so a rerun finds their compiled and exported
-    programs (the exported ones are keyed by jaxugv's source: an edit traces again), or with it
-    off a fresh directory removed at exit. The pytest process trims the cache to
-    :data:`CACHE_CAP` here, once per session: JAX's own size cap rescans the whole directory
-    under a lock at every write."""
-    if "JAXUGV_COMPILATION_CACHE" in os.environ:
-        return
+def _cache_settings() -> dict:
+    """JAX's settings of the suite's cache: :data:`TEST_XLA_CACHE`, keys stable from run to run
+    (no GPU cache folders in the compile options: JAX writes their paths there), every program
+    kept, the eager ops' too (about 1,100 compiles under 0.1 s, 40 s of a slow file set's 190 s
+    when warm). A rerun of unchanged code loads what an earlier run compiled, a change compiles
+    what it changed (JAX's key: the HLO without locations, compile options, jaxlib, device,
+    XLA flags)."""
+    return {
+        "jax_compilation_cache_dir": os.path.expanduser(TEST_XLA_CACHE),
+        "jax_persistent_cache_enable_xla_caches": "none",
+        "jax_persistent_cache_min_compile_time_secs": 0.0,
+    }
+
+
+def _use_the_cache() -> None:
+    """The suite's cache for the in-process tests (set before anything compiles; their study
+    runs keep it: :func:`jaxugv.runtime.host.enable_compilation_cache`) and, through the
+    environment the pytest process leaves to its xdist workers and their subprocesses, for
+    the scripts and command lines they start: ``JAX_*`` variables, and the entry points'
+    ``compilation_cache`` (``$JAXUGV_COMPILATION_CACHE``), so a rerun also loads their
+    exported programs (keyed by jaxugv's source: an edit traces again). The pytest process
+    trims the cache to :data:`CACHE_CAP` once per session: JAX's own size cap rescans the
+    whole directory under a lock at every write. With the cache off, the command lines share
+    a fresh directory of the session, removed at exit."""
     if not PERSISTENT:
-        directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
-        atexit.register(shutil.rmtree, directory, ignore_errors=True)
-    else:
-        directory = os.path.expanduser(TEST_XLA_CACHE)
+        if "JAXUGV_COMPILATION_CACHE" not in os.environ:
+            directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
+            atexit.register(shutil.rmtree, directory, ignore_errors=True)
+            os.environ["JAXUGV_COMPILATION_CACHE"] = directory
+        return
+    settings = _cache_settings()
+    directory = settings["jax_compilation_cache_dir"]
+    if "JAXUGV_COMPILATION_CACHE" not in os.environ:  # the pytest process: once per session
         _keep_recent(Path(directory), CACHE_CAP)
-    os.environ["JAXUGV_COMPILATION_CACHE"] = directory
+        os.environ["JAXUGV_COMPILATION_CACHE"] = directory
+    for key, value in settings.items():
+        os.environ[key.upper()] = str(value)
+    enable_compilation_cache(directory)
+    for key, value in settings.items():
+        jax.config.update(key, value)
 
 
 def _keep_recent(folder: Path, cap: int) -> None:
@@ -62,23 +85,7 @@ def _keep_recent(folder: Path, cap: int) -> None:
             file.unlink(missing_ok=True)
 
 
-def _in_process_cache() -> None:
-    """The in-process tests' programs in :data:`TEST_XLA_CACHE` too, set before anything
-    compiles: a rerun of unchanged code loads what an earlier run compiled, a change compiles
-    what it changed (JAX's key: the HLO without locations, compile options, jaxlib, device,
-    XLA flags). Every program is kept, the eager ops' too (about 1,100 compiles under 0.1 s,
-    40 s of a slow file set's 190 s when warm). The in-process study runs keep this cache
-    (:func:`jaxugv.runtime.host.enable_compilation_cache`). Keys stable from run to run need
-    no GPU cache folders in the compile options: JAX writes their paths there."""
-    if not PERSISTENT:
-        return
-    enable_compilation_cache(TEST_XLA_CACHE)
-    jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
-
-_command_line_cache()
-_in_process_cache()
+_use_the_cache()
 
 
 @pytest.fixture
