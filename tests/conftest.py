@@ -19,7 +19,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jaxugv  # noqa: E402,F401  (enables float64)
-from jaxugv.runtime.host import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -66,10 +65,9 @@ def _use_the_cache() -> None:
     if "JAXUGV_COMPILATION_CACHE" not in os.environ:  # the pytest process: once per session
         _keep_recent(Path(directory), CACHE_CAP)
         os.environ["JAXUGV_COMPILATION_CACHE"] = directory
+    Path(directory).mkdir(parents=True, exist_ok=True)
     for key, value in settings.items():
         os.environ[key.upper()] = str(value)
-    enable_compilation_cache(directory)
-    for key, value in settings.items():
         jax.config.update(key, value)
 
 
