@@ -30,18 +30,16 @@ PERSISTENT = TEST_XLA_CACHE.lower() not in ("", "off", "none", "null")
 CACHE_CAP = 3 * 1024**3  # bytes kept at the start of a session (the least recently used go)
 
 
-def _cache_settings() -> dict:
-    """JAX's settings of the suite's cache: :data:`TEST_XLA_CACHE`, keys stable from run to run
-    (no GPU cache folders in the compile options: JAX writes their paths there), every program
-    kept, the eager ops' too (about 1,100 compiles under 0.1 s, 40 s of a slow file set's 190 s
-    when warm). A rerun of unchanged code loads what an earlier run compiled, a change compiles
-    what it changed (JAX's key: the HLO without locations, compile options, jaxlib, device,
-    XLA flags)."""
-    return {
-        "jax_compilation_cache_dir": os.path.expanduser(TEST_XLA_CACHE),
-        "jax_persistent_cache_enable_xla_caches": "none",
-        "jax_persistent_cache_min_compile_time_secs": 0.0,
-    }
+#: JAX's settings of the suite's cache: its directory, keys stable from run to run (no GPU
+#: cache folders in the compile options: JAX writes their paths there), every program kept, the
+#: eager ops' too (about 1,100 compiles under 0.1 s, 40 s of a slow file set's 190 s when
+#: warm). A rerun of unchanged code loads what an earlier run compiled, a change compiles what
+#: it changed (JAX's key: the HLO without locations, compile options, jaxlib, device, XLA flags).
+CACHE_SETTINGS = {
+    "jax_compilation_cache_dir": os.path.expanduser(TEST_XLA_CACHE),
+    "jax_persistent_cache_enable_xla_caches": "none",
+    "jax_persistent_cache_min_compile_time_secs": 0.0,
+}
 
 
 def _use_the_cache() -> None:
@@ -53,20 +51,19 @@ def _use_the_cache() -> None:
     exported programs (keyed by jaxugv's source: an edit traces again). The pytest process
     trims the cache to :data:`CACHE_CAP` once per session: JAX's own size cap rescans the
     whole directory under a lock at every write. With the cache off, the command lines share
-    a fresh directory of the session, removed at exit."""
+    a fresh directory of the session, removed at exit. Settings: :data:`CACHE_SETTINGS`."""
     if not PERSISTENT:
         if "JAXUGV_COMPILATION_CACHE" not in os.environ:
             directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
             atexit.register(shutil.rmtree, directory, ignore_errors=True)
             os.environ["JAXUGV_COMPILATION_CACHE"] = directory
         return
-    settings = _cache_settings()
-    directory = settings["jax_compilation_cache_dir"]
+    directory = CACHE_SETTINGS["jax_compilation_cache_dir"]
     if "JAXUGV_COMPILATION_CACHE" not in os.environ:  # the pytest process: once per session
         _keep_recent(Path(directory), CACHE_CAP)
         os.environ["JAXUGV_COMPILATION_CACHE"] = directory
     Path(directory).mkdir(parents=True, exist_ok=True)
-    for key, value in settings.items():
+    for key, value in CACHE_SETTINGS.items():
         os.environ[key.upper()] = str(value)
         jax.config.update(key, value)
 
