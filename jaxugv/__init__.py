@@ -26,6 +26,10 @@ The curated API (everything else lives in the subpackages, one idea each: ``mode
   ``FAILURE_NAMES``.
 """
 
+# first, before any other jaxugv module is read: the snapshot of the sources this process runs
+from jaxugv.runtime import sources as _sources  # noqa: F401
+
+# isort: split
 import os
 
 import jax

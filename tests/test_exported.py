@@ -141,6 +141,29 @@ def test_unexportable_function_or_static_runs_traced(tmp_path, caplog):
     assert not _entries(tmp_path)
 
 
+def test_sources_edited_while_the_process_runs_refuse_the_cache(tmp_path, caplog, monkeypatch):
+    from jaxugv.runtime import sources
+
+    # the snapshot is taken before any other jaxugv module is read (sys.modules keeps the order)
+    order = [name for name in sys.modules if name.startswith("jaxugv.")]
+    assert order[:2] == ["jaxugv.runtime", "jaxugv.runtime.sources"]
+    assert sources.edited_since_start() == []
+    key = exported.entry_key(ARGS, STATIC)
+    size, mtime = sources.SNAPSHOT["ocp/pmp.py"]
+    monkeypatch.setitem(sources.SNAPSHOT, "ocp/pmp.py", (size, mtime - 1))  # as if touched since
+    monkeypatch.setitem(sources.SNAPSHOT, "ocp/removed.py", (1, 1))  # as if removed since
+    assert sources.edited_since_start() == ["ocp/pmp.py", "ocp/removed.py"]
+    with pytest.raises(exported.Unkeyable, match=r"edited since .*ocp/pmp\.py, ocp/removed\.py"):
+        exported.entry_key(ARGS, STATIC)
+    double = jax.jit(lambda x: 2.0 * x)
+    with caplog.at_level(logging.WARNING, logger="jaxugv.runtime.exported"):
+        out = exported.cached_export(double, {"f": "double"}, tmp_path)(np.arange(3.0))
+    np.testing.assert_array_equal(out, 2.0 * np.arange(3.0))
+    assert "ocp/pmp.py" in caplog.text and not _entries(tmp_path)  # traced, nothing written
+    monkeypatch.undo()
+    assert exported.entry_key(ARGS, STATIC) == key
+
+
 def test_describe_is_by_value():
     text = exported.describe(PROBLEM)
     assert "0x" not in text and "jaxugv.models.dynamics.ugv" in text  # functions by name

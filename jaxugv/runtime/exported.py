@@ -12,7 +12,8 @@ the compiled executable too.
 **The key** (sha256, the file name) covers everything that decides the program:
 
 - the source of every ``.py`` file of the ``jaxugv`` package (:func:`source_digest`: any code
-  change misses), the versions of python, jax, jaxlib and numpy;
+  change misses; a file edited while the process runs refuses the cache), the versions of
+  python, jax, jaxlib and numpy;
 - the backend platform, the local device count and kinds, and the config flags that change
   tracing or lowering (:data:`FLAGS`: ``jax_enable_x64``, promotion modes, PRNG, shardy, ...);
 - the caller's static structure ``static`` (for a study: the ``Problem``, the shared fields,
@@ -60,10 +61,10 @@ import jaxlib
 import numpy as np
 
 from jaxugv.results.store import atomic_write
+from jaxugv.runtime import sources
 
 log = logging.getLogger(__name__)
 
-PACKAGE = Path(__file__).resolve().parent  # the jaxugv sources hashed into every key
 #: packages whose code a key covers: jaxugv by its sources, the others by their versions
 VERSIONED = ("jaxugv", "jax", "jaxlib", "numpy")
 SUFFIX = ".jaxexport"
@@ -100,21 +101,19 @@ def serializable(*types: type) -> None:
             _SERIALIZABLE.add(cls)
 
 
-def _digest_sources() -> str:
-    digest = hashlib.sha256()
-    for path in sorted(PACKAGE.rglob("*.py")):
-        digest.update(path.relative_to(PACKAGE).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()
-
-
-_SOURCE_DIGEST = _digest_sources()  # at import: the code this process runs, not later edits
-
-
 def source_digest() -> str:
     """sha256 of the relative path and contents of every ``.py`` file of the package, read when
-    the package was imported (an edit after the import must not key the old code's program)."""
-    return _SOURCE_DIGEST
+    the package started importing (:data:`jaxugv.runtime.sources.DIGEST`).
+
+    Raises:
+        Unkeyable: a file was edited since then (:func:`.sources.edited_since_start`): the
+            digest may not be the code this process runs, so nothing is read or written.
+    """
+    edited = sources.edited_since_start()
+    if edited:
+        shown = ", ".join(edited[:3]) + (f" and {len(edited) - 3} more" if len(edited) > 3 else "")
+        raise Unkeyable(f"jaxugv sources edited since this process started ({shown})")
+    return sources.DIGEST
 
 
 def _name(obj) -> str:
