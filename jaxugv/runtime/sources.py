@@ -11,8 +11,8 @@ A file whose size or modification time differs later was edited while this proce
 its module was imported (the process runs the edit, which the digest does not hold) or after (it
 runs the old code, which the next process will not). Either way the digest no longer names the
 program. :func:`edited_since_start` lists such files, and the cache neither reads nor writes
-while there are any. (A run started while its sources were being edited once stored a program
-under the key of other sources.)
+while there are any. (Two different programs were once found under one key; the older one was
+written by a run whose sources were, most likely, being edited while it started.)
 """
 
 from __future__ import annotations
