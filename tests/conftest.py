@@ -13,8 +13,8 @@ from pathlib import Path
 import jax
 import pytest
 from jax._src import compiler
+from tests_support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 

@@ -1,8 +1,14 @@
-"""Config helpers for tests: the repo's default config as a plain dict, with overrides."""
+"""Config helpers for tests: the repo's default config as a plain dict, with overrides.
 
-from conftest import ROOT
+The benchmarks import this module too, so it must not import ``conftest`` (whose set-up, the
+suite's persistent compilation cache, would then serve and fill a benchmark's "cold" runs)."""
+
+from pathlib import Path
+
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]  # the checkout
 
 
 def base_config(**overrides) -> dict:
