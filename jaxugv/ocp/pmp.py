@@ -40,6 +40,7 @@ from jaxugv.formation.apf import RepulsiveField, repulsive_potential
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import lanes, linalg
+from jaxugv.ocp.compaction import compacted
 from jaxugv.ocp.costs import running_cost, terminal_cost
 from jaxugv.ocp.robust import worst_case_disturbance
 
@@ -346,6 +347,18 @@ def _newton_step(state: _SolverState, *, residual, evaluate, line_search: int, l
     return _SolverState(lam, F_new, J_inv, state.iterations + 1, state.broyden_ok)
 
 
+def _newton_phase(state, s0, r, d, cp, field, active, *, stopping, layout, line_search, lapack):
+    """Newton steps from ``state`` until :func:`_keep_going` stops them (``stopping`` its
+    ``(limit, tol, rtol, lam_max)``); the state as it is where it stops at once. Run
+    :func:`~jaxugv.ocp.compaction.compacted` by :func:`solve_shooting`: under ``vmap`` only the
+    lanes that need a Newton step take them (most leave Broyden converged)."""
+    residual, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
+    body = partial(
+        _newton_step, residual=residual, evaluate=evaluate, line_search=line_search, lapack=lapack
+    )
+    return lax.while_loop(_keep_going(active, *stopping), body, state)
+
+
 def _broyden_update(M: Array, dl: Array, m_df: Array) -> Array:
     """Good Broyden by Sherman-Morrison: ``M + (dl - M dF) dl' M / (dl' M dF)`` (held where the
     denominator vanishes); ``m_df = M dF``."""
@@ -457,17 +470,15 @@ def solve_shooting(
     programs whose agents are split over several CPU devices, where jaxlib's batched LU can
     deadlock on the shared thread pool (see :mod:`jaxugv.ocp.linalg`). Equal to rounding.
     """
-    residual, evaluate = _residuals(
-        s0, r, d, cp, horizon_steps=horizon_steps, model=model, field=field, lanes_last=lanes_last
-    )
+    layout = dict(horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
+    _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
     eye = jnp.eye(lam_guess.shape[-1], dtype=lam_guess.dtype)
     F0 = evaluate(lam_guess)
-    newton_body = partial(
-        _newton_step, residual=residual, evaluate=evaluate, line_search=line_search, lapack=lapack
-    )
-    newton = lambda state: lax.while_loop(
-        _keep_going(active, max_iter, tol, rtol, lam_max), newton_body, state
-    )
+    phase = partial(_newton_phase, layout=layout, line_search=line_search, lapack=lapack)
+    stopping = (max_iter, tol, rtol, lam_max)
+    needs = lambda state, *inputs: _keep_going(inputs[-1], *stopping)(state)  # inputs[-1]: active
+    newton_phase = compacted(partial(phase, stopping=stopping), needs)
+    newton = lambda state: newton_phase(state, s0, r, d, cp, field, jnp.asarray(active))
     start = lambda M: _SolverState(lam_guess, F0, M, jnp.int32(0), jnp.array(True))
     if jac_inv_guess is None:
         state = newton(start(eye))

@@ -1,0 +1,119 @@
+"""A batched loop that runs only on the lanes that need it, gathered into a few slots.
+
+``vmap`` of a ``while_loop`` runs its body on every lane until the slowest one stops: a batch of
+solves costs as many iterations of all its lanes as its hardest solve takes. Where hard solves
+are rare that multiplies the cost. In the thesis grid (72 lanes of 6 agents, so 216 solves a
+device on 2 devices), the exact-Newton phase after Broyden ran in 155 and 195 of the devices'
+4001 samples. In most of those samples only 1 to 12 of the 216 solves needed it: a lane near
+a saturation kink, or a game about to diverge. Each time, all 216 solves took its up to 10
+Newton steps.
+
+:func:`compacted` wraps a per-lane ``fun(state, *inputs) -> state`` that returns its state
+unchanged where ``needs(state, *inputs)`` is False (a ``while_loop`` whose condition fails at
+once). Called on one lane it is ``fun``. Under ``vmap`` (any nesting, e.g. agents, then lanes;
+the levels are merged into one batch of ``B`` lanes, as :mod:`jaxugv.ocp.lanes` does) it runs
+rounds while some lane needs ``fun``. A round gathers up to :func:`slot_count` ``(B)`` of those
+lanes into slots, runs ``vmap(fun)`` on the slots alone, and scatters their states back. A
+slot left over repeats a lane that needs nothing, which stops at once; its result is dropped.
+A batch with no lane in need costs one test; one where every lane needs ``fun`` (the first
+sample's Newton seed) takes ``B / slots`` rounds of the same total width.
+
+Batches below :data:`MIN_BATCH` lanes run the plain ``vmap``. The gathered loop is compiled at
+the slot width, apart from the full batch's other calls of the same functions (measured:
+about 1.7 s more XLA compile and 1 s more tracing for the single-UGV closed loop at B = 512),
+which a small batch does not win back.
+
+Each lane takes the same steps as in the plain ``vmap``. Only the batch it is computed in
+changes, and that can move the last bit of a result: which lanes XLA's CPU loops compute as
+vectors and which as the scalar remainder. (Measured: the thesis grid bitwise the same.) There
+is no derivative rule: the wrapped loops run on stopped inputs, and
+:func:`jaxugv.ocp.pmp.solve_shooting`'s derivative is the implicit one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.custom_batching import custom_vmap
+
+#: A round gathers up to ``1 / SLOT_FRACTION`` of a batch's lanes into slots (:func:`slot_count`)
+SLOT_FRACTION = 8
+#: Smaller batches run the plain ``vmap`` (see the module docstring)
+MIN_BATCH = 32
+
+
+def slot_count(batch: int) -> int:
+    """Slots of a round in a batch of ``batch`` lanes: ``batch / SLOT_FRACTION`` rounded up to
+    a multiple of 4 (whole CPU vectors of float64); ``batch`` itself below :data:`MIN_BATCH`
+    (no rounds)."""
+    if batch < MIN_BATCH:
+        return batch
+    return -(-batch // (4 * SLOT_FRACTION)) * 4
+
+
+def _broadcast(args, in_batched, size: int):
+    """Every leaf of ``args`` with the batch axis first (unbatched leaves are broadcast)."""
+    grow = lambda x, b: x if b else jnp.broadcast_to(x, (size, *jnp.shape(x)))
+    return jax.tree.map(grow, list(args), list(in_batched))
+
+
+def _gather_run_scatter(fun: Callable, needs: Callable, args: list):
+    """``vmap(fun)(*args)`` on ``[B, ...]`` arrays, run only on the lanes that need it."""
+    size = jax.tree.leaves(args)[0].shape[0]
+    slots = slot_count(size)
+    if slots >= size:
+        return jax.vmap(fun)(*args)
+    state, inputs = args[0], args[1:]
+    need = jax.vmap(needs)(*args)
+
+    def one_round(carry):
+        """Up to ``slots`` of the lanes still in need, gathered, run, and scattered back."""
+        state, need = carry
+        used = jnp.arange(slots) < jnp.sum(need)
+        lanes = jnp.nonzero(need, size=slots, fill_value=0)[0]
+        lanes = jnp.where(used, lanes, jnp.argmin(need))  # left over: one that needs nothing
+        take = lambda x: x[lanes]
+        out = jax.vmap(fun)(jax.tree.map(take, state), *jax.tree.map(take, inputs))
+        rows = jnp.where(used, lanes, size)  # left-over slots are dropped
+        state = jax.tree.map(lambda s, o: s.at[rows].set(o, mode="drop"), state, out)
+        return state, need.at[rows].set(False, mode="drop")
+
+    return lax.while_loop(lambda c: jnp.any(c[1]), one_round, (state, need))[0]
+
+
+def _merge(x, batched: bool, size: int):
+    """``[size, B, ...]`` (or an unbatched ``[B, ...]``, broadcast) -> ``[size * B, ...]``."""
+    if not batched:
+        x = jnp.broadcast_to(x, (size, *x.shape))
+    return x.reshape(size * x.shape[1], *x.shape[2:])
+
+
+def compacted(fun: Callable, needs: Callable) -> Callable:
+    """``fun(state, *inputs)`` per lane; under ``vmap``, run only on the lanes where
+    ``needs(state, *inputs)`` holds (see the module docstring). ``fun`` must return its
+    ``state`` unchanged where ``needs`` is False."""
+
+    def on_batch(*args):  # args with one leading batch axis, every leaf
+        return _gather_run_scatter(fun, needs, list(args))
+
+    flat = custom_vmap(on_batch)
+
+    @flat.def_vmap
+    def merged(axis_size, in_batched, *args):  # a further vmap: one batch of all the lanes
+        moved = jax.tree.map(lambda x, b: _merge(x, b, axis_size), list(args), list(in_batched))
+        out = flat(*moved)
+        split = lambda y: y.reshape(axis_size, -1, *y.shape[1:])
+        out = jax.tree.map(split, out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    per_lane = custom_vmap(fun)
+
+    @per_lane.def_vmap
+    def batched(axis_size, in_batched, *args):
+        out = flat(*_broadcast(args, in_batched, axis_size))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return per_lane
