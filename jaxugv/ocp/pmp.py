@@ -349,9 +349,9 @@ def _newton_step(state: _SolverState, *, residual, evaluate, line_search: int, l
 
 def _newton_phase(state, s0, r, d, cp, field, active, *, stopping, layout, line_search, lapack):
     """Newton steps from ``state`` until :func:`_keep_going` stops them (``stopping`` its
-    ``(limit, tol, rtol, lam_max)``); the state as it is where it stops at once. Run
-    :func:`~jaxugv.ocp.compaction.compacted` by :func:`solve_shooting`: under ``vmap`` only the
-    lanes that need a Newton step take them (most leave Broyden converged)."""
+    ``(limit, tol, rtol, lam_max)``); the state as it is where it stops at once.
+    :func:`solve_shooting` wraps it in :func:`~jaxugv.ocp.compaction.compacted`: under ``vmap``
+    only the lanes that need Newton steps take them (most leave Broyden converged)."""
     residual, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
     body = partial(
         _newton_step, residual=residual, evaluate=evaluate, line_search=line_search, lapack=lapack
@@ -437,8 +437,9 @@ def solve_shooting(
       ``M <- M + (dl - M dF) dl' M / (dl' M dF)``, one residual and no derivative each. The
       receding horizon moves the solution little between samples, so the carried ``M`` is
       accurate and convergence superlinear. A lane Broyden leaves unconverged continues with
-      exact Newton steps up to ``max_iter`` in all, so the status is Newton's verdict; when
-      every lane converges the Newton loop costs nothing.
+      exact Newton steps up to ``max_iter`` in all, so the status is Newton's verdict. Under
+      ``vmap`` only those lanes take them, gathered into a few slots
+      (:mod:`jaxugv.ocp.compaction`; the values are the plain ``vmap``'s).
     - **Safeguards** (``line_search > 0``; off by default, the thesis/SPEC behaviour): a Broyden
       step that does not reduce ``|F|_2`` is rejected (iterate and ``M`` kept) and hands over to
       Newton, and a Newton step that does not reduce it is halved up to ``line_search`` times
@@ -474,10 +475,12 @@ def solve_shooting(
     _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
     eye = jnp.eye(lam_guess.shape[-1], dtype=lam_guess.dtype)
     F0 = evaluate(lam_guess)
-    phase = partial(_newton_phase, layout=layout, line_search=line_search, lapack=lapack)
     stopping = (max_iter, tol, rtol, lam_max)
+    phase = partial(
+        _newton_phase, stopping=stopping, layout=layout, line_search=line_search, lapack=lapack
+    )
     needs = lambda state, *inputs: _keep_going(inputs[-1], *stopping)(state)  # inputs[-1]: active
-    newton_phase = compacted(partial(phase, stopping=stopping), needs)
+    newton_phase = compacted(phase, needs)
     newton = lambda state: newton_phase(state, s0, r, d, cp, field, jnp.asarray(active))
     start = lambda M: _SolverState(lam_guess, F0, M, jnp.int32(0), jnp.array(True))
     if jac_inv_guess is None:
