@@ -39,6 +39,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.custom_batching import custom_vmap
 
+from jaxugv.ocp.lanes import vmap_rule
+
 #: A round gathers up to ``1 / SLOT_FRACTION`` of a batch's lanes into slots (:func:`slot_count`)
 SLOT_FRACTION = 8
 #: Smaller batches run the plain ``vmap`` (see the module docstring)
@@ -54,10 +56,9 @@ def slot_count(batch: int) -> int:
     return -(-batch // (4 * SLOT_FRACTION)) * 4
 
 
-def _broadcast(args, in_batched, size: int):
-    """Every leaf of ``args`` with the batch axis first (unbatched leaves are broadcast)."""
-    grow = lambda x, b: x if b else jnp.broadcast_to(x, (size, *jnp.shape(x)))
-    return jax.tree.map(grow, list(args), list(in_batched))
+def _broadcast(x, batched: bool, size: int):
+    """``x`` with the batch axis first (an unbatched one broadcast to ``size``)."""
+    return x if batched else jnp.broadcast_to(x, (size, *jnp.shape(x)))
 
 
 def _gather_run_scatter(fun: Callable, needs: Callable, args: list):
@@ -100,20 +101,9 @@ def compacted(fun: Callable, needs: Callable) -> Callable:
         return _gather_run_scatter(fun, needs, list(args))
 
     flat = custom_vmap(on_batch)
-
-    @flat.def_vmap
-    def merged(axis_size, in_batched, *args):  # a further vmap: one batch of all the lanes
-        moved = jax.tree.map(lambda x, b: _merge(x, b, axis_size), list(args), list(in_batched))
-        out = flat(*moved)
-        split = lambda y: y.reshape(axis_size, -1, *y.shape[1:])
-        out = jax.tree.map(split, out)
-        return out, jax.tree.map(lambda _: True, out)
-
+    # a further vmap merges its axis into the batch, so ``on_batch`` sees all the lanes at once
+    split = lambda y, size: y.reshape(size, -1, *y.shape[1:])
+    flat.def_vmap(vmap_rule(_merge, flat, split))
     per_lane = custom_vmap(fun)
-
-    @per_lane.def_vmap
-    def batched(axis_size, in_batched, *args):
-        out = flat(*_broadcast(args, in_batched, axis_size))
-        return out, jax.tree.map(lambda _: True, out)
-
+    per_lane.def_vmap(vmap_rule(_broadcast, flat, lambda y, _: y))
     return per_lane

@@ -57,9 +57,10 @@ def _split_lanes(y: Array, size: int) -> Array:
     return jnp.moveaxis(y.reshape(y.shape[0], size, -1), 1, 0)
 
 
-def _vmap_rule(move_in: Callable, call: Callable, move_out: Callable) -> Callable:
-    """A ``custom_vmap`` rule: move every argument's lanes (``move_in``), ``call`` once on all,
-    move the results' lanes back (``move_out``); every result is batched."""
+def vmap_rule(move_in: Callable, call: Callable, move_out: Callable) -> Callable:
+    """A ``custom_vmap`` rule: move every argument's lanes (``move_in(x, batched, size)``),
+    ``call`` once on all, move the results' lanes back (``move_out(y, size)``); every result
+    is batched. (Also :mod:`jaxugv.ocp.compaction`'s.)"""
 
     def rule(axis_size, in_batched, *args):
         moved = jax.tree.map(lambda x, b: move_in(x, b, axis_size), list(args), list(in_batched))
@@ -73,7 +74,7 @@ def _lanes_last_call(fun: Callable) -> Callable:
     """``fun`` on lanes-last arrays; a further ``vmap`` merges its axis into the lanes (so
     ``fun`` runs once, on all of them)."""
     call = custom_vmap(fun)
-    call.def_vmap(_vmap_rule(_merge_lanes, call, _split_lanes))
+    call.def_vmap(vmap_rule(_merge_lanes, call, _split_lanes))
     return call
 
 
@@ -81,7 +82,7 @@ def lanes_last(fun: Callable) -> Callable:
     """``fun`` (per lane, vector results ``[k]``) evaluated lanes-last under ``vmap``."""
     fun = jax.jit(fun)  # every call site and batching level reuses one trace per signature
     per_lane = custom_vmap(fun)
-    per_lane.def_vmap(_vmap_rule(_to_lanes_last, _lanes_last_call(fun), lambda y, _: y.T))
+    per_lane.def_vmap(vmap_rule(_to_lanes_last, _lanes_last_call(fun), lambda y, _: y.T))
     differentiable = jax.custom_jvp(per_lane)
 
     @differentiable.defjvp
