@@ -23,6 +23,7 @@ from helpers import (
 )
 
 import jaxugv
+from jaxugv.ocp import robust
 from jaxugv.ocp.robust import critical_gamma, model_critical_gammas
 
 TOL = 1e-10  # relative: the reference's certified bracket (its error: < 4e-12, measured)
@@ -110,3 +111,52 @@ def test_the_reference_reproduces_spec_tables():
         *xv_channel(0.748), [Q[0], Q[1]], [R[0]], [P[0], P[1]], 1.0, hi=limit[1], tol=TOL
     )
     assert xv(1.0, [0.748])[0] == pytest.approx(direct, rel=3 * TOL)
+
+
+def _one_at_a_time(A, B, D, Q, R, P, horizon, lo=1e-3, hi=1e4, iterations=50, steps=400):
+    """The plain bisection: one gamma per flow, 2-D numpy, stopping at the first escape."""
+    A, B, D = (np.atleast_2d(np.asarray(m, float)) for m in (A, B, D))
+    Q, R, P = (np.diag(np.atleast_1d(np.asarray(m, float))) for m in (Q, R, P))
+    n, h = A.shape[0], horizon / steps
+
+    def escapes(gamma):
+        M = np.block([[-A, B @ np.linalg.inv(R) @ B.T - D @ D.T / gamma], [Q, A.T]])
+        Z = np.vstack([np.eye(n), P])
+        with np.errstate(over="ignore", invalid="ignore"):
+            for _ in range(steps):
+                k1 = M @ Z
+                k2 = M @ (Z + 0.5 * h * k1)
+                k3 = M @ (Z + 0.5 * h * k2)
+                k4 = M @ (Z + h * k3)
+                Z = Z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+                if not np.linalg.det(Z[:n]) > 0.0:
+                    return True
+        return False
+
+    if not escapes(lo):
+        return lo
+    if escapes(hi):
+        return float("inf")
+    for _ in range(iterations):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if escapes(mid) else (lo, mid)
+    return float(hi)
+
+
+@pytest.mark.parametrize("tp, heading, scale", [(0.1, 0.3, 1.0), (3.0, np.pi / 6, 0.3)])
+def test_the_batched_bisection_is_the_plain_one_bit_for_bit(tp, heading, scale):
+    # the batched look-ahead visits the plain bisection's midpoints with each gamma's own
+    # arithmetic, so every channel's result is the same float (Tp = 3: the flow overflows);
+    # iterations = 7 is not a multiple of the look-ahead (a shorter last round)
+    Q, R, P = THESIS_Q, np.asarray(THESIS_R) * scale, THESIS_P
+    for A, B, D, Qc, Rc, Pc in jaxugv.THESIS.channels(Q, R, P, heading).values():
+        for iterations in (50, 7):
+            want = _one_at_a_time(A, B, D, Qc, Rc, Pc, tp, iterations=iterations)
+            got = robust.critical_gamma_of(A, B, D, Qc, Rc, Pc, tp, iterations=iterations)
+            assert got == want
+            if iterations == 7:
+                continue
+            gammas = [want * (1 - 1e-9), want, want * (1 + 1e-9), 1e-3, 1e4]
+            batch = robust.riccati_escapes(A, B, D, Qc, Rc, Pc, gammas, tp)
+            solo = [robust.riccati_escapes(A, B, D, Qc, Rc, Pc, g, tp) for g in gammas]
+            assert batch.tolist() == solo and solo[:3] == [True, False, False]

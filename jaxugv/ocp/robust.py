@@ -15,6 +15,8 @@ nor ``u*``, so :func:`jaxugv.ocp.pmp.hamiltonian` leaves it out.
 
 from __future__ import annotations
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,35 +41,51 @@ def worst_case_disturbance(d_lam: Array, inv_gamma: Array, w_bound: Array) -> Ar
 # A = [[0, 1], [0, 0]], B = [0, cos(theta_ref)]', D = [0, 1]'.
 
 
-def _hamiltonian_flow(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int):
-    """Yield ``(X, Y)`` along ``d/dtau [X; Y] = [[-A, G], [Q, A']] [X; Y]``, ``S = Y X^-1``.
+def _hamiltonian_flow(A, B, D, Q, R, P, gammas, horizon: float, steps: int):
+    """Yield ``Z = [X; Y]`` [G, 2n, n] along ``d/dtau [X; Y] = [[-A, G], [Q, A']] [X; Y]``
+    (RK4, ``steps`` steps), ``S = Y X^-1``, for every ``gamma`` of ``gammas [G]`` at once.
 
     This is the game Riccati equation ``dS/dtau = Q + A'S + SA - S G S`` (``tau = T - t``,
     ``S(tau=0) = P``, ``G = B R^-1 B' - D D' / gamma``) written as a linear flow, which stays
     finite where ``S`` escapes: ``S`` blows up exactly where ``det X`` vanishes. Far below the
     critical gamma (long horizons) the flow itself can overflow: a non-finite ``det X`` is an
-    escape too.
+    escape too. The gammas share each numpy call; every gamma's arithmetic is that of a flow of
+    its own (a stacked matmul is one BLAS call per matrix), so a batch gives the solo bits.
     """
     A, B, D = (np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (A, B, D))
     Q, R, P = (np.diag(np.atleast_1d(np.asarray(m, dtype=np.float64))) for m in (Q, R, P))
+    gammas = np.asarray(gammas, dtype=np.float64).reshape(-1, 1, 1)
     n = A.shape[0]
-    G = B @ np.linalg.inv(R) @ B.T - D @ D.T / gamma
-    M = np.block([[-A, G], [Q, A.T]])
-    Z, h = np.vstack([np.eye(n), P]), horizon / steps
+    M = np.empty((gammas.shape[0], 2 * n, 2 * n))
+    M[:, :n, :n], M[:, n:, :n], M[:, n:, n:] = -A, Q, A.T
+    M[:, :n, n:] = B @ np.linalg.inv(R) @ B.T - D @ D.T / gammas
+    Z = np.repeat(np.vstack([np.eye(n), P])[None], gammas.shape[0], axis=0)
+    h = horizon / steps
     for _ in range(steps):
         k1 = M @ Z
         k2 = M @ (Z + 0.5 * h * k1)
         k3 = M @ (Z + 0.5 * h * k2)
         k4 = M @ (Z + h * k3)
         Z = Z + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        yield Z[:n], Z[n:]
+        yield Z
 
 
-def riccati_escapes(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 400) -> bool:
-    """Whether the game Riccati equation escapes to infinity within ``horizon``."""
-    flow = _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps)
+def riccati_escapes(A, B, D, Q, R, P, gammas, horizon: float, steps: int = 400):
+    """Whether the game Riccati equation escapes to infinity within ``horizon`` (``det X`` not
+    positive at some step): a bool, or bool [G] for each gamma of ``gammas [G]``."""
+    scalar = np.ndim(gammas) == 0
+    gammas = np.atleast_1d(np.asarray(gammas, dtype=np.float64))
+    n, chunk = np.atleast_2d(A).shape[0], 50  # det X checked every `chunk` steps, in one call
+    escaped, block = np.zeros(gammas.shape, bool), []
     with np.errstate(over="ignore", invalid="ignore"):  # an overflowing flow: nan, an escape
-        return any(not np.linalg.det(X) > 0.0 for X, _ in flow)
+        for step, Z in enumerate(_hamiltonian_flow(A, B, D, Q, R, P, gammas, horizon, steps)):
+            block.append(Z[:, :n])
+            if len(block) == chunk or step == steps - 1:
+                escaped |= np.any(~(np.linalg.det(np.stack(block)) > 0.0), axis=0)
+                if escaped.all():
+                    break
+                block = []
+    return bool(escaped[0]) if scalar else escaped
 
 
 def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2000) -> np.ndarray:
@@ -76,11 +94,11 @@ def riccati_value(A, B, D, Q, R, P, gamma: float, horizon: float, steps: int = 2
     ``gamma = inf`` gives plain LQ. The value of the channel game is ``e' S(0) e`` and its
     costate ``lam(0) = 2 S(0) e``: the steady-state offsets of SPEC §8 follow from it.
     """
-    X = Y = None
-    for X, Y in _hamiltonian_flow(A, B, D, Q, R, P, gamma, horizon, steps):
-        if not np.linalg.det(X) > 0.0:  # escaped (nan: the flow overflowed past it)
-            return np.full((X.shape[0],) * 2, np.inf)
-    return Y @ np.linalg.inv(X)
+    n = np.atleast_2d(A).shape[0]
+    for Z in _hamiltonian_flow(A, B, D, Q, R, P, [gamma], horizon, steps):
+        if not np.linalg.det(Z[0, :n]) > 0.0:  # escaped (nan: the flow overflowed past it)
+            return np.full((n, n), np.inf)
+    return Z[0, n:] @ np.linalg.inv(Z[0, :n])
 
 
 def channel_matrices(channel: str, theta_ref: float = 0.0):
@@ -98,15 +116,44 @@ def critical_gamma_of(
 ) -> float:
     """Smallest gamma whose linear channel game ``(A, B, D)`` with diagonal weights ``Q, R, P``
     has a saddle point over ``horizon``: bisection in log gamma on :func:`riccati_escapes`
-    (escaping is monotone in gamma). ``inf`` if even ``hi`` escapes."""
-    escapes = lambda g: riccati_escapes(A, B, D, Q, R, P, g, horizon)
-    if not escapes(lo):
+    (escaping is monotone in gamma). ``inf`` if even ``hi`` escapes.
+
+    The bisection looks :data:`LOOKAHEAD` halvings ahead: it flows the tree of every midpoint
+    those halvings could visit in one batch, then walks it. The midpoints, their order and so
+    the result are the one-at-a-time bisection's, bit for bit, with 11 batched flows instead of
+    52 single ones; a repeated call returns its first answer (the studies ask per agent, and
+    the theta channel's gamma is the same for every heading)."""
+    frozen = tuple((np.shape(m), tuple(np.ravel(m).tolist())) for m in (A, B, D, Q, R, P))
+    return _critical_gamma_of(frozen, float(horizon), float(lo), float(hi), int(iterations))
+
+
+#: Halvings of :func:`critical_gamma_of`'s bisection flown in one batch (2^5 - 1 = 31 flows):
+#: the fastest of 4 to 7 (numpy calls on small stacks cost their overhead, a wider stack adds
+#: a BLAS call per matrix).
+LOOKAHEAD = 5
+
+
+@functools.lru_cache(maxsize=256)
+def _critical_gamma_of(frozen, horizon: float, lo: float, hi: float, iterations: int) -> float:
+    """:func:`critical_gamma_of` on hashable inputs ``((shape, values), ...)``."""
+    A, B, D, Q, R, P = (np.reshape(np.asarray(v, np.float64), s) for s, v in frozen)
+    escapes = lambda gammas: riccati_escapes(A, B, D, Q, R, P, gammas, horizon)
+    low_escapes, high_escapes = escapes([lo, hi])
+    if not low_escapes:
         return lo
-    if escapes(hi):
+    if high_escapes:
         return float("inf")
-    for _ in range(iterations):
-        mid = np.sqrt(lo * hi)
-        lo, hi = (mid, hi) if escapes(mid) else (lo, mid)
+    while iterations:
+        depth = min(LOOKAHEAD, iterations)
+        brackets, mids = [(lo, hi)], []  # the tree of brackets, heap order: children 2i+1, 2i+2
+        for i in range(2**depth - 1):
+            low, high = brackets[i]
+            mids.append(np.sqrt(low * high))
+            brackets += [(mids[i], high), (low, mids[i])]  # escapes at mid: raise lo, else hi
+        escaped, i = escapes(mids), 0
+        for _ in range(depth):
+            lo, hi, i = (mids[i], hi, 2 * i + 1) if escaped[i] else (lo, mids[i], 2 * i + 2)
+        iterations -= depth
     return float(hi)
 
 
