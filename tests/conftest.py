@@ -1,7 +1,7 @@
 """Shared test set-up: float64 (via jaxugv), strict rank promotion, repo root importable, a
 compilation cache kept from run to run for the in-process tests and the command lines they
-start, and the ``no_compile`` fixture (XLA's compile entry point raises: "refused before
-compiling")."""
+start (with the studies' exported programs), and the ``no_compile`` fixture (XLA's compile
+entry point raises: "refused before compiling")."""
 
 import atexit
 import os
@@ -19,6 +19,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jaxugv  # noqa: E402,F401  (enables float64)
+from jaxugv.runtime.host import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -66,6 +67,7 @@ def _use_the_cache() -> None:
     for key, value in CACHE_SETTINGS.items():
         os.environ[key.upper()] = str(value)
         jax.config.update(key, value)
+    enable_compilation_cache(directory)  # opened above: sets the studies' export folder
 
 
 def _keep_recent(folder: Path, cap: int) -> None:

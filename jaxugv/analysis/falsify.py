@@ -65,8 +65,9 @@ from jax.sharding import PartitionSpec as P
 from jaxugv.analysis.gradients import fold_closed_loop
 from jaxugv.analysis.requirements import Requirement, running
 from jaxugv.analysis.worstcase import disturbance_of, sequence_problem
+from jaxugv.runtime import exported
 from jaxugv.runtime.chunks import map_chunks
-from jaxugv.runtime.sharding import LANES, over_devices
+from jaxugv.runtime.sharding import LANES, over_devices, program_mesh
 from jaxugv.sim.problem import Problem, ScenarioParams
 
 METHODS = ("gradient", "random", "cma", "annealing")
@@ -144,8 +145,15 @@ def _programs(problem: Problem, req: Requirement, ts: float, search: Search, n_d
         (_, exact), grad = jax.value_and_grad(smooth, has_aux=True)(z)
         return exact, grad
 
-    specs = (P(), P(), P(LANES))
-    batched = lambda fn: over_devices(jax.vmap(fn, in_axes=(None, None, 0)), n_devices, specs)
+    specs, mesh = (P(), P(), P(LANES)), program_mesh(n_devices, problem.agent_shards)
+    static = {"problem": problem, "requirement": req, "ts": ts, "search": search,
+              "n_devices": n_devices}  # fmt: skip
+
+    def batched(fn):  # exported when the process has a compilation cache: a warm run skips tracing
+        compiled = over_devices(jax.vmap(fn, in_axes=(None, None, 0)), n_devices, specs)
+        key = {**static, "function": f"{__name__}._programs.{fn.__name__}"}
+        return exported.program(compiled, key, mesh)
+
     return batched(evaluate), batched(gradient)
 
 

@@ -38,7 +38,7 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from jaxugv.runtime import exported
-from jaxugv.runtime.sharding import LANES, agent_mesh, lane_mesh, over_devices
+from jaxugv.runtime.sharding import LANES, over_devices, program_mesh
 from jaxugv.sim.metrics import MetricOptions
 from jaxugv.sim.online import simulate_metrics, simulate_recorded
 from jaxugv.sim.problem import Problem, ScenarioParams, Trajectory, shared_fields
@@ -90,11 +90,7 @@ def compiled_batch(
         "record_every": record_every,
         "options": options,
     }
-    mesh = None  # the mesh the program's shard_map runs on (lanes or agents), if any
-    if n_devices > 1:
-        mesh = lane_mesh(n_devices)
-    elif problem.agent_shards > 1:
-        mesh = agent_mesh(problem.agent_shards)
+    mesh = program_mesh(n_devices, problem.agent_shards)  # the shard_map's mesh, if any
     return exported.cached_export(fn, static, export_dir, mesh)
 
 

@@ -61,7 +61,7 @@ import jaxlib
 import numpy as np
 
 from jaxugv.results.store import atomic_write
-from jaxugv.runtime import sources
+from jaxugv.runtime import host, sources
 
 log = logging.getLogger(__name__)
 
@@ -313,5 +313,24 @@ def cached_export(fn: Callable, static, directory, mesh=None) -> Callable:
             out = run(*args)
         compiled[key] = run
         return out
+
+    return call
+
+
+def program(fn: Callable, static, mesh=None) -> Callable:
+    """``fn`` run from an export in the process's folder (:func:`jaxugv.runtime.host.
+    process_export_dir`: the compilation cache a study's ``compilation_cache`` opened), or
+    ``fn`` itself while the process has none. ``static`` and ``mesh`` as :func:`cached_export`.
+    The folder is looked up at each call, so a program built before the cache opened uses it
+    from then on (what it returns is the same bits either way)."""
+    exports: dict[str, Callable] = {}
+
+    def call(*args):
+        directory = host.process_export_dir()
+        if directory is None:
+            return fn(*args)
+        if directory not in exports:
+            exports[directory] = cached_export(fn, static, directory, mesh)
+        return exports[directory](*args)
 
     return call

@@ -110,6 +110,7 @@ def enable_compilation_cache(path: str | None) -> None:
     import jax
 
     directory = Path(os.path.expanduser(str(path)))
+    _EXPORT_DIR[0] = _EXPORT_DIR[0] or export_dir(path)
     current = jax.config.jax_compilation_cache_dir
     if current:
         if Path(os.path.expanduser(current)) != directory:
@@ -118,6 +119,17 @@ def enable_compilation_cache(path: str | None) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+#: The process's folder of serialized programs: that of its first compilation cache
+_EXPORT_DIR: list[str | None] = [None]
+
+
+def process_export_dir() -> str | None:
+    """The folder of serialized programs of the compilation cache this process opened first
+    (:func:`enable_compilation_cache`; ``None`` while it has none): where the studies' own
+    programs are exported (:func:`jaxugv.runtime.exported.program`)."""
+    return _EXPORT_DIR[0]
 
 
 def export_dir(path: str | None) -> str | None:

@@ -48,6 +48,15 @@ def agent_mesh(n_shards: int) -> jax.sharding.Mesh:
     return jax.make_mesh((n_shards,), (AGENTS,), (AxisType.Auto,), devices=devices)
 
 
+def program_mesh(n_devices: int, agent_shards: int = 1) -> jax.sharding.Mesh | None:
+    """The mesh a program of :func:`over_devices` over ``n_devices`` (or, on one device, of a
+    problem whose agents are split over ``agent_shards``, :func:`over_agents`) runs on;
+    ``None`` for a plain one-device program."""
+    if n_devices > 1:
+        return lane_mesh(n_devices)
+    return agent_mesh(agent_shards) if agent_shards > 1 else None
+
+
 def over_devices(batch: Callable, n_devices: int, in_specs=P(LANES)) -> Callable:
     """``jit(batch)`` on one device; on several, ``batch`` sharded over their leading lane
     axis with ``jax.shard_map`` (``in_specs``: a prefix pytree of the arguments,

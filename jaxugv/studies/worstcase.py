@@ -57,10 +57,10 @@ import jaxugv
 from jaxugv.analysis import worstcase as wc
 from jaxugv.results import store
 from jaxugv.results.axes import csv_coordinates
-from jaxugv.runtime import memory
+from jaxugv.runtime import exported, memory
 from jaxugv.runtime.chunks import device_count, map_chunks, take_lanes
 from jaxugv.runtime.host import run_job
-from jaxugv.runtime.sharding import over_devices
+from jaxugv.runtime.sharding import over_devices, program_mesh
 from jaxugv.sim.disturbance import constant_draw
 from jaxugv.sim.problem import shared_fields
 from jaxugv.studies.build import StudyBatch, point_coords, study_batch
@@ -107,6 +107,9 @@ def csv_columns(coordinates) -> tuple[str, ...]:
 
 
 # --------------------------------------------------------------------- compiled pieces
+exported.serializable(wc.AscentResult)  # the ascender's result
+
+
 def all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
     """Every field with the lane axis (shared fields broadcast), for sharding."""
     shared = shared_fields(params)
@@ -115,18 +118,27 @@ def all_lanes(params: jaxugv.ScenarioParams, n: int) -> jaxugv.ScenarioParams:
     )
 
 
+def _program(name: str, one, problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
+    """``vmap(one)`` over the pairs, compiled over ``n_devices``, exported when the process has
+    a compilation cache (:func:`jaxugv.runtime.exported.program`: a warm run skips tracing)."""
+    static = {"function": f"{__name__}.{name}", "problem": problem, "attack": attack,
+              "n_devices": n_devices}  # fmt: skip
+    mesh = program_mesh(n_devices, problem.agent_shards)
+    return exported.program(over_devices(jax.vmap(one), n_devices), static, mesh)
+
+
 @lru_cache(maxsize=16)
 def evaluator(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
     """``(params [E], sequences [E, T, N, nw]) -> evaluate`` of every pair."""
     one = lambda p, seq: wc.evaluate(problem, p, seq, attack)
-    return over_devices(jax.vmap(one), n_devices)
+    return _program("evaluator", one, problem, attack, n_devices)
 
 
 @lru_cache(maxsize=16)
 def ascender(problem: jaxugv.Problem, attack: wc.Attack, n_devices: int):
     """``(params [E], z0 [E, K, Na, nw]) -> AscentResult`` of one restart per pair."""
     one = lambda p, z0: jax.tree.map(lambda a: a[0], wc.ascend(problem, p, z0[None], attack))
-    return over_devices(jax.vmap(one), n_devices)
+    return _program("ascender", one, problem, attack, n_devices)
 
 
 def pairs(fn, params, lanes, payload, batch: int, n_devices: int, keep=lambda out: out):
