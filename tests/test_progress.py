@@ -154,9 +154,13 @@ def test_the_scan_reports_its_samples_and_keeps_the_results():
     assert problem.n_steps == 10
     batch = jax.tree.map(lambda a: jnp.stack([a, a]), params)
     heard = []
-    run = lambda every: jax.jit(
-        jax.vmap(lambda p: simulate_metrics(problem, p, report_every=every))
-    )(batch)
+    programs = {  # one compile each (a program with a host callback is never cached on disk)
+        every: jax.jit(
+            jax.vmap(lambda p, every=every: simulate_metrics(problem, p, report_every=every))
+        )
+        for every in (3, 0)
+    }
+    run = lambda every: programs[every](batch)
     with listening(heard.append):
         reported = jax.block_until_ready(run(3))
         jax.effects_barrier()
