@@ -31,6 +31,7 @@ zeros, never NaN.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
@@ -40,6 +41,7 @@ from jax.flatten_util import ravel_pytree
 from jaxugv._types import DIVERGED, Array
 from jaxugv.formation.geometry import distances_to_others
 from jaxugv.models.model import Model
+from jaxugv.runtime import exported
 from jaxugv.sim.problem import Problem, ScenarioParams
 from jaxugv.sim.rollout import fold_samples
 
@@ -160,6 +162,9 @@ class GradientResult(NamedTuple):
     excluded: Array  # [S] bool: lane diverged or its gradient was not finite
 
 
+exported.serializable(Weights, GradientResult)  # the exported gradient program's trees
+
+
 def batch_objective_and_grad(
     problem: Problem,
     weights: Weights,
@@ -205,6 +210,17 @@ def batch_objective(
     return jnp.where(jnp.any(keep), mean, jnp.nan), excluded
 
 
+@lru_cache(maxsize=16)
+def value_and_grad_program(problem: Problem, objective: Objective = Objective()):
+    """``(weights, params) -> GradientResult``: :func:`batch_objective_and_grad` jitted, and
+    exported when the process has a compilation cache (a warm run skips tracing,
+    :func:`jaxugv.runtime.exported.program`)."""
+    fn = jax.jit(lambda w, p: batch_objective_and_grad(problem, w, p, objective))
+    static = {"function": f"{__name__}.value_and_grad_program", "problem": problem,
+              "objective": objective}  # fmt: skip
+    return exported.program(fn, static)
+
+
 def finite_difference_check(
     problem: Problem,
     weights: Weights,
@@ -218,13 +234,14 @@ def finite_difference_check(
     """Directional derivatives: ``g . v`` against central differences ``(J(w + eps v) -
     J(w - eps v)) / 2 eps`` along ``directions`` random unit vectors ``v`` over every weight.
 
-    ``value_and_grad(w) -> GradientResult`` (default: ``jit`` of :func:`batch_objective_and_grad`
-    on ``params``) gives both the gradient and the values, so the check compiles one function
+    ``value_and_grad(w) -> GradientResult`` (default: :func:`value_and_grad_program` on
+    ``params``) gives both the gradient and the values, so the check compiles one function
     (pass an already compiled one to compile none).
     Returns ``{"rel_err": max over directions of |g.v - fd| / max(|fd|, tiny), "pairs": ...}``.
     """
     if value_and_grad is None:
-        value_and_grad = jax.jit(lambda w: batch_objective_and_grad(problem, w, params, objective))
+        program = value_and_grad_program(problem, objective)
+        value_and_grad = lambda w: program(w, params)
     g = value_and_grad(weights).grad
     f = lambda w: value_and_grad(w).value
     flat, unravel = ravel_pytree(weights)
