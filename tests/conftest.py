@@ -12,6 +12,7 @@ from pathlib import Path
 
 import jax
 import pytest
+import tests_support
 from jax._src import compiler
 from tests_support import ROOT
 
@@ -58,7 +59,7 @@ def _use_the_cache() -> None:
             directory = tempfile.mkdtemp(prefix="jaxugv-tests-xla-")
             atexit.register(shutil.rmtree, directory, ignore_errors=True)
             os.environ["JAXUGV_COMPILATION_CACHE"] = directory
-        return
+        return  # the in-process studies keep no cache (tests_support.STUDY_CACHE)
     directory = CACHE_SETTINGS["jax_compilation_cache_dir"]
     if "JAXUGV_COMPILATION_CACHE" not in os.environ:  # the pytest process: once per session
         _keep_recent(Path(directory), CACHE_CAP)
@@ -68,6 +69,7 @@ def _use_the_cache() -> None:
         os.environ[key.upper()] = str(value)
         jax.config.update(key, value)
     enable_compilation_cache(directory)  # opened above: sets the studies' export folder
+    tests_support.STUDY_CACHE = directory  # and the in-process studies' compilation_cache
 
 
 def _keep_recent(folder: Path, cap: int) -> None:

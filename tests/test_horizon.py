@@ -14,6 +14,7 @@ import math
 import jax
 import numpy as np
 import pytest
+import tests_support
 from conftest import ROOT
 from contracts import TAKE_LANES, Finished, ResumeContract
 from helpers import riccati_S0
@@ -38,7 +39,7 @@ def tiny_config() -> dict:
     hz["formation"].update(t_stop=0.5, gammas=list(GAMMAS), chunk_size=4, share_problem=True)
     hz["single"]["Tp"] = []
     hz["unicycle"]["Tp"] = []
-    cfg["compilation_cache"] = None
+    cfg["compilation_cache"] = tests_support.STUDY_CACHE
     return cfg
 
 

@@ -10,13 +10,18 @@ from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]  # the checkout
 
+#: The ``compilation_cache`` of the studies the tests run in-process: the suite's own cache
+#: (set by ``conftest``), so a warm suite loads their exported programs; ``None`` (no cache)
+#: for the benchmarks, whose cold runs must stay cold.
+STUDY_CACHE: str | None = None
+
 
 def base_config(**overrides) -> dict:
     """The composed default config (``conf/config.yaml``) with top-level keys replaced."""
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = OmegaConf.to_container(compose(config_name="config"), resolve=True)
     cfg.pop("hydra", None)
-    cfg["compilation_cache"] = None  # tests stay hermetic: no persistent cache writes
+    cfg["compilation_cache"] = STUDY_CACHE  # never the user's cache
     cfg.update(overrides)
     return cfg
 
