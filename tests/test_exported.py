@@ -18,7 +18,7 @@ from tests_support import base_config
 
 import jaxugv
 from jaxugv.runtime import chunks as study
-from jaxugv.runtime import exported, host
+from jaxugv.runtime import exported
 from jaxugv.runtime.chunks import run_chunked
 from jaxugv.runtime.host import EXPORTED, enable_compilation_cache, export_dir
 from jaxugv.studies import run
@@ -83,12 +83,12 @@ def test_a_program_exports_to_the_process_folder_once_it_has_one(tmp_path, trace
     # exported.program (the studies' own programs): plain while the process has no compilation
     # cache, exported from the first call after one opens, loaded by a fresh wrapper (a
     # fresh process), the same bits all along
-    monkeypatch.setattr(host, "_EXPORT_DIR", [None])
+    monkeypatch.setattr(exported, "_PROCESS_DIRECTORY", [None])
     enable_compilation_cache(None)  # off: no folder
     fn = exported.program(_plain_fn(), STATIC)
     off = fn(*ARGS)
     assert len(traces) == 1 and not any(tmp_path.iterdir())
-    monkeypatch.setattr(host, "_EXPORT_DIR", [str(tmp_path)])  # as a study's cache sets it
+    monkeypatch.setattr(exported, "_PROCESS_DIRECTORY", [str(tmp_path)])  # as a study sets it
     on = fn(*ARGS)
     assert len(_entries(tmp_path)) == 1
     study.compiled_batch.cache_clear()  # a fresh process, as far as the caches go
@@ -262,29 +262,29 @@ def test_a_compile_cache_the_process_has_is_kept(tmp_path, caplog):
     """``enable_compilation_cache`` opens its directory only in a process that has no cache:
     JAX keeps the directory of its first compile, so a second directory would only change the
     keys of what follows. The one it keeps keeps its thresholds; the log names the other. The
-    studies' exported programs go beside the first one (``host.process_export_dir``)."""
+    studies' exported programs go beside the first one (``exported.process_directory``)."""
     keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
     before = {key: getattr(jax.config, key) for key in keys}
     first, second = tmp_path / "first", tmp_path / "second"
-    folder = host._EXPORT_DIR[0]
+    folder = exported.process_directory()
     try:
         jax.config.update("jax_compilation_cache_dir", None)
-        host._EXPORT_DIR[0] = None
+        exported._PROCESS_DIRECTORY[0] = None
         enable_compilation_cache(str(first))
         assert jax.config.jax_compilation_cache_dir == str(first) and first.is_dir()
-        assert host.process_export_dir() == export_dir(str(first))  # the studies' exports
+        assert exported.process_directory() == export_dir(str(first))  # the studies' exports
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
         with caplog.at_level(logging.INFO, logger="jaxugv.runtime.host"):
             enable_compilation_cache(str(second))
         assert jax.config.jax_compilation_cache_dir == str(first) and not second.exists()
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
         assert f"compilation_cache={second} not opened" in caplog.text
-        assert host.process_export_dir() == export_dir(str(first))
+        assert exported.process_directory() == export_dir(str(first))
         enable_compilation_cache(str(first))  # the same directory: kept as it is, quietly
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
         assert caplog.text.count("not opened") == 1
     finally:
-        host._EXPORT_DIR[0] = folder
+        exported._PROCESS_DIRECTORY[0] = folder
         for key, value in before.items():
             jax.config.update(key, value)
 

@@ -61,7 +61,7 @@ import jaxlib
 import numpy as np
 
 from jaxugv.results.store import atomic_write
-from jaxugv.runtime import host, sources
+from jaxugv.runtime import sources
 
 log = logging.getLogger(__name__)
 
@@ -317,16 +317,33 @@ def cached_export(fn: Callable, static, directory, mesh=None) -> Callable:
     return call
 
 
+#: The process's folder of the studies' own exported programs (:func:`use_directory`)
+_PROCESS_DIRECTORY: list[str | None] = [None]
+
+
+def use_directory(directory: str | None) -> None:
+    """Make ``directory`` the folder of :func:`program`'s exports in this process, unless it
+    has one: the first stays, as JAX keeps the first compilation cache it opens
+    (:func:`jaxugv.runtime.host.enable_compilation_cache` calls this with its ``exported``
+    sub-folder; ``None`` changes nothing)."""
+    _PROCESS_DIRECTORY[0] = _PROCESS_DIRECTORY[0] or directory
+
+
+def process_directory() -> str | None:
+    """The folder :func:`use_directory` set (``None``: the process exports nothing)."""
+    return _PROCESS_DIRECTORY[0]
+
+
 def program(fn: Callable, static, mesh=None) -> Callable:
-    """``fn`` run from an export in the process's folder (:func:`jaxugv.runtime.host.
-    process_export_dir`: the compilation cache a study's ``compilation_cache`` opened), or
-    ``fn`` itself while the process has none. ``static`` and ``mesh`` as :func:`cached_export`.
-    The folder is looked up at each call, so a program built before the cache opened uses it
-    from then on (what it returns is the same bits either way)."""
+    """``fn`` run from an export in the process's folder (:func:`process_directory`: beside
+    the compilation cache a study's ``compilation_cache`` opened), or ``fn`` itself while the
+    process has none. ``static`` and ``mesh`` as :func:`cached_export`. The folder is looked up
+    at each call, so a program built before the cache opened uses it from then on (what it
+    returns is the same bits either way)."""
     exports: dict[str, Callable] = {}
 
     def call(*args):
-        directory = host.process_export_dir()
+        directory = process_directory()
         if directory is None:
             return fn(*args)
         if directory not in exports:

@@ -109,8 +109,10 @@ def enable_compilation_cache(path: str | None) -> None:
         return
     import jax
 
+    from jaxugv.runtime import exported
+
     directory = Path(os.path.expanduser(str(path)))
-    _EXPORT_DIR[0] = _EXPORT_DIR[0] or export_dir(path)
+    exported.use_directory(export_dir(path))  # the studies' own programs go beside it
     current = jax.config.jax_compilation_cache_dir
     if current:
         if Path(os.path.expanduser(current)) != directory:
@@ -119,17 +121,6 @@ def enable_compilation_cache(path: str | None) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-#: The process's folder of serialized programs: that of its first compilation cache
-_EXPORT_DIR: list[str | None] = [None]
-
-
-def process_export_dir() -> str | None:
-    """The folder of serialized programs of the compilation cache this process opened first
-    (:func:`enable_compilation_cache`; ``None`` while it has none): where the studies' own
-    programs are exported (:func:`jaxugv.runtime.exported.program`)."""
-    return _EXPORT_DIR[0]
 
 
 def export_dir(path: str | None) -> str | None:
