@@ -15,7 +15,10 @@ the grid (the rows a user gets), ``computed`` the distinct ones. Baselines in th
 - the CasADi SQP NMPC of the same problem (``casadi_reference``, optional: ``pip install
   ".[bench]"``), one UGV, 400 transient samples.
 
-Per UGV-step ratios compare the grid's us/UGV-step (computed lanes) with the baselines'.
+Per UGV-step ratios compare the grid's us/UGV-step with the baselines', in both units: per UGV-step
+of the grid (864 x 4001, what a user gets; the unit of issue 23's target, whose baseline figures,
+89x and 87x CasADi, divide the wall time by the 864 rollouts) and per computed UGV-step (the 432
+agents of the 72 distinct lanes: the work the solver does, twice the first).
 ``--layouts default,vmap`` runs every device count with each residual layout (the default
 lanes last, :mod:`jaxugv.ocp.lanes`; ``vmap``: ``solver.lanes_last=false``), one after the other.
 
@@ -98,6 +101,7 @@ def worker(t_stop: float, chunk_size: int | None, vmap_layout: bool = False) -> 
         samples=samples,
         wall_s=wall,
         ugv_steps_per_s=status.size * samples / wall,
+        us_per_ugv_step=wall / (status.size * samples) * 1e6,
         us_per_computed_ugv_step=wall / (len(batch.first) * batch.study.n_agents * samples) * 1e6,
         peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         diverged_rollouts=int((status == jaxugv.DIVERGED).sum()),
@@ -177,7 +181,8 @@ def main() -> None:
             f"{row['rollouts']} rollouts "
             f"({row['computed_lanes']} lanes x 6 computed) x {row['samples']} samples in "
             f"{row['wall_s']:.1f} s incl. compile = {row['ugv_steps_per_s']:.3g} UGV-steps/s, "
-            f"{row['us_per_computed_ugv_step']:.2f} us/computed UGV-step, "
+            f"{row['us_per_ugv_step']:.2f} us/UGV-step "
+            f"({row['us_per_computed_ugv_step']:.2f} computed), "
             f"peak {row['peak_mib']:.0f} MiB, {row['diverged_rollouts']} diverged, "
             f"mean iterations {row['mean_iterations']:.2f}",
             flush=True,
@@ -190,11 +195,14 @@ def main() -> None:
             print(f"casadi baseline skipped: {results['casadi']['skipped']}")
         else:
             print(f"casadi SQP NMPC: {results['casadi']['us_per_ugv_step']:.1f} us/UGV-step")
-        best = min(r["us_per_computed_ugv_step"] for r in results["grid"])
+        best = min(results["grid"], key=lambda r: r["wall_s"])
         for name in ("numpy", "casadi"):
             base = results[name].get("us_per_ugv_step")
             if base:
-                print(f"grid (best) vs {name}: {base / best:.1f}x per UGV-step")
+                print(
+                    f"grid (best) vs {name}: {base / best['us_per_ugv_step']:.1f}x per UGV-step "
+                    f"of the grid, {base / best['us_per_computed_ugv_step']:.1f}x per computed one"
+                )
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))
 
