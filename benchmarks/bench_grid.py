@@ -18,7 +18,7 @@ the grid (the rows a user gets), ``computed`` the distinct ones. Baselines in th
 Per UGV-step ratios compare the grid's us/UGV-step with the baselines', in both units: per UGV-step
 of the grid (864 x 4001, what a user gets; the unit of issue 23's target, whose baseline figures,
 89x and 87x CasADi, divide the wall time by the 864 rollouts) and per computed UGV-step (the 432
-agents of the 72 distinct lanes: the work the solver does, twice the first).
+agents of the 72 distinct lanes, the work the solver does: twice the microseconds, half the ratio).
 ``--layouts default,vmap`` runs every device count with each residual layout (the default
 lanes last, :mod:`jaxugv.ocp.lanes`; ``vmap``: ``solver.lanes_last=false``), one after the other.
 
