@@ -90,3 +90,27 @@ def test_finite_and_bounded_beyond_1e16():
     for f in (_sin, _cos):
         y = np.asarray(f(x))
         assert np.all(np.isfinite(y)) and np.all(np.abs(y) <= 1.0)
+
+
+def test_arctan_within_an_ulp_of_numpy_and_shape_independent():
+    rng = np.random.default_rng(3)
+    edges = np.array([0.4375, 0.6875, 1.1875, 2.4375])  # where the reduction switches
+    edges = np.concatenate([edges, np.nextafter(edges, 0.0), np.nextafter(edges, np.inf)])
+    x = np.concatenate(
+        [rng.uniform(-3, 3, 100_000), 10 * rng.standard_cauchy(50_000), edges, -edges]
+    )
+    x = np.concatenate([x, [0.0, 1e-300, 1e300, np.inf, -np.inf]])
+    got = np.asarray(fastmath.arctan(x))
+    # fdlibm's atan is within 1 ulp; glibc's (numpy) is correctly rounded almost everywhere
+    ulps = np.abs(got - np.arctan(x)) / np.spacing(np.maximum(np.abs(np.arctan(x)), 1e-300))
+    assert ulps.max() <= 1.0
+    assert np.signbit(np.asarray(fastmath.arctan(-0.0))) and np.isnan(fastmath.arctan(np.nan))
+    # the same bits as a scalar, a width-1 array and inside any vector (XLA's own atan is not)
+    few = x[:64]
+    alone = np.array([float(fastmath.arctan(jnp.float64(v))) for v in few])
+    width1 = np.array([float(fastmath.arctan(jnp.full((1,), v))[0]) for v in few])
+    np.testing.assert_array_equal(alone, got[:64])
+    np.testing.assert_array_equal(width1, got[:64])
+    # d atan = dx / (1 + x^2)
+    t = np.linspace(-5.0, 5.0, 1001)
+    np.testing.assert_allclose(np.asarray(_d(fastmath.arctan)(t)), 1 / (1 + t * t), rtol=1e-15)

@@ -21,7 +21,7 @@ import numpy as np
 
 from jaxugv._types import Array
 from jaxugv.models.model import Model, register
-from jaxugv.ocp.fastmath import cos
+from jaxugv.ocp.fastmath import arctan, cos
 
 VectorField = Callable[..., Array]
 
@@ -48,10 +48,12 @@ def planar_position(s: Array) -> Array:
 
 
 def thesis_slot_reference(slots: Array, master: Array) -> Array:
-    """Reference states ``(xr, 0, atan(yr / xr)) [K, 3]`` of slots ``(xr, yr) [K, 2]``."""
+    """Reference states ``(xr, 0, atan(yr / xr)) [K, 3]`` of slots ``(xr, yr) [K, 2]`` (``atan``
+    of :mod:`jaxugv.ocp.fastmath`: the same bits in every program, so a batch lane's references
+    are its solo run's)."""
     xr, yr = slots[:, 0], slots[:, 1]
     safe_xr = jnp.where(xr == 0.0, jnp.finfo(xr.dtype).tiny, xr)  # 0/0 would be NaN
-    return jnp.stack([xr, jnp.zeros_like(xr), jnp.arctan(yr / safe_xr)], axis=-1)
+    return jnp.stack([xr, jnp.zeros_like(xr), arctan(yr / safe_xr)], axis=-1)
 
 
 def thesis_initial_states(n_agents: int) -> np.ndarray:

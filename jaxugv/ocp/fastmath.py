@@ -89,3 +89,52 @@ def _sin_jvp(primals, tangents):
 def _cos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return cos(x), -sin(x) * dx
+
+
+# fdlibm's s_atan.c: atan(x) = atan(c) + atan((x - c) / (1 + x c)) about c = 0, 1/2, 1, 3/2 and
+# infinity, then an odd minimax polynomial on |t| <= 7/16 (hi + lo parts of atan(c)).
+_ATAN_HI = (4.63647609000806093515e-01, 7.85398163397448278999e-01,
+            9.82793723247329054082e-01, 1.57079632679489655800e00)  # fmt: skip
+_ATAN_LO = (2.26987774529616870924e-17, 3.06161699786838301793e-17,
+            1.39033110312309984516e-17, 6.12323399573676603587e-17)  # fmt: skip
+_AT_EVEN = (3.33333333333329318027e-01, 1.42857142725034663711e-01,
+            9.09088713343650656196e-02, 6.66107313738753120669e-02,
+            4.97687799461593236017e-02, 1.62858201153657823623e-02)  # fmt: skip
+_AT_ODD = (-1.99999999998764832476e-01, -1.11111104054623557880e-01,
+           -7.69187620504482999495e-02, -5.83357013379057348645e-02,
+           -3.65315727442169155270e-02)  # fmt: skip
+
+
+def _arctan(x: Array) -> Array:
+    """``atan x`` within about an ulp of libm (fdlibm's reduction and polynomial), in plain
+    elementwise operations: the same bits whatever the array's shape, which XLA's own ``atan``
+    on the CPU does not give (a width-1 array rounded one quotient of the thesis' formation
+    references an ulp apart from wider ones, and so a batch lane apart from its solo run)."""
+    ax = jnp.abs(x)
+    band = sum((ax >= c).astype(jnp.int32) for c in (0.4375, 0.6875, 1.1875, 2.4375))
+    t = jnp.select(
+        [band == 0, band == 1, band == 2, band == 3],
+        [ax, (2.0 * ax - 1.0) / (2.0 + ax), (ax - 1.0) / (ax + 1.0), (ax - 1.5) / (1.0 + 1.5 * ax)],
+        -1.0 / ax,
+    )
+    z = t * t
+    w = z * z
+    s = z * _horner(w, _AT_EVEN) + w * _horner(w, _AT_ODD)
+    pick = lambda parts: jnp.select([band == k for k in (1, 2, 3)], list(parts[:3]), parts[3])
+    r = jnp.where(band == 0, t - t * s, pick(_ATAN_HI) - ((t * s - pick(_ATAN_LO)) - t))
+    return jnp.copysign(r, x)
+
+
+@jax.custom_jvp
+def _arctan_differentiable(x: Array) -> Array:
+    return _arctan(x)
+
+
+#: ``atan x`` (:func:`_arctan`) with ``d atan = dx / (1 + x^2)``, behind a ``jit`` boundary
+arctan = jax.jit(_arctan_differentiable)
+
+
+@_arctan_differentiable.defjvp
+def _arctan_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return arctan(x), dx / (1.0 + x * x)

@@ -369,16 +369,39 @@ def _broyden_update(M: Array, dl: Array, m_df: Array) -> Array:
 
 def _broyden_step(state: _SolverState, *, evaluate, line_search: int) -> _SolverState:
     """``lam <- lam - M F`` and :func:`_broyden_update` of ``M``; safeguarded (``line_search``): a
-    step that does not reduce ``|F|_2`` is rejected and hands over to Newton."""
+    step that does not reduce ``|F|_2`` is rejected and hands over to Newton.
+
+    A fresh state (``iterations = -1``, :func:`_fresh`) takes no step: its call evaluates
+    ``F`` at the guess, so a solve's first residual comes from the loop's own call site. XLA
+    compiles every call site of the horizon's RK4 scan apart (measured: one site fewer, the
+    cold ``run.py scenario=robust`` program's XLA compile 2.31-2.57 -> 2.00-2.24 s, the same
+    values bit for bit)."""
+    fresh = state.iterations < 0
     dl = -state.M @ state.F
-    lam = state.lam + dl
+    lam = jnp.where(fresh, state.lam, state.lam + dl)
     F = evaluate(lam)
-    M = _broyden_update(state.M, dl, state.M @ (F - state.F))
-    ok = _decreased(F, state.F) if line_search else jnp.array(True)
+    M = jnp.where(fresh, state.M, _broyden_update(state.M, dl, state.M @ (F - state.F)))
+    ok = fresh | _decreased(F, state.F) if line_search else jnp.array(True)
     keep = lambda new, old: jnp.where(ok, new, old)
     return _SolverState(
         keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok
     )
+
+
+def _fresh(lam: Array, M: Array) -> _SolverState:
+    """A solve's start at the guess ``lam`` before its residual is known (``F`` zero,
+    ``iterations = -1``): the first :func:`_broyden_step` evaluates ``F``."""
+    return _SolverState(lam, jnp.zeros_like(lam), M, jnp.int32(-1), jnp.array(True))
+
+
+def _broyden_phase(state, s0, r, d, cp, field, active, limit, *, stopping, layout, line_search):
+    """:func:`_broyden_step` s from ``state`` while :func:`_keep_going` (Broyden's, up to
+    ``limit`` steps in all; ``stopping`` the ``(limit, tol, rtol, lam_max)`` of the solve), the
+    first call of a :func:`_fresh` state on every lane."""
+    _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
+    body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
+    going = _keep_going(active, limit, *stopping[1:], broyden=True)
+    return lax.while_loop(lambda state: (state.iterations < 0) | going(state), body, state)
 
 
 def _residuals(s0, r, d, cp, *, horizon_steps, model, field, lanes_last):
@@ -472,25 +495,22 @@ def solve_shooting(
     deadlock on the shared thread pool (see :mod:`jaxugv.ocp.linalg`). Equal to rounding.
     """
     layout = dict(horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
-    _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
     eye = jnp.eye(lam_guess.shape[-1], dtype=lam_guess.dtype)
-    F0 = evaluate(lam_guess)
     stopping = (max_iter, tol, rtol, lam_max)
-    phase = partial(
-        _newton_phase, stopping=stopping, layout=layout, line_search=line_search, lapack=lapack
-    )
+    options = dict(stopping=stopping, layout=layout, line_search=line_search)
     needs = lambda state, *inputs: _keep_going(inputs[-1], *stopping)(state)  # inputs[-1]: active
-    newton_phase = compacted(phase, needs)
-    newton = lambda state: newton_phase(state, s0, r, d, cp, field, jnp.asarray(active))
-    start = lambda M: _SolverState(lam_guess, F0, M, jnp.int32(0), jnp.array(True))
+    newton = compacted(partial(_newton_phase, lapack=lapack, **options), needs)
+    inputs = (s0, r, d, cp, field, jnp.asarray(active))
     if jac_inv_guess is None:
-        state = newton(start(eye))
+        _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
+        start = _SolverState(lam_guess, evaluate(lam_guess), eye, jnp.int32(0), jnp.array(True))
+        state = newton(start, *inputs)
     else:
-        broyden_body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
+        broyden = partial(_broyden_phase, **options)
 
         def solve(M, broyden_steps):
-            cond = _keep_going(active, broyden_steps, tol, rtol, lam_max, broyden=True)
-            return newton(lax.while_loop(cond, broyden_body, start(M)))
+            """Broyden from the guess (its residual first), then Newton where it stopped short."""
+            return newton(broyden(_fresh(lam_guess, M), *inputs, broyden_steps), *inputs)
 
         def phase(i, state):
             """Phase 0 of a seeded solve: Newton alone from the identity; then Broyden from the
@@ -502,5 +522,5 @@ def solve_shooting(
             state = solve(jac_inv_guess, max_iter // 2)
         else:
             phases = jnp.where(seed, 2, 1)
-            state = lax.fori_loop(0, phases, phase, start(jac_inv_guess))
+            state = lax.fori_loop(0, phases, phase, _fresh(lam_guess, jac_inv_guess))
     return _solution(state, s0, d, cp, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
