@@ -11,6 +11,10 @@ beyond, results are inaccurate but clipped to ``[-1, 1]`` (finite, never NaN for
 Such angles only arise in exploded lanes, which the rollout flags as diverged (``state_max``).
 Derivatives are defined by ``custom_jvp`` (``d sin = cos dx``, ``d cos = -sin dx``) through the
 same functions, so higher derivatives stay accurate.
+
+``arctan`` (fdlibm's ``s_atan.c`` reduction and polynomial, within an ulp of libm) serves the
+thesis model's formation references: XLA's own CPU ``atan`` rounds some arguments an ulp apart
+at width 1 and in wider arrays, so a batch lane's references could differ from its solo run's.
 """
 
 from __future__ import annotations
