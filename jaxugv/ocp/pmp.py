@@ -374,8 +374,8 @@ def _broyden_step(state: _SolverState, *, evaluate, line_search: int) -> _Solver
     A fresh state (``iterations = -1``, :func:`_fresh`) takes no step: its call evaluates
     ``F`` at the guess, so a solve's first residual comes from the loop's own call site. XLA
     compiles every call site of the horizon's RK4 scan apart (measured: one site fewer, the
-    cold ``run.py scenario=robust`` program's XLA compile 2.31-2.57 -> 2.00-2.24 s, the same
-    values bit for bit)."""
+    cold ``run.py scenario=robust`` program's XLA compile 2.20-2.57 -> 1.92-2.24 s in two sets
+    of 3 rounds; the same values bit for bit)."""
     fresh = state.iterations < 0
     dl = -state.M @ state.F
     lam = jnp.where(fresh, state.lam, state.lam + dl)
