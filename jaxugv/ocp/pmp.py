@@ -376,7 +376,7 @@ def _broyden_step(state: _SolverState, *, evaluate, line_search: int) -> _Solver
     compiles every call site of the horizon's RK4 scan apart (measured: one site fewer, the
     cold ``run.py scenario=robust`` program's XLA compile 2.20-2.57 -> 1.92-2.24 s in two sets
     of 3 rounds; the same values bit for bit)."""
-    fresh = state.iterations < 0
+    fresh = _is_fresh(state)
     dl = -state.M @ state.F
     lam = jnp.where(fresh, state.lam, state.lam + dl)
     F = evaluate(lam)
@@ -394,6 +394,11 @@ def _fresh(lam: Array, M: Array) -> _SolverState:
     return _SolverState(lam, jnp.zeros_like(lam), M, jnp.int32(-1), jnp.array(True))
 
 
+def _is_fresh(state: _SolverState) -> Array:
+    """Whether ``state`` is :func:`_fresh` (its residual not evaluated yet)."""
+    return state.iterations < 0
+
+
 def _broyden_phase(state, s0, r, d, cp, field, active, limit, *, stopping, layout, line_search):
     """:func:`_broyden_step` s from ``state`` while :func:`_keep_going` (Broyden's, up to
     ``limit`` steps in all; ``stopping`` the ``(limit, tol, rtol, lam_max)`` of the solve), the
@@ -401,7 +406,7 @@ def _broyden_phase(state, s0, r, d, cp, field, active, limit, *, stopping, layou
     _, evaluate = _residuals(s0, r, d, cp, field=field, **layout)
     body = partial(_broyden_step, evaluate=evaluate, line_search=line_search)
     going = _keep_going(active, limit, *stopping[1:], broyden=True)
-    return lax.while_loop(lambda state: (state.iterations < 0) | going(state), body, state)
+    return lax.while_loop(lambda state: _is_fresh(state) | going(state), body, state)
 
 
 def _residuals(s0, r, d, cp, *, horizon_steps, model, field, lanes_last):
