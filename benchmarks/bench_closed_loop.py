@@ -18,11 +18,11 @@ function, to bound memory). Numpy at B=1 is Python-loop bound, so it runs only -
 
 Long horizons (SPEC §11): --tp, --horizon-steps and --segments time the same workload with
 another horizon (``ScenarioParams.tp``), RK4 step count and multiple-shooting segment count
-(``Problem(solver={"segments": M})``; M > 1 always takes exact Newton steps, so --methods
-collapses to one row labelled ``ms M=..``, and the numpy reference, single shooting only, is
-skipped). E.g. Tp = 1 with the thesis' 5 ms RK4 steps: --tp 1 --horizon-steps 200 --segments 40.
-Defaults (0.1, 20, 1) are the thesis problem above. benchmarks/bench_horizon.py tabulates several
-horizons in one run.
+(``Problem(solver={"segments": M})``; rows labelled ``ms M=.. broyden`` (the segment
+Jacobians carried across samples, the default) and ``ms M=.. newton`` (exact Newton); the numpy
+reference, single shooting only, is skipped). E.g. Tp = 1 with the thesis' 5 ms RK4 steps:
+--tp 1 --horizon-steps 200 --segments 40. Defaults (0.1, 20, 1) are the thesis problem above.
+benchmarks/bench_horizon.py tabulates several horizons in one run.
 
 One core (``--cores 1``, the default): the process is pinned to one CPU before JAX starts its CPU
 client, whose intra-op thread pool is sized by the affinity mask. With both cores of this 2-core
@@ -138,7 +138,7 @@ def bench_jax(
     lane_steps, padded = b * (n_steps + 1), n_chunks * chunk * (n_steps + 1)
     return dict(
         impl="jax",
-        method=(method if segments == 1 else f"ms M={segments}")
+        method=(method if segments == 1 else f"ms M={segments} {method}")
         + (" vmap-layout" if lanes_last is False else "")
         + (f" rtol={rtol:g}" if rtol != SolverOptions.rtol else ""),
         B=b,
@@ -280,9 +280,9 @@ def main():
         flush=True,
     )
     methods = args.methods.split(",")
-    if args.segments > 1:  # multiple shooting: exact Newton whatever the method
-        methods, args.numpy_batch_sizes = ["newton"], []
-        print("  multiple shooting: one exact-Newton row; numpy reference skipped", flush=True)
+    if args.segments > 1:  # multiple shooting: no numpy reference
+        args.numpy_batch_sizes = []
+        print("  multiple shooting: numpy reference skipped", flush=True)
 
     rows, np_paths = [], {}
     for b in args.numpy_batch_sizes:

@@ -9,7 +9,8 @@ NMPC, float64, one JAX CPU device; lane b has the plant disturbance ``thesis_dis
   Tp = 0.1, H = 20,  M = 1   single shooting (broyden: the default Problem, the ratio reference;
                              newton: exact Newton, the like-for-like single-shooting row)
   Tp = 0.1, H = 20,  M = 4   multiple shooting at the thesis horizon (its overhead)
-  Tp = 1.0, H = 200, M = --long-segments (default 10 and 20), 5 ms RK4 steps as at Tp = 0.1
+  Tp = 1.0, H = 200, M = --long-segments (default 10 and 20), 5 ms RK4 steps as at Tp = 0.1,
+                             broyden (the segment Jacobians carried, the default) and newton
 
 compile s = trace + lower + XLA compile, timed apart; run s = best of --repeats calls of the
 compiled loop (--long-repeats for the slow Tp = 1 rows); us/UGV-step = run s / (B (n_steps + 1))
@@ -84,7 +85,7 @@ TOL = dict(x=0.05, v=0.12, theta=0.1, final=1e-3, ratio=(1.6, 2.4))
 
 def jax_rows(args, n_steps):
     cases = [(0.1, 20, 1, "broyden"), (0.1, 20, 1, "newton"), (0.1, 20, 4, "newton")]
-    cases += [(1.0, 200, m, "newton") for m in args.long_segments]
+    cases += [(1.0, 200, m, method) for m in args.long_segments for method in ("broyden", "newton")]
     rows, paths = [], {}
     for tp, h, m, method in cases:
         for b in args.batch_sizes:
@@ -92,7 +93,7 @@ def jax_rows(args, n_steps):
             row, lane0 = bc.bench_jax(
                 method, b, n_steps, repeats, tp=tp, horizon_steps=h, segments=m
             )
-            row["solver"] = f"jax {method}" if m == 1 else "jax newton (ms)"
+            row["solver"] = f"jax {method}" if m == 1 else f"jax {method} (ms)"
             rows.append(row)
             if (tp, m) not in paths:  # lane 0 (seed 0): the same path at every B
                 paths[(tp, m)] = (lane0, row["diverged"])

@@ -49,11 +49,11 @@ LANES = [
 
 
 @functools.cache
-def long_loop(segments: int) -> jaxugv.Trajectory:
-    """Tp = 1 (200 RK4 steps of 5 ms). M = 10: every lane of ``LANES``; M = 20: the nominal."""
-    problem = jaxugv.Problem(
-        n_agents=1, n_steps=LONG_STEPS, solver={"horizon_steps": 200, "segments": segments}
-    )
+def long_loop(segments: int, method: str = "broyden") -> jaxugv.Trajectory:
+    """Tp = 1 (200 RK4 steps of 5 ms). M = 10: every lane of ``LANES``; M = 20: the nominal.
+    ``method``: the segment Jacobians carried across samples (the default), or exact Newton."""
+    solver = {"horizon_steps": 200, "segments": segments, "method": method}
+    problem = jaxugv.Problem(n_agents=1, n_steps=LONG_STEPS, solver=solver)
     return simulate_batch(problem, stack(LANES if segments == 10 else LANES[:1]))
 
 
@@ -92,6 +92,19 @@ def test_ten_and_twenty_segments_give_the_same_closed_loop():
     # differ by the solver tolerance only (1e-10 on the residual, amplified by ~10 in lam)
     assert _rel(a.s[nominal], b.s[nominal]) < 1e-8
     assert _rel(a.lam[nominal], b.lam[nominal]) < 1e-8
+
+
+@pytest.mark.slow
+def test_carried_jacobians_give_exact_newtons_closed_loop():
+    """The simplified Newton on carried segment Jacobians and exact Newton solve every sample
+    to the same tolerance, so the closed loops agree as closely as two segment counts do (the
+    test above); the simplified one takes more, cheaper steps."""
+    carried, newton = long_loop(20), long_loop(20, "newton")
+    assert np.all(np.asarray(carried.status) == jaxugv.CONVERGED)
+    assert np.all(np.asarray(newton.status) == jaxugv.CONVERGED)
+    assert _rel(carried.s, newton.s) < 1e-8
+    assert _rel(carried.lam, newton.lam) < 1e-8
+    assert int(carried.iterations.sum()) > int(newton.iterations.sum())
 
 
 @pytest.mark.slow

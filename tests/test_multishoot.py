@@ -212,6 +212,75 @@ def test_shifted_nodes_warm_start():
     assert int(warm.iterations) < int(cold.iterations)
 
 
+@functools.cache
+def carried_fn(batched: bool):
+    """``jit((s0, lam, nodes, jacobians, cp) -> solution)`` of the simplified Newton at Tp = 1
+    (vmapped over every argument but ``cp`` if ``batched``)."""
+    solve = lambda s0, lam, nodes, jacobians, cp: ms.solve_multiple_shooting(
+        s0, R_REF, lam, ZERO3, cp, nodes_guess=nodes, jacobians=jacobians, model=THESIS, **LONG
+    )
+    return jax.jit(jax.vmap(solve, in_axes=(0, 0, 0, 0, None)) if batched else solve)
+
+
+def _second_sample():
+    """The shifted warm start of the sample after the Tp = 1 root (its state, guesses and the
+    root's segment Jacobians), and exact Newton's solve of it."""
+    cp, sol = long_root()
+    s1 = rk4_step(THESIS, S_FIRST, 0.01, sol.u0, jnp.zeros(2), ZERO3)
+    lam, nodes = ms.shift_nodes(
+        sol.nodes, sol.lam0, S_FIRST, R_REF, ZERO3, cp, ts=0.01, model=THESIS
+    )
+    return cp, s1, lam, nodes, sol.jacobians, ms_nodes_fn(**LONG)(s1, R_REF, lam, nodes, cp)
+
+
+def test_carried_jacobians_reach_newtons_root():
+    """Simplified Newton on the last sample's segment Jacobians, on none (zeros: refreshed
+    first) and on wrong ones (identities, which do not contract ``G``: refreshed where the
+    first step fails): every one reaches exact Newton's root to the solver tolerance (the
+    costate within 1e-9 of |lam| ~ 2e5, the interior nodes likewise), and with no Jacobians
+    known its first step is Newton's."""
+    cp, s1, lam, nodes, jacobians, newton = _second_sample()
+    assert int(newton.status) == jaxugv.CONVERGED
+    wrong = jnp.broadcast_to(jnp.eye(6), jacobians.shape)
+    for carried in (jacobians, jnp.zeros_like(jacobians), wrong):
+        sol = carried_fn(False)(s1, lam, nodes, carried, cp)
+        assert int(sol.status) == jaxugv.CONVERGED
+        assert _rel(sol.lam0, newton.lam0) < 1e-9 and _rel(sol.nodes, newton.nodes) < 1e-9
+        assert not np.array_equal(sol.jacobians, wrong)  # refreshed
+    first = jax.jit(  # one step: Newton's, and the simplified one with nothing carried
+        lambda J: ms.solve_multiple_shooting(
+            s1,
+            R_REF,
+            lam,
+            ZERO3,
+            cp,
+            nodes_guess=nodes,
+            jacobians=J,
+            model=THESIS,
+            max_iter=1,
+            **LONG,
+        )  # fmt: skip
+    )
+    step, newton_step = first(jnp.zeros_like(jacobians)), first(None)
+    np.testing.assert_allclose(step.lam0, newton_step.lam0, rtol=1e-13)
+    np.testing.assert_allclose(step.nodes, newton_step.nodes, rtol=1e-13, atol=1e-13)
+
+
+def test_carried_jacobians_batch_equals_each_lane_alone():
+    """A batch of 32 lanes (above ``compaction.MIN_BATCH``: the refreshes run on the gathered
+    lanes only) of three kinds of carried Jacobians gives each lane its solo solve's values."""
+    cp, s1, lam, nodes, jacobians, _ = _second_sample()
+    kinds = [jacobians, jnp.zeros_like(jacobians), jnp.broadcast_to(jnp.eye(6), jacobians.shape)]
+    solo = [carried_fn(False)(s1, lam, nodes, J, cp) for J in kinds]
+    lanes = 32
+    which = np.arange(lanes) % 3
+    tile = lambda a: jnp.broadcast_to(a, (lanes, *a.shape))
+    batch = carried_fn(True)(tile(s1), tile(lam), tile(nodes), jnp.stack(kinds)[which], cp)
+    for i, k in enumerate(which):
+        for name in ("lam0", "nodes", "iterations", "status"):
+            np.testing.assert_array_equal(getattr(batch, name)[i], getattr(solo[k], name), name)
+
+
 # ------------------------------------------------------------------ 5b. direct method at Tp = 1
 def test_long_horizon_root_matches_direct_method():
     """The Tp = 1 root from the thesis' first sample (u1 saturated) against a direct method
@@ -267,7 +336,7 @@ def test_riccati_sweep_is_the_dense_newton_step(segments):
     lam = jnp.array([-2.0e3, -300.0, -80.0])
     nodes = ms.initial_nodes(S_FIRST, lam, R_REF, ZERO3, cp, segments=segments, **kw)
     X = ms.pack(lam, nodes * (1.0 + 0.01 * jnp.cos(jnp.arange(nodes.size)).reshape(nodes.shape)))
-    dX, jac_inv, G = ms._newton_system(X, S_FIRST, R_REF, ZERO3, cp, segments=segments, kw=kw)
+    dX, jac_inv, G, _ = ms._newton_system(X, S_FIRST, R_REF, ZERO3, cp, segments=segments, kw=kw)
     Z0 = ms._unpack(X, S_FIRST, segments)
     Z_end, J = ms.segment_flows(Z0, R_REF, ZERO3, cp, **kw)
     A = _dense_jacobian(np.asarray(J), np.asarray(jax.jacfwd(ms._terminal)(Z_end[-1], R_REF, cp)))

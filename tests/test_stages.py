@@ -219,7 +219,7 @@ def test_frozen_scenario_holds_its_state():
         lam0=jnp.ones((2, nx)), u0=jnp.ones((2, 2)), w0=jnp.zeros((2, 2)),
         residual=jnp.zeros(2), iterations=jnp.zeros(2, jnp.int32),
         status=jnp.asarray([CONVERGED, DIVERGED]), jac_inv=jnp.ones((2, nx, nx)),
-        nodes=jnp.zeros((2, 0, 2 * nx)),
+        nodes=jnp.zeros((2, 0, 2 * nx)), jacobians=jnp.zeros((2, 0, 2 * nx, 2 * nx)),
     )  # fmt: skip
     ref = ro.references(ctx.problem, ctx.params, state.s)
     exo = ro._exogenous(ctx.problem, ctx.params, state.s)

@@ -45,7 +45,7 @@ topology_max_neighbors: null  # k: each agent feels its k nearest linked agents,
                        # list without an [N, N] matrix (large N); null = all pairs (the thesis)
 topology_cell_capacity: 16  # agents per cell of that search (a fuller cell: neighbor_overflow)
 solver:
-  method: broyden      # broyden (carried inverse Jacobian) | newton (exact Jacobian each step)
+  method: broyden      # broyden (Jacobians carried across samples) | newton (exact each step)
   max_iter: 20
   tol: 1.0e-10         # on max |lam(T) - 2P(s(T) - r)|
   rtol: 1.0e-12        # stop at tol + rtol max|lam| (relative to the costate); 0: absolute, SPEC

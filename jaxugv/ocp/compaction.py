@@ -18,7 +18,9 @@ slot left over repeats a lane that needs nothing, which stops at once; its resul
 A batch with no lane in need costs one test; one where every lane needs ``fun`` (the first
 sample's Newton seed) takes ``B / slots`` rounds of the same total width.
 
-Batches below :data:`MIN_BATCH` lanes run the plain ``vmap``. The gathered loop is compiled at
+Batches below :data:`MIN_BATCH` lanes run the plain ``vmap`` (or nothing, where no lane
+needs ``fun``: a wrapped function that is no loop, e.g. a refresh of Jacobians, would otherwise
+run on every lane). The gathered loop is compiled at
 the slot width, apart from the full batch's other calls of the same functions (measured:
 about 1.7 s more XLA compile and 1 s more tracing for the single-UGV closed loop at B = 512),
 which a small batch does not win back.
@@ -65,10 +67,10 @@ def _gather_run_scatter(fun: Callable, needs: Callable, args: list):
     """``vmap(fun)(*args)`` on ``[B, ...]`` arrays, run only on the lanes that need it."""
     size = jax.tree.leaves(args)[0].shape[0]
     slots = slot_count(size)
-    if slots >= size:
-        return jax.vmap(fun)(*args)
-    state, inputs = args[0], args[1:]
     need = jax.vmap(needs)(*args)
+    if slots >= size:  # the plain vmap, skipped where no lane needs it
+        return lax.cond(jnp.any(need), lambda: jax.vmap(fun)(*args), lambda: args[0])
+    state, inputs = args[0], args[1:]
 
     def one_round(carry):
         """Up to ``slots`` of the lanes still in need, gathered, run, and scattered back."""

@@ -29,8 +29,10 @@ converges (4 Newton steps per stage), M = 10 stalls from Tp = 0.8 on: with ``u1`
 
 Safeguard: backtracking on ``|G|_2`` (the step is halved up to ``line_search`` times, the last
 trial taken regardless). The loop is a ``lax.while_loop``; it never raises on numerics, status
-as :class:`jaxugv.ocp.pmp.ShootingSolution`. Warm start across samples: :func:`shift_nodes`; cold
-start at long horizons: :func:`continuation_solve` (continuation in ``Tp``).
+as :class:`jaxugv.ocp.pmp.ShootingSolution`. Warm start across samples: :func:`shift_nodes`, and
+the segment Jacobians carried for a simplified Newton (``jacobians`` of
+:func:`solve_multiple_shooting`); cold start at long horizons: :func:`continuation_solve`
+(continuation in ``Tp``).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from jaxugv.formation.apf import RepulsiveField
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import linalg
+from jaxugv.ocp.compaction import compacted
 from jaxugv.ocp.costs import terminal_cost
 from jaxugv.ocp.options import segments_of
 from jaxugv.ocp.pmp import (
@@ -70,6 +73,7 @@ class MultipleShootingSolution(NamedTuple):
     status: Array  # [] CONVERGED | NOT_CONVERGED | DIVERGED
     jac_inv: Array  # [nx, nx] inverse of the lam0 Schur complement of dG/dX (see solve_...)
     nodes: Array  # [M - 1, 2 nx] interior nodes z_j = (s_j, lam_j)
+    jacobians: Array  # [M, 2 nx, 2 nx] segment Jacobians of the last step (carry them on)
 
 
 def _segment_steps(horizon_steps: int, segments: int) -> int:
@@ -218,11 +222,22 @@ def initial_nodes(
     return path[steps:horizon_steps:steps]
 
 
+#: Simplified Newton (:func:`solve_multiple_shooting` with ``jacobians``): a step that leaves
+#: more than this fraction of ``|G|_2`` (or fails to reduce it) refreshes the segment Jacobians
+#: at the next iterate. Measured on the Tp = 1 transient (M = 40, B = 64 single UGVs, 400
+#: samples, one pinned core; exact Newton 283 us per UGV-step, 2.60 steps a sample): 0.01 gives
+#: 193 us (3.90 steps, 0.98 refreshes a sample), 0.05 199 us (4.57, 0.83), 0.15 245 us (5.77,
+#: 0.69): a refresh costs about 8 plain integrations of the horizon, a step about 2.
+CONTRACTION = 0.01
+
+
 class _State(NamedTuple):
     X: Array  # [n] unknowns
     G: Array  # [n] residual at X
     jac_inv: Array  # [nx, nx]
     iterations: Array  # []
+    jacobians: Array  # [M, 2nx, 2nx] segment Jacobians the next step uses
+    stale: Array  # [] bool: refresh them first (at X)
 
 
 def _norm(G: Array) -> Array:
@@ -241,21 +256,26 @@ def _healthy(state: _State, s0: Array, segments: int, lam_max: float) -> Array:
     return jnp.all(jnp.isfinite(state.G)) & (jnp.max(jnp.abs(lam)) <= lam_max)
 
 
-def _newton_system(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Array]:
-    """``(dX, jac_inv, G)``: the Newton step ``dX = -(dG/dX)^-1 G`` and the ``lam0``-rows /
-    terminal-columns block of ``(dG/dX)^-1`` (:func:`_riccati_sweep`), from one pass of
-    :func:`segment_flows`."""
+def _linearise(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Array]:
+    """``(J [M, 2nx, 2nx], G, C)``: the segment Jacobians, the residual and the terminal row
+    ``C = dG_M / dz_M [nx, 2nx]`` at ``X``, from one pass of :func:`segment_flows`."""
     Z0 = _unpack(X, s0, segments)
     Z_end, J = segment_flows(Z0, r, d, cp, **kw)
-    G = _residual(Z0, Z_end, r, cp)
-    C = jax.jacfwd(_terminal)(Z_end[-1], r, cp)  # dG_M / dz_M  [nx, 2nx]
+    return J, _residual(Z0, Z_end, r, cp), jax.jacfwd(_terminal)(Z_end[-1], r, cp)
+
+
+def _newton_system(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Array, Array]:
+    """``(dX, jac_inv, G, J)``: the Newton step ``dX = -(dG/dX)^-1 G`` and the ``lam0``-rows /
+    terminal-columns block of ``(dG/dX)^-1`` (:func:`_riccati_sweep`) from
+    :func:`_linearise`'s ``(J, G, C)``."""
+    J, G, C = _linearise(X, s0, r, d, cp, segments=segments, kw=kw)
     dX, jac_inv = _riccati_sweep(J, G, C)
-    return dX, jac_inv, G
+    return dX, jac_inv, G, J
 
 
-def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int):
+def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int | Array):
     """``(X, G)`` at ``X0 + t dX``, ``t = 1, 1/2, ..., 1/2^halvings``: the first trial whose
-    ``G`` is finite with ``|G|_2 < |G0|_2``, else the last one."""
+    ``G`` is finite with ``|G|_2 < |G0|_2``, else the last one (``halvings`` may be traced)."""
 
     def trial(c):
         t, _, _, k = c
@@ -271,11 +291,59 @@ def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int):
     return c[1], c[2]
 
 
+def _decreased(G: Array, G0: Array) -> Array:
+    return jnp.all(jnp.isfinite(G)) & (_norm(G) < _norm(G0))
+
+
 def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search, kw) -> _State:
     """One backtracked Newton step on ``G(X) = 0``."""
-    dX, jac_inv, G = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
+    dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
     X, G_new = _backtrack(residual, state.X, dX, G, line_search)
-    return _State(X, G_new, jac_inv, state.iterations + 1)
+    return _State(X, G_new, jac_inv, state.iterations + 1, J, jnp.array(True))
+
+
+def _refresh(state: _State, s0, r, d, cp, field, *, segments, horizon_steps, model) -> _State:
+    """Where ``state.stale``: the segment Jacobians and ``G`` afresh at ``state.X``
+    (:func:`_linearise`, as a Newton step forms them); else ``state``."""
+
+    def fresh(state):
+        kw = dict(horizon_steps=horizon_steps, model=model, field=field)
+        J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=kw)
+        return state._replace(G=G, jacobians=J)
+
+    return lax.cond(state.stale, fresh, lambda state: state, state)
+
+
+def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, residual,
+                     line_search, refresh) -> _State:  # fmt: skip
+    """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
+    where stale (``refresh``, :func:`_refresh` compacted). A step on fresh Jacobians is a Newton
+    step (backtracked, taken as :func:`_backtrack` leaves it); one on carried Jacobians is taken
+    only if it reduces ``|G|_2``. Either marks them stale when ``|G|_2`` fell by less than
+    :data:`CONTRACTION`. The terminal row is evaluated at the last node ``z_{M-1}`` (constant
+    for the quadratic terminal cost). ``live``: the loop still runs for this lane (under
+    ``vmap`` a finished lane's step is discarded, so it takes no halvings)."""
+    fresh = state.stale
+    state = refresh(state, s0, r, d, cp, field)
+    C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
+    dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
+    halvings = jnp.where(fresh & live, line_search, 0)
+    X, G = _backtrack(residual, state.X, dX, state.G, halvings)
+    decreased = _decreased(G, state.G)
+    take = lambda new, old: jnp.where(decreased | fresh, new, old)
+    stale = ~decreased | (_norm(G) > CONTRACTION * _norm(state.G))
+    return _State(
+        take(X, state.X), take(G, state.G), jac_inv, state.iterations + 1, state.jacobians, stale
+    )
+
+
+def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
+    """The loop condition: ``active``, under ``max_iter`` steps, ``max |G|`` above the
+    tolerance, healthy."""
+    lam = _costates(state.X, s0, segments)
+    unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, lam)
+    go = active & (state.iterations < max_iter) & unconverged
+    return go & _healthy(state, s0, segments, lam_max)
 
 
 def _solution(state: _State, s0, d, cp, *, segments, tol, rtol, lam_max, model):
@@ -288,7 +356,7 @@ def _solution(state: _State, s0, d, cp, *, segments, tol, rtol, lam_max, model):
     u0, w0 = saddle_point(s0, lam0, d, cp, model)
     nodes = _unpack(state.X, s0, segments)[1:]
     its, jac_inv = state.iterations, state.jac_inv
-    return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes)
+    return MultipleShootingSolution(lam0, u0, w0, res, its, status, jac_inv, nodes, state.jacobians)
 
 
 def solve_multiple_shooting(
@@ -309,6 +377,7 @@ def solve_multiple_shooting(
     field: RepulsiveField | None = None,
     active: Array | bool = True,
     line_search: int = 8,
+    jacobians: Array | None = None,
 ) -> MultipleShootingSolution:
     """Newton on ``G(X) = 0`` (module docstring) from ``(lam_guess, nodes_guess)``.
 
@@ -320,6 +389,16 @@ def solve_multiple_shooting(
     the condensed (nodes eliminated) Jacobian ``dG_M/dlam0``: at a continuous path it equals
     single shooting's inverse Jacobian, so it can seed :func:`jaxugv.ocp.pmp.solve_shooting`'s
     Broyden path (identity if no step was taken).
+
+    ``jacobians [M, 2nx, 2nx]`` (e.g. the last sample's ``solution.jacobians``; all zeros: none
+    known yet): a **simplified Newton** on them (:func:`_simplified_step`). The receding horizon
+    moves the segments little between samples, so the carried Jacobians mostly still contract
+    ``G``, and a step costs one plain integration instead of the tangents of
+    :func:`segment_flows` (about 8 integrations at Tp = 1). Where a step falls short of
+    :data:`CONTRACTION` they are refreshed, at the next iterate (exactly, as a Newton step forms
+    them; under ``vmap`` on those lanes alone, gathered by :mod:`jaxugv.ocp.compaction`). The
+    root and the stopping rule are Newton's, so it converges to the same tolerance. ``None``:
+    exact Newton, Jacobians formed at every iterate.
     """
     nx = s0.shape[-1]
     _segment_steps(horizon_steps, segments)
@@ -330,20 +409,29 @@ def solve_multiple_shooting(
         )  # fmt: skip
     kw = dict(horizon_steps=horizon_steps, model=model, field=field)
     residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
-
-    def cond(state):
-        lam = _costates(state.X, s0, segments)
-        unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, lam)
-        go = active & (state.iterations < max_iter) & unconverged
-        return go & _healthy(state, s0, segments, lam_max)
-
-    step = partial(
-        _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, residual=residual,
-        line_search=line_search, kw=kw,
-    )  # fmt: skip
+    going = partial(
+        _going, segments=segments, tol=tol, rtol=rtol, max_iter=max_iter, lam_max=lam_max
+    )
     X0 = pack(lam_guess, nodes_guess)
-    state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0))
-    state = lax.while_loop(cond, step, state)
+    n2 = 2 * nx
+    if jacobians is None:
+        step = partial(
+            _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, residual=residual,
+            line_search=line_search, kw=kw,
+        )  # fmt: skip
+        J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
+    else:
+        lane = partial(_refresh, segments=segments, horizon_steps=horizon_steps, model=model)
+        needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
+        refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs)
+        step = lambda state: _simplified_step(
+            state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
+            residual=residual, line_search=line_search,
+            refresh=lambda state, *inputs: refresh(state, *inputs, jnp.asarray(active)),
+        )  # fmt: skip
+        J0, stale = jacobians, ~jnp.any(jacobians != 0)
+    state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale)
+    state = lax.while_loop(lambda state: going(state, s0, active), step, state)
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
 

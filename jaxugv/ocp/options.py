@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from jaxugv.options import Options, fail, integer, option
 
-METHODS = ("broyden", "newton")  # single shooting's root finder
+METHODS = ("broyden", "newton")  # the root finder (SolverOptions.method)
 WARM_STARTS = ("previous", "linear", "quadratic")  # the costate guess, by extrapolation order
 
 
@@ -69,7 +69,10 @@ class SolverOptions(Options):
 
     GROUP = "solver"
     horizon_steps: int = option(20, key="horizon_steps")  # RK4 steps over Tp in the prediction
-    method: str = "broyden"  # "newton" (exact Jacobian each step) | "broyden" (carried)
+    # "newton" (exact Jacobian each step) | "broyden" (carried from the last sample: single
+    # shooting's inverse Jacobian by Broyden updates; multiple shooting's segment Jacobians
+    # reused, refreshed where a step stops contracting: jaxugv.ocp.multishoot)
+    method: str = "broyden"
     max_iter: int = 20  # Newton iteration cap per sample
     tol: float = 1e-10  # absolute tolerance on max |F|
     rtol: float = 1e-12  # plus rtol max |lam| (0: absolute, SPEC §2's reference rule)

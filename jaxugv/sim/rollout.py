@@ -41,9 +41,10 @@ def closed_loop(
 
     The per-sample solver (:func:`make_solver`): single shooting (warm-started by extrapolated
     costates) for ``problem.solver.segments == 1``; multiple shooting otherwise, warm-started by the
-    previous solution shifted by ``Ts``, with exact Newton steps (``method`` applies to single
-    shooting only) and backtracking always on. The first solve starts from the continuation in
-    ``Tp`` of ``problem.solver.continuation_stages`` (1 stage: none).
+    previous solution shifted by ``Ts``, with backtracking always on (``method = "broyden"``:
+    the last sample's segment Jacobians carried, a simplified Newton; ``"newton"``: exact).
+    The first solve starts from the continuation in ``Tp`` of
+    ``problem.solver.continuation_stages`` (1 stage: none).
 
     ``differentiable``: the iterative solve runs on stopped gradients and the costate is then
     re-attached by the implicit function theorem at the solution (:func:`jaxugv.ocp.pmp.

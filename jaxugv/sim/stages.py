@@ -75,6 +75,7 @@ class _LoopState(NamedTuple):
     w_state: Array  # [N, nw] state of the disturbance process (gauss_markov)
     lam_shifted: Array  # [N, nx] multiple shooting: lam(t_k) guess, the last solution shifted
     nodes: Array  # [N, M-1, 2nx] multiple shooting: interior nodes guess, shifted by Ts
+    jacobians: Array  # [N, M, 2nx, 2nx] multiple shooting: segment Jacobians carried (M = 0: none)
 
 
 _ORDER = {"previous": 0, "linear": 1, "quadratic": 2}  # WARM_STARTS by polynomial order
@@ -237,7 +238,7 @@ class Solver(NamedTuple):
     which see all ``N``; all solutions are :class:`jaxugv.ocp.multishoot.MultipleShootingSolution`
     (single shooting's with empty nodes ``[0, 2nx]``, :func:`sol_with_nodes`)."""
 
-    solve: Callable  # (s, r, lam, nodes, d, cp, field, jac_inv, active, seed) -> solution
+    solve: Callable  # (s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed) -> sol
     guess: Callable  # (problem, state) -> lam(t_k) guess [N, nx]
     advance: Callable  # (sol, s, r, d, cps, fields, ts) -> (lam guess, nodes guess) for t_{k+1}
     root: Callable  # (lam0, nodes, s, r, d, cp, field) -> X* (X*[:nx] = lam*), implicit derivative
@@ -269,13 +270,13 @@ def single_shooting(problem: Problem) -> Solver:
     options = _solver_options(problem)
     lanes_last = problem.solver.lanes_last is not False  # None: wherever the model declares it
 
-    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):
+    def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):
         sol = solve_shooting(
             s, r, lam, d, cp, jac_inv_guess=jac_inv, field=field, active=active, seed=seed,
             line_search=problem.solver.line_search, lanes_last=lanes_last,
             lapack=problem.agent_shards == 1, **options,
         )  # fmt: skip
-        return sol_with_nodes(sol, nodes)
+        return sol_with_nodes(sol, nodes, jacobians)
 
     def root(lam0, nodes, s, r, d, cp, field):
         return implicit_root(
@@ -296,16 +297,20 @@ def single_shooting(problem: Problem) -> Solver:
 
 
 def multiple_shooting(problem: Problem) -> Solver:
-    """:func:`jaxugv.ocp.multishoot.solve_multiple_shooting` (exact Newton steps, backtracking),
+    """:func:`jaxugv.ocp.multishoot.solve_multiple_shooting` (backtracking always on),
     warm-started by the previous solution advanced by ``Ts``
-    (:func:`jaxugv.ocp.multishoot.shift_nodes`)."""
+    (:func:`jaxugv.ocp.multishoot.shift_nodes`); with ``method = "broyden"`` a simplified
+    Newton on the segment Jacobians carried from the last sample (refreshed where they stop
+    contracting), with ``"newton"`` exact Newton steps."""
     options = _multiple_shooting_options(problem)
     model = problem.model
+    carried = problem.solver.method == "broyden"
 
-    def solve(s, r, lam, nodes, d, cp, field, jac_inv, active, seed):  # Newton: no seed
+    def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):  # no seed
         return ms.solve_multiple_shooting(
-            s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active, **options
-        )
+            s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active,
+            jacobians=jacobians if carried else None, **options,
+        )  # fmt: skip
 
     def advance(sol, s, r, d, cps, fields, ts):
         shift = partial(ms.shift_nodes, ts=ts, model=model)
@@ -359,12 +364,13 @@ def references(problem: Problem, params: ScenarioParams, s: Array) -> Array:
 
 
 def solve_agents(
-    ctx: LoopContext, s, r, lam, nodes, d, fields, jac_inv, active=True, controller=None, seed=False
-):
+    ctx: LoopContext, s, r, lam, nodes, jacobians, d, fields, jac_inv, active=True,
+    controller=None, seed=False,
+):  # fmt: skip
     """The ``N`` agents' TPBVPs of a sample, one ``vmap`` (split over ``agent_shards``);
     ``seed``: the Broyden Jacobian comes from a Newton solve first (:func:`solve_shooting`)."""
     controller = ctx.cps if controller is None else controller
-    per_agent = (s, r, lam, nodes, d, controller, fields, jac_inv)
+    per_agent = (s, r, lam, nodes, jacobians, d, controller, fields, jac_inv)
     seeds = () if seed is False else (jnp.asarray(seed),)  # a static False traces no phase loop
 
     def every(args, shared):
@@ -386,7 +392,8 @@ def _implicit_solve(ctx: LoopContext, state: _LoopState, ref, exo: Exogenous, la
     ``dlam*/dtheta = -(dF/dlam)^-1 dF/dtheta`` (``Solver.root``); an unconverged sample passes
     no derivative (not a root)."""
     sg, model = lax.stop_gradient, ctx.problem.model
-    inputs = map(sg, (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv))
+    carried = (state.nodes, state.jacobians)
+    inputs = map(sg, (state.s, ref, lam_guess, *carried, exo.d_pred, exo.fields, jac_inv))
     sol = solve_agents(ctx, *inputs, state.alive, sg(ctx.cps), _seed(ctx, state))
     # saved for the backward pass, so its rematerialisation never re-runs the solver
     sol = jax.tree.map(lambda a: checkpoint_name(a, SOLVER_OUTPUT), sol)
@@ -415,7 +422,8 @@ def solve_sample(
     jac_inv = state.jac_inv if ctx.problem.solver.method == "broyden" else None
     if differentiable:
         return _implicit_solve(ctx, state, ref, exo, lam_guess, jac_inv)
-    args = (state.s, ref, lam_guess, state.nodes, exo.d_pred, exo.fields, jac_inv)
+    carried = (state.nodes, state.jacobians)
+    args = (state.s, ref, lam_guess, *carried, exo.d_pred, exo.fields, jac_inv)
     return solve_agents(ctx, *args, state.alive, seed=_seed(ctx, state))
 
 
@@ -500,6 +508,7 @@ def next_state(
         w_state=w_state,
         lam_shifted=keep(lam_shifted, state.lam_shifted),
         nodes=keep(nodes, state.nodes),
+        jacobians=keep(sol.jacobians, state.jacobians),
     )
 
 
@@ -517,20 +526,23 @@ def sample_step(ctx: LoopContext, state: _LoopState, differentiable: bool = Fals
     return next_state(ctx, state, sol, ref, exo, s_next, w_state, fail), log
 
 
-def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: Array):
-    """``(lam0, nodes)`` of the first sample: the continuation in ``Tp`` of
+def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: Array, jacobians):
+    """``(lam0, nodes, jacobians)`` of the first sample: the continuation in ``Tp`` of
     ``problem.solver.continuation_stages`` from ``lam`` (multiple shooting: always, for the
-    nodes; single shooting with 1 stage: ``lam`` itself, the thesis' cold start)."""
+    nodes and the segment Jacobians its last step formed; single shooting with 1 stage: ``lam``
+    itself, the thesis' cold start)."""
     problem = ctx.problem
     stages = problem.solver.continuation_stages
     if stages == 1 and problem.solver.segments == 1:
-        return lam, nodes
+        return lam, nodes, jacobians
     cold = partial(ms.continuation_solve, tp_steps=stages, **_multiple_shooting_options(problem))
     first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
         ctx.params.s0, ref, lam, exo.d_pred, ctx.cps, exo.fields
     )
     first = jax.tree.map(lax.stop_gradient, first)
-    return first.lam0, first.nodes
+    if problem.solver.segments == 1:  # single shooting after a continuation: no segments
+        return first.lam0, first.nodes, jacobians
+    return first.lam0, first.nodes, first.jacobians
 
 
 def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState:
@@ -540,10 +552,13 @@ def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState
     s0 = params.s0
     nx = s0.shape[-1]
     lam0 = jnp.zeros_like(s0) if lam_init is None else lam_init
-    nodes0 = jnp.zeros((*s0.shape[:-1], problem.solver.segments - 1, 2 * nx), s0.dtype)
+    segments = problem.solver.segments
+    nodes0 = jnp.zeros((*s0.shape[:-1], segments - 1, 2 * nx), s0.dtype)
+    carried = segments if segments > 1 else 0  # single shooting carries no segment Jacobians
+    jacobians0 = jnp.zeros((*s0.shape[:-1], carried, 2 * nx, 2 * nx), s0.dtype)
     ref0 = references(problem, params, s0)
     exo0 = _exogenous(problem, params, s0)
-    lam0, nodes0 = cold_start(ctx, ref0, exo0, lam0, nodes0)
+    lam0, nodes0, jacobians0 = cold_start(ctx, ref0, exo0, lam0, nodes0, jacobians0)
     jac_inv0 = jnp.zeros((*s0.shape, nx), s0.dtype)
     return _LoopState(
         s=s0,
@@ -557,6 +572,7 @@ def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState
         w_state=_initial_disturbance_state(problem, params, s0.dtype),
         lam_shifted=lam0,
         nodes=nodes0,
+        jacobians=jacobians0,
     )
 
 
@@ -577,6 +593,7 @@ def failure_cause(diverged, stalled, plant_bad, *, saturated_game) -> Array:
     ).astype(jnp.int32)
 
 
-def sol_with_nodes(sol, nodes: Array) -> ms.MultipleShootingSolution:
-    """A single-shooting solution as a multiple-shooting one (its empty ``[N, 0, 2nx]`` nodes)."""
-    return ms.MultipleShootingSolution(*sol, nodes=nodes)
+def sol_with_nodes(sol, nodes: Array, jacobians: Array) -> ms.MultipleShootingSolution:
+    """A single-shooting solution as a multiple-shooting one (its empty ``[0, 2nx]`` nodes and
+    ``[0, 2nx, 2nx]`` segment Jacobians)."""
+    return ms.MultipleShootingSolution(*sol, nodes=nodes, jacobians=jacobians)
