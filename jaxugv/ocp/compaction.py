@@ -18,12 +18,13 @@ slot left over repeats a lane that needs nothing, which stops at once; its resul
 A batch with no lane in need costs one test; one where every lane needs ``fun`` (the first
 sample's Newton seed) takes ``B / slots`` rounds of the same total width.
 
-Batches below :data:`MIN_BATCH` lanes run the plain ``vmap`` (or nothing, where no lane
-needs ``fun``: a wrapped function that is no loop, e.g. a refresh of Jacobians, would otherwise
-run on every lane). The gathered loop is compiled at
-the slot width, apart from the full batch's other calls of the same functions (measured:
-about 1.7 s more XLA compile and 1 s more tracing for the single-UGV closed loop at B = 512),
-which a small batch does not win back.
+Batches below :data:`MIN_BATCH` lanes run the plain ``vmap``; with ``skip_idle``, not at all
+where no lane needs ``fun`` (for a ``fun`` that is no loop stopping at once, e.g. a refresh of
+Jacobians, which the plain ``vmap`` would run on every lane; off by default: around the Newton
+phase the conditional cost the robust closed loop 10 more kernels to compile). The gathered
+loop is compiled at the slot width, apart from the full batch's other calls of the same
+functions (measured: about 1.7 s more XLA compile and 1 s more tracing for the single-UGV
+closed loop at B = 512), which a small batch does not win back.
 
 Each lane takes the same steps as in the plain ``vmap``. Only the batch it is computed in
 changes, and that can move the last bit of a result: which lanes XLA's CPU loops compute as
@@ -63,12 +64,14 @@ def _broadcast(x, batched: bool, size: int):
     return x if batched else jnp.broadcast_to(x, (size, *jnp.shape(x)))
 
 
-def _gather_run_scatter(fun: Callable, needs: Callable, args: list):
+def _gather_run_scatter(fun: Callable, needs: Callable, args: list, skip_idle: bool = False):
     """``vmap(fun)(*args)`` on ``[B, ...]`` arrays, run only on the lanes that need it."""
     size = jax.tree.leaves(args)[0].shape[0]
     slots = slot_count(size)
+    if slots >= size and not skip_idle:
+        return jax.vmap(fun)(*args)
     need = jax.vmap(needs)(*args)
-    if slots >= size:  # the plain vmap, skipped where no lane needs it
+    if slots >= size:
         return lax.cond(jnp.any(need), lambda: jax.vmap(fun)(*args), lambda: args[0])
     state, inputs = args[0], args[1:]
 
@@ -94,13 +97,13 @@ def _merge(x, batched: bool, size: int):
     return x.reshape(size * x.shape[1], *x.shape[2:])
 
 
-def compacted(fun: Callable, needs: Callable) -> Callable:
+def compacted(fun: Callable, needs: Callable, skip_idle: bool = False) -> Callable:
     """``fun(state, *inputs)`` per lane; under ``vmap``, run only on the lanes where
-    ``needs(state, *inputs)`` holds (see the module docstring). ``fun`` must return its
-    ``state`` unchanged where ``needs`` is False."""
+    ``needs(state, *inputs)`` holds (see the module docstring; ``skip_idle`` there). ``fun``
+    must return its ``state`` unchanged where ``needs`` is False."""
 
     def on_batch(*args):  # args with one leading batch axis, every leaf
-        return _gather_run_scatter(fun, needs, list(args))
+        return _gather_run_scatter(fun, needs, list(args), skip_idle)
 
     flat = custom_vmap(on_batch)
     # a further vmap merges its axis into the batch, so ``on_batch`` sees all the lanes at once

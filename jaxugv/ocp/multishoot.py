@@ -423,7 +423,7 @@ def solve_multiple_shooting(
     else:
         lane = partial(_refresh, segments=segments, horizon_steps=horizon_steps, model=model)
         needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
-        refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs)
+        refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs, True)
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
             residual=residual, line_search=line_search,
