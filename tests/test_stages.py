@@ -66,8 +66,8 @@ def test_exogenous_terms_vanish_with_the_apf_off_and_repel_with_it_on():
 
 def test_make_solver_picks_single_or_multiple_shooting_once():
     single, multiple = _ctx(1).solver, _ctx(1, segments=2, horizon_steps=40).solver
-    assert single.broyden_seed is False  # method = "newton": no seed
-    assert _ctx(1, method="broyden").solver.broyden_seed is True
+    assert single.first_sample is False  # method = "newton": no seed
+    assert _ctx(1, method="broyden").solver.first_sample is True
     state = SimpleNamespace(lam=1.0, lam_history=jnp.zeros((2, 1, 3)), history=0, lam_shifted=7)
     assert multiple.guess(None, state) == 7
     sol = SimpleNamespace(lam0=jnp.ones((1, 3)), nodes=jnp.zeros((1, 0, 6)))

@@ -498,6 +498,83 @@ def shift_nodes(
     return z0[s0.shape[-1] :], jax.vmap(step)(nodes)
 
 
+def continuation_nodes(
+    s0: Array,
+    lam_guess: Array,
+    r: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    stages: int,
+    segments: int,
+    horizon_steps: int,
+    model: Model,
+    field: RepulsiveField | None = None,
+) -> Array:
+    """The nodes a continuation's first stage starts from: :func:`initial_nodes` of
+    ``lam_guess`` over ``Tp / stages``."""
+    cp1 = cp._replace(tp=cp.tp / stages)
+    kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, field=field)
+    return initial_nodes(s0, lam_guess, r, d, cp1, **kw)
+
+
+def staged_solve(
+    s0: Array,
+    r: Array,
+    lam_guess: Array,
+    d: Array,
+    cp: ControllerParams,
+    *,
+    nodes_guess: Array,
+    stages: int,
+    cold: Array | bool,
+    jacobians: Array | None = None,
+    **solver_kw,
+) -> MultipleShootingSolution:
+    """:func:`solve_multiple_shooting` from ``(lam_guess, nodes_guess, jacobians)``; where
+    ``cold`` (may be traced, e.g. a closed loop's first sample) the continuation in the horizon
+    instead (SPEC §11): ``Tp_i = cp.tp i / stages``, ``i = 1..stages``, with the same
+    ``horizon_steps`` at every stage (the RK4 step scales with ``Tp_i``), stage 1 from
+    ``lam_guess`` and ``nodes_guess`` (:func:`continuation_nodes`), no Jacobians known, every
+    later stage from the last one's ``lam0``, nodes and Jacobians, the nodes re-used in
+    normalised time (node ``j`` stays at ``j Tp_i / M``).
+
+    Restarting the nodes by integrating from the previous ``lam0`` instead fails on the thesis
+    transient (measured: from the Tp = 0.4 root, Tp = 0.5 does not converge with M = 10, 20 or
+    40): once ``u1`` saturates, ``lam2 u1 cos(theta)`` acts on theta as a stiff quadratic weight
+    and the integrated tail explodes, which is what the nodes are there to prevent.
+
+    Both run through one traced solve (a ``fori_loop`` of 1 or ``stages`` solves), so a closed
+    loop compiles its solver once, not once more for its first sample (measured at Tp = 1, M =
+    40, B = 64: the continuation's own copy cost 2.0-2.4 s of XLA compile). Returns the last
+    solve's solution with ``iterations`` summed over the stages (its ``status`` is the last
+    stage's); ``solver_kw`` go to :func:`solve_multiple_shooting`.
+    """
+    dtype = cp.tp.dtype
+    fraction = lambda i: jnp.where(cold, (i + 1).astype(dtype) / stages, jnp.ones((), dtype))
+
+    def solve(i, lam, nodes, J):
+        cpi = cp._replace(tp=cp.tp * fraction(i))
+        return solve_multiple_shooting(
+            s0, r, lam, d, cpi, nodes_guess=nodes, jacobians=J, **solver_kw
+        )
+
+    def stage(i, carry):
+        sol, its = carry
+        new = solve(i, sol.lam0, sol.nodes, None if jacobians is None else sol.jacobians)
+        return new, its + new.iterations
+
+    J0 = None if jacobians is None else jnp.where(cold, jnp.zeros_like(jacobians), jacobians)
+    shapes = jax.eval_shape(solve, jnp.int32(0), lam_guess, nodes_guess, J0)
+    start = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    start = start._replace(lam0=lam_guess, nodes=nodes_guess)
+    if J0 is not None:
+        start = start._replace(jacobians=J0)
+    count = jnp.where(cold, stages, 1)
+    sol, its = lax.fori_loop(0, count, stage, (start, jnp.int32(0)))
+    return sol._replace(iterations=its)
+
+
 def continuation_solve(
     s0: Array,
     r: Array,
@@ -512,31 +589,11 @@ def continuation_solve(
     field: RepulsiveField | None = None,
     **solver_kw,
 ) -> MultipleShootingSolution:
-    """Cold start by continuation in the horizon (SPEC §11).
-
-    Solves at ``Tp_i = cp.tp i / tp_steps``, ``i = 1..tp_steps`` (a ``lax.scan``: one compiled
-    stage), with the same ``horizon_steps`` at every stage (the RK4 step scales with ``Tp_i``).
-    Stage 1 starts from ``lam_guess`` (zeros by default) and its integrated nodes
-    (:func:`initial_nodes`); every later stage from the previous stage's ``lam0`` and nodes,
-    re-used in normalised time (node ``j`` stays at ``j Tp_i / M``). Restarting the nodes by
-    integrating from the previous ``lam0`` instead fails on the thesis transient (measured: from
-    the Tp = 0.4 root, Tp = 0.5 does not converge with M = 10, 20 or 40): once ``u1`` saturates,
-    ``lam2 u1 cos(theta)`` acts on theta as a stiff quadratic weight and the integrated tail
-    explodes, which is what the nodes are there to prevent. ``solver_kw`` go to
-    :func:`solve_multiple_shooting`. Returns the last stage's solution with ``iterations``
-    summed over the stages (its ``status`` is the last stage's).
-    """
+    """Cold start by continuation in the horizon over ``tp_steps`` stages from ``lam_guess``
+    (zeros by default) and its integrated nodes: :func:`staged_solve` with ``cold = True``."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, field=field)
     lam = jnp.zeros_like(s0) if lam_guess is None else lam_guess
-    cp1 = cp._replace(tp=cp.tp / tp_steps)
-    nodes = initial_nodes(s0, lam, r, d, cp1, **kw)
-
-    def stage(carry, frac):
-        lam, nodes, its = carry
-        cpi = cp._replace(tp=cp.tp * frac)
-        sol = solve_multiple_shooting(s0, r, lam, d, cpi, nodes_guess=nodes, **kw, **solver_kw)
-        return (sol.lam0, sol.nodes, its + sol.iterations), sol
-
-    fracs = jnp.arange(1, tp_steps + 1, dtype=cp.tp.dtype) / tp_steps
-    (_, _, its), sols = lax.scan(stage, (lam, nodes, jnp.int32(0)), fracs)
-    return jax.tree.map(lambda a: a[-1], sols)._replace(iterations=its)
+    nodes = continuation_nodes(s0, lam, r, d, cp, stages=tp_steps, **kw)
+    return staged_solve(
+        s0, r, lam, d, cp, nodes_guess=nodes, stages=tp_steps, cold=True, **kw, **solver_kw
+    )

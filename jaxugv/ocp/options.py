@@ -112,7 +112,7 @@ class SolverOptions(Options):
     @property
     def continuation_stages(self) -> int:
         """Stages of the cold start's continuation in ``Tp`` (:func:`jaxugv.ocp.multishoot.
-        continuation_solve`): ``continuation``, or by default 1 (none: the thesis' cold start)
+        staged_solve`): ``continuation``, or by default 1 (none: the thesis' cold start)
         for single shooting and 10 for multiple shooting (SPEC §11: from zero costates Newton
         stalls at Tp = 1; 10 stages solve Tp/10, 2Tp/10, ... each from the last)."""
         if self.continuation is not None:

@@ -242,7 +242,9 @@ class Solver(NamedTuple):
     guess: Callable  # (problem, state) -> lam(t_k) guess [N, nx]
     advance: Callable  # (sol, s, r, d, cps, fields, ts) -> (lam guess, nodes guess) for t_{k+1}
     root: Callable  # (lam0, nodes, s, r, d, cp, field) -> X* (X*[:nx] = lam*), implicit derivative
-    broyden_seed: bool  # whether the first sample seeds its Broyden Jacobian by a Newton solve
+    # whether the first sample's solve differs: single shooting's Broyden Jacobian seeded by a
+    # Newton solve (method "broyden"), multiple shooting's continuation in Tp
+    first_sample: bool
 
 
 def _solver_options(problem: Problem) -> dict:
@@ -306,11 +308,17 @@ def multiple_shooting(problem: Problem) -> Solver:
     model = problem.model
     carried = problem.solver.method == "broyden"
 
-    def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):  # no seed
-        return ms.solve_multiple_shooting(
-            s, r, lam, d, cp, nodes_guess=nodes, field=field, active=active,
-            jacobians=jacobians if carried else None, **options,
-        )  # fmt: skip
+    stages = problem.solver.continuation_stages
+
+    def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):
+        """``seed``: the first sample, solved by the continuation in ``Tp`` from the nodes of
+        :func:`cold_start` (:func:`jaxugv.ocp.multishoot.staged_solve`: one traced solve)."""
+        kw = dict(field=field, active=active, jacobians=jacobians if carried else None)
+        if seed is False:
+            return ms.solve_multiple_shooting(s, r, lam, d, cp, nodes_guess=nodes, **kw, **options)
+        return ms.staged_solve(
+            s, r, lam, d, cp, nodes_guess=nodes, stages=stages, cold=seed, **kw, **options
+        )
 
     def advance(sol, s, r, d, cps, fields, ts):
         shift = partial(ms.shift_nodes, ts=ts, model=model)
@@ -325,7 +333,7 @@ def multiple_shooting(problem: Problem) -> Solver:
         )  # fmt: skip
 
     guess = lambda problem, state: state.lam_shifted
-    return Solver(solve, guess, advance, root, False)
+    return Solver(solve, guess, advance, root, True)
 
 
 def make_solver(problem: Problem) -> Solver:
@@ -383,8 +391,9 @@ def solve_agents(
 
 def _seed(ctx: LoopContext, state: _LoopState):
     """Whether this sample seeds the Broyden Jacobian: the first one, under
-    ``Solver.broyden_seed`` (the carried ``jac_inv`` is then a placeholder)."""
-    return state.k == 0 if ctx.solver.broyden_seed else False
+    ``Solver.first_sample`` (the carried ``jac_inv`` is then a placeholder; multiple shooting:
+    the continuation in ``Tp`` instead)."""
+    return state.k == 0 if ctx.solver.first_sample else False
 
 
 def _implicit_solve(ctx: LoopContext, state: _LoopState, ref, exo: Exogenous, lam_guess, jac_inv):
@@ -527,27 +536,36 @@ def sample_step(ctx: LoopContext, state: _LoopState, differentiable: bool = Fals
 
 
 def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: Array, jacobians):
-    """``(lam0, nodes, jacobians)`` of the first sample: the continuation in ``Tp`` of
-    ``problem.solver.continuation_stages`` from ``lam`` (multiple shooting: always, for the
-    nodes and the segment Jacobians its last step formed; single shooting with 1 stage: ``lam``
-    itself, the thesis' cold start)."""
+    """``(lam0, nodes, jacobians)`` the first sample starts from. Multiple shooting: ``lam``,
+    the nodes of its integration over ``Tp / stages`` (:func:`jaxugv.ocp.multishoot.
+    continuation_nodes`), no Jacobians known; its solve then runs the continuation in ``Tp``
+    (:func:`_seed`). Single shooting: ``lam`` itself, the thesis' cold start, or with
+    ``problem.solver.continuation_stages > 1`` that continuation's root."""
     problem = ctx.problem
     stages = problem.solver.continuation_stages
-    if stages == 1 and problem.solver.segments == 1:
+    kw = dict(_multiple_shooting_options(problem))
+    if problem.solver.segments > 1:
+        start = partial(
+            ms.continuation_nodes, stages=stages, segments=kw["segments"],
+            horizon_steps=kw["horizon_steps"], model=kw["model"],
+        )  # fmt: skip
+        first_nodes = jax.vmap(lambda s, l, r, d, cp, f: start(s, l, r, d, cp, field=f))(
+            ctx.params.s0, lam, ref, exo.d_pred, ctx.cps, exo.fields
+        )
+        return lam, lax.stop_gradient(first_nodes), jacobians
+    if stages == 1:
         return lam, nodes, jacobians
-    cold = partial(ms.continuation_solve, tp_steps=stages, **_multiple_shooting_options(problem))
+    cold = partial(ms.continuation_solve, tp_steps=stages, **kw)
     first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
         ctx.params.s0, ref, lam, exo.d_pred, ctx.cps, exo.fields
     )
-    first = jax.tree.map(lax.stop_gradient, first)
-    if problem.solver.segments == 1:  # single shooting after a continuation: no segments
-        return first.lam0, first.nodes, jacobians
-    return first.lam0, first.nodes, first.jacobians
+    return lax.stop_gradient(first.lam0), nodes, jacobians
 
 
 def initial_state(ctx: LoopContext, lam_init: Array | None = None) -> _LoopState:
     """The carry of ``t_0``: :func:`cold_start` from ``lam_init`` (zeros by default). With
-    ``Solver.broyden_seed`` the first sample computes its Broyden Jacobian (:func:`_seed`)."""
+    ``Solver.first_sample`` the first sample computes its Broyden Jacobian, or multiple
+    shooting's continuation (:func:`_seed`)."""
     problem, params = ctx.problem, ctx.params
     s0 = params.s0
     nx = s0.shape[-1]
