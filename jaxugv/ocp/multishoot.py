@@ -546,7 +546,8 @@ def staged_solve(
 
     Both run through one traced solve (a ``fori_loop`` of 1 or ``stages`` solves), so a closed
     loop compiles its solver once, not once more for its first sample (measured at Tp = 1, M =
-    40, B = 64: the continuation's own copy cost 2.0-2.4 s of XLA compile). Returns the last
+    40, B = 64: a third less optimised HLO; the program without the continuation's own copy
+    compiled 2.0-2.4 s faster). Returns the last
     solve's solution with ``iterations`` summed over the stages (its ``status`` is the last
     stage's); ``solver_kw`` go to :func:`solve_multiple_shooting`.
     """

@@ -307,7 +307,6 @@ def multiple_shooting(problem: Problem) -> Solver:
     options = _multiple_shooting_options(problem)
     model = problem.model
     carried = problem.solver.method == "broyden"
-
     stages = problem.solver.continuation_stages
 
     def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):
@@ -376,7 +375,8 @@ def solve_agents(
     controller=None, seed=False,
 ):  # fmt: skip
     """The ``N`` agents' TPBVPs of a sample, one ``vmap`` (split over ``agent_shards``);
-    ``seed``: the Broyden Jacobian comes from a Newton solve first (:func:`solve_shooting`)."""
+    ``seed``: the first sample's solve (:data:`Solver.first_sample`: the Broyden Jacobian from
+    a Newton solve first, or multiple shooting's continuation in ``Tp``)."""
     controller = ctx.cps if controller is None else controller
     per_agent = (s, r, lam, nodes, jacobians, d, controller, fields, jac_inv)
     seeds = () if seed is False else (jnp.asarray(seed),)  # a static False traces no phase loop
@@ -390,9 +390,9 @@ def solve_agents(
 
 
 def _seed(ctx: LoopContext, state: _LoopState):
-    """Whether this sample seeds the Broyden Jacobian: the first one, under
-    ``Solver.first_sample`` (the carried ``jac_inv`` is then a placeholder; multiple shooting:
-    the continuation in ``Tp`` instead)."""
+    """Whether this sample is solved as the first one (the Broyden seed, or multiple shooting's
+    continuation): the first one, under ``Solver.first_sample`` (the carried ``jac_inv`` is
+    then a placeholder)."""
     return state.k == 0 if ctx.solver.first_sample else False
 
 
