@@ -237,8 +237,8 @@ def test_carried_jacobians_reach_newtons_root():
     """Simplified Newton on the last sample's segment Jacobians, on none (zeros: refreshed
     first) and on wrong ones (identities, which do not contract ``G``: refreshed where the
     first step fails): every one reaches exact Newton's root to the solver tolerance (the
-    costate within 1e-9 of |lam| ~ 2e5, the interior nodes likewise), and with no Jacobians
-    known its first step is Newton's."""
+    costate within 1e-9 of |lam| ~ 2e5, the interior nodes likewise), and with none known or
+    wrong ones the first step counted is Newton's."""
     cp, s1, lam, nodes, jacobians, newton = _second_sample()
     assert int(newton.status) == jaxugv.CONVERGED
     wrong = jnp.broadcast_to(jnp.eye(6), jacobians.shape)
@@ -261,9 +261,14 @@ def test_carried_jacobians_reach_newtons_root():
             **LONG,
         )  # fmt: skip
     )
-    step, newton_step = first(jnp.zeros_like(jacobians)), first(None)
-    np.testing.assert_allclose(step.lam0, newton_step.lam0, rtol=1e-13)
-    np.testing.assert_allclose(step.nodes, newton_step.nodes, rtol=1e-13, atol=1e-13)
+    newton_step = first(None)
+    # none known: refreshed first; wrong ones: their step rejected, which counts no iteration,
+    # then refreshed: either way the one step allowed is Newton's
+    for carried in (jnp.zeros_like(jacobians), wrong):
+        step = first(carried)
+        assert int(step.iterations) == 1
+        np.testing.assert_allclose(step.lam0, newton_step.lam0, rtol=1e-13)
+        np.testing.assert_allclose(step.nodes, newton_step.nodes, rtol=1e-13, atol=1e-13)
 
 
 def test_carried_jacobians_batch_equals_each_lane_alone():

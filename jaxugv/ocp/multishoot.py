@@ -320,7 +320,11 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     where stale (``refresh``, :func:`_refresh` compacted). A step on fresh Jacobians is a Newton
     step (backtracked, taken as :func:`_backtrack` leaves it); one on carried Jacobians is taken
     only if it reduces ``|G|_2``. Either marks them stale when ``|G|_2`` fell by less than
-    :data:`CONTRACTION`. The terminal row is evaluated at the last node ``z_{M-1}`` (constant
+    :data:`CONTRACTION`. Only a step taken counts as an iteration (``max_iter``): a rejected one
+    costs one residual and is followed by a refreshed, taken one, so the loop ends within
+    ``2 max_iter + 1`` steps. (Measured at Tp = 2, M = 80: a sample exact Newton solves in 18
+    damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
+    Newton step and a carried one, and met the cap of 20 counted steps before its last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant
     for the quadratic terminal cost). ``live``: the loop still runs for this lane (under
     ``vmap`` a finished lane's step is discarded, so it takes no halvings)."""
     fresh = state.stale
@@ -329,12 +333,11 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     halvings = jnp.where(fresh & live, line_search, 0)
     X, G = _backtrack(residual, state.X, dX, state.G, halvings)
-    decreased = _decreased(G, state.G)
-    take = lambda new, old: jnp.where(decreased | fresh, new, old)
-    stale = ~decreased | (_norm(G) > CONTRACTION * _norm(state.G))
-    return _State(
-        take(X, state.X), take(G, state.G), jac_inv, state.iterations + 1, state.jacobians, stale
-    )
+    taken = _decreased(G, state.G) | fresh
+    keep = lambda new, old: jnp.where(taken, new, old)
+    stale = ~_decreased(G, state.G) | (_norm(G) > CONTRACTION * _norm(state.G))
+    iterations = state.iterations + taken.astype(state.iterations.dtype)
+    return _State(keep(X, state.X), keep(G, state.G), jac_inv, iterations, state.jacobians, stale)
 
 
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
