@@ -324,9 +324,10 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     costs one residual and is followed by a refreshed, taken one, so the loop ends within
     ``2 max_iter + 1`` steps. (Measured at Tp = 2, M = 80: a sample exact Newton solves in 18
     damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
-    Newton step and a carried one, and met the cap of 20 counted steps before its last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant
-    for the quadratic terminal cost). ``live``: the loop still runs for this lane (under
-    ``vmap`` a finished lane's step is discarded, so it takes no halvings)."""
+    Newton step and a carried one, and met the cap of 20, rejected steps counted, before its
+    last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant for the
+    quadratic terminal cost). ``live``: the loop still runs for this lane (under ``vmap`` a
+    finished lane's step is discarded, so it takes no halvings)."""
     fresh = state.stale
     state = refresh(state, s0, r, d, cp, field)
     C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
