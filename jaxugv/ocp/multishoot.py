@@ -392,7 +392,8 @@ def solve_multiple_shooting(
     ``(dG/dX)^-1`` at the last Newton iterate, i.e. the inverse of
     the condensed (nodes eliminated) Jacobian ``dG_M/dlam0``: at a continuous path it equals
     single shooting's inverse Jacobian, so it can seed :func:`jaxugv.ocp.pmp.solve_shooting`'s
-    Broyden path (identity if no step was taken).
+    Broyden path (identity if no step was taken; the simplified Newton's: of the Jacobians its
+    last step used).
 
     ``jacobians [M, 2nx, 2nx]`` (e.g. the last sample's ``solution.jacobians``; all zeros: none
     known yet): a **simplified Newton** on them (:func:`_simplified_step`). The receding horizon
