@@ -54,7 +54,9 @@ from jaxugv.ocp.costs import terminal_cost
 from jaxugv.ocp.options import segments_of
 from jaxugv.ocp.pmp import (
     ControllerParams,
+    decreased,
     predict,
+    residual_norm,
     saddle_point,
     solve_status,
     tolerance,
@@ -240,10 +242,6 @@ class _State(NamedTuple):
     stale: Array  # [] bool: refresh them first (at X)
 
 
-def _norm(G: Array) -> Array:
-    return jnp.sqrt(jnp.sum(G * G))
-
-
 def _costates(X: Array, s0: Array, segments: int) -> Array:
     """Every costate among the unknowns: ``lam0`` and the nodes' ``lam_j``."""
     nx = s0.shape[-1]
@@ -284,15 +282,11 @@ def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int | Array)
 
     def retry(c):
         _, _, G_new, k = c
-        worse = ~(jnp.all(jnp.isfinite(G_new)) & (_norm(G_new) < _norm(G0)))
+        worse = ~decreased(G_new, G0)
         return (k == 0) | ((k <= halvings) & worse)
 
     c = lax.while_loop(retry, trial, (jnp.ones((), G0.dtype), X0, G0, 0))
     return c[1], c[2]
-
-
-def _decreased(G: Array, G0: Array) -> Array:
-    return jnp.all(jnp.isfinite(G)) & (_norm(G) < _norm(G0))
 
 
 def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search, kw) -> _State:
@@ -334,9 +328,9 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     halvings = jnp.where(fresh & live, line_search, 0)
     X, G = _backtrack(residual, state.X, dX, state.G, halvings)
-    taken = _decreased(G, state.G) | fresh
+    taken = decreased(G, state.G) | fresh
     keep = lambda new, old: jnp.where(taken, new, old)
-    stale = ~_decreased(G, state.G) | (_norm(G) > CONTRACTION * _norm(state.G))
+    stale = ~decreased(G, state.G) | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
     iterations = state.iterations + taken.astype(state.iterations.dtype)
     return _State(keep(X, state.X), keep(G, state.G), jac_inv, iterations, state.jacobians, stale)
 
@@ -554,8 +548,13 @@ def staged_solve(
     40, B = 64: a third less optimised HLO; the program without the continuation's own copy
     compiled 2.0-2.4 s faster). Returns the last
     solve's solution with ``iterations`` summed over the stages (its ``status`` is the last
-    stage's); ``solver_kw`` go to :func:`solve_multiple_shooting`.
+    stage's); ``solver_kw`` go to :func:`solve_multiple_shooting`. A static ``cold = False``
+    traces the one solve alone, no loop.
     """
+    if cold is False:
+        return solve_multiple_shooting(
+            s0, r, lam_guess, d, cp, nodes_guess=nodes_guess, jacobians=jacobians, **solver_kw
+        )
     dtype = cp.tp.dtype
     fraction = lambda i: jnp.where(cold, (i + 1).astype(dtype) / stages, jnp.ones((), dtype))
 

@@ -284,13 +284,14 @@ class _SolverState(NamedTuple):
     broyden_ok: Array  # [] False once a Broyden step was rejected (hand over to Newton)
 
 
-def _norm(F: Array) -> Array:
+def residual_norm(F: Array) -> Array:
+    """``|F|_2``, the norm the safeguards compare (also multiple shooting's)."""
     return jnp.sqrt(jnp.sum(F * F))
 
 
-def _decreased(F: Array, F0: Array) -> Array:
+def decreased(F: Array, F0: Array) -> Array:
     """Whether the trial residual ``F`` is finite and ``|F|_2 < |F0|_2`` (the safeguards' test)."""
-    return jnp.all(jnp.isfinite(F)) & (_norm(F) < _norm(F0))
+    return jnp.all(jnp.isfinite(F)) & (residual_norm(F) < residual_norm(F0))
 
 
 def _healthy(state: _SolverState, lam_max: float) -> Array:
@@ -321,7 +322,7 @@ def _newton_direction(J: Array, F: Array, lapack: bool) -> tuple[Array, Array]:
 
 def _backtrack(evaluate, lam0: Array, dl: Array, F0: Array, halvings: int):
     """``(lam, F)`` at ``lam0 + t dl``, ``t = 1, 1/2, ..., 1/2^halvings``: the first ``t`` with
-    :func:`_decreased` residual, else the last trial (``halvings = 0``: the full step)."""
+    :func:`decreased` residual, else the last trial (``halvings = 0``: the full step)."""
     lam = lam0 + dl
     F = evaluate(lam)
     if not halvings:
@@ -333,7 +334,7 @@ def _backtrack(evaluate, lam0: Array, dl: Array, F0: Array, halvings: int):
         return 0.5 * t, lam, evaluate(lam), k + 1
 
     def no_decrease(c):
-        return (c[3] < halvings) & ~_decreased(c[2], F0)
+        return (c[3] < halvings) & ~decreased(c[2], F0)
 
     _, lam, F, _ = lax.while_loop(no_decrease, halve, (jnp.ones((), F0.dtype), lam, F, 0))
     return lam, F
@@ -381,7 +382,7 @@ def _broyden_step(state: _SolverState, *, evaluate, line_search: int) -> _Solver
     lam = jnp.where(fresh, state.lam, state.lam + dl)
     F = evaluate(lam)
     M = jnp.where(fresh, state.M, _broyden_update(state.M, dl, state.M @ (F - state.F)))
-    ok = fresh | _decreased(F, state.F) if line_search else jnp.array(True)
+    ok = fresh | decreased(F, state.F) if line_search else jnp.array(True)
     keep = lambda new, old: jnp.where(ok, new, old)
     return _SolverState(
         keep(lam, state.lam), keep(F, state.F), keep(M, state.M), state.iterations + 1, ok

@@ -313,8 +313,6 @@ def multiple_shooting(problem: Problem) -> Solver:
         """``seed``: the first sample, solved by the continuation in ``Tp`` from the nodes of
         :func:`cold_start` (:func:`jaxugv.ocp.multishoot.staged_solve`: one traced solve)."""
         kw = dict(field=field, active=active, jacobians=jacobians if carried else None)
-        if seed is False:
-            return ms.solve_multiple_shooting(s, r, lam, d, cp, nodes_guess=nodes, **kw, **options)
         return ms.staged_solve(
             s, r, lam, d, cp, nodes_guess=nodes, stages=stages, cold=seed, **kw, **options
         )
@@ -543,11 +541,10 @@ def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: 
     ``problem.solver.continuation_stages > 1`` that continuation's root."""
     problem = ctx.problem
     stages = problem.solver.continuation_stages
-    kw = dict(_multiple_shooting_options(problem))
     if problem.solver.segments > 1:
         start = partial(
-            ms.continuation_nodes, stages=stages, segments=kw["segments"],
-            horizon_steps=kw["horizon_steps"], model=kw["model"],
+            ms.continuation_nodes, stages=stages, segments=problem.solver.segments,
+            horizon_steps=problem.solver.horizon_steps, model=problem.model,
         )  # fmt: skip
         first_nodes = jax.vmap(lambda s, l, r, d, cp, f: start(s, l, r, d, cp, field=f))(
             ctx.params.s0, lam, ref, exo.d_pred, ctx.cps, exo.fields
@@ -555,7 +552,7 @@ def cold_start(ctx: LoopContext, ref: Array, exo: Exogenous, lam: Array, nodes: 
         return lam, lax.stop_gradient(first_nodes), jacobians
     if stages == 1:
         return lam, nodes, jacobians
-    cold = partial(ms.continuation_solve, tp_steps=stages, **kw)
+    cold = partial(ms.continuation_solve, tp_steps=stages, **_multiple_shooting_options(problem))
     first = jax.vmap(lambda s, r, l, d, cp, f: cold(s, r, d, cp, lam_guess=l, field=f))(
         ctx.params.s0, ref, lam, exo.d_pred, ctx.cps, exo.fields
     )
