@@ -51,30 +51,50 @@ def solve_linear(A: Array, y: Array) -> Array:
 
 
 def eliminate(A: Array, B: Array) -> Array:
-    """``X = A^-1 B`` for ``A [n, n]`` and ``B [n]`` or ``[n, k]`` (vmap for batches).
+    """``X = A^-1 B`` for ``A [n, n, ...]`` and ``B [n, ...]`` or ``[n, k, ...]``: trailing axes
+    are lanes, each solved alone (``vmap`` for leading batches; lanes last,
+    :mod:`jaxugv.ocp.lanes`, a CPU loop runs over contiguous lanes).
 
+    The row loops are unrolled for small ``n`` (at most :data:`UNROLL_MAX`; measured: the
+    Riccati sweep of :mod:`jaxugv.ocp.multishoot`, ``n = 3``, 1.35x faster than with loops).
     A singular ``A`` gives non-finite entries (a zero pivot), never an exception: callers
     test finiteness, as they do for a diverging iteration.
     """
-    n = A.shape[-1]
-    vector = B.ndim == 1
+    n = A.shape[0]
+    vector = B.ndim == A.ndim - 1
     aug = jnp.concatenate([A, B[:, None] if vector else B], axis=1)
-    rows = jnp.arange(n)
+    rows = jnp.arange(n).reshape(n, *(1,) * (aug.ndim - 2))  # broadcasts over [n+k, lanes]
 
     def eliminate(j, aug):
         col = jnp.abs(aug[:, j])
-        pivot = jnp.argmax(jnp.where(rows >= j, col, -1.0))
-        row_j, row_p = aug[j], aug[pivot]
-        aug = aug.at[pivot].set(row_j).at[j].set(row_p)  # swap rows j and pivot
-        factors = jnp.where(rows > j, aug[:, j] / aug[j, j], 0.0)
-        return aug - factors[:, None] * aug[j][None, :]
+        pivot = jnp.argmax(jnp.where(rows >= j, col, -1.0), axis=0)  # [lanes]
+        row_j = aug[j]
+        row_p = jnp.take_along_axis(aug, pivot[None, None], axis=0)[0]
+        aug = jnp.where((rows == pivot[None])[:, None], row_j[None], aug).at[j].set(row_p)  # swap j, pivot
+        factors = jnp.where(rows > j, aug[:, j] / aug[j, j][None], 0.0)
+        return aug - factors[:, None] * aug[j][None]
 
-    aug = lax.fori_loop(0, n, eliminate, aug)
+    unroll = n <= UNROLL_MAX
+    aug = lax.fori_loop(0, n, eliminate, aug, unroll=unroll)
     U, Y = aug[:, :n], aug[:, n:]
 
     def substitute(k, X):  # row i = n - 1 - k; rows > i of X are solved, the others zero
         i = n - 1 - k
-        return X.at[i].set((Y[i] - U[i] @ X) / U[i, i])
+        return X.at[i].set((Y[i] - jnp.sum(U[i][:, None] * X, axis=0)) / U[i, i][None])
 
-    X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y))
+    X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y), unroll=unroll)
     return X[:, 0] if vector else X
+
+
+def matmul(A: Array, B: Array) -> Array:
+    """``A B`` per trailing lane for ``A [a, b, ...]`` and ``B [b, ...]`` or ``[b, c, ...]``
+    (as :func:`eliminate`'s lanes): products and a sum over ``b``, which XLA fuses into one
+    loop over the lanes (a batched ``dot`` of 3 x 3 blocks is slower on the CPU)."""
+    if B.ndim == A.ndim - 1:
+        return jnp.sum(A * B[None], axis=1)
+    return jnp.sum(A[:, :, None] * B[None], axis=1)
+
+
+#: :func:`eliminate` unrolls its row loops up to this size (larger systems keep the loops, so
+#: that a dense multiple-shooting system does not unroll into hundreds of steps)
+UNROLL_MAX = 8

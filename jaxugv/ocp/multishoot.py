@@ -37,7 +37,7 @@ the segment Jacobians carried for a simplified Newton (``jacobians`` of
 
 from __future__ import annotations
 
-from functools import partial
+from functools import cache, partial
 from typing import NamedTuple
 
 import jax
@@ -48,7 +48,7 @@ from jaxugv._types import Array
 from jaxugv.formation.apf import RepulsiveField
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
-from jaxugv.ocp import linalg
+from jaxugv.ocp import lanes, linalg
 from jaxugv.ocp.compaction import compacted
 from jaxugv.ocp.costs import terminal_cost
 from jaxugv.ocp.options import segments_of
@@ -91,28 +91,65 @@ def segment_flows(
     horizon_steps: int,
     model: Model,
     field: RepulsiveField | None = None,
+    lanes_last: bool = True,
 ) -> tuple[Array, Array]:
     """End points ``Z_end [M, 2nx]`` and Jacobians ``J [M, 2nx, 2nx]`` of all segment flows.
 
     ``Z0 [M, 2nx]`` are the segment starts; each segment is ``horizon_steps // M`` RK4 steps of
-    ``cp.tp / horizon_steps``. One ``jax.jacfwd`` (forward mode, ``2 nx`` tangents carried with
-    the primal) vmapped over segments.
-    """
-    flow = _segment_flow(Z0.shape[0], r, d, cp, horizon_steps, model, field)
-    J, Z_end = jax.vmap(jax.jacfwd(lambda z: (flow(z),) * 2, has_aux=True))(Z0)
-    return Z_end, J
+    ``cp.tp / horizon_steps``. ``2 nx`` forward-mode tangents carried with the primal
+    (:func:`_flow_and_jacobian`), vmapped over segments, lanes last where allowed
+    (:func:`_segment_functions`)."""
+    segments, n2 = Z0.shape
+    _, flow_and_jacobian = _segment_functions(segments, horizon_steps, model, field, lanes_last)
+    out = jax.vmap(flow_and_jacobian, in_axes=(0, None, None, None))(Z0, r, d, cp)
+    return out[:, :n2], out[:, n2:].reshape(segments, n2, n2)
 
 
-def _segment_flow(segments, r, d, cp, horizon_steps, model, field):
-    """``z -> Phi(z)``: one segment, ``horizon_steps // segments`` RK4 steps of the TPBVP."""
+def _flow(z, r, d, cp, field=None, *, steps: int, horizon_steps: int, model: Model) -> Array:
+    """``Phi(z)``: one segment, ``steps`` RK4 steps of ``cp.tp / horizon_steps`` of the TPBVP.
+    The step is formed inside the loop body, as :func:`jaxugv.ocp.pmp.predict` does, so both
+    batch layouts round alike. Components on axis 0: broadcasts over trailing lanes."""
+
+    def step(z, _):
+        dt = cp.tp / horizon_steps
+        return rk4_step(traced_augmented_field, z, dt, r, d, cp, model, field), None
+
+    return lax.scan(step, z, None, length=steps)[0]
+
+
+def _flow_and_jacobian(z, r, d, cp, field=None, **flow_kw) -> Array:
+    """``[2nx + (2nx)^2]``: ``Phi(z)`` and ``dPhi/dz`` (row-major) of :func:`_flow`, one
+    ``jax.jvp`` per basis tangent, vmapped (what ``jax.jacfwd`` does, written out so that
+    ``z`` may carry trailing lanes: each lane's tangents are its own basis)."""
+    n = z.shape[0]
+    lanes = z.shape[1:]
+    flow = lambda z: _flow(z, r, d, cp, field, **flow_kw)
+    basis = jnp.eye(n, dtype=z.dtype).reshape(n, n, *(1,) * len(lanes))
+    tangent = lambda e: jax.jvp(flow, (z,), (jnp.broadcast_to(e, z.shape),))
+    end, columns = jax.vmap(tangent, out_axes=(None, 0))(basis)  # columns[i] = dPhi/dz e_i
+    return jnp.concatenate([end, jnp.swapaxes(columns, 0, 1).reshape(n * n, *lanes)])
+
+
+@cache
+def _lanes_last_flows(steps: int, horizon_steps: int, model: Model):
+    """:func:`_flow` and :func:`_flow_and_jacobian` of one segment (per lane ``(z, r, d, cp)``)
+    evaluated lanes-last under ``vmap`` (:func:`jaxugv.ocp.lanes.lanes_last`): the segments and
+    every outer batch level become one trailing axis of ``M B`` lanes."""
+    kw = dict(steps=steps, horizon_steps=horizon_steps, model=model)
+    flow, flow_and_jacobian = partial(_flow, **kw), partial(_flow_and_jacobian, **kw)
+    return lanes.lanes_last(flow), lanes.lanes_last(flow_and_jacobian)
+
+
+def _segment_functions(segments, horizon_steps, model, field, lanes_last) -> tuple:
+    """``(flow, flow_and_jacobian)`` of one segment, ``(z, r, d, cp) -> ...``: lanes last
+    (:func:`_lanes_last_flows`) where ``lanes_last``, the model declares it and no APF cost term
+    is given, as single shooting's residual (measured at Tp = 1, M = 40, B = 64, one core: the
+    residual 1.4x and the Jacobian pass 1.2x faster); else ``vmap``'s layout."""
     steps = _segment_steps(horizon_steps, segments)
-    dt = cp.tp / horizon_steps
-
-    def flow(z):
-        step = lambda z, _: (rk4_step(traced_augmented_field, z, dt, r, d, cp, model, field), None)
-        return lax.scan(step, z, None, length=steps)[0]
-
-    return flow
+    if lanes_last and field is None and model.lanes_last:
+        return _lanes_last_flows(steps, horizon_steps, model)
+    kw = dict(field=field, steps=steps, horizon_steps=horizon_steps, model=model)
+    return partial(_flow, **kw), partial(_flow_and_jacobian, **kw)
 
 
 def _terminal(zM: Array, r: Array, cp: ControllerParams) -> Array:
@@ -132,24 +169,28 @@ def _residual(Z0: Array, Z_end: Array, r: Array, cp: ControllerParams) -> Array:
     return jnp.concatenate([continuity.ravel(), _terminal(Z_end[-1], r, cp)])
 
 
-def _full_residual(X, *, s0, r, d, cp, segments, horizon_steps, model, field) -> Array:
-    """``G(X)`` [n] of the module docstring: every segment integrated (vmapped), no tangents."""
+def _full_residual(
+    X, *, s0, r, d, cp, segments, horizon_steps, model, field, lanes_last=False
+) -> Array:
+    """``G(X)`` [n] of the module docstring: every segment integrated (vmapped, lanes last
+    where :func:`_segment_functions` allows), no tangents."""
     Z0 = _unpack(X, s0, segments)
-    flow = _segment_flow(segments, r, d, cp, horizon_steps, model, field)
-    return _residual(Z0, jax.vmap(flow)(Z0), r, cp)
+    flow, _ = _segment_functions(segments, horizon_steps, model, field, lanes_last)
+    return _residual(Z0, jax.vmap(flow, in_axes=(0, None, None, None))(Z0, r, d, cp), r, cp)
 
 
 #: :func:`_full_residual` behind a ``jit`` boundary, traced once per signature and reused by
 #: every call site of a solve (see ``jaxugv.ocp.pmp._traced_residual``).
 _traced_full_residual = jax.jit(
-    _full_residual, static_argnames=("segments", "horizon_steps", "model")
+    _full_residual, static_argnames=("segments", "horizon_steps", "model", "lanes_last")
 )
 
 
 def _blocks(J: Array) -> tuple[Array, Array, Array, Array]:
-    """``J [.., 2nx, 2nx] -> (J_ss, J_sl, J_ls, J_ll)``, the state / costate blocks."""
-    nx = J.shape[-1] // 2
-    return J[..., :nx, :nx], J[..., :nx, nx:], J[..., nx:, :nx], J[..., nx:, nx:]
+    """``J [M, 2nx, 2nx, ...] -> (J_ss, J_sl, J_ls, J_ll)``, the state / costate blocks of every
+    segment (trailing axes: lanes)."""
+    nx = J.shape[1] // 2
+    return J[:, :nx, :nx], J[:, :nx, nx:], J[:, nx:, :nx], J[:, nx:, nx:]
 
 
 def _riccati_sweep(J: Array, G: Array, C: Array) -> tuple[Array, Array]:
@@ -172,35 +213,56 @@ def _riccati_sweep(J: Array, G: Array, C: Array) -> tuple[Array, Array]:
     the product of the ``J_j`` (the ill-conditioned single-shooting sensitivity). ``jac_inv =
     A_1^-1 ... A_M^-1``: for ``M = 1``, single shooting's ``(dF/dlam0)^-1``. Equal to the
     dense elimination of ``dG/dX`` to rounding (``tests/test_multishoot.py``).
+
+    Under ``vmap`` the sweep runs lanes last (:func:`_lanes_last_sweep`): measured at M = 40,
+    B = 64 on one core, 2.4x faster than on ``vmap``'s ``[B, M, 2nx, 2nx]`` blocks.
     """
     M, n2, _ = J.shape
     nx = n2 // 2
-    G_nodes = G[: (M - 1) * n2].reshape(M - 1, n2)
-    gaps = jnp.concatenate([G_nodes, jnp.zeros((1, n2), G.dtype)])  # segment j's end gap
+    dX, jac_inv = _lanes_last_sweep(M, nx)(J.ravel(), G, C.ravel())
+    return dX, jac_inv.reshape(nx, nx)
+
+
+@cache
+def _lanes_last_sweep(segments: int, nx: int):
+    """:func:`_sweep` of one lane (flattened ``J``, ``G``, flattened ``C``) evaluated lanes
+    last under ``vmap`` (:func:`jaxugv.ocp.lanes.lanes_last`)."""
+    return lanes.lanes_last(partial(_sweep, segments=segments, nx=nx))
+
+
+def _sweep(J_flat: Array, G: Array, C_flat: Array, *, segments: int, nx: int):
+    """:func:`_riccati_sweep` on arrays whose trailing axes are lanes (components first)."""
+    M, n2, lane = segments, 2 * nx, G.shape[1:]
+    J = J_flat.reshape(M, n2, n2, *lane)
+    C = C_flat.reshape(nx, n2, *lane)
+    mm = linalg.matmul
+    G_nodes = G[: (M - 1) * n2].reshape(M - 1, n2, *lane)
+    gaps = jnp.concatenate([G_nodes, jnp.zeros((1, n2, *lane), G.dtype)])  # segment j's end gap
 
     def back(carry, segment):
         K, k, T = carry
         (jss, jsl, jls, jll), gap = segment
-        k = k + gap[nx:] - K @ gap[:nx]
-        rhs = jnp.concatenate([K @ jss - jls, k[:, None], T], axis=1)
-        X = linalg.eliminate(jll - K @ jsl, rhs)
+        k = k + gap[nx:] - mm(K, gap[:nx])
+        rhs = jnp.concatenate([mm(K, jss) - jls, k[:, None], T], axis=1)
+        X = linalg.eliminate(jll - mm(K, jsl), rhs)
         K, k, T = X[:, :nx], X[:, nx], X[:, nx + 1 :]
         return (K, k, T), (K, k)
 
-    start = (-C[:, :nx], -G[(M - 1) * n2 :], jnp.eye(nx, dtype=G.dtype))
+    eye = jnp.eye(nx, dtype=G.dtype).reshape(nx, nx, *(1,) * len(lane))
+    start = (-C[:, :nx], -G[(M - 1) * n2 :], jnp.broadcast_to(eye, (nx, nx, *lane)))
     (_, k0, jac_inv), (K, k) = lax.scan(back, start, (_blocks(J), gaps), reverse=True)
 
     def forward(carry, segment):
         ds, dlam = carry
         (jss, jsl, _, _), gap, K, k = segment
-        ds = jss @ ds + jsl @ dlam - gap[:nx]
-        dlam = K @ ds + k
+        ds = mm(jss, ds) + mm(jsl, dlam) - gap[:nx]
+        dlam = mm(K, ds) + k
         return (ds, dlam), jnp.concatenate([ds, dlam])
 
     blocks = jax.tree.map(lambda a: a[:-1], _blocks(J))
     segments = (blocks, G_nodes, K[1:], k[1:])
-    _, nodes = lax.scan(forward, (jnp.zeros(nx, G.dtype), k0), segments)
-    return jnp.concatenate([k0, nodes.ravel()]), jac_inv
+    _, nodes = lax.scan(forward, (jnp.zeros((nx, *lane), G.dtype), k0), segments)
+    return jnp.concatenate([k0, nodes.reshape(-1, *lane)]), jac_inv.reshape(nx * nx, *lane)
 
 
 def initial_nodes(
@@ -296,13 +358,12 @@ def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search
     return _State(X, G_new, jac_inv, state.iterations + 1, J, jnp.array(True))
 
 
-def _refresh(state: _State, s0, r, d, cp, field, *, segments, horizon_steps, model) -> _State:
+def _refresh(state: _State, s0, r, d, cp, field, *, segments, kw) -> _State:
     """Where ``state.stale``: the segment Jacobians and ``G`` afresh at ``state.X``
     (:func:`_linearise`, as a Newton step forms them); else ``state``."""
 
     def fresh(state):
-        kw = dict(horizon_steps=horizon_steps, model=model, field=field)
-        J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=kw)
+        J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=dict(kw, field=field))
         return state._replace(G=G, jacobians=J)
 
     return lax.cond(state.stale, fresh, lambda state: state, state)
@@ -376,6 +437,7 @@ def solve_multiple_shooting(
     active: Array | bool = True,
     line_search: int = 8,
     jacobians: Array | None = None,
+    lanes_last: bool = True,
 ) -> MultipleShootingSolution:
     """Newton on ``G(X) = 0`` (module docstring) from ``(lam_guess, nodes_guess)``.
 
@@ -398,6 +460,10 @@ def solve_multiple_shooting(
     them; under ``vmap`` on those lanes alone, gathered by :mod:`jaxugv.ocp.compaction`). The
     root and the stopping rule are Newton's, so it converges to the same tolerance. ``None``:
     exact Newton, Jacobians formed at every iterate.
+
+    ``lanes_last``: the segment integrations (plain and with tangents) run with the segments
+    and the batch on one trailing axis where the model allows (:func:`_segment_functions`);
+    the same values to rounding.
     """
     nx = s0.shape[-1]
     _segment_steps(horizon_steps, segments)
@@ -406,7 +472,7 @@ def solve_multiple_shooting(
             s0, lam_guess, r, d, cp, segments=segments, horizon_steps=horizon_steps,
             model=model, field=field,
         )  # fmt: skip
-    kw = dict(horizon_steps=horizon_steps, model=model, field=field)
+    kw = dict(horizon_steps=horizon_steps, model=model, field=field, lanes_last=lanes_last)
     residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
     going = partial(
         _going, segments=segments, tol=tol, rtol=rtol, max_iter=max_iter, lam_max=lam_max
@@ -420,7 +486,7 @@ def solve_multiple_shooting(
         )  # fmt: skip
         J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
     else:
-        lane = partial(_refresh, segments=segments, horizon_steps=horizon_steps, model=model)
+        lane = partial(_refresh, segments=segments, kw=dict(kw, field=None))
         needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
         refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs, True)
         step = lambda state: _simplified_step(

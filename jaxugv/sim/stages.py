@@ -259,7 +259,14 @@ def _multiple_shooting_options(problem: Problem) -> dict:
     """Multiple shooting's options (also the cold start's): backtracking always on, at least 8
     halvings (the safeguard is part of the method)."""
     line_search = max(problem.solver.line_search, 8)
-    return dict(_solver_options(problem), segments=problem.solver.segments, line_search=line_search)
+    options = dict(_solver_options(problem), segments=problem.solver.segments)
+    return dict(options, line_search=line_search, lanes_last=_lanes_last(problem))
+
+
+def _lanes_last(problem: Problem) -> bool:
+    """Batch the integrations lanes last (``solver.lanes_last``; None: where the model allows,
+    which the solvers check with the absent APF term)."""
+    return problem.solver.lanes_last is not False
 
 
 def _previous_solution(sol, s, r, d, cps, fields, ts):
@@ -270,7 +277,7 @@ def single_shooting(problem: Problem) -> Solver:
     """:func:`jaxugv.ocp.pmp.solve_shooting`, warm-started by :func:`warm_start_guess` (and the
     carried inverse Jacobian with ``method = "broyden"``)."""
     options = _solver_options(problem)
-    lanes_last = problem.solver.lanes_last is not False  # None: wherever the model declares it
+    lanes_last = _lanes_last(problem)
 
     def solve(s, r, lam, nodes, jacobians, d, cp, field, jac_inv, active, seed):
         sol = solve_shooting(
