@@ -56,7 +56,8 @@ solver:
                        # of <= 0.1 s (<= 0.025 s from Tp = 0.5, where u1 saturates) for the longest Tp
   continuation: null   # Tp-continuation stages of the first solve (null: 1 if M = 1, else 10)
   lanes_last: null     # residual batches on [nx, B] arrays (faster on the CPU, bit for bit the
-                       # same): null wherever the model declares it, true required, false off
+                       # same; multiple shooting's segments and sweep too, to rounding): null
+                       # wherever the model declares it, true required, false off
 failure:               # when a scenario is declared diverged and frozen (SPEC §3)
   lam_max: 1.0e8       # a costate beyond this (the solve also stops there)
   state_max: 1.0e6     # a plant state beyond this

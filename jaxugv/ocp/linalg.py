@@ -70,7 +70,8 @@ def eliminate(A: Array, B: Array) -> Array:
         pivot = jnp.argmax(jnp.where(rows >= j, col, -1.0), axis=0)  # [lanes]
         row_j = aug[j]
         row_p = jnp.take_along_axis(aug, pivot[None, None], axis=0)[0]
-        aug = jnp.where((rows == pivot[None])[:, None], row_j[None], aug).at[j].set(row_p)  # swap j, pivot
+        swapped = jnp.where((rows == pivot[None])[:, None], row_j[None], aug)  # row pivot := j
+        aug = swapped.at[j].set(row_p)
         factors = jnp.where(rows > j, aug[:, j] / aug[j, j][None], 0.0)
         return aug - factors[:, None] * aug[j][None]
 
