@@ -286,6 +286,52 @@ def test_carried_jacobians_batch_equals_each_lane_alone():
             np.testing.assert_array_equal(getattr(batch, name)[i], getattr(solo[k], name), name)
 
 
+def test_lanes_last_layout_equals_vmaps_layout():
+    """Lanes last (the default: segments and lanes on one trailing axis) against ``vmap``'s
+    layout, a batch of 4 perturbed second samples at Tp = 1: exact Newton's roots to 1e-10
+    relative in the same steps; the segment Jacobians against ``jax.jacfwd`` of each
+    segment's plain flow; the batched Riccati sweep against each lane's own."""
+    cp, s1, lam, nodes, _, _ = _second_sample()
+    s = s1[None] + jnp.array(
+        [[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, -0.02, 0.0], [0.0, 0.0, 2e-3]]
+    )
+
+    def solve(lanes_last):
+        one = lambda s: ms.solve_multiple_shooting(
+            s, R_REF, lam, ZERO3, cp, nodes_guess=nodes, model=THESIS, lanes_last=lanes_last,
+            **LONG,
+        )  # fmt: skip
+        return jax.jit(jax.vmap(one))(s)
+
+    fast, plain = solve(True), solve(False)
+    assert np.all(np.asarray(plain.status) == jaxugv.CONVERGED)
+    np.testing.assert_array_equal(fast.iterations, plain.iterations)
+    np.testing.assert_array_equal(fast.status, plain.status)
+    assert _rel(fast.lam0, plain.lam0) < 1e-10 and _rel(fast.nodes, plain.nodes) < 1e-10
+    Z0 = jax.vmap(ms._unpack, in_axes=(0, 0, None))(
+        jax.vmap(ms.pack)(plain.lam0, plain.nodes), s, LONG["segments"]
+    )
+    flows = jax.jit(
+        jax.vmap(
+            lambda Z: ms.segment_flows(
+                Z, R_REF, ZERO3, cp, model=THESIS, horizon_steps=LONG["horizon_steps"]
+            )
+        )
+    )
+    Z_end, J = flows(Z0)
+    steps = LONG["horizon_steps"] // LONG["segments"]
+    flow = lambda z: ms._flow(z, R_REF, ZERO3, cp, steps=steps, model=THESIS,
+                              horizon_steps=LONG["horizon_steps"])  # fmt: skip
+    J_ref = jax.jit(jax.vmap(jax.vmap(jax.jacfwd(flow))))(Z0)
+    assert _rel(J, J_ref) < 1e-12 and _rel(Z_end, jax.vmap(jax.vmap(flow))(Z0)) < 1e-13
+    G = jax.vmap(ms._residual, in_axes=(0, 0, None, None))(Z0, Z_end, R_REF, cp)
+    C = jax.jacfwd(ms._terminal)(Z_end[0, -1], R_REF, cp)
+    batched = jax.jit(jax.vmap(ms._riccati_sweep, in_axes=(0, 0, None)))(J, G, C)
+    for i in range(4):
+        alone = ms._riccati_sweep(J[i], G[i], C)
+        assert _rel(batched[0][i], alone[0]) < 1e-12 and _rel(batched[1][i], alone[1]) < 1e-12
+
+
 # ------------------------------------------------------------------ 5b. direct method at Tp = 1
 def test_long_horizon_root_matches_direct_method():
     """The Tp = 1 root from the thesis' first sample (u1 saturated) against a direct method

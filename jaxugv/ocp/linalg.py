@@ -55,14 +55,19 @@ def eliminate(A: Array, B: Array) -> Array:
     are lanes, each solved alone (``vmap`` for leading batches; lanes last,
     :mod:`jaxugv.ocp.lanes`, a CPU loop runs over contiguous lanes).
 
-    The row loops are unrolled for small ``n`` (at most :data:`UNROLL_MAX`; measured: the
-    Riccati sweep of :mod:`jaxugv.ocp.multishoot`, ``n = 3``, 1.35x faster than with loops).
+    Small systems (``n`` at most :data:`UNROLL_MAX`, e.g. the ``3 x 3`` blocks of the Riccati
+    sweep of :mod:`jaxugv.ocp.multishoot`) are unrolled on a list of rows
+    (:func:`_eliminate_rows`: selects, no scatters, so XLA fuses them into a few loops over the
+    lanes); larger ones run the same steps as two ``lax.fori_loop`` passes on ``[A | B]``.
     A singular ``A`` gives non-finite entries (a zero pivot), never an exception: callers
     test finiteness, as they do for a diverging iteration.
     """
     n = A.shape[0]
     vector = B.ndim == A.ndim - 1
     aug = jnp.concatenate([A, B[:, None] if vector else B], axis=1)
+    if n <= UNROLL_MAX:
+        X = _eliminate_rows([aug[i] for i in range(n)])
+        return X[:, 0] if vector else X
     rows = jnp.arange(n).reshape(n, *(1,) * (aug.ndim - 2))  # broadcasts over [n+k, lanes]
 
     def eliminate(j, aug):
@@ -75,16 +80,34 @@ def eliminate(A: Array, B: Array) -> Array:
         factors = jnp.where(rows > j, aug[:, j] / aug[j, j][None], 0.0)
         return aug - factors[:, None] * aug[j][None]
 
-    unroll = n <= UNROLL_MAX
-    aug = lax.fori_loop(0, n, eliminate, aug, unroll=unroll)
+    aug = lax.fori_loop(0, n, eliminate, aug)
     U, Y = aug[:, :n], aug[:, n:]
 
     def substitute(k, X):  # row i = n - 1 - k; rows > i of X are solved, the others zero
         i = n - 1 - k
         return X.at[i].set((Y[i] - jnp.sum(U[i][:, None] * X, axis=0)) / U[i, i][None])
 
-    X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y), unroll=unroll)
+    X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y))
     return X[:, 0] if vector else X
+
+
+def _eliminate_rows(rows: list) -> Array:
+    """:func:`eliminate` unrolled on the rows ``[n + k, lanes...]`` of ``[A | B]``: column ``j``'s
+    pivot is the first largest ``|a_ij|``, ``i >= j`` (as ``argmax``), swapped in by selects."""
+    n = len(rows)
+    for j in range(n):
+        pivot = jnp.argmax(jnp.stack([jnp.abs(row[j]) for row in rows[j:]]), axis=0)[None]
+        chosen = rows[j]
+        for i in range(1, n - j):
+            chosen = jnp.where(pivot == i, rows[j + i], chosen)
+        rest = [jnp.where(pivot == i, rows[j], rows[j + i]) for i in range(1, n - j)]
+        rows = rows[:j] + [chosen] + [row - (row[j] / chosen[j])[None] * chosen for row in rest]
+    solved = [None] * n
+    for i in reversed(range(n)):
+        row = rows[i]
+        known = (row[m][None] * solved[m] for m in range(i + 1, n))
+        solved[i] = (row[n:] - sum(known, jnp.zeros_like(row[n:]))) / row[i][None]
+    return jnp.stack(solved)
 
 
 def matmul(A: Array, B: Array) -> Array:
