@@ -82,7 +82,7 @@ class SolverOptions(Options):
     continuation: int | None = None  # Tp-continuation stages of the first solve; None: auto
     # single shooting: residual batches on [nx, B] arrays (jaxugv.ocp.lanes), 1.3-1.7x faster
     # on the CPU and bit for bit vmap's values; multiple shooting: its segment flows and sweep
-    # (1.25-1.3x at Tp = 1), to rounding. None (auto): wherever the model declares
+    # (1.4x at Tp = 1), to rounding. None (auto): wherever the model declares
     # lanes_last; True: required (refused for a model that does not); False: vmap's layout
     lanes_last: bool | None = None
 
