@@ -59,7 +59,7 @@ def eliminate(A: Array, B: Array) -> Array:
     sweep of :mod:`jaxugv.ocp.multishoot`) are unrolled on a list of rows
     (:func:`_eliminate_rows`: selects, no scatters, so XLA fuses them into a few loops over the
     lanes; measured in the Tp = 1 closed loop, M = 40, B = 64: the sweep's kernels 1.04 M ->
-    0.75 M, its time 0.90 -> 0.70 residual evaluations'); larger ones run the same steps as two
+    0.75 M, its time 0.90 -> 0.70 residual evaluations); larger ones run the same steps as two
     ``lax.fori_loop`` passes on ``[A | B]``.
     A singular ``A`` gives non-finite entries (a zero pivot), never an exception: callers
     test finiteness, as they do for a diverging iteration.
