@@ -170,7 +170,7 @@ def _residual(Z0: Array, Z_end: Array, r: Array, cp: ControllerParams) -> Array:
 
 
 def _full_residual(
-    X, *, s0, r, d, cp, segments, horizon_steps, model, field, lanes_last=False
+    X, *, s0, r, d, cp, segments, horizon_steps, model, field, lanes_last=True
 ) -> Array:
     """``G(X)`` [n] of the module docstring: every segment integrated (vmapped, lanes last
     where :func:`_segment_functions` allows), no tangents."""
@@ -260,8 +260,8 @@ def _sweep(J_flat: Array, G: Array, C_flat: Array, *, segments: int, nx: int):
         return (ds, dlam), jnp.concatenate([ds, dlam])
 
     blocks = jax.tree.map(lambda a: a[:-1], _blocks(J))
-    segments = (blocks, G_nodes, K[1:], k[1:])
-    _, nodes = lax.scan(forward, (jnp.zeros((nx, *lane), G.dtype), k0), segments)
+    along = (blocks, G_nodes, K[1:], k[1:])  # segments 1..M-1
+    _, nodes = lax.scan(forward, (jnp.zeros((nx, *lane), G.dtype), k0), along)
     return jnp.concatenate([k0, nodes.reshape(-1, *lane)]), jac_inv.reshape(nx * nx, *lane)
 
 
@@ -522,9 +522,9 @@ def implicit_root(
     iterations are never differentiated. ``X*[:nx]`` is ``lam*(t_k)``.
     """
 
-    residual = partial(
+    residual = partial(  # vmap's layout: only its dense forward-mode Jacobian is used
         _traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments,
-        horizon_steps=horizon_steps, model=model, field=field,
+        horizon_steps=horizon_steps, model=model, field=field, lanes_last=False,
     )  # fmt: skip
 
     def tangent_solve(g, y):
