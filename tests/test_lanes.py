@@ -50,6 +50,8 @@ def test_declared_vector_fields_broadcast_over_trailing_lanes(name):
     expected = jax.vmap(model)(s, u, w, d)
     got = model(s.T, u.T, w.T, d.T).T
     np.testing.assert_allclose(got, expected, rtol=1e-15, atol=0)
+    rows = model(*(pmp.components(jnp.asarray(x.T)) for x in (s, u, w)), d.T).T  # as the solver
+    np.testing.assert_allclose(rows, expected, rtol=1e-15, atol=0)
 
 
 @pytest.mark.parametrize("name", BUILT_IN)

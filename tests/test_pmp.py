@@ -8,6 +8,7 @@ transcription optimised by L-BFGS-B, and the independent numpy implementation in
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 import sys
@@ -20,6 +21,7 @@ import pytest
 
 import jaxugv
 from jaxugv.ocp import pmp
+from jaxugv.ocp.lanes import lanes_last
 from jaxugv.options import ConfigError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -127,6 +129,44 @@ def test_saddle_point_worst_case_disturbance(w_bound):
     # Plain NMPC (inv_gamma = 0) has no disturbance player.
     w0 = np.asarray(_saddle_batch(s, lam, d, thesis_controller())[1])
     assert np.all(w0 == 0.0)
+
+
+def _thesis_field_closed_form(z, r, d, inv_gamma, w_bound):
+    """``zdot`` of the thesis TPBVP (SPEC §2-§3) in numpy: ``u*``, ``w*``, ``f`` and ``-dH/ds``."""
+    Q, R = np.asarray(THESIS_Q), np.asarray(THESIS_R)
+    x, v, th, l1, l2, l3 = z.T
+    u1 = np.clip(-l2 * np.cos(th) / (2 * R[0]), -U_MAX, U_MAX)
+    u2 = np.clip(-l3 / (2 * R[1]), -U_MAX, U_MAX)
+    w1, w2 = (np.clip(inv_gamma * lam / 2, -b, b) for lam, b in zip((l2, l3), w_bound))
+    f = [v + d[:, 0], u1 * np.cos(th) + w1 + d[:, 1], u2 + w2 + d[:, 2]]
+    lamdot = [
+        -2 * Q[0] * (x - r[:, 0]),
+        -2 * Q[1] * (v - r[:, 1]) - l1,
+        -2 * Q[2] * (th - r[:, 2]) + l2 * u1 * np.sin(th),
+    ]
+    return np.stack(f + lamdot, axis=1)
+
+
+@pytest.mark.parametrize("layout", ["vmap", "lanes_last"])
+def test_row_field_matches_closed_form_and_vector_field(layout):
+    """``augmented_field(rows=True)`` (multiple shooting's segment flows) is the TPBVP field:
+    the closed form, and the vector form to rounding, with the clips of both players binding;
+    a model that does not declare ``lanes_last`` (stacked vectors) likewise."""
+    inv_gamma, w_bound = 0.25, (0.2, np.inf)
+    cp = thesis_controller(inv_gamma=inv_gamma, w_bound=w_bound)
+    s, r, _, _, d, lam = _random_points(1000, seed=4, lam_scale=600.0)
+    z = np.concatenate([s, lam], axis=1)
+    expected = _thesis_field_closed_form(z, r, d, inv_gamma, w_bound)
+    lane_first = dataclasses.replace(THESIS, name="thesis-lane-first", lanes_last=False)
+    for model in (THESIS, lane_first):
+        got = {}
+        for rows in (True, False):
+            f = lambda z, r, d, cp: pmp.augmented_field(z, r, d, cp, model, rows=rows)
+            f = lanes_last(f) if layout == "lanes_last" and model.lanes_last else f
+            got[rows] = np.asarray(jax.jit(jax.vmap(f, in_axes=(0, 0, 0, None)))(z, r, d, cp))
+        # Roundoff: terms up to ~1e6 (Q11 * 60), fastmath sin/cos within 4e-16 of numpy's.
+        np.testing.assert_allclose(got[True], expected, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(got[True], got[False], rtol=1e-14, atol=1e-10)
 
 
 # ------------------------------------------------------------------ 2. shooting converges

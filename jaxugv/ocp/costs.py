@@ -10,9 +10,19 @@ import jax.numpy as jnp
 
 from jaxugv._types import Array
 
+Rows = tuple[Array, ...]
 
-def running_cost(s: Array, u: Array, r: Array, Q: Array, R: Array) -> Array:
-    """``L = (s - r)' Q (s - r) + u' R u``."""
+
+def running_cost(s: Array | Rows, u: Array | Rows, r: Array, Q: Array, R: Array) -> Array:
+    """``L = (s - r)' Q (s - r) + u' R u``.
+
+    ``s`` and ``u`` may be tuples of component rows (:func:`jaxugv.ocp.pmp.components`, as the
+    solver's TPBVP field passes them): the terms are then formed row by row, so that the
+    costate's reverse pass stays on rows and adds each component's terms in the same order as
+    for arrays (the same bits)."""
+    if isinstance(s, tuple):
+        weighted = lambda weights, rows: sum(jnp.sum(w * x * x) for w, x in zip(weights, rows))
+        return weighted(Q, [si - ri for si, ri in zip(s, r)]) + weighted(R, u)
     e = s - r
     return jnp.sum(Q * e * e) + jnp.sum(R * u * u)
 

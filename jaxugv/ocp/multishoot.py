@@ -78,6 +78,10 @@ class MultipleShootingSolution(NamedTuple):
     jacobians: Array  # [M, 2 nx, 2 nx] segment Jacobians of the last step (carry them on)
 
 
+#: The TPBVP field of the segment flows: vectors as rows (see ``augmented_field``'s ``rows``)
+_row_field = partial(traced_augmented_field, rows=True)
+
+
 def _segment_steps(horizon_steps: int, segments: int) -> int:
     return horizon_steps // segments_of(horizon_steps, segments)
 
@@ -108,11 +112,12 @@ def segment_flows(
 def _flow(z, r, d, cp, field=None, *, steps: int, horizon_steps: int, model: Model) -> Array:
     """``Phi(z)``: one segment, ``steps`` RK4 steps of ``cp.tp / horizon_steps`` of the TPBVP.
     The step is formed inside the loop body, as :func:`jaxugv.ocp.pmp.predict` does, so both
-    batch layouts round alike. Components on axis 0: broadcasts over trailing lanes."""
+    batch layouts round alike. Components on axis 0: broadcasts over trailing lanes. The field
+    passes its vectors as rows (``augmented_field(rows=True)``: one XLA loop per RK4 stage)."""
 
     def step(z, _):
         dt = cp.tp / horizon_steps
-        return rk4_step(traced_augmented_field, z, dt, r, d, cp, model, field), None
+        return rk4_step(_row_field, z, dt, r, d, cp, model, field), None
 
     return lax.scan(step, z, None, length=steps)[0]
 

@@ -69,10 +69,33 @@ class ShootingSolution(NamedTuple):
     jac_inv: Array  # [nx, nx] inverse shooting Jacobian (estimate) at lam0, seeds the next solve
 
 
+Vector = Array | tuple[Array, ...]
+
+
+def components(x: Array) -> tuple[Array, ...]:
+    """The rows ``(x[0], ..., x[k-1])`` of a vector ``x [k, ...]``: one component of every lane
+    each (a scalar per lane under ``vmap``, ``[B]`` lanes last)."""
+    return tuple(x[i] for i in range(x.shape[0]))
+
+
+def _vector(x: Vector) -> Array:
+    """A vector from its rows (:func:`components`); an array is returned as it is."""
+    return jnp.stack(x) if isinstance(x, tuple) else x
+
+
+def vector_field(model: Model, s: Vector, u: Vector, w: Vector, d: Array) -> Array:
+    """``f(s, u, w, d)`` for vectors given as arrays or as rows (:func:`components`). A model
+    that declares ``lanes_last`` reads its arguments by component and takes the rows as they
+    are; any other model gets the stacked vectors."""
+    if model.lanes_last:
+        return model(s, u, w, d)
+    return model(_vector(s), _vector(u), _vector(w), d)
+
+
 def hamiltonian(
-    s: Array,
-    u: Array,
-    w: Array,
+    s: Vector,
+    u: Vector,
+    w: Vector,
     lam: Array,
     r: Array,
     d: Array,
@@ -84,17 +107,34 @@ def hamiltonian(
 
     The ``-gamma|w|^2`` term of the game is constant in ``s`` and ``u`` and left out. ``field``
     (optional) adds the APF repulsive potential of the predicted planar position against
-    neighbours held at ``t_k`` (the ``cost`` placement of :mod:`jaxugv.formation.apf`).
+    neighbours held at ``t_k`` (the ``cost`` placement of :mod:`jaxugv.formation.apf`). ``s, u,
+    w``: arrays, or rows (:func:`components`), as the solver's field passes them.
     """
     L = running_cost(s, u, r, cp.Q, cp.R)
     if field is not None:
-        L = L + repulsive_potential(model.position(s), field.points, field.mask, field.apf)
-    return L + jnp.sum(lam * model(s, u, w, d))
+        L = L + repulsive_potential(model.position(_vector(s)), field.points, field.mask, field.apf)
+    return L + jnp.sum(lam * vector_field(model, s, u, w, d))
 
 
-def _costate_projections(model: Model, s, u, w, lam, d):
-    """``(f_s' lam, f_u' lam, f_w' lam)`` by one reverse pass through ``lam' f`` (elementwise)."""
-    return jax.grad(lambda s, u, w: jnp.sum(lam * model(s, u, w, d)), argnums=(0, 1, 2))(s, u, w)
+def _costate_projections(model: Model, s: Vector, u: Vector, w: Vector, lam: Array, d: Array):
+    """``(f_s' lam, f_u' lam, f_w' lam)`` by one reverse pass through ``lam' f`` (elementwise),
+    each shaped as its argument (arrays or rows)."""
+    lam_f = lambda s, u, w: jnp.sum(lam * vector_field(model, s, u, w, d))
+    return jax.grad(lam_f, argnums=(0, 1, 2))(s, u, w)
+
+
+def _saddle(s: Vector, lam: Array, d: Array, cp: ControllerParams, model: Model):
+    """:func:`saddle_point`, ``(u*, w*)`` shaped as ``s``: arrays, or rows (a per-lane scalar is
+    then shaped as a row: ``[]``, lanes last ``[1, B] -> [B]``)."""
+    u_max, inv_gamma, R, w_bound = cp.u_max, cp.inv_gamma, cp.R, cp.w_bound
+    if isinstance(s, tuple):
+        R, w_bound = components(R), components(w_bound)
+        u_max, inv_gamma = (jnp.reshape(x, jnp.shape(s[0])) for x in (u_max, inv_gamma))
+    u0, w0 = jax.tree.map(jnp.zeros_like, R), jax.tree.map(jnp.zeros_like, w_bound)
+    _, b_lam, d_lam = _costate_projections(model, s, u0, w0, lam, d)
+    u = jax.tree.map(lambda b, R: jnp.clip(-0.5 * b / R, -u_max, u_max), b_lam, R)
+    w = jax.tree.map(lambda g, bound: worst_case_disturbance(g, inv_gamma, bound), d_lam, w_bound)
+    return u, w
 
 
 def saddle_point(
@@ -106,11 +146,7 @@ def saddle_point(
     :func:`jaxugv.ocp.robust.worst_case_disturbance`; exact because ``f`` is affine in ``u`` and
     ``w``.
     """
-    u0 = jnp.zeros_like(cp.R)
-    w0 = jnp.zeros_like(cp.w_bound)
-    _, b_lam, d_lam = _costate_projections(model, s, u0, w0, lam, d)
-    u = jnp.clip(-0.5 * b_lam / cp.R, -cp.u_max, cp.u_max)
-    return u, worst_case_disturbance(d_lam, cp.inv_gamma, cp.w_bound)
+    return _saddle(s, lam, d, cp, model)
 
 
 def optimal_control(s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model) -> Array:
@@ -119,9 +155,9 @@ def optimal_control(s: Array, lam: Array, d: Array, cp: ControllerParams, model:
 
 
 def costate_rhs(
-    s: Array,
-    u: Array,
-    w: Array,
+    s: Vector,
+    u: Vector,
+    w: Vector,
     lam: Array,
     r: Array,
     d: Array,
@@ -129,8 +165,9 @@ def costate_rhs(
     model: Model,
     field: RepulsiveField | None = None,
 ) -> Array:
-    """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian`."""
-    return -jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model, field)
+    """Euler-Lagrange equation ``lamdot = -dH/ds`` by autodiff of :func:`hamiltonian` (an
+    array; ``s, u, w`` arrays or rows)."""
+    return -_vector(jax.grad(hamiltonian, argnums=0)(s, u, w, lam, r, d, cp, model, field))
 
 
 def augmented_field(
@@ -140,21 +177,34 @@ def augmented_field(
     cp: ControllerParams,
     model: Model,
     field: RepulsiveField | None = None,
+    rows: bool = False,
 ) -> Array:
     """``zdot`` of the TPBVP for ``z = (s, lam) [2 nx]``, with ``(u*, w*)`` at every stage.
 
-    Components on axis 0, so it broadcasts over trailing lanes (:mod:`jaxugv.ocp.lanes`)."""
+    Components on axis 0, so it broadcasts over trailing lanes (:mod:`jaxugv.ocp.lanes`).
+
+    ``rows``: ``s``, ``u*`` and ``w*`` travel as rows (:func:`components`) between the saddle
+    point, the costate's reverse pass and ``f``. A component's cotangent is then a row, not a
+    vector padded from it, and XLA fuses each RK4 stage into one loop: measured lanes last on
+    2560 lanes, a 5-step segment flow 1.2-1.3x faster, its Jacobian pass 1.3x (multiple
+    shooting takes it). The same equations; the rounding moves because XLA's CPU code contracts
+    ``a b + c`` into fused multiply-adds along its fusions. Single shooting keeps the vector
+    form: one rounding step there moves the thesis job's critical-gamma point ``gamma = 7`` (a
+    chaotic edge) from diverged to converged, and so the rows of its refinement.
+    """
     nx = r.shape[0]
     s, lam = z[:nx], z[nx:]
-    u, w = saddle_point(s, lam, d, cp, model)
+    if rows:
+        s = components(s)
+    u, w = _saddle(s, lam, d, cp, model)
     lamdot = costate_rhs(s, u, w, lam, r, d, cp, model, field)
-    return jnp.concatenate([model(s, u, w, d), lamdot])
+    return jnp.concatenate([vector_field(model, s, u, w, d), lamdot])
 
 
 #: :func:`augmented_field` behind a ``jit`` boundary, for the integrators: an RK4 step calls it
 #: four times with the same argument types, and JAX traces it once for all four (trace + lower
 #: 2.4 -> 1.7 s for a robust 2 x 3-agent closed loop; XLA inlines the calls: the same program).
-traced_augmented_field = jax.jit(augmented_field, static_argnums=(4,))
+traced_augmented_field = jax.jit(augmented_field, static_argnames=("model", "rows"))
 
 
 def predict(
