@@ -347,6 +347,7 @@ class _State(NamedTuple):
     jacobians: Array  # [M, 2nx, 2nx] segment Jacobians the next step uses
     factors: Array  # [2 M nx^2] their Riccati factors (_riccati_factor)
     stale: Array  # [] bool: refresh them first (at X)
+    unfactored: Array  # [] bool: factor them first (factors are not those of jacobians)
 
 
 def _costates(X: Array, s0: Array, segments: int) -> Array:
@@ -400,25 +401,39 @@ def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search
     """One backtracked Newton step on ``G(X) = 0``."""
     dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
     X, G_new = _backtrack(residual, state.X, dX, G, line_search)
-    return _State(X, G_new, jac_inv, state.iterations + 1, J, state.factors, jnp.array(True))
+    return state._replace(X=X, G=G_new, jac_inv=jac_inv, iterations=state.iterations + 1,
+                          jacobians=J)  # fmt: skip
 
 
 def _refresh(state: _State, s0, r, d, cp, field, *, segments, kw) -> _State:
-    """Where ``state.stale``: the segment Jacobians, their Riccati factors and ``G`` afresh at
-    ``state.X`` (:func:`_linearise`, as a Newton step forms them); else ``state``."""
+    """Where ``state.stale``: the segment Jacobians and ``G`` afresh at ``state.X``
+    (:func:`_linearise`, as a Newton step forms them; their factors then stale); else
+    ``state``."""
 
     def fresh(state):
-        J, G, C = _linearise(state.X, s0, r, d, cp, segments=segments, kw=dict(kw, field=field))
-        factors, jac_inv = _riccati_factor(J, C)
-        return state._replace(G=G, jacobians=J, factors=factors, jac_inv=jac_inv)
+        J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=dict(kw, field=field))
+        return state._replace(G=G, jacobians=J, unfactored=jnp.array(True))
 
     return lax.cond(state.stale, fresh, lambda state: state, state)
 
 
+def _refactor(state: _State, s0, r, cp, *, segments) -> _State:
+    """Where ``state.unfactored``: the Riccati factors and ``jac_inv`` of ``state.jacobians``
+    (:func:`_riccati_factor`, the terminal row at the last node); else ``state``."""
+
+    def factor(state):
+        C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
+        factors, jac_inv = _riccati_factor(state.jacobians, C)
+        return state._replace(factors=factors, jac_inv=jac_inv, unfactored=jnp.array(False))
+
+    return lax.cond(state.unfactored, factor, lambda state: state, state)
+
+
 def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, residual,
-                     line_search, refresh) -> _State:  # fmt: skip
+                     line_search, refresh, refactor) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
-    where stale (``refresh``, :func:`_refresh` compacted). A step on fresh Jacobians is a Newton
+    where stale (``refresh``, :func:`_refresh` compacted) and factored first where not yet
+    (``refactor``, :func:`_refactor` compacted). A step on fresh Jacobians is a Newton
     step (backtracked, taken as :func:`_backtrack` leaves it); one on carried Jacobians is taken
     only if it reduces ``|G|_2``. Either marks them stale when ``|G|_2`` fell by less than
     :data:`CONTRACTION`. Only a step taken counts as an iteration (``max_iter``): a rejected one
@@ -432,7 +447,7 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     still runs for this lane (under ``vmap`` a finished lane's step is discarded, so it takes
     no halvings)."""
     fresh = state.stale
-    state = refresh(state, s0, r, d, cp, field)
+    state = refactor(refresh(state, s0, r, d, cp, field), s0, r, cp)
     dX = _riccati_solve(state.factors, state.jacobians, state.G)
     halvings = jnp.where(fresh & live, line_search, 0)
     X, G = _backtrack(residual, state.X, dX, state.G, halvings)
@@ -533,24 +548,27 @@ def solve_multiple_shooting(
             line_search=line_search, kw=kw,
         )  # fmt: skip
         J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
-        factors0, jac_inv0 = (
-            jnp.zeros(2 * segments * nx * nx, X0.dtype),
-            jnp.eye(nx, dtype=X0.dtype),
-        )
     else:
         lane = partial(_refresh, segments=segments, kw=dict(kw, field=None))
         needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
         refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs, True)
+        factor = partial(_refactor, segments=segments)
+        unfactored = lambda state, s0, r, cp, active: state.unfactored & going(state, s0, active)
+        # the whole batch where any lane needs it: a sweep costs kernels more than lanes
+        refactor = compacted(lambda state, *inputs: factor(state, *inputs[:-1]), unfactored,
+                             skip_idle=True, gather=False)  # fmt: skip
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
             residual=residual, line_search=line_search,
             refresh=lambda state, *inputs: refresh(state, *inputs, jnp.asarray(active)),
+            refactor=lambda state, *inputs: refactor(state, *inputs, jnp.asarray(active)),
         )  # fmt: skip
         J0, stale = jacobians, ~jnp.any(jacobians != 0)
-        C0 = jax.jacfwd(_terminal)(_unpack(X0, s0, segments)[-1], r, cp)
-        factors0, jac_inv0 = _riccati_factor(J0, C0)  # (none known: refreshed at the first step)
-        jac_inv0 = jnp.where(stale, jnp.eye(nx, dtype=X0.dtype), jac_inv0)
-    state = _State(X0, residual(X0), jac_inv0, jnp.int32(0), J0, factors0, stale)
+    state = _State(
+        X=X0, G=residual(X0), jac_inv=jnp.eye(nx, dtype=X0.dtype), iterations=jnp.int32(0),
+        jacobians=J0, factors=jnp.zeros(2 * segments * nx * nx, X0.dtype), stale=stale,
+        unfactored=jnp.array(True),
+    )  # fmt: skip
     state = lax.while_loop(lambda state: going(state, s0, active), step, state)
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
