@@ -65,23 +65,6 @@ def test_compacted_loop_equals_the_plain_vmap(regime):
     assert "f64[8]" in jaxpr and "while" in jaxpr
 
 
-@pytest.mark.parametrize("regime", ["none", "few"])
-def test_skipped_whole_batch_equals_the_plain_vmap(regime):
-    """``gather=False, skip_idle=True``: no rounds; the whole batch at once where any lane needs
-    it (its program holds no gathered loop), the plain vmap's values bit for bit; none in need:
-    the state as it came."""
-    rng = np.random.default_rng(8)
-    x = jnp.asarray(rng.uniform(1.0, 1e6, 64))
-    target = {"none": x + 1.0, "few": jnp.where(jnp.arange(64) % 13 == 0, 1e-3, x)}[regime]
-    state = (x, jnp.zeros(64, jnp.int32))
-    wrapped = compacted(_halve, _needs, skip_idle=True, gather=False)
-    got = jax.jit(jax.vmap(wrapped))(state, target)
-    for g, w in zip(got, _plain(state, target)):
-        np.testing.assert_array_equal(g, w)
-    jaxpr = str(jax.make_jaxpr(jax.vmap(wrapped))(state, target))
-    assert "cond" in jaxpr and "f64[8]" not in jaxpr
-
-
 def test_nested_vmaps_are_one_batch():
     """vmap over 8 x 8 (agents inside lanes, as the closed loop batches its solves): merged
     into one batch of 64 lanes, the same values as the plain nested vmap; a shared (unbatched)

@@ -64,12 +64,10 @@ def _broadcast(x, batched: bool, size: int):
     return x if batched else jnp.broadcast_to(x, (size, *jnp.shape(x)))
 
 
-def _gather_run_scatter(
-    fun: Callable, needs: Callable, args: list, skip_idle: bool = False, gather: bool = True
-):
+def _gather_run_scatter(fun: Callable, needs: Callable, args: list, skip_idle: bool = False):
     """``vmap(fun)(*args)`` on ``[B, ...]`` arrays, run only on the lanes that need it."""
     size = jax.tree.leaves(args)[0].shape[0]
-    slots = slot_count(size) if gather else size
+    slots = slot_count(size)
     if slots >= size and not skip_idle:
         return jax.vmap(fun)(*args)
     need = jax.vmap(needs)(*args)
@@ -99,17 +97,13 @@ def _merge(x, batched: bool, size: int):
     return x.reshape(size * x.shape[1], *x.shape[2:])
 
 
-def compacted(
-    fun: Callable, needs: Callable, skip_idle: bool = False, gather: bool = True
-) -> Callable:
+def compacted(fun: Callable, needs: Callable, skip_idle: bool = False) -> Callable:
     """``fun(state, *inputs)`` per lane; under ``vmap``, run only on the lanes where
     ``needs(state, *inputs)`` holds (see the module docstring; ``skip_idle`` there). ``fun``
-    must return its ``state`` unchanged where ``needs`` is False. ``gather=False`` (with
-    ``skip_idle``): no rounds, the whole batch runs where any lane needs ``fun`` (for a ``fun``
-    that costs kernels, not lanes: a sequential sweep of small blocks)."""
+    must return its ``state`` unchanged where ``needs`` is False."""
 
     def on_batch(*args):  # args with one leading batch axis, every leaf
-        return _gather_run_scatter(fun, needs, list(args), skip_idle, gather)
+        return _gather_run_scatter(fun, needs, list(args), skip_idle)
 
     flat = custom_vmap(on_batch)
     # a further vmap merges its axis into the batch, so ``on_batch`` sees all the lanes at once

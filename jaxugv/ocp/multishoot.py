@@ -219,82 +219,43 @@ def _riccati_sweep(J: Array, G: Array, C: Array) -> tuple[Array, Array]:
     A_1^-1 ... A_M^-1``: for ``M = 1``, single shooting's ``(dF/dlam0)^-1``. Equal to the
     dense elimination of ``dG/dX`` to rounding (``tests/test_multishoot.py``).
 
-    The sweep is a factorisation of the Jacobians (:func:`_riccati_factor`: every ``K_j``,
-    ``A_j^-1`` and ``jac_inv``, from ``J`` and ``C`` alone) and a solve for ``G``
-    (:func:`_riccati_solve`: ``k_j`` backward, then forward, matrix-vector products only), so
-    simplified-Newton steps on carried Jacobians factor them once and solve at every step.
-    Under ``vmap`` both run lanes last (:func:`_lanes_last_sweep`): measured at M = 40, B = 64 on
-    one core, 2.4x faster than on ``vmap``'s ``[B, M, 2nx, 2nx]`` blocks.
+    Under ``vmap`` the sweep runs lanes last (:func:`_lanes_last_sweep`): measured at M = 40,
+    B = 64 on one core, 2.4x faster than on ``vmap``'s ``[B, M, 2nx, 2nx]`` blocks.
     """
-    factors, jac_inv = _riccati_factor(J, C)
-    return _riccati_solve(factors, J, G), jac_inv
-
-
-def _riccati_factor(J: Array, C: Array) -> tuple[Array, Array]:
-    """``(factors [2 M nx^2], jac_inv [nx, nx])`` of :func:`_riccati_sweep`: the feedback ``K``
-    at every segment's end node and the inverses ``A_j^-1``, flattened."""
     M, n2, _ = J.shape
     nx = n2 // 2
-    factors, jac_inv = _lanes_last_sweep(M, nx)[0](J.ravel(), C.ravel())
-    return factors, jac_inv.reshape(nx, nx)
-
-
-def _riccati_solve(factors: Array, J: Array, G: Array) -> Array:
-    """The Newton step ``dX`` of :func:`_riccati_sweep` for ``G`` from :func:`_riccati_factor`'s
-    ``factors`` of the same ``J``."""
-    M, n2, _ = J.shape
-    return _lanes_last_sweep(M, n2 // 2)[1](factors, J.ravel(), G)
+    dX, jac_inv = _lanes_last_sweep(M, nx)(J.ravel(), G, C.ravel())
+    return dX, jac_inv.reshape(nx, nx)
 
 
 @cache
 def _lanes_last_sweep(segments: int, nx: int):
-    """:func:`_factor` (flattened ``J``, ``C``) and :func:`_solve` (factors, flattened ``J``,
-    ``G``) of one lane, evaluated lanes last under ``vmap`` (:mod:`jaxugv.ocp.lanes`)."""
-    kw = dict(segments=segments, nx=nx)
-    return lanes.lanes_last(partial(_factor, **kw)), lanes.lanes_last(partial(_solve, **kw))
+    """:func:`_sweep` of one lane (flattened ``J``, ``G``, flattened ``C``) evaluated lanes
+    last under ``vmap`` (:func:`jaxugv.ocp.lanes.lanes_last`)."""
+    return lanes.lanes_last(partial(_sweep, segments=segments, nx=nx))
 
 
-def _factor(J_flat: Array, C_flat: Array, *, segments: int, nx: int):
-    """:func:`_riccati_factor` on arrays whose trailing axes are lanes (components first):
-    backward, ``A_j = J_ll - K J_sl`` and ``[K_{j-1} | A_j^-1] = A_j^-1 [K J_ss - J_ls | I]``
-    (one pivoted elimination a segment), ``jac_inv = A_1^-1 ... A_M^-1``."""
-    M, n2, lane = segments, 2 * nx, C_flat.shape[1:]
-    J = J_flat.reshape(M, n2, n2, *lane)
-    C = C_flat.reshape(nx, n2, *lane)
-    mm = linalg.matmul
-    eye = jnp.broadcast_to(jnp.eye(nx, dtype=J.dtype).reshape(nx, nx, *(1,) * len(lane)),
-                           (nx, nx, *lane))  # fmt: skip
-
-    def back(carry, segment):
-        K_end, T = carry  # the feedback at the segment's end node
-        jss, jsl, jls, jll = segment
-        rhs = jnp.concatenate([mm(K_end, jss) - jls, eye], axis=1)
-        X = linalg.eliminate(jll - mm(K_end, jsl), rhs)
-        K, A_inv = X[:, :nx], X[:, nx:]
-        return (K, mm(A_inv, T)), (K_end, A_inv)
-
-    (_, jac_inv), (K_end, A_inv) = lax.scan(back, (-C[:, :nx], eye), _blocks(J), reverse=True)
-    factors = jnp.concatenate([K_end.reshape(-1, *lane), A_inv.reshape(-1, *lane)])
-    return factors, jac_inv.reshape(nx * nx, *lane)
-
-
-def _solve(factors: Array, J_flat: Array, G: Array, *, segments: int, nx: int) -> Array:
-    """:func:`_riccati_solve` on arrays whose trailing axes are lanes (components first):
-    backward ``k_{j-1} = A_j^-1 (k + G_l - K G_s)`` from ``k = -G_M`` (``K``: the feedback at
-    segment ``j``'s end node, ``-C_s`` at the last), then the forward pass."""
+def _sweep(J_flat: Array, G: Array, C_flat: Array, *, segments: int, nx: int):
+    """:func:`_riccati_sweep` on arrays whose trailing axes are lanes (components first)."""
     M, n2, lane = segments, 2 * nx, G.shape[1:]
     J = J_flat.reshape(M, n2, n2, *lane)
-    K_end, A_inv = factors.reshape(2, M, nx, nx, *lane)
+    C = C_flat.reshape(nx, n2, *lane)
     mm = linalg.matmul
     G_nodes = G[: (M - 1) * n2].reshape(M - 1, n2, *lane)
     gaps = jnp.concatenate([G_nodes, jnp.zeros((1, n2, *lane), G.dtype)])  # segment j's end gap
 
-    def back(k, segment):
-        K_end, A_inv, gap = segment
-        k = mm(A_inv, k + gap[nx:] - mm(K_end, gap[:nx]))
-        return k, k
+    def back(carry, segment):
+        K, k, T = carry
+        (jss, jsl, jls, jll), gap = segment
+        k = k + gap[nx:] - mm(K, gap[:nx])
+        rhs = jnp.concatenate([mm(K, jss) - jls, k[:, None], T], axis=1)
+        X = linalg.eliminate(jll - mm(K, jsl), rhs)
+        K, k, T = X[:, :nx], X[:, nx], X[:, nx + 1 :]
+        return (K, k, T), (K, k)
 
-    k0, k = lax.scan(back, -G[(M - 1) * n2 :], (K_end, A_inv, gaps), reverse=True)
+    eye = jnp.eye(nx, dtype=G.dtype).reshape(nx, nx, *(1,) * len(lane))
+    start = (-C[:, :nx], -G[(M - 1) * n2 :], jnp.broadcast_to(eye, (nx, nx, *lane)))
+    (_, k0, jac_inv), (K, k) = lax.scan(back, start, (_blocks(J), gaps), reverse=True)
 
     def forward(carry, segment):
         ds, dlam = carry
@@ -304,9 +265,9 @@ def _solve(factors: Array, J_flat: Array, G: Array, *, segments: int, nx: int) -
         return (ds, dlam), jnp.concatenate([ds, dlam])
 
     blocks = jax.tree.map(lambda a: a[:-1], _blocks(J))
-    along = (blocks, G_nodes, K_end[:-1], k[1:])  # segments 1..M-1, their start nodes' K
+    along = (blocks, G_nodes, K[1:], k[1:])  # segments 1..M-1
     _, nodes = lax.scan(forward, (jnp.zeros((nx, *lane), G.dtype), k0), along)
-    return jnp.concatenate([k0, nodes.reshape(-1, *lane)])
+    return jnp.concatenate([k0, nodes.reshape(-1, *lane)]), jac_inv.reshape(nx * nx, *lane)
 
 
 def initial_nodes(
@@ -345,9 +306,7 @@ class _State(NamedTuple):
     jac_inv: Array  # [nx, nx]
     iterations: Array  # []
     jacobians: Array  # [M, 2nx, 2nx] segment Jacobians the next step uses
-    factors: Array  # [2 M nx^2] their Riccati factors (_riccati_factor)
     stale: Array  # [] bool: refresh them first (at X)
-    unfactored: Array  # [] bool: factor them first (factors are not those of jacobians)
 
 
 def _costates(X: Array, s0: Array, segments: int) -> Array:
@@ -401,39 +360,24 @@ def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search
     """One backtracked Newton step on ``G(X) = 0``."""
     dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
     X, G_new = _backtrack(residual, state.X, dX, G, line_search)
-    return state._replace(X=X, G=G_new, jac_inv=jac_inv, iterations=state.iterations + 1,
-                          jacobians=J)  # fmt: skip
+    return _State(X, G_new, jac_inv, state.iterations + 1, J, jnp.array(True))
 
 
 def _refresh(state: _State, s0, r, d, cp, field, *, segments, kw) -> _State:
     """Where ``state.stale``: the segment Jacobians and ``G`` afresh at ``state.X``
-    (:func:`_linearise`, as a Newton step forms them; their factors then stale); else
-    ``state``."""
+    (:func:`_linearise`, as a Newton step forms them); else ``state``."""
 
     def fresh(state):
         J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=dict(kw, field=field))
-        return state._replace(G=G, jacobians=J, unfactored=jnp.array(True))
+        return state._replace(G=G, jacobians=J)
 
     return lax.cond(state.stale, fresh, lambda state: state, state)
 
 
-def _refactor(state: _State, s0, r, cp, *, segments) -> _State:
-    """Where ``state.unfactored``: the Riccati factors and ``jac_inv`` of ``state.jacobians``
-    (:func:`_riccati_factor`, the terminal row at the last node); else ``state``."""
-
-    def factor(state):
-        C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
-        factors, jac_inv = _riccati_factor(state.jacobians, C)
-        return state._replace(factors=factors, jac_inv=jac_inv, unfactored=jnp.array(False))
-
-    return lax.cond(state.unfactored, factor, lambda state: state, state)
-
-
 def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, residual,
-                     line_search, refresh, refactor) -> _State:  # fmt: skip
+                     line_search, refresh) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
-    where stale (``refresh``, :func:`_refresh` compacted) and factored first where not yet
-    (``refactor``, :func:`_refactor` compacted). A step on fresh Jacobians is a Newton
+    where stale (``refresh``, :func:`_refresh` compacted). A step on fresh Jacobians is a Newton
     step (backtracked, taken as :func:`_backtrack` leaves it); one on carried Jacobians is taken
     only if it reduces ``|G|_2``. Either marks them stale when ``|G|_2`` fell by less than
     :data:`CONTRACTION`. Only a step taken counts as an iteration (``max_iter``): a rejected one
@@ -441,22 +385,20 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     ``2 max_iter + 1`` steps. (Measured at Tp = 2, M = 80: a sample exact Newton solves in 18
     damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
     Newton step and a carried one, and met the cap of 20, rejected steps counted, before its
-    last.) The step solves with the Riccati factors formed with the Jacobians
-    (:func:`_riccati_factor`, its terminal row at their last node; constant for the quadratic
-    terminal cost), so a step on carried Jacobians costs no elimination. ``live``: the loop
-    still runs for this lane (under ``vmap`` a finished lane's step is discarded, so it takes
-    no halvings)."""
+    last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant for the
+    quadratic terminal cost). ``live``: the loop still runs for this lane (under ``vmap`` a
+    finished lane's step is discarded, so it takes no halvings)."""
     fresh = state.stale
-    state = refactor(refresh(state, s0, r, d, cp, field), s0, r, cp)
-    dX = _riccati_solve(state.factors, state.jacobians, state.G)
+    state = refresh(state, s0, r, d, cp, field)
+    C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
+    dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     halvings = jnp.where(fresh & live, line_search, 0)
     X, G = _backtrack(residual, state.X, dX, state.G, halvings)
     taken = decreased(G, state.G) | fresh
     keep = lambda new, old: jnp.where(taken, new, old)
     stale = ~decreased(G, state.G) | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
     iterations = state.iterations + taken.astype(state.iterations.dtype)
-    return state._replace(X=keep(X, state.X), G=keep(G, state.G), iterations=iterations,
-                          stale=stale)  # fmt: skip
+    return _State(keep(X, state.X), keep(G, state.G), jac_inv, iterations, state.jacobians, stale)
 
 
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
@@ -552,23 +494,13 @@ def solve_multiple_shooting(
         lane = partial(_refresh, segments=segments, kw=dict(kw, field=None))
         needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
         refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs, True)
-        factor = partial(_refactor, segments=segments)
-        unfactored = lambda state, s0, r, cp, active: state.unfactored & going(state, s0, active)
-        # the whole batch where any lane needs it: a sweep costs kernels more than lanes
-        refactor = compacted(lambda state, *inputs: factor(state, *inputs[:-1]), unfactored,
-                             skip_idle=True, gather=False)  # fmt: skip
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
             residual=residual, line_search=line_search,
             refresh=lambda state, *inputs: refresh(state, *inputs, jnp.asarray(active)),
-            refactor=lambda state, *inputs: refactor(state, *inputs, jnp.asarray(active)),
         )  # fmt: skip
         J0, stale = jacobians, ~jnp.any(jacobians != 0)
-    state = _State(
-        X=X0, G=residual(X0), jac_inv=jnp.eye(nx, dtype=X0.dtype), iterations=jnp.int32(0),
-        jacobians=J0, factors=jnp.zeros(2 * segments * nx * nx, X0.dtype), stale=stale,
-        unfactored=jnp.array(True),
-    )  # fmt: skip
+    state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale)
     state = lax.while_loop(lambda state: going(state, s0, active), step, state)
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
