@@ -54,8 +54,11 @@ class Model:
             games about a reference at rest (critical gamma, SPEC §3), or ``None``.
         lanes_last: the vector field broadcasts over trailing axes (``s[i]`` is component
             ``i``, results stacked on axis 0), so the solver may evaluate a batch of lanes as
-            ``s [nx, B]`` (:mod:`jaxugv.ocp.lanes`; faster on the CPU). Declare it only for such a
-            field; ``tests/test_lanes.py`` checks the built-in ones against ``vmap``.
+            ``s [nx, B]`` (:mod:`jaxugv.ocp.lanes`; faster on the CPU), and reads ``s``, ``u``
+            and ``w`` by component only, so multiple shooting may pass them as tuples of rows
+            (``jaxugv.ocp.pmp.augmented_field(rows=True)``; ``d`` stays an array). Declare it
+            only for such a field; ``tests/test_lanes.py`` checks the built-in ones against
+            ``vmap``, given arrays and given rows.
     """
 
     name: str
