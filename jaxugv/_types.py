@@ -13,6 +13,10 @@ from __future__ import annotations
 import jax
 
 Array = jax.Array
+#: A vector as its component rows ``(x[0], ..., x[k-1])`` (see :func:`jaxugv.ocp.pmp.components`)
+Rows = tuple[Array, ...]
+#: A vector: an array, or its rows
+Vector = Array | Rows
 
 #: Status codes, ordered by severity so that ``max`` aggregates them.
 CONVERGED = 0

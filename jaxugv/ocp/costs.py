@@ -8,18 +8,16 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxugv._types import Array
-
-Rows = tuple[Array, ...]
+from jaxugv._types import Array, Vector
 
 
-def running_cost(s: Array | Rows, u: Array | Rows, r: Array, Q: Array, R: Array) -> Array:
+def running_cost(s: Vector, u: Vector, r: Array, Q: Array, R: Array) -> Array:
     """``L = (s - r)' Q (s - r) + u' R u``.
 
     ``s`` and ``u`` may be tuples of component rows (:func:`jaxugv.ocp.pmp.components`, as the
     solver's TPBVP field passes them): the terms are then formed row by row, so that the
     costate's reverse pass stays on rows and adds each component's terms in the same order as
-    for arrays (the same bits)."""
+    for arrays."""
     if isinstance(s, tuple):
         weighted = lambda weights, rows: sum(jnp.sum(w * x * x) for w, x in zip(weights, rows))
         return weighted(Q, [si - ri for si, ri in zip(s, r)]) + weighted(R, u)

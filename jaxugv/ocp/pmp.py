@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array
+from jaxugv._types import CONVERGED, DIVERGED, NOT_CONVERGED, Array, Rows, Vector
 from jaxugv.formation.apf import RepulsiveField, repulsive_potential
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
@@ -69,10 +69,7 @@ class ShootingSolution(NamedTuple):
     jac_inv: Array  # [nx, nx] inverse shooting Jacobian (estimate) at lam0, seeds the next solve
 
 
-Vector = Array | tuple[Array, ...]
-
-
-def components(x: Array) -> tuple[Array, ...]:
+def components(x: Array) -> Rows:
     """The rows ``(x[0], ..., x[k-1])`` of a vector ``x [k, ...]``: one component of every lane
     each (a scalar per lane under ``vmap``, ``[B]`` lanes last)."""
     return tuple(x[i] for i in range(x.shape[0]))
@@ -123,9 +120,16 @@ def _costate_projections(model: Model, s: Vector, u: Vector, w: Vector, lam: Arr
     return jax.grad(lam_f, argnums=(0, 1, 2))(s, u, w)
 
 
-def _saddle(s: Vector, lam: Array, d: Array, cp: ControllerParams, model: Model):
-    """:func:`saddle_point`, ``(u*, w*)`` shaped as ``s``: arrays, or rows (a per-lane scalar is
-    then shaped as a row: ``[]``, lanes last ``[1, B] -> [B]``)."""
+def saddle_point(
+    s: Vector, lam: Array, d: Array, cp: ControllerParams, model: Model
+) -> tuple[Vector, Vector]:
+    """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
+
+    ``u* = clip(-B' lam / (2 R), -u_max, u_max)`` with ``B' lam = d(lam' f)/du``, and ``w*`` as in
+    :func:`jaxugv.ocp.robust.worst_case_disturbance`; exact because ``f`` is affine in ``u`` and
+    ``w``. Shaped as ``s``: arrays, or rows (:func:`components`; a per-lane scalar is then
+    shaped as a row: ``[]``, lanes last ``[1, B] -> [B]``).
+    """
     u_max, inv_gamma, R, w_bound = cp.u_max, cp.inv_gamma, cp.R, cp.w_bound
     if isinstance(s, tuple):
         R, w_bound = components(R), components(w_bound)
@@ -135,18 +139,6 @@ def _saddle(s: Vector, lam: Array, d: Array, cp: ControllerParams, model: Model)
     u = jax.tree.map(lambda b, R: jnp.clip(-0.5 * b / R, -u_max, u_max), b_lam, R)
     w = jax.tree.map(lambda g, bound: worst_case_disturbance(g, inv_gamma, bound), d_lam, w_bound)
     return u, w
-
-
-def saddle_point(
-    s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model
-) -> tuple[Array, Array]:
-    """The pair ``(u*, w*)`` minimising / maximising the joint Hamiltonian at ``(s, lam)``.
-
-    ``u* = clip(-B' lam / (2 R), -u_max, u_max)`` with ``B' lam = d(lam' f)/du``, and ``w*`` as in
-    :func:`jaxugv.ocp.robust.worst_case_disturbance`; exact because ``f`` is affine in ``u`` and
-    ``w``.
-    """
-    return _saddle(s, lam, d, cp, model)
 
 
 def optimal_control(s: Array, lam: Array, d: Array, cp: ControllerParams, model: Model) -> Array:
@@ -196,7 +188,7 @@ def augmented_field(
     s, lam = z[:nx], z[nx:]
     if rows:
         s = components(s)
-    u, w = _saddle(s, lam, d, cp, model)
+    u, w = saddle_point(s, lam, d, cp, model)
     lamdot = costate_rhs(s, u, w, lam, r, d, cp, model, field)
     return jnp.concatenate([vector_field(model, s, u, w, d), lamdot])
 
