@@ -178,7 +178,7 @@ def augmented_field(
     ``rows``: ``s``, ``u*`` and ``w*`` travel as rows (:func:`components`) between the saddle
     point, the costate's reverse pass and ``f``. A component's cotangent is then a row, not a
     vector padded from it, and XLA fuses each RK4 stage into one loop: measured lanes last on
-    2560 lanes, a 5-step segment flow 1.2-1.3x faster, its Jacobian pass 1.3x (multiple
+    2560 lanes, a 5-step segment flow 1.2-1.3x faster, its Jacobian pass 1.26x (multiple
     shooting takes it). The same equations; the rounding moves because XLA's CPU code contracts
     ``a b + c`` into fused multiply-adds along its fusions. Single shooting keeps the vector
     form: one rounding step there moves the thesis job's critical-gamma point ``gamma = 7`` (a
