@@ -292,12 +292,20 @@ def initial_nodes(
 
 
 #: Simplified Newton (:func:`solve_multiple_shooting` with ``jacobians``): a step that leaves
-#: more than this fraction of ``|G|_2`` (or fails to reduce it) refreshes the segment Jacobians
+#: more than this fraction of ``|G|_2`` (or fails to reduce it) refreshes segment Jacobians
 #: at the next iterate. Measured on the Tp = 1 transient (M = 40, B = 64 single UGVs, 400
 #: samples, one pinned core; exact Newton 283 us per UGV-step, 2.60 steps a sample): 0.01 gives
 #: 193 us (3.90 steps, 0.98 refreshes a sample), 0.05 199 us (4.57, 0.83), 0.15 245 us (5.77,
 #: 0.69): a refresh costs about 8 plain integrations of the horizon, a step about 2.
 CONTRACTION = 0.01
+#: The segments a refresh re-forms after a step that reduced ``|G|_2`` by too little: those whose
+#: end defect after it (:func:`segment_defects`) exceeds this fraction of the largest. To first
+#: order that defect is ``(J_j - dPhi_j/dz) dz_{j-1}``, the error of segment ``j``'s carried
+#: Jacobian along the step, so the others' blocks still serve. Measured on the Tp = 1 transient
+#: above: 0.01 re-forms 21 of the 40 segments of a lane a sample (0.53 of a lane's blocks against
+#: 1.04 refreshing all; a sample's defects sit mostly in its first segments), in 4.38 steps a
+#: sample instead of 3.98; 0.1 leaves a lane-sample unconverged; 0.003: 22.5 segments, 4.22 steps.
+BLAME = 0.01
 
 
 class _State(NamedTuple):
@@ -307,6 +315,8 @@ class _State(NamedTuple):
     iterations: Array  # []
     jacobians: Array  # [M, 2nx, 2nx] segment Jacobians the next step uses
     stale: Array  # [] bool: refresh them first (at X)
+    blame: Array  # [M] segment_defects of the last step's trial: which blocks to refresh
+    every: Array  # [] bool: refresh every block (the last trial did not reduce |G|_2)
 
 
 def _costates(X: Array, s0: Array, segments: int) -> Array:
@@ -360,36 +370,66 @@ def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search
     """One backtracked Newton step on ``G(X) = 0``."""
     dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
     X, G_new = _backtrack(residual, state.X, dX, G, line_search)
-    return _State(X, G_new, jac_inv, state.iterations + 1, J, jnp.array(True))
+    its = state.iterations + 1
+    return _State(X, G_new, jac_inv, its, J, jnp.array(True), state.blame, state.every)
 
 
-def _refresh(state: _State, s0, r, d, cp, field, *, segments, kw) -> _State:
-    """Where ``state.stale``: the segment Jacobians and ``G`` afresh at ``state.X``
-    (:func:`_linearise`, as a Newton step forms them); else ``state``."""
+def segment_defects(G: Array, segments: int) -> Array:
+    """``[M]``: ``max |G|`` over each segment's end condition, the continuity at its end node
+    (segments ``1..M-1``) or the terminal condition (segment ``M``)."""
+    n2 = 2 * (G.shape[0] // (2 * segments - 1))  # G: (M - 1) 2 nx continuity, then nx terminal
+    gaps = jnp.max(jnp.abs(G[: (segments - 1) * n2].reshape(segments - 1, n2)), axis=1)
+    return jnp.concatenate([gaps, jnp.max(jnp.abs(G[(segments - 1) * n2 :]), keepdims=True)])
 
-    def fresh(state):
-        J, G, _ = _linearise(state.X, s0, r, d, cp, segments=segments, kw=dict(kw, field=field))
-        return state._replace(G=G, jacobians=J)
 
-    return lax.cond(state.stale, fresh, lambda state: state, state)
+class _Block(NamedTuple):
+    """One segment's carried Jacobian and whether a refresh re-forms it."""
+
+    J: Array  # [2nx, 2nx]
+    stale: Array  # [] bool
+
+
+def _block_refresh(block: _Block, z0, r, d, cp, field, *, segments, horizon_steps, model,
+                   lanes_last) -> _Block:  # fmt: skip
+    """Where ``block.stale``: the segment's Jacobian afresh at its start ``z0`` (as
+    :func:`segment_flows` forms it); else ``block``."""
+    _, flow_and_jacobian = _segment_functions(segments, horizon_steps, model, field, lanes_last)
+    n2 = z0.shape[0]
+    J = flow_and_jacobian(z0, r, d, cp)[n2:].reshape(n2, n2)
+    return _Block(jnp.where(block.stale, J, block.J), jnp.zeros_like(block.stale))
+
+
+def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refresh) -> _State:
+    """Where ``state.stale`` and ``live``: the blamed segments' Jacobians afresh at
+    ``state.X`` (:data:`BLAME`; every segment where ``state.every``), by ``block_refresh``
+    (:func:`_block_refresh` compacted: under ``vmap`` on those segments of those lanes alone)."""
+    blamed = state.every | (state.blame > BLAME * jnp.max(state.blame))
+    blocks = _Block(state.jacobians, state.stale & live & blamed)
+    Z0 = _unpack(state.X, s0, segments)
+    inputs = (None, None, None, None)
+    out = jax.vmap(block_refresh, in_axes=(0, 0, *inputs))(blocks, Z0, r, d, cp, field)
+    return state._replace(jacobians=out.J)
 
 
 def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, residual,
                      line_search, refresh) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
-    where stale (``refresh``, :func:`_refresh` compacted). A step on fresh Jacobians is a Newton
-    step (backtracked, taken as :func:`_backtrack` leaves it); one on carried Jacobians is taken
-    only if it reduces ``|G|_2``. Either marks them stale when ``|G|_2`` fell by less than
-    :data:`CONTRACTION`. Only a step taken counts as an iteration (``max_iter``): a rejected one
-    costs one residual and is followed by a refreshed, taken one, so the loop ends within
-    ``2 max_iter + 1`` steps. (Measured at Tp = 2, M = 80: a sample exact Newton solves in 18
-    damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
-    Newton step and a carried one, and met the cap of 20, rejected steps counted, before its
-    last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant for the
-    quadratic terminal cost). ``live``: the loop still runs for this lane (under ``vmap`` a
-    finished lane's step is discarded, so it takes no halvings)."""
+    where stale (``refresh``, :func:`_refresh`). A step on refreshed Jacobians is backtracked and
+    taken as :func:`_backtrack` leaves it (a Newton step where every block was refreshed); one
+    on carried Jacobians is taken only if it reduces ``|G|_2``. Either marks them stale when
+    ``|G|_2`` fell by less than :data:`CONTRACTION`, and blames the segments by its trial's
+    defects (:data:`BLAME`): the next refresh re-forms the blamed blocks, or every block after a
+    trial that did not reduce ``|G|_2``. Only a step taken counts as an iteration
+    (``max_iter``): a rejected one costs one residual and is followed by a refreshed, taken one
+    (a Newton step), so the loop ends within ``2 max_iter + 1`` steps. (Measured at Tp = 2,
+    M = 80, all blocks refreshed at once: a sample exact Newton solves in 18 damped steps went a
+    rejected carried step, 16 Newton steps, a rejected carried step, a Newton step and a carried
+    one, and met the cap of 20, rejected steps counted, before its last.) The terminal row is
+    evaluated at the last node ``z_{M-1}`` (constant for the quadratic terminal cost). ``live``:
+    the loop still runs for this lane (under ``vmap`` a finished lane's step is discarded, so it
+    takes no halvings)."""
     fresh = state.stale
-    state = refresh(state, s0, r, d, cp, field)
+    state = refresh(state, s0, r, d, cp, field, live)
     C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     halvings = jnp.where(fresh & live, line_search, 0)
@@ -398,7 +438,9 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     keep = lambda new, old: jnp.where(taken, new, old)
     stale = ~decreased(G, state.G) | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
     iterations = state.iterations + taken.astype(state.iterations.dtype)
-    return _State(keep(X, state.X), keep(G, state.G), jac_inv, iterations, state.jacobians, stale)
+    blame, every = segment_defects(G, segments), ~decreased(G, state.G)
+    X, G = keep(X, state.X), keep(G, state.G)
+    return _State(X, G, jac_inv, iterations, state.jacobians, stale, blame, every)
 
 
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
@@ -491,16 +533,19 @@ def solve_multiple_shooting(
         )  # fmt: skip
         J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
     else:
-        lane = partial(_refresh, segments=segments, kw=dict(kw, field=None))
-        needs = lambda state, s0, *inputs: state.stale & going(state, s0, inputs[-1])
-        refresh = compacted(lambda state, *inputs: lane(state, *inputs[:-1]), needs, True)
+        block = partial(
+            _block_refresh, segments=segments, horizon_steps=horizon_steps, model=model,
+            lanes_last=lanes_last,
+        )  # fmt: skip
+        block_refresh = compacted(block, lambda block, *inputs: block.stale, True)
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
             residual=residual, line_search=line_search,
-            refresh=lambda state, *inputs: refresh(state, *inputs, jnp.asarray(active)),
+            refresh=partial(_refresh, segments=segments, block_refresh=block_refresh),
         )  # fmt: skip
         J0, stale = jacobians, ~jnp.any(jacobians != 0)
-    state = _State(X0, residual(X0), jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale)
+    G0, blame0 = residual(X0), jnp.zeros((segments,), X0.dtype)
+    state = _State(X0, G0, jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale, blame0, stale)
     state = lax.while_loop(lambda state: going(state, s0, active), step, state)
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
