@@ -286,6 +286,67 @@ def test_carried_jacobians_batch_equals_each_lane_alone():
             np.testing.assert_array_equal(getattr(batch, name)[i], getattr(solo[k], name), name)
 
 
+def test_segment_defects_blame_each_segment_by_its_end_condition():
+    """``segment_defects`` of ``G`` (``M - 1`` continuity blocks of ``2 nx``, then the terminal
+    ``nx``): segment ``j``'s entry is the largest magnitude of the condition at its end."""
+    M, nx = 5, 3
+    G = np.random.default_rng(3).normal(size=(2 * M - 1) * nx)
+    blocks = [G[j * 2 * nx : (j + 1) * 2 * nx] for j in range(M - 1)] + [G[-nx:]]
+    expected = [np.max(np.abs(b)) for b in blocks]
+    np.testing.assert_array_equal(ms.segment_defects(jnp.asarray(G), M), expected)
+
+
+@functools.cache
+def refresh_fn(batched: bool):
+    """``jit(_refresh)`` of a stale state, blocks compacted as the solver does."""
+    segments, horizon_steps = LONG["segments"], LONG["horizon_steps"]
+    block_refresh = ms._compacted_block_refresh(segments, horizon_steps, THESIS, True)
+
+    def refresh(s0, lam, nodes, jacobians, blame, every, cp):
+        X = ms.pack(lam, nodes)
+        G = jnp.zeros(X.shape[0])
+        state = ms._State(X, G, jnp.eye(3), jnp.int32(0), jacobians, jnp.array(True), blame, every)
+        live = jnp.array(True)
+        out = ms._refresh(state, s0, R_REF, ZERO3, cp, None, live, segments=segments,
+                          block_refresh=block_refresh)  # fmt: skip
+        return out.jacobians
+
+    return jax.jit(jax.vmap(refresh, in_axes=(0, 0, 0, 0, 0, 0, None)) if batched else refresh)
+
+
+def test_refresh_reforms_the_blamed_blocks_only():
+    """A refresh after a step re-forms the segments whose defect exceeds ``BLAME`` of the
+    largest, as ``segment_flows`` forms them at the nodes, and keeps every other block bit for
+    bit; ``every`` re-forms all. A batch of 32 lanes (the blocks gathered across lanes) gives
+    each lane its solo values."""
+    cp, s1, lam, nodes, jacobians, _ = _second_sample()
+    M = LONG["segments"]
+    blamed = [0, 1, 7, M - 1]
+    blame = np.full(M, 1.0)  # the threshold BLAME * max is 2
+    blame[blamed] = 2.0 / ms.BLAME
+    blame[[3, 4]] = 0.99 * 2.0  # just below it
+    blame = jnp.asarray(blame)
+    Z0 = ms._unpack(ms.pack(lam, nodes), s1, M)
+    _, exact = ms.segment_flows(
+        Z0, R_REF, ZERO3, cp, model=THESIS, horizon_steps=LONG["horizon_steps"]
+    )
+    stale = jnp.zeros_like(jacobians)  # no block known: a kept one stays zero
+    out = refresh_fn(False)(s1, lam, nodes, stale, blame, jnp.array(False), cp)
+    kept = np.setdiff1d(np.arange(M), blamed)
+    np.testing.assert_array_equal(np.asarray(out)[kept], 0.0)
+    np.testing.assert_allclose(
+        out[np.array(blamed)], exact[np.array(blamed)], rtol=1e-12, atol=1e-12
+    )
+    everything = refresh_fn(False)(s1, lam, nodes, stale, blame, jnp.array(True), cp)
+    np.testing.assert_allclose(everything, exact, rtol=1e-12, atol=1e-12)
+    lanes = 32
+    tile = lambda a: jnp.broadcast_to(a, (lanes, *jnp.shape(a)))
+    every = jnp.arange(lanes) % 2 == 1
+    batch = refresh_fn(True)(tile(s1), tile(lam), tile(nodes), tile(stale), tile(blame), every, cp)
+    for i in range(lanes):
+        np.testing.assert_array_equal(batch[i], everything if every[i] else out)
+
+
 def test_lanes_last_layout_equals_vmaps_layout():
     """Lanes last (the default: segments and lanes on one trailing axis) against ``vmap``'s
     layout, a batch of 4 perturbed second samples at Tp = 1: exact Newton's roots to 1e-10

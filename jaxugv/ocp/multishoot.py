@@ -399,6 +399,13 @@ def _block_refresh(block: _Block, z0, r, d, cp, field, *, segments, horizon_step
     return _Block(jnp.where(block.stale, J, block.J), jnp.zeros_like(block.stale))
 
 
+def _compacted_block_refresh(segments: int, horizon_steps: int, model: Model, lanes_last: bool):
+    """:func:`_block_refresh` run only on the stale blocks under ``vmap`` (over segments, lanes,
+    agents: :func:`jaxugv.ocp.compaction.compacted`, idle batches skipped)."""
+    kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
+    return compacted(partial(_block_refresh, **kw), lambda block, *inputs: block.stale, True)
+
+
 def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refresh) -> _State:
     """Where ``state.stale`` and ``live``: the blamed segments' Jacobians afresh at
     ``state.X`` (:data:`BLAME`; every segment where ``state.every``), by ``block_refresh``
@@ -533,11 +540,7 @@ def solve_multiple_shooting(
         )  # fmt: skip
         J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
     else:
-        block = partial(
-            _block_refresh, segments=segments, horizon_steps=horizon_steps, model=model,
-            lanes_last=lanes_last,
-        )  # fmt: skip
-        block_refresh = compacted(block, lambda block, *inputs: block.stale, True)
+        block_refresh = _compacted_block_refresh(segments, horizon_steps, model, lanes_last)
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
             residual=residual, line_search=line_search,
