@@ -294,17 +294,17 @@ def initial_nodes(
 #: Simplified Newton (:func:`solve_multiple_shooting` with ``jacobians``): a step that leaves
 #: more than this fraction of ``|G|_2`` (or fails to reduce it) refreshes segment Jacobians
 #: at the next iterate. Measured on the Tp = 1 transient (M = 40, B = 64 single UGVs, 400
-#: samples, one pinned core; exact Newton 283 us per UGV-step, 2.60 steps a sample): 0.01 gives
-#: 193 us (3.90 steps, 0.98 refreshes a sample), 0.05 199 us (4.57, 0.83), 0.15 245 us (5.77,
-#: 0.69): a refresh costs about 8 plain integrations of the horizon, a step about 2.
+#: samples, one pinned core, every block refreshed; exact Newton 283 us per UGV-step, 2.60 steps
+#: a sample): 0.01 gives 193 us (3.90 steps, 0.98 refreshes a sample), 0.05 199 us (4.57, 0.83),
+#: 0.15 245 us (5.77, 0.69): a refresh costs about 8 plain integrations of the horizon, a step
+#: about 2.
 CONTRACTION = 0.01
 #: The segments a refresh re-forms after a step that reduced ``|G|_2`` by too little: those whose
 #: end defect after it (:func:`segment_defects`) exceeds this fraction of the largest. To first
 #: order that defect is ``(J_j - dPhi_j/dz) dz_{j-1}``, the error of segment ``j``'s carried
-#: Jacobian along the step, so the others' blocks still serve. Measured on the Tp = 1 transient
-#: above: 0.01 re-forms 21 of the 40 segments of a lane a sample (0.53 of a lane's blocks against
-#: 1.04 refreshing all; a sample's defects sit mostly in its first segments), in 4.38 steps a
-#: sample instead of 3.98; 0.1 leaves a lane-sample unconverged; 0.003: 22.5 segments, 4.22 steps.
+#: Jacobian along the step, so the other blocks still serve. Measured on the Tp = 1 transient
+#: above: 22 of a lane's 40 blocks re-formed a sample (1.04 lanes' worth refreshing all; the
+#: defects sit mostly in a sample's first segments), in 4.38 steps a sample instead of 3.98.
 BLAME = 0.01
 
 
@@ -510,10 +510,12 @@ def solve_multiple_shooting(
     moves the segments little between samples, so the carried Jacobians mostly still contract
     ``G``, and a step costs one plain integration instead of the tangents of
     :func:`segment_flows` (about 8 integrations at Tp = 1). Where a step falls short of
-    :data:`CONTRACTION` they are refreshed, at the next iterate (exactly, as a Newton step forms
-    them; under ``vmap`` on those lanes alone, gathered by :mod:`jaxugv.ocp.compaction`). The
-    root and the stopping rule are Newton's, so it converges to the same tolerance. ``None``:
-    exact Newton, Jacobians formed at every iterate.
+    :data:`CONTRACTION` the blocks it blames are refreshed at the next iterate (those whose end
+    defect after it exceeds :data:`BLAME` of the largest; every block after a step that did not
+    reduce ``|G|_2``), exactly, as a Newton step forms them; under ``vmap`` on those segments of
+    those lanes alone, gathered by :mod:`jaxugv.ocp.compaction`. The root and the stopping rule
+    are Newton's, so it converges to the same tolerance. ``None``: exact Newton, Jacobians
+    formed at every iterate.
 
     ``lanes_last``: the segment integrations (plain and with tangents) run with the segments
     and the batch on one trailing axis where the model allows (:func:`_segment_functions`);
