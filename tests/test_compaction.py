@@ -42,6 +42,7 @@ def _plain(*args):
 def test_slot_count():
     assert [slot_count(b) for b in (1, 6, 31)] == [1, 6, 31]  # small batches: plain vmap
     assert [slot_count(b) for b in (32, 33, 216, 512)] == [4, 8, 28, 64]  # B / 8, whole vectors
+    assert [slot_count(b, 16) for b in (31, 640, 2560, 2561)] == [31, 40, 160, 164]  # B / 16
 
 
 @pytest.mark.parametrize("regime", ["none", "few", "all"])

@@ -50,13 +50,13 @@ SLOT_FRACTION = 8
 MIN_BATCH = 32
 
 
-def slot_count(batch: int) -> int:
-    """Slots of a round in a batch of ``batch`` lanes: ``batch / SLOT_FRACTION`` rounded up to
-    a multiple of 4 (whole CPU vectors of float64); ``batch`` itself below :data:`MIN_BATCH`
+def slot_count(batch: int, fraction: int = SLOT_FRACTION) -> int:
+    """Slots of a round in a batch of ``batch`` lanes: ``batch / fraction`` rounded up to a
+    multiple of 4 (whole CPU vectors of float64); ``batch`` itself below :data:`MIN_BATCH`
     (no rounds)."""
     if batch < MIN_BATCH:
         return batch
-    return -(-batch // (4 * SLOT_FRACTION)) * 4
+    return -(-batch // (4 * fraction)) * 4
 
 
 def _broadcast(x, batched: bool, size: int):
@@ -64,10 +64,11 @@ def _broadcast(x, batched: bool, size: int):
     return x if batched else jnp.broadcast_to(x, (size, *jnp.shape(x)))
 
 
-def _gather_run_scatter(fun: Callable, needs: Callable, args: list, skip_idle: bool = False):
+def _gather_run_scatter(fun: Callable, needs: Callable, args: list, skip_idle: bool = False,
+                        fraction: int = SLOT_FRACTION):  # fmt: skip
     """``vmap(fun)(*args)`` on ``[B, ...]`` arrays, run only on the lanes that need it."""
     size = jax.tree.leaves(args)[0].shape[0]
-    slots = slot_count(size)
+    slots = slot_count(size, fraction)
     if slots >= size and not skip_idle:
         return jax.vmap(fun)(*args)
     need = jax.vmap(needs)(*args)
@@ -97,13 +98,16 @@ def _merge(x, batched: bool, size: int):
     return x.reshape(size * x.shape[1], *x.shape[2:])
 
 
-def compacted(fun: Callable, needs: Callable, skip_idle: bool = False) -> Callable:
+def compacted(
+    fun: Callable, needs: Callable, skip_idle: bool = False, fraction: int = SLOT_FRACTION
+) -> Callable:
     """``fun(state, *inputs)`` per lane; under ``vmap``, run only on the lanes where
-    ``needs(state, *inputs)`` holds (see the module docstring; ``skip_idle`` there). ``fun``
-    must return its ``state`` unchanged where ``needs`` is False."""
+    ``needs(state, *inputs)`` holds, ``batch / fraction`` of them a round (see the module
+    docstring; ``skip_idle`` there). ``fun`` must return its ``state`` unchanged where
+    ``needs`` is False."""
 
     def on_batch(*args):  # args with one leading batch axis, every leaf
-        return _gather_run_scatter(fun, needs, list(args), skip_idle)
+        return _gather_run_scatter(fun, needs, list(args), skip_idle, fraction)
 
     flat = custom_vmap(on_batch)
     # a further vmap merges its axis into the batch, so ``on_batch`` sees all the lanes at once

@@ -306,6 +306,12 @@ CONTRACTION = 0.01
 #: above: 22 of a lane's 40 blocks re-formed a sample (1.04 lanes' worth refreshing all; the
 #: defects sit mostly in a sample's first segments), in 4.38 steps a sample instead of 3.98.
 BLAME = 0.01
+#: A refresh round gathers up to this fraction of a batch's blocks (segments x lanes; a lane's
+#: refresh round gathered 1/8 of the lanes: :data:`jaxugv.ocp.compaction.SLOT_FRACTION`). A
+#: block is a small item, its pass cheap to start (measured at 80-640 blocks: 25 us + 1.2 us a
+#: block), and most refreshes need a few hundred of the 2560 blocks of the transient above: in
+#: one process, alternately, 1/16 ran 0.957x and 1/32 0.963x the time of 1/8 (median of 5).
+BLOCK_SLOT_FRACTION = 16
 
 
 class _State(NamedTuple):
@@ -403,7 +409,8 @@ def _compacted_block_refresh(segments: int, horizon_steps: int, model: Model, la
     """:func:`_block_refresh` run only on the stale blocks under ``vmap`` (over segments, lanes,
     agents: :func:`jaxugv.ocp.compaction.compacted`, idle batches skipped)."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
-    return compacted(partial(_block_refresh, **kw), lambda block, *inputs: block.stale, True)
+    stale = lambda block, *inputs: block.stale
+    return compacted(partial(_block_refresh, **kw), stale, True, BLOCK_SLOT_FRACTION)
 
 
 def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refresh) -> _State:
