@@ -420,8 +420,8 @@ def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refres
     blamed = state.every | (state.blame > BLAME * jnp.max(state.blame))
     blocks = _Block(state.jacobians, state.stale & live & blamed)
     Z0 = _unpack(state.X, s0, segments)
-    inputs = (None, None, None, None)
-    out = jax.vmap(block_refresh, in_axes=(0, 0, *inputs))(blocks, Z0, r, d, cp, field)
+    per_segment = (0, 0, None, None, None, None)  # (blocks, Z0), then the lane's r, d, cp, field
+    out = jax.vmap(block_refresh, in_axes=per_segment)(blocks, Z0, r, d, cp, field)
     return state._replace(jacobians=out.J)
 
 
