@@ -448,13 +448,14 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, resi
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     halvings = jnp.where(fresh & live, line_search, 0)
     X, G = _backtrack(residual, state.X, dX, state.G, halvings)
-    taken = decreased(G, state.G) | fresh
+    reduced = decreased(G, state.G)
+    taken = reduced | fresh
     keep = lambda new, old: jnp.where(taken, new, old)
-    stale = ~decreased(G, state.G) | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
+    stale = ~reduced | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
     iterations = state.iterations + taken.astype(state.iterations.dtype)
-    blame, every = segment_defects(G, segments), ~decreased(G, state.G)
+    blame = segment_defects(G, segments)  # of the trial, taken or not
     X, G = keep(X, state.X), keep(G, state.G)
-    return _State(X, G, jac_inv, iterations, state.jacobians, stale, blame, every)
+    return _State(X, G, jac_inv, iterations, state.jacobians, stale, blame, ~reduced)
 
 
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
