@@ -357,6 +357,51 @@ def test_carried_jacobians_batch_equals_each_lane_alone():
             np.testing.assert_array_equal(getattr(batch, name)[i], want, name)
 
 
+@functools.cache
+def backtrack_fn(batched: bool):
+    """``jit((s0, X0, dX, G0, halvings, cp) -> (X, G))`` of the solver's backtracking at Tp = 1
+    (vmapped over all but ``cp`` if ``batched``)."""
+    kw = dict(model=THESIS, field=None, lanes_last=True, **LONG)
+    fn = lambda s0, X0, dX, G0, halvings, cp: ms._backtracker(s0, R_REF, ZERO3, cp, **kw)(
+        X0, dX, G0, halvings
+    )
+    return jax.jit(jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None)) if batched else fn)
+
+
+def test_backtracking_halves_on_the_lanes_that_need_it():
+    """From the shifted second sample, Newton's step scaled by 0.1, 1, 40 and 400 (the larger
+    ones overshoot; the last with 2 halvings allowed): the backtracking returns the first of
+    ``t = 1, 1/2, ...`` whose residual norm is below the start's, as the plain residual finds
+    it, or the last allowed (measured: 1, 1/4, 1/128, 1/4); a batch of 32 lanes
+    (the halvings gathered into 4 slots) gives each lane its solo values bit for bit."""
+    cp, s1, lam, nodes, _, _ = _second_sample()
+    X0 = ms.pack(lam, nodes)
+    kw = dict(model=THESIS, field=None, lanes_last=True, horizon_steps=LONG["horizon_steps"])
+    dX, _, G0, _ = ms._newton_system(X0, s1, R_REF, ZERO3, cp, segments=LONG["segments"], kw=kw)
+    norm = lambda G: float(jnp.linalg.norm(G))
+    res = lambda X: _residuals(cp, X, s1)[0]
+    scales, allowed = [0.1, 1.0, 40.0, 400.0], [8, 8, 8, 2]
+    solo = []
+    for scale, halvings in zip(scales, allowed):
+        X, G = backtrack_fn(False)(s1, X0, scale * dX, G0, halvings, cp)
+        t = 1.0
+        while t > 0.5**halvings and not norm(res(X0 + t * scale * dX)) < norm(G0):
+            t *= 0.5
+        np.testing.assert_allclose(X, X0 + t * scale * dX, rtol=1e-15, atol=0)
+        np.testing.assert_allclose(G, res(X), rtol=1e-12, atol=1e-12 * norm(G0))
+        solo.append((X, G, t))
+    assert solo[0][2] == 1.0 and solo[2][2] < 0.25  # the short step is taken, a long one halved
+    lanes = 32
+    which = np.arange(lanes) % 4
+    tile = lambda a: jnp.broadcast_to(a, (lanes, *jnp.shape(a)))
+    dXs = jnp.asarray(scales)[which][:, None] * dX[None]
+    halvings = jnp.asarray(allowed)[which]
+    X, G = backtrack_fn(True)(tile(s1), tile(X0), dXs, tile(G0), halvings, cp)
+    for i, k in enumerate(which):
+        np.testing.assert_array_equal(X[i], solo[k][0])
+        np.testing.assert_array_equal(G[i], solo[k][1])
+
+
 def test_segment_defects_blame_each_segment_by_its_end_condition():
     """``segment_defects`` of ``G`` (``M - 1`` continuity blocks of ``2 nx``, then the terminal
     ``nx``): segment ``j``'s entry is the largest magnitude of the condition at its end."""

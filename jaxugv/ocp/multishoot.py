@@ -376,28 +376,64 @@ def _newton_system(X, s0, r, d, cp, *, segments, kw) -> tuple[Array, Array, Arra
     return dX, jac_inv, G, J
 
 
-def _backtrack(residual, X0: Array, dX: Array, G0: Array, halvings: int | Array):
-    """``(X, G)`` at ``X0 + t dX``, ``t = 1, 1/2, ..., 1/2^halvings``: the first trial whose
-    ``G`` is finite with ``|G|_2 < |G0|_2``, else the last one (``halvings`` may be traced)."""
+class _Trial(NamedTuple):
+    """The backtracking's last trial ``X = X0 + t dX``."""
 
-    def trial(c):
-        t, _, _, k = c
-        X = X0 + t * dX
-        return 0.5 * t, X, residual(X), k + 1
-
-    def retry(c):
-        _, _, G_new, k = c
-        worse = ~decreased(G_new, G0)
-        return (k == 0) | ((k <= halvings) & worse)
-
-    c = lax.while_loop(retry, trial, (jnp.ones((), G0.dtype), X0, G0, 0))
-    return c[1], c[2]
+    t: Array  # [] the next trial's step length
+    X: Array  # [n]
+    G: Array  # [n] residual at X
+    count: Array  # [] trials so far
 
 
-def _newton_step(state: _State, s0, r, d, cp, *, segments, residual, line_search, kw) -> _State:
+def _halve(trial: _Trial, X0, dX, G0, halvings, s0, r, d, cp, field, *, residual_kw) -> _Trial:
+    """Further trials ``t = 1/2, 1/4, ...`` while the last did not reduce ``|G|_2`` (or was not
+    finite) and at most ``halvings`` have been taken; ``trial`` itself where it did."""
+
+    def again(c: _Trial):
+        return (c.count <= halvings) & ~decreased(c.G, G0)
+
+    def halved(c: _Trial):
+        X = X0 + c.t * dX
+        G = _traced_full_residual(X, s0=s0, r=r, d=d, cp=cp, field=field, **residual_kw)
+        return _Trial(0.5 * c.t, X, G, c.count + 1)
+
+    return lax.while_loop(again, halved, trial)
+
+
+@cache
+def _compacted_halve(segments: int, horizon_steps: int, model: Model, lanes_last: bool):
+    """:func:`_halve` run only on the lanes whose full step failed, gathered under ``vmap``
+    (:func:`jaxugv.ocp.compaction.compacted`): a batch's step takes halvings on a few of its
+    lanes (measured on the Tp = 1 transient, M = 40, B = 64: 843 further trials in 247 of 2220
+    steps, 1 to 9 lanes each mostly), which the plain ``vmap`` runs on all."""
+    kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
+    again = lambda c, X0, dX, G0, halvings, *problem: (c.count <= halvings) & ~decreased(c.G, G0)
+    return compacted(partial(_halve, residual_kw=kw), again)
+
+
+def _backtracker(s0, r, d, cp, *, segments, horizon_steps, model, field, lanes_last):
+    """``backtrack(X0, dX, G0, halvings) -> (X, G)`` at ``X0 + t dX``, ``t = 1, 1/2, ...,
+    1/2^halvings``: the first trial whose ``G`` is finite with ``|G|_2 < |G0|_2``, else the last
+    one (``halvings`` may be traced). The full step on every lane, the halvings on those that
+    need them (:func:`_compacted_halve`)."""
+    kw = dict(horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
+    halve = _compacted_halve(segments, **kw)
+
+    def backtrack(X0: Array, dX: Array, G0: Array, halvings: int | Array):
+        X = X0 + dX
+        G = _traced_full_residual(X, s0=s0, r=r, d=d, cp=cp, segments=segments, field=field, **kw)
+        first = _Trial(jnp.full((), 0.5, G0.dtype), X, G, jnp.int32(1))
+        halvings = jnp.asarray(halvings, jnp.int32)
+        last = halve(first, X0, dX, G0, halvings, s0, r, d, cp, field)
+        return last.X, last.G
+
+    return backtrack
+
+
+def _newton_step(state: _State, s0, r, d, cp, *, segments, backtrack, line_search, kw) -> _State:
     """One backtracked Newton step on ``G(X) = 0``."""
     dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
-    X, G_new = _backtrack(residual, state.X, dX, G, line_search)
+    X, G_new = backtrack(state.X, dX, G, line_search)
     its = state.iterations + 1
     return state._replace(X=X, G=G_new, jac_inv=jac_inv, iterations=its, jacobians=J)
 
@@ -448,7 +484,7 @@ def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refres
 
 
 def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, segments,
-                     residual, line_search, refresh) -> _State:  # fmt: skip
+                     backtrack, line_search, refresh) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
     where stale (``refresh``, :func:`_refresh`). A step on refreshed Jacobians is backtracked and
     taken as :func:`_backtrack` leaves it (a Newton step where every block was refreshed); one
@@ -476,7 +512,7 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, se
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
     dX = jnp.where(probe, 0.0, dX)
     halvings = jnp.where(fresh & live & ~probe, line_search, 0)
-    X, G = _backtrack(residual, state.X, dX, state.G, halvings)
+    X, G = backtrack(state.X, dX, state.G, halvings)
     reduced = decreased(G, state.G)
     taken = reduced | fresh | probe
     keep = lambda new, old: jnp.where(taken, new, old)
@@ -584,6 +620,7 @@ def solve_multiple_shooting(
         )  # fmt: skip
     kw = dict(horizon_steps=horizon_steps, model=model, field=field, lanes_last=lanes_last)
     residual = partial(_traced_full_residual, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
+    backtrack = _backtracker(s0, r, d, cp, segments=segments, **kw)
     going = partial(
         _going, segments=segments, tol=tol, rtol=rtol, max_iter=max_iter, lam_max=lam_max
     )
@@ -591,7 +628,7 @@ def solve_multiple_shooting(
     n2 = 2 * nx
     if jacobians is None:
         step = partial(
-            _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, residual=residual,
+            _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, backtrack=backtrack,
             line_search=line_search, kw=kw,
         )  # fmt: skip
         J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
@@ -601,7 +638,7 @@ def solve_multiple_shooting(
         continuous = jnp.asarray(continuous, dtype=bool)
         step = lambda state: _simplified_step(
             state, s0, r, d, cp, field, going(state, s0, active), continuous,
-            segments=segments, residual=residual, line_search=line_search,
+            segments=segments, backtrack=backtrack, line_search=line_search,
             refresh=partial(_refresh, segments=segments, block_refresh=block_refresh),
         )  # fmt: skip
         J0, stale = jacobians, ~jnp.any(jacobians != 0)
