@@ -405,7 +405,9 @@ def _compacted_halve(segments: int, horizon_steps: int, model: Model, lanes_last
     """:func:`_halve` run only on the lanes whose full step failed, gathered under ``vmap``
     (:func:`jaxugv.ocp.compaction.compacted`): a batch's step takes halvings on a few of its
     lanes (measured on the Tp = 1 transient, M = 40, B = 64: 843 further trials in 247 of 2220
-    steps, 1 to 9 lanes each mostly), which the plain ``vmap`` runs on all."""
+    steps, on 13 of the 64 lanes on average, 1 to 9 in 142 of them), which the plain ``vmap``
+    runs on all. The gathered trials compile the residual once more, at the slot width
+    (measured: XLA compile 10.0 -> 13.0-13.6 s for that closed loop, 1.1x faster run)."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
     again = lambda c, X0, dX, G0, halvings, *problem: (c.count <= halvings) & ~decreased(c.G, G0)
     return compacted(partial(_halve, residual_kw=kw), again)
@@ -487,13 +489,14 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, se
                      backtrack, line_search, refresh) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
     where stale (``refresh``, :func:`_refresh`). A step on refreshed Jacobians is backtracked and
-    taken as :func:`_backtrack` leaves it (a Newton step where every block was refreshed); one
-    on carried Jacobians is taken only if it reduces ``|G|_2``. Either marks them stale when
-    ``|G|_2`` fell by less than :data:`CONTRACTION`, and blames the segments by its trial's
-    defects (:data:`BLAME`): the next refresh re-forms the blamed blocks, or every block after a
-    trial that did not reduce ``|G|_2``. Only a step taken counts as an iteration
-    (``max_iter``): a rejected one costs one residual and is followed by a refreshed, taken one
-    (a Newton step), so the loop ends within ``2 max_iter + 1`` steps. (Measured at Tp = 2,
+    taken as the backtracking leaves it (:func:`_backtracker`; a Newton step where every block
+    was refreshed); one on carried Jacobians is taken only if it reduces ``|G|_2``. Either
+    marks them stale when ``|G|_2`` fell by less than :data:`CONTRACTION`, and blames the
+    segments by its trial's defects (:data:`BLAME`): the next refresh re-forms the blamed
+    blocks, or every block after a trial that did not reduce ``|G|_2``. Only a step taken counts
+    as an iteration (``max_iter``): a rejected one costs one residual and is followed by a
+    refreshed, taken one (a Newton step), so the loop ends within ``2 max_iter + 1`` steps (and
+    a probe, below). (Measured at Tp = 2,
     M = 80, all blocks refreshed at once: a sample exact Newton solves in 18 damped steps went a
     rejected carried step, 16 Newton steps, a rejected carried step, a Newton step and a carried
     one, and met the cap of 20, rejected steps counted, before its last.) The terminal row is
@@ -717,9 +720,9 @@ def shift_nodes(
     of :func:`solve_multiple_shooting`).
     """
     h = cp.tp / horizon_steps
-    shift = jnp.round(ts / h).astype(jnp.int32)
+    whole_steps = jnp.round(ts / h).astype(jnp.int32)
     step = lambda _, z: rk4_step(traced_augmented_field, z, h, r, d, cp, model, field)
-    advance = lambda z: lax.fori_loop(0, shift, step, z)
+    advance = lambda z: lax.fori_loop(0, whole_steps, step, z)
     z0 = advance(jnp.concatenate([s0, lam0]))
     return z0[s0.shape[-1] :], jax.vmap(advance)(nodes)
 
@@ -786,14 +789,14 @@ def staged_solve(
             continuous=continuous, **solver_kw,
         )  # fmt: skip
     dtype = cp.tp.dtype
+    warm = jnp.logical_and(continuous, jnp.logical_not(cold))
     fraction = lambda i: jnp.where(cold, (i + 1).astype(dtype) / stages, jnp.ones((), dtype))
 
     def solve(i, lam, nodes, J):
         cpi = cp._replace(tp=cp.tp * fraction(i))
         return solve_multiple_shooting(
-            s0, r, lam, d, cpi, nodes_guess=nodes, jacobians=J, continuous=continuous & ~cold,
-            **solver_kw,
-        )  # fmt: skip
+            s0, r, lam, d, cpi, nodes_guess=nodes, jacobians=J, continuous=warm, **solver_kw
+        )
 
     def stage(i, carry):
         sol, its = carry
