@@ -530,6 +530,15 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, se
     )  # fmt: skip
 
 
+def _start(X0: Array, G0: Array, J0: Array, checked: bool) -> _State:
+    """The loop's first state: no step taken, the blocks ``J0`` (stale, every one, where all
+    zero: none known), ``G0`` the residual at ``X0`` where ``checked``."""
+    nx, segments = J0.shape[1] // 2, J0.shape[0]
+    stale = ~jnp.any(J0 != 0)
+    eye, blame = jnp.eye(nx, dtype=X0.dtype), jnp.zeros((segments,), X0.dtype)
+    return _State(X0, G0, eye, jnp.int32(0), J0, stale, blame, stale, jnp.array(checked))
+
+
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
     """The loop condition: ``active``, healthy, and ``G`` not yet checked (a step or a probe
     still to take: :func:`_simplified_step`) or under ``max_iter`` steps with ``max |G|`` above
@@ -634,8 +643,7 @@ def solve_multiple_shooting(
             _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, backtrack=backtrack,
             line_search=line_search, kw=kw,
         )  # fmt: skip
-        J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
-        G0, checked = residual(X0), jnp.array(True)
+        J0, G0, checked = jnp.zeros((segments, n2, n2), X0.dtype), residual(X0), True
     else:
         block_refresh = _compacted_block_refresh(segments, horizon_steps, model, lanes_last)
         continuous = jnp.asarray(continuous, dtype=bool)
@@ -644,14 +652,9 @@ def solve_multiple_shooting(
             segments=segments, backtrack=backtrack, line_search=line_search,
             refresh=partial(_refresh, segments=segments, block_refresh=block_refresh),
         )  # fmt: skip
-        J0, stale = jacobians, ~jnp.any(jacobians != 0)
+        J0, checked = jacobians, False
         G0 = boundary_residual(X0, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
-        checked = jnp.array(False)
-    blame0 = jnp.zeros((segments,), X0.dtype)
-    state = _State(
-        X0, G0, jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale, blame0, stale, checked
-    )
-    state = lax.while_loop(lambda state: going(state, s0, active), step, state)
+    state = lax.while_loop(lambda c: going(c, s0, active), step, _start(X0, G0, J0, checked))
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
 
