@@ -86,6 +86,33 @@ def test_nested_vmaps_are_one_batch():
         np.testing.assert_array_equal(g, w)
 
 
+def test_by_batch_size_runs_the_batch_program_from_min_batch_lanes():
+    """``by_batch_size(per_lane, large)``: one lane and batches below ``MIN_BATCH`` (nested
+    vmaps merged: 4 x 4) run ``vmap(per_lane)``; from ``MIN_BATCH`` lanes (4 x 8, the target
+    batched or shared) ``large`` on the whole batch, which gives the same values here."""
+    sizes = []
+
+    def large(state, target):
+        jax.debug.callback(lambda n: sizes.append(int(n)), state[0].shape[0])
+        return jax.vmap(_halve)(state, target)
+
+    both = compaction.by_batch_size(_halve, large)
+    nested = lambda f, t_axis: jax.vmap(
+        jax.vmap(f, in_axes=((0, 0), t_axis)), in_axes=((0, 0), t_axis)
+    )
+    rng = np.random.default_rng(9)
+    for shape, t_axis in (((), None), ((4, 4), 0), ((4, 8), 0), ((4, 8), None)):
+        x = jnp.asarray(rng.uniform(1.0, 1e3, shape))
+        state = (x, jnp.zeros(shape, jnp.int32))
+        target = jnp.full(shape if t_axis == 0 else (), 0.5)
+        run = (lambda f: f) if shape == () else (lambda f: nested(f, t_axis))
+        got, want = jax.jit(run(both))(state, target), jax.jit(run(_halve))(state, target)
+        jax.effects_barrier()
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)
+    assert sizes == [compaction.MIN_BATCH, compaction.MIN_BATCH]
+
+
 def _robust_batch(b: int):
     """``b`` first-sample TPBVPs of the thesis UGV: the robust start towards ROBUST_REF,
     perturbed per lane, gamma from 2 to 25 (the low ones hard), plant disturbance zero."""

@@ -109,10 +109,29 @@ def compacted(
     def on_batch(*args):  # args with one leading batch axis, every leaf
         return _gather_run_scatter(fun, needs, list(args), skip_idle, fraction)
 
+    return _batched(fun, on_batch)
+
+
+def by_batch_size(per_lane: Callable, large: Callable) -> Callable:
+    """``per_lane(*args)``; under ``vmap`` (levels merged into one batch of ``B`` lanes, as in
+    :func:`compacted`) ``vmap(per_lane)`` below :data:`MIN_BATCH` lanes and ``large(*args)``
+    from there on, on arrays with one leading batch axis (every leaf): a batch-level program
+    with ``per_lane``'s values, e.g. one that compacts a part of it (where a small batch would
+    only pay for the extra program)."""
+
+    def on_batch(*args):
+        size = jax.tree.leaves(args)[0].shape[0]
+        return jax.vmap(per_lane)(*args) if size < MIN_BATCH else large(*args)
+
+    return _batched(per_lane, on_batch)
+
+
+def _batched(per_lane: Callable, on_batch: Callable) -> Callable:
+    """``per_lane`` on one lane; under ``vmap`` ``on_batch`` on all the lanes at once."""
     flat = custom_vmap(on_batch)
     # a further vmap merges its axis into the batch, so ``on_batch`` sees all the lanes at once
     split = lambda y, size: y.reshape(size, -1, *y.shape[1:])
     flat.def_vmap(vmap_rule(_merge, flat, split))
-    per_lane = custom_vmap(fun)
-    per_lane.def_vmap(vmap_rule(_broadcast, flat, lambda y, _: y))
-    return per_lane
+    fun = custom_vmap(per_lane)
+    fun.def_vmap(vmap_rule(_broadcast, flat, lambda y, _: y))
+    return fun

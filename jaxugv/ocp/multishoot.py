@@ -51,7 +51,7 @@ from jaxugv.formation.apf import RepulsiveField
 from jaxugv.models.dynamics import rk4_step
 from jaxugv.models.model import Model
 from jaxugv.ocp import lanes, linalg
-from jaxugv.ocp.compaction import compacted
+from jaxugv.ocp.compaction import by_batch_size, compacted
 from jaxugv.ocp.costs import terminal_cost
 from jaxugv.ocp.options import segments_of
 from jaxugv.ocp.pmp import (
@@ -386,11 +386,12 @@ class _Trial(NamedTuple):
 
 
 def _halve(trial: _Trial, X0, dX, G0, halvings, s0, r, d, cp, field, *, residual_kw) -> _Trial:
-    """Further trials ``t = 1/2, 1/4, ...`` while the last did not reduce ``|G|_2`` (or was not
-    finite) and at most ``halvings`` have been taken; ``trial`` itself where it did."""
+    """Trials from ``trial`` on (``count = 0``: the full step first), ``t = 1/2, 1/4, ...``
+    while the last did not reduce ``|G|_2`` (or was not finite) and at most ``halvings`` have
+    been taken; ``trial`` itself where it did."""
 
     def again(c: _Trial):
-        return (c.count <= halvings) & ~decreased(c.G, G0)
+        return (c.count == 0) | ((c.count <= halvings) & ~decreased(c.G, G0))
 
     def halved(c: _Trial):
         X = X0 + c.t * dX
@@ -401,32 +402,47 @@ def _halve(trial: _Trial, X0, dX, G0, halvings, s0, r, d, cp, field, *, residual
 
 
 @cache
-def _compacted_halve(segments: int, horizon_steps: int, model: Model, lanes_last: bool):
-    """:func:`_halve` run only on the lanes whose full step failed, gathered under ``vmap``
-    (:func:`jaxugv.ocp.compaction.compacted`): a batch's step takes halvings on a few of its
-    lanes (measured on the Tp = 1 transient, M = 40, B = 64: 843 further trials in 247 of 2220
-    steps, on 13 of the 64 lanes on average, 1 to 9 in 142 of them), which the plain ``vmap``
-    runs on all. The gathered trials compile the residual once more, at the slot width
-    (measured: XLA compile 10.0 -> 13.0-13.6 s for that closed loop, 1.1x faster run)."""
+def _batched_backtrack(segments: int, horizon_steps: int, model: Model, lanes_last: bool):
+    """``(X0, dX, G0, halvings, s0, r, d, cp, field) -> _Trial``: :func:`_halve` from the full
+    step, one loop a lane; under ``vmap`` from :data:`jaxugv.ocp.compaction.MIN_BATCH` lanes on
+    (:func:`jaxugv.ocp.compaction.by_batch_size`) the full step on every lane and the halvings
+    on the lanes that need them, gathered (:func:`jaxugv.ocp.compaction.compacted`). A batch's
+    step takes halvings on a few of its lanes (measured on the Tp = 1 transient, M = 40,
+    B = 64: 843 further trials in 247 of 2220 steps, on 13 of the 64 lanes on average, 1 to 9
+    in 142 of them), which the plain ``vmap`` runs on all: 1.1x faster, for the residual
+    compiled once more at the slot width (XLA compile 10.0 -> 13.0-13.6 s for that closed
+    loop), which a smaller batch would pay for nothing."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
+    halve = partial(_halve, residual_kw=kw)
     again = lambda c, X0, dX, G0, halvings, *problem: (c.count <= halvings) & ~decreased(c.G, G0)
-    return compacted(partial(_halve, residual_kw=kw), again)
+    compacted_halve = compacted(halve, again)
+
+    def per_lane(X0, dX, G0, halvings, *problem):
+        start = _Trial(jnp.ones((), G0.dtype), X0, G0, jnp.zeros((), jnp.int32))
+        return halve(start, X0, dX, G0, halvings, *problem)
+
+    def large(X0, dX, G0, halvings, s0, r, d, cp, field):  # every leaf [B, ...]
+        X = X0 + dX
+        full_step = lambda X, s0, r, d, cp, field: _traced_full_residual(
+            X, s0=s0, r=r, d=d, cp=cp, field=field, **kw
+        )
+        G = jax.vmap(full_step)(X, s0, r, d, cp, field)
+        first = _Trial(jnp.full(halvings.shape, 0.5, G0.dtype), X, G, jnp.ones_like(halvings))
+        problem = (s0, r, d, cp, field)
+        return jax.vmap(compacted_halve)(first, X0, dX, G0, halvings, *problem)
+
+    return by_batch_size(per_lane, large)
 
 
 def _backtracker(s0, r, d, cp, *, segments, horizon_steps, model, field, lanes_last):
     """``backtrack(X0, dX, G0, halvings) -> (X, G)`` at ``X0 + t dX``, ``t = 1, 1/2, ...,
     1/2^halvings``: the first trial whose ``G`` is finite with ``|G|_2 < |G0|_2``, else the last
-    one (``halvings`` may be traced). The full step on every lane, the halvings on those that
-    need them (:func:`_compacted_halve`)."""
-    kw = dict(horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
-    halve = _compacted_halve(segments, **kw)
+    one (``halvings`` may be traced; :func:`_batched_backtrack`)."""
+    loop = _batched_backtrack(segments, horizon_steps, model, lanes_last)
 
     def backtrack(X0: Array, dX: Array, G0: Array, halvings: int | Array):
-        X = X0 + dX
-        G = _traced_full_residual(X, s0=s0, r=r, d=d, cp=cp, segments=segments, field=field, **kw)
-        first = _Trial(jnp.full((), 0.5, G0.dtype), X, G, jnp.int32(1))
         halvings = jnp.asarray(halvings, jnp.int32)
-        last = halve(first, X0, dX, G0, halvings, s0, r, d, cp, field)
+        last = loop(X0, dX, G0, halvings, s0, r, d, cp, field)
         return last.X, last.G
 
     return backtrack
