@@ -26,6 +26,10 @@ loop is compiled at the slot width, apart from the full batch's other calls of t
 functions (measured: about 1.7 s more XLA compile and 1 s more tracing for the single-UGV
 closed loop at B = 512), which a small batch does not win back.
 
+:func:`by_batch_size` picks between a per-lane program and a batch-level one by the same
+merged batch size (the solver's backtracking: one loop a lane below :data:`MIN_BATCH`, else the
+full step on every lane and its halvings compacted).
+
 Each lane takes the same steps as in the plain ``vmap``. Only the batch it is computed in
 changes, and that can move the last bit of a result: which lanes XLA's CPU loops compute as
 vectors and which as the scalar remainder. (Measured: the thesis grid bitwise the same.) There
