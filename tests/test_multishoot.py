@@ -41,7 +41,6 @@ S_FIRST = jnp.array(S0_THESIS)  # thesis first sample: u1 saturated
 S_SMALL = jnp.array([19.0, 0.0, 0.4])  # small error: nothing saturates
 ZERO3 = jnp.zeros(3)
 LONG = dict(horizon_steps=200, segments=20)  # Tp = 1: 10 RK4 steps of 5 ms per segment
-SHIFT_KW = dict(horizon_steps=LONG["horizon_steps"], model=THESIS)  # shift_nodes at Tp = 1
 M_LONG_DIRECT = 100  # direct intervals at Tp = 1: 10 ms, two RK4 substeps of 5 ms
 
 
@@ -202,7 +201,7 @@ def test_shifted_nodes_warm_start():
     s1 = rk4_step(THESIS, S_FIRST, ts, sol.u0, jnp.zeros(2), ZERO3)  # one plant step with u0
     shift = jax.jit(
         lambda nodes, lam, s0, cp: ms.shift_nodes(
-            nodes, lam, s0, R_REF, ZERO3, cp, ts=ts, **SHIFT_KW
+            nodes, lam, s0, R_REF, ZERO3, cp, ts=ts, model=THESIS
         )
     )
     lam_guess, nodes_guess = shift(sol.nodes, sol.lam0, S_FIRST, cp)
@@ -213,62 +212,14 @@ def test_shifted_nodes_warm_start():
     assert int(warm.iterations) < int(cold.iterations)
 
 
-def _residuals(cp, X, s0):
-    """``(G, boundary_residual)`` of ``X`` at Tp = 1 (LONG)."""
-    kw = dict(s0=s0, r=R_REF, d=ZERO3, cp=cp, model=THESIS, field=None, **LONG)
-    return ms._full_residual(X, **kw), ms.boundary_residual(X, **kw)
-
-
-def test_boundary_residual_is_the_residual_of_a_continuous_guess():
-    """``boundary_residual`` integrates the first and last segments only: their conditions equal
-    the full residual's (to rounding), the interior gaps are zeros, so on nodes of one
-    discrete path it is the residual. Off the path (nodes perturbed), the interior gaps it
-    leaves out are exactly the full residual's interior blocks."""
-    cp = thesis_controller(tp=1.0)
-    lam = jnp.array([-2.0e3, -300.0, -80.0])
-    nodes = initial_nodes_fn(**LONG)(S_FIRST, lam, R_REF, cp)
-    n2, M = 6, LONG["segments"]
-    ripple = jnp.cos(jnp.arange(nodes.size)).reshape(nodes.shape)
-    for wiggle in (0.0, 0.01):
-        X = ms.pack(lam, nodes * (1.0 + wiggle * ripple))
-        G, B = _residuals(cp, X, S_FIRST)
-        scale = float(jnp.max(jnp.abs(G)))
-        ends = np.r_[0:n2, (M - 1) * n2 : G.shape[0]]
-        np.testing.assert_allclose(B[ends], G[ends], rtol=1e-13, atol=1e-13 * scale)
-        np.testing.assert_array_equal(B[n2 : (M - 1) * n2], 0.0)
-        if wiggle == 0.0:  # one path: the interior gaps are rounding
-            eps_z = float(jnp.finfo(G.dtype).eps * jnp.max(jnp.abs(X)))
-            assert float(jnp.max(jnp.abs(G[n2 : (M - 1) * n2]))) < 1e3 * eps_z
-
-
-def test_shift_by_whole_steps_keeps_the_nodes_on_the_solved_path():
-    """Advanced by ``ts = 2 h`` (two of the segment flows' RK4 steps), the Tp = 1 root's nodes
-    stay on its discrete path: with the predicted state as ``s0`` every interior gap of the
-    shifted guess is at the rounding level of the nodes (``Phi_j S^2 = S^2 Phi_j``), so the
-    boundary residual is its residual. (One RK4 step of 10 ms instead, the rule before, left
-    interior gaps of about 4 in the costates.)"""
-    cp, sol = long_root()
-    lam, nodes = ms.shift_nodes(sol.nodes, sol.lam0, S_FIRST, R_REF, ZERO3, cp, ts=0.01, **SHIFT_KW)
-    h = cp.tp / LONG["horizon_steps"]
-    step = lambda z: rk4_step(pmp.augmented_field, z, h, R_REF, ZERO3, cp, THESIS)
-    z0 = step(step(jnp.concatenate([S_FIRST, sol.lam0])))
-    np.testing.assert_allclose(lam, z0[3:], rtol=1e-14)
-    X = ms.pack(lam, nodes)
-    G, B = _residuals(cp, X, z0[:3])
-    eps_z = float(jnp.finfo(G.dtype).eps * jnp.max(jnp.abs(X)))
-    assert float(jnp.max(jnp.abs(G - B))) < 1e3 * eps_z
-    assert float(jnp.max(jnp.abs(G[-3:]))) > 1.0  # the horizon's new end: not yet solved
-
-
 @functools.cache
 def carried_fn(batched: bool):
-    """``jit((s0, lam, nodes, jacobians, cp, continuous=False) -> solution)`` of the simplified
-    Newton at Tp = 1 (vmapped over every argument but ``cp`` if ``batched``)."""
-    solve = lambda s0, lam, nodes, jacobians, cp, continuous=False: ms.solve_multiple_shooting(
-        s0, R_REF, lam, ZERO3, cp, nodes_guess=nodes, jacobians=jacobians, model=THESIS,
-        continuous=continuous, **LONG,
-    )  # fmt: skip
-    return jax.jit(jax.vmap(solve, in_axes=(0, 0, 0, 0, None, 0)) if batched else solve)
+    """``jit((s0, lam, nodes, jacobians, cp) -> solution)`` of the simplified Newton at Tp = 1
+    (vmapped over every argument but ``cp`` if ``batched``)."""
+    solve = lambda s0, lam, nodes, jacobians, cp: ms.solve_multiple_shooting(
+        s0, R_REF, lam, ZERO3, cp, nodes_guess=nodes, jacobians=jacobians, model=THESIS, **LONG
+    )
+    return jax.jit(jax.vmap(solve, in_axes=(0, 0, 0, 0, None)) if batched else solve)
 
 
 def _second_sample():
@@ -276,7 +227,9 @@ def _second_sample():
     root's segment Jacobians), and exact Newton's solve of it."""
     cp, sol = long_root()
     s1 = rk4_step(THESIS, S_FIRST, 0.01, sol.u0, jnp.zeros(2), ZERO3)
-    lam, nodes = ms.shift_nodes(sol.nodes, sol.lam0, S_FIRST, R_REF, ZERO3, cp, ts=0.01, **SHIFT_KW)
+    lam, nodes = ms.shift_nodes(
+        sol.nodes, sol.lam0, S_FIRST, R_REF, ZERO3, cp, ts=0.01, model=THESIS
+    )
     return cp, s1, lam, nodes, sol.jacobians, ms_nodes_fn(**LONG)(s1, R_REF, lam, nodes, cp)
 
 
@@ -318,43 +271,25 @@ def test_carried_jacobians_reach_newtons_root():
         np.testing.assert_allclose(step.nodes, newton_step.nodes, rtol=1e-13, atol=1e-13)
 
 
-def test_continuous_start_reaches_the_same_root():
-    """On the shifted guess (continuous: its interior gaps are the last solve's), the first step
-    is taken on the boundary residual: the same root as a start that first evaluates the full
-    residual, to the tolerance, in no more steps. From the root itself (boundary residual at
-    the solver's tolerance) a step is still taken, so ``CONVERGED`` rests on a residual
-    evaluated in full."""
-    cp, s1, lam, nodes, jacobians, newton = _second_sample()
-    probed = carried_fn(False)(s1, lam, nodes, jacobians, cp, False)
-    direct = carried_fn(False)(s1, lam, nodes, jacobians, cp, True)
-    for sol in (probed, direct):
-        assert int(sol.status) == jaxugv.CONVERGED
-        assert _rel(sol.lam0, newton.lam0) < 1e-9 and _rel(sol.nodes, newton.nodes) < 1e-9
-    assert int(direct.iterations) <= int(probed.iterations)
-    again = carried_fn(False)(s1, newton.lam0, newton.nodes, newton.jacobians, cp, True)
-    assert int(again.status) == jaxugv.CONVERGED and int(again.iterations) == 1
-    X = ms.pack(again.lam0, again.nodes)
-    G, _ = _residuals(cp, X, s1)
-    assert float(jnp.max(jnp.abs(G))) <= 1e-10  # LONG's tol, rtol = 0
-
-
 def test_carried_jacobians_batch_equals_each_lane_alone():
     """A batch of 32 lanes (above ``compaction.MIN_BATCH``: the refreshes run on the gathered
-    lanes only) of three kinds of carried Jacobians, each with a continuous and a probed start,
-    gives each lane its solo solve's values."""
+    lanes only) of three kinds of carried Jacobians gives each lane its solo solve's values."""
     cp, s1, lam, nodes, jacobians, _ = _second_sample()
     kinds = [jacobians, jnp.zeros_like(jacobians), jnp.broadcast_to(jnp.eye(6), jacobians.shape)]
-    solo = [[carried_fn(False)(s1, lam, nodes, J, cp, c) for c in (False, True)] for J in kinds]
+    solo = [carried_fn(False)(s1, lam, nodes, J, cp) for J in kinds]
     lanes = 32
-    which, continuous = np.arange(lanes) % 3, (np.arange(lanes) // 3) % 2 == 1
+    which = np.arange(lanes) % 3
     tile = lambda a: jnp.broadcast_to(a, (lanes, *a.shape))
-    batch = carried_fn(True)(
-        tile(s1), tile(lam), tile(nodes), jnp.stack(kinds)[which], cp, jnp.asarray(continuous)
-    )
-    for i, (k, c) in enumerate(zip(which, continuous)):
+    batch = carried_fn(True)(tile(s1), tile(lam), tile(nodes), jnp.stack(kinds)[which], cp)
+    for i, k in enumerate(which):
         for name in ("lam0", "nodes", "iterations", "status"):
-            want = getattr(solo[k][int(c)], name)
-            np.testing.assert_array_equal(getattr(batch, name)[i], want, name)
+            np.testing.assert_array_equal(getattr(batch, name)[i], getattr(solo[k], name), name)
+
+
+def _residual_fn(cp, s0):
+    """``X -> G(X)`` at Tp = 1 (LONG), the plain residual."""
+    kw = dict(s0=s0, r=R_REF, d=ZERO3, cp=cp, model=THESIS, field=None, **LONG)
+    return lambda X: ms._full_residual(X, **kw)
 
 
 @functools.cache
@@ -379,7 +314,7 @@ def test_backtracking_halves_on_the_lanes_that_need_it():
     kw = dict(model=THESIS, field=None, lanes_last=True, horizon_steps=LONG["horizon_steps"])
     dX, _, G0, _ = ms._newton_system(X0, s1, R_REF, ZERO3, cp, segments=LONG["segments"], kw=kw)
     norm = lambda G: float(jnp.linalg.norm(G))
-    res = lambda X: _residuals(cp, X, s1)[0]
+    res = _residual_fn(cp, s1)
     scales, allowed = [0.1, 1.0, 40.0, 400.0], [8, 8, 8, 2]
     solo = []
     for scale, halvings in zip(scales, allowed):
@@ -421,9 +356,7 @@ def refresh_fn(batched: bool):
     def refresh(s0, lam, nodes, jacobians, blame, every, cp):
         X = ms.pack(lam, nodes)
         G = jnp.zeros(X.shape[0])
-        checked = jnp.array(True)
-        state = ms._State(X, G, jnp.eye(3), jnp.int32(0), jacobians, jnp.array(True), blame, every,
-                          checked)  # fmt: skip
+        state = ms._State(X, G, jnp.eye(3), jnp.int32(0), jacobians, jnp.array(True), blame, every)
         live = jnp.array(True)
         out = ms._refresh(state, s0, R_REF, ZERO3, cp, None, live, segments=segments,
                           block_refresh=block_refresh)  # fmt: skip

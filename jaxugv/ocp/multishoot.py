@@ -29,9 +29,7 @@ converges (4 Newton steps per stage), M = 10 stalls from Tp = 0.8 on: with ``u1`
 
 Safeguard: backtracking on ``|G|_2`` (the step is halved up to ``line_search`` times, the last
 trial taken regardless). The loop is a ``lax.while_loop``; it never raises on numerics, status
-as :class:`jaxugv.ocp.pmp.ShootingSolution`. Warm start across samples: :func:`shift_nodes` (the
-nodes advanced along the solved discrete path, so that only the first segment's gap and the
-terminal condition need integrating before the first step: :func:`boundary_residual`), and
+as :class:`jaxugv.ocp.pmp.ShootingSolution`. Warm start across samples: :func:`shift_nodes`, and
 the segment Jacobians carried for a simplified Newton (``jacobians`` of
 :func:`solve_multiple_shooting`); cold start at long horizons: :func:`continuation_solve`
 (continuation in ``Tp``).
@@ -193,25 +191,6 @@ _traced_full_residual = jax.jit(
 )
 
 
-def boundary_residual(
-    X, *, s0, r, d, cp, segments, horizon_steps, model, field, lanes_last=True
-) -> Array:
-    """``G(X)`` [n] with the interior continuity gaps taken as zero: only the first segment
-    (its gap at ``z_1``, from the measured ``s0``) and the last (the terminal condition) are
-    integrated, 2 of the ``M`` segments. Exact for nodes on one discrete path, e.g. a solved
-    path advanced by whole RK4 steps (:func:`shift_nodes`): then the interior gaps are those of
-    the last solve carried along, at its tolerance (``M <= 2``: the full residual)."""
-    kw = dict(s0=s0, r=r, d=d, cp=cp, horizon_steps=horizon_steps, model=model, field=field)
-    if segments <= 2:
-        return _full_residual(X, segments=segments, lanes_last=lanes_last, **kw)
-    Z0 = _unpack(X, s0, segments)
-    flow, _ = _segment_functions(segments, horizon_steps, model, field, lanes_last)
-    first_last = Z0[jnp.array([0, segments - 1])]
-    ends = jax.vmap(flow, in_axes=(0, None, None, None))(first_last, r, d, cp)
-    interior = jnp.zeros(((segments - 2) * Z0.shape[1],), X.dtype)
-    return jnp.concatenate([Z0[1] - ends[0], interior, _terminal(ends[1], r, cp)])
-
-
 def _blocks(J: Array) -> tuple[Array, Array, Array, Array]:
     """``J [M, 2nx, 2nx, ...] -> (J_ss, J_sl, J_ls, J_ll)``, the state / costate blocks of every
     segment (trailing axes: lanes)."""
@@ -344,7 +323,6 @@ class _State(NamedTuple):
     stale: Array  # [] bool: refresh them first (at X)
     blame: Array  # [M] segment_defects of the last step's trial: which blocks to refresh
     every: Array  # [] bool: refresh every block (the last trial did not reduce |G|_2)
-    checked: Array  # [] bool: G is the residual at X (not boundary_residual's estimate)
 
 
 def _costates(X: Array, s0: Array, segments: int) -> Array:
@@ -453,7 +431,7 @@ def _newton_step(state: _State, s0, r, d, cp, *, segments, backtrack, line_searc
     dX, jac_inv, G, J = _newton_system(state.X, s0, r, d, cp, segments=segments, kw=kw)
     X, G_new = backtrack(state.X, dX, G, line_search)
     its = state.iterations + 1
-    return state._replace(X=X, G=G_new, jac_inv=jac_inv, iterations=its, jacobians=J)
+    return _State(X, G_new, jac_inv, its, J, jnp.array(True), state.blame, state.every)
 
 
 def segment_defects(G: Array, segments: int) -> Array:
@@ -501,8 +479,8 @@ def _refresh(state: _State, s0, r, d, cp, field, live, *, segments, block_refres
     return state._replace(jacobians=out.J)
 
 
-def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, segments,
-                     backtrack, line_search, refresh) -> _State:  # fmt: skip
+def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, backtrack,
+                     line_search, refresh) -> _State:  # fmt: skip
     """One simplified-Newton step: the sweep on the carried segment Jacobians, refreshed first
     where stale (``refresh``, :func:`_refresh`). A step on refreshed Jacobians is backtracked and
     taken as the backtracking leaves it (:func:`_backtracker`; a Newton step where every block
@@ -511,57 +489,36 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, continuous, *, se
     segments by its trial's defects (:data:`BLAME`): the next refresh re-forms the blamed
     blocks, or every block after a trial that did not reduce ``|G|_2``. Only a step taken counts
     as an iteration (``max_iter``): a rejected one costs one residual and is followed by a
-    refreshed, taken one (a Newton step), so the loop ends within ``2 max_iter + 1`` steps (and
-    a probe, below). (Measured at Tp = 2,
-    M = 80, all blocks refreshed at once: a sample exact Newton solves in 18 damped steps went a
-    rejected carried step, 16 Newton steps, a rejected carried step, a Newton step and a carried
-    one, and met the cap of 20, rejected steps counted, before its last.) The terminal row is
+    refreshed, taken one (a Newton step), so the loop ends within ``2 max_iter + 1`` steps.
+    (Measured at Tp = 2, M = 80, all blocks refreshed at once: a sample exact Newton solves in
+    18 damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
+    Newton step and a carried one, and met the cap of 20, rejected steps counted, before its
+    last.) The terminal row is
     evaluated at the last node ``z_{M-1}`` (constant for the quadratic terminal cost). ``live``:
     the loop still runs for this lane (under ``vmap`` a finished lane's step is discarded, so it
-    takes no halvings).
-
-    A lane whose ``G`` is :func:`boundary_residual`'s estimate (``state.checked`` False) on a
-    guess that is not ``continuous`` first evaluates ``G`` at ``X``: a *probe*, the step's trial
-    at ``dX = 0``, which changes nothing else and counts as no iteration (so the residual is
-    one call site of the loop, shared with the other lanes' steps)."""
-    probe = ~state.checked & ~continuous
+    takes no halvings)."""
     fresh = state.stale
-    state = refresh(state, s0, r, d, cp, field, live & ~probe)
+    state = refresh(state, s0, r, d, cp, field, live)
     C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
     dX, jac_inv = _riccati_sweep(state.jacobians, state.G, C)
-    dX = jnp.where(probe, 0.0, dX)
-    halvings = jnp.where(fresh & live & ~probe, line_search, 0)
+    halvings = jnp.where(fresh & live, line_search, 0)
     X, G = backtrack(state.X, dX, state.G, halvings)
     reduced = decreased(G, state.G)
-    taken = reduced | fresh | probe
+    taken = reduced | fresh
     keep = lambda new, old: jnp.where(taken, new, old)
-    stepped = lambda new, old: jnp.where(probe, old, new)  # a probe keeps all but G
     stale = ~reduced | (residual_norm(G) > CONTRACTION * residual_norm(state.G))
-    iterations = state.iterations + (taken & ~probe).astype(state.iterations.dtype)
+    iterations = state.iterations + taken.astype(state.iterations.dtype)
     blame = segment_defects(G, segments)  # of the trial, taken or not
-    return _State(
-        keep(X, state.X), keep(G, state.G), stepped(jac_inv, state.jac_inv), iterations,
-        state.jacobians, stepped(stale, state.stale), stepped(blame, state.blame),
-        stepped(~reduced, state.every), state.checked | taken,
-    )  # fmt: skip
-
-
-def _start(X0: Array, G0: Array, J0: Array, checked: bool) -> _State:
-    """The loop's first state: no step taken, the blocks ``J0`` (stale, every one, where all
-    zero: none known), ``G0`` the residual at ``X0`` where ``checked``."""
-    nx, segments = J0.shape[1] // 2, J0.shape[0]
-    stale = ~jnp.any(J0 != 0)
-    eye, blame = jnp.eye(nx, dtype=X0.dtype), jnp.zeros((segments,), X0.dtype)
-    return _State(X0, G0, eye, jnp.int32(0), J0, stale, blame, stale, jnp.array(checked))
+    X, G = keep(X, state.X), keep(G, state.G)
+    return _State(X, G, jac_inv, iterations, state.jacobians, stale, blame, ~reduced)
 
 
 def _going(state: _State, s0, active, *, segments, tol, rtol, max_iter, lam_max) -> Array:
-    """The loop condition: ``active``, healthy, and ``G`` not yet checked (a step or a probe
-    still to take: :func:`_simplified_step`) or under ``max_iter`` steps with ``max |G|`` above
-    the tolerance."""
+    """The loop condition: ``active``, under ``max_iter`` steps, ``max |G|`` above the
+    tolerance, healthy."""
     lam = _costates(state.X, s0, segments)
     unconverged = jnp.max(jnp.abs(state.G)) > tolerance(tol, rtol, lam)
-    go = active & (~state.checked | ((state.iterations < max_iter) & unconverged))
+    go = active & (state.iterations < max_iter) & unconverged
     return go & _healthy(state, s0, segments, lam_max)
 
 
@@ -569,7 +526,7 @@ def _solution(state: _State, s0, d, cp, *, segments, tol, rtol, lam_max, model):
     """The :class:`MultipleShootingSolution` of the last iterate (status by ``solve_status``)."""
     nx = s0.shape[-1]
     res = jnp.max(jnp.abs(state.G))
-    met = state.checked & (res <= tolerance(tol, rtol, _costates(state.X, s0, segments)))
+    met = res <= tolerance(tol, rtol, _costates(state.X, s0, segments))
     status = solve_status(_healthy(state, s0, segments, lam_max), met)
     lam0 = state.X[:nx]
     u0, w0 = saddle_point(s0, lam0, d, cp, model)
@@ -598,7 +555,6 @@ def solve_multiple_shooting(
     line_search: int = 8,
     jacobians: Array | None = None,
     lanes_last: bool = True,
-    continuous: Array | bool = False,
 ) -> MultipleShootingSolution:
     """Newton on ``G(X) = 0`` (module docstring) from ``(lam_guess, nodes_guess)``.
 
@@ -627,17 +583,6 @@ def solve_multiple_shooting(
     ``lanes_last``: the segment integrations (plain and with tangents) run with the segments
     and the batch on one trailing axis where the model allows (:func:`_segment_functions`);
     the same values to rounding.
-
-    With ``jacobians`` the first residual is :func:`boundary_residual`'s (2 of the ``M``
-    segments integrated) and the loop takes at least one step, whose trial residual is exact.
-    ``continuous`` (may be traced): the guess's interior gaps are negligible (nodes advanced by
-    :func:`shift_nodes` from a solve), so the first step is taken on that estimate; elsewhere
-    the loop's first pass evaluates ``G`` at the guess (a probe, :func:`_simplified_step`). A
-    continuous warm start so costs one residual less a sample: measured on the Tp = 1
-    transient (M = 40, B = 64, 400 samples, one pinned core; against the full first residual
-    and the nodes advanced by one RK4 step of ``ts``, compiled in one process and called
-    alternately), median 1.05-1.11x faster in three runs, in 4.36 instead of 4.38 steps a
-    sample and 2532 instead of 2560 refresh rounds.
     """
     nx = s0.shape[-1]
     _segment_steps(horizon_steps, segments)
@@ -659,18 +604,18 @@ def solve_multiple_shooting(
             _newton_step, s0=s0, r=r, d=d, cp=cp, segments=segments, backtrack=backtrack,
             line_search=line_search, kw=kw,
         )  # fmt: skip
-        J0, G0, checked = jnp.zeros((segments, n2, n2), X0.dtype), residual(X0), True
+        J0, stale = jnp.zeros((segments, n2, n2), X0.dtype), jnp.array(True)
     else:
         block_refresh = _compacted_block_refresh(segments, horizon_steps, model, lanes_last)
-        continuous = jnp.asarray(continuous, dtype=bool)
         step = lambda state: _simplified_step(
-            state, s0, r, d, cp, field, going(state, s0, active), continuous,
-            segments=segments, backtrack=backtrack, line_search=line_search,
+            state, s0, r, d, cp, field, going(state, s0, active), segments=segments,
+            backtrack=backtrack, line_search=line_search,
             refresh=partial(_refresh, segments=segments, block_refresh=block_refresh),
         )  # fmt: skip
-        J0, checked = jacobians, False
-        G0 = boundary_residual(X0, s0=s0, r=r, d=d, cp=cp, segments=segments, **kw)
-    state = lax.while_loop(lambda c: going(c, s0, active), step, _start(X0, G0, J0, checked))
+        J0, stale = jacobians, ~jnp.any(jacobians != 0)
+    G0, blame0 = residual(X0), jnp.zeros((segments,), X0.dtype)
+    state = _State(X0, G0, jnp.eye(nx, dtype=X0.dtype), jnp.int32(0), J0, stale, blame0, stale)
+    state = lax.while_loop(lambda state: going(state, s0, active), step, state)
     opts = dict(segments=segments, tol=tol, rtol=rtol, lam_max=lam_max, model=model)
     return _solution(state, s0, d, cp, **opts)
 
@@ -721,7 +666,6 @@ def shift_nodes(
     cp: ControllerParams,
     *,
     ts: float | Array,
-    horizon_steps: int,
     model: Model,
     field: RepulsiveField | None = None,
 ) -> tuple[Array, Array]:
@@ -730,20 +674,12 @@ def shift_nodes(
     The horizon recedes by ``ts``: node ``j`` of the next problem sits at ``t_k + ts + j Tp/M``,
     i.e. ``ts`` further along the current solution than the current node. So every node, and
     ``z_0 = (s0, lam0)`` of the solve just done (``s0`` is the state *it* used), is advanced by
-    ``round(ts / h)`` RK4 steps of the segment flows' ``h = Tp / horizon_steps`` (exactly ``ts``
-    where it is a multiple of ``h``, as the thesis' ``ts = 2 h``; else the nearest whole
-    step); the new ``lam0`` guess is the costate part of the advanced ``z_0`` (its state part is
-    replaced by the measured next state). Whole steps keep the nodes on the solved discrete
-    path (``Phi_j S^k = S^k Phi_j`` for the RK4 step ``S``), so the interior gaps stay those
-    the solve left, to first order, and :func:`boundary_residual` holds (``continuous``
-    of :func:`solve_multiple_shooting`).
+    one RK4 step of length ``ts`` of the augmented field; the new ``lam0`` guess is the costate
+    part of the advanced ``z_0`` (its state part is replaced by the measured next state).
     """
-    h = cp.tp / horizon_steps
-    whole_steps = jnp.round(ts / h).astype(jnp.int32)
-    step = lambda _, z: rk4_step(traced_augmented_field, z, h, r, d, cp, model, field)
-    advance = lambda z: lax.fori_loop(0, whole_steps, step, z)
-    z0 = advance(jnp.concatenate([s0, lam0]))
-    return z0[s0.shape[-1] :], jax.vmap(advance)(nodes)
+    step = lambda z: rk4_step(traced_augmented_field, z, ts, r, d, cp, model, field)
+    z0 = step(jnp.concatenate([s0, lam0]))
+    return z0[s0.shape[-1] :], jax.vmap(step)(nodes)
 
 
 def continuation_nodes(
@@ -777,13 +713,11 @@ def staged_solve(
     stages: int,
     cold: Array | bool,
     jacobians: Array | None = None,
-    continuous: bool = False,
     **solver_kw,
 ) -> MultipleShootingSolution:
-    """:func:`solve_multiple_shooting` from ``(lam_guess, nodes_guess, jacobians)``
-    (``continuous`` as there: nodes from :func:`shift_nodes`; the continuation's stages never
-    are); where ``cold`` (may be traced, e.g. a closed loop's first sample) the continuation
-    in the horizon instead (SPEC §11): ``Tp_i = cp.tp i / stages``, ``i = 1..stages``, with the same
+    """:func:`solve_multiple_shooting` from ``(lam_guess, nodes_guess, jacobians)``; where
+    ``cold`` (may be traced, e.g. a closed loop's first sample) the continuation in the horizon
+    instead (SPEC §11): ``Tp_i = cp.tp i / stages``, ``i = 1..stages``, with the same
     ``horizon_steps`` at every stage (the RK4 step scales with ``Tp_i``), stage 1 from
     ``lam_guess`` and ``nodes_guess`` (:func:`continuation_nodes`), no Jacobians known, every
     later stage from the last one's ``lam0``, nodes and Jacobians, the nodes re-used in
@@ -804,17 +738,15 @@ def staged_solve(
     """
     if cold is False:
         return solve_multiple_shooting(
-            s0, r, lam_guess, d, cp, nodes_guess=nodes_guess, jacobians=jacobians,
-            continuous=continuous, **solver_kw,
-        )  # fmt: skip
+            s0, r, lam_guess, d, cp, nodes_guess=nodes_guess, jacobians=jacobians, **solver_kw
+        )
     dtype = cp.tp.dtype
-    warm = jnp.logical_and(continuous, jnp.logical_not(cold))
     fraction = lambda i: jnp.where(cold, (i + 1).astype(dtype) / stages, jnp.ones((), dtype))
 
     def solve(i, lam, nodes, J):
         cpi = cp._replace(tp=cp.tp * fraction(i))
         return solve_multiple_shooting(
-            s0, r, lam, d, cpi, nodes_guess=nodes, jacobians=J, continuous=warm, **solver_kw
+            s0, r, lam, d, cpi, nodes_guess=nodes, jacobians=J, **solver_kw
         )
 
     def stage(i, carry):

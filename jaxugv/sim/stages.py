@@ -321,14 +321,11 @@ def multiple_shooting(problem: Problem) -> Solver:
         :func:`cold_start` (:func:`jaxugv.ocp.multishoot.staged_solve`: one traced solve)."""
         kw = dict(field=field, active=active, jacobians=jacobians if carried else None)
         return ms.staged_solve(
-            s, r, lam, d, cp, nodes_guess=nodes, stages=stages, cold=seed, continuous=True,
-            **kw, **options,
-        )  # fmt: skip
+            s, r, lam, d, cp, nodes_guess=nodes, stages=stages, cold=seed, **kw, **options
+        )
 
     def advance(sol, s, r, d, cps, fields, ts):
-        shift = partial(
-            ms.shift_nodes, ts=ts, horizon_steps=problem.solver.horizon_steps, model=model
-        )
+        shift = partial(ms.shift_nodes, ts=ts, model=model)
         args = map(lax.stop_gradient, (sol.nodes, sol.lam0, s, r, d, cps, fields))
         return jax.vmap(lambda *a: shift(*a[:-1], field=a[-1]))(*args)
 
