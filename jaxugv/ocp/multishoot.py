@@ -387,9 +387,9 @@ def _batched_backtrack(segments: int, horizon_steps: int, model: Model, lanes_la
     on the lanes that need them, gathered (:func:`jaxugv.ocp.compaction.compacted`). A batch's
     step takes halvings on a few of its lanes (measured on the Tp = 1 transient, M = 40,
     B = 64: 843 further trials in 247 of 2220 steps, on 13 of the 64 lanes on average, 1 to 9
-    in 142 of them), which the plain ``vmap`` runs on all: 1.1x faster, for the residual
-    compiled once more at the slot width (XLA compile 10.0 -> 13.0-13.6 s for that closed
-    loop), which a smaller batch would pay for nothing."""
+    in 142 of them), which the plain ``vmap`` runs on all: that closed loop 1.16x faster
+    (median of 7, in one process), for the residual compiled once more at the slot width (XLA
+    compile 10.0 -> 13.0-13.6 s), which a smaller batch would pay for nothing."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
     halve = partial(_halve, residual_kw=kw)
     again = lambda c, X0, dX, G0, halvings, *problem: (c.count <= halvings) & ~decreased(c.G, G0)
