@@ -386,8 +386,8 @@ def _batched_backtrack(segments: int, horizon_steps: int, model: Model, lanes_la
     (:func:`jaxugv.ocp.compaction.by_batch_size`) the full step on every lane and the halvings
     on the lanes that need them, gathered (:func:`jaxugv.ocp.compaction.compacted`). A batch's
     step takes halvings on a few of its lanes (measured on the Tp = 1 transient, M = 40,
-    B = 64: 843 further trials in 247 of 2220 steps, on 13 of the 64 lanes on average, 1 to 9
-    in 142 of them), which the plain ``vmap`` runs on all: that closed loop 1.16x faster
+    B = 64, 400 samples: 265 of 2225 steps, on 14 of the 64 lanes on average, 2.3 trials each),
+    which the plain ``vmap`` runs on all: that closed loop 1.16x faster
     (median of 7, in one process), for the residual compiled once more at the slot width (XLA
     compile 10.0 -> 13.0-13.6 s), which a smaller batch would pay for nothing."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
@@ -493,10 +493,9 @@ def _simplified_step(state: _State, s0, r, d, cp, field, live, *, segments, back
     (Measured at Tp = 2, M = 80, all blocks refreshed at once: a sample exact Newton solves in
     18 damped steps went a rejected carried step, 16 Newton steps, a rejected carried step, a
     Newton step and a carried one, and met the cap of 20, rejected steps counted, before its
-    last.) The terminal row is
-    evaluated at the last node ``z_{M-1}`` (constant for the quadratic terminal cost). ``live``:
-    the loop still runs for this lane (under ``vmap`` a finished lane's step is discarded, so it
-    takes no halvings)."""
+    last.) The terminal row is evaluated at the last node ``z_{M-1}`` (constant for the
+    quadratic terminal cost). ``live``: the loop still runs for this lane (under ``vmap`` a
+    finished lane's step is discarded, so it takes no halvings)."""
     fresh = state.stale
     state = refresh(state, s0, r, d, cp, field, live)
     C = jax.jacfwd(_terminal)(_unpack(state.X, s0, segments)[-1], r, cp)
