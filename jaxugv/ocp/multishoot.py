@@ -363,17 +363,28 @@ class _Trial(NamedTuple):
     count: Array  # [] trials so far
 
 
+def _trial_residual(X, s0, r, d, cp, field, *, residual_kw) -> Array:
+    """``G`` at a trial ``X`` (:func:`_full_residual`, positional per-lane inputs)."""
+    return _traced_full_residual(X, s0=s0, r=r, d=d, cp=cp, field=field, **residual_kw)
+
+
+def _halving_needed(trial: _Trial, X0, dX, G0, halvings, *problem) -> Array:
+    """The last trial did not reduce ``|G|_2`` (or was not finite), and fewer than
+    ``halvings`` halvings have been taken."""
+    return (trial.count <= halvings) & ~decreased(trial.G, G0)
+
+
 def _halve(trial: _Trial, X0, dX, G0, halvings, s0, r, d, cp, field, *, residual_kw) -> _Trial:
     """Trials from ``trial`` on (``count = 0``: the full step first), ``t = 1/2, 1/4, ...``
-    while the last did not reduce ``|G|_2`` (or was not finite) and at most ``halvings`` have
-    been taken; ``trial`` itself where it did."""
+    while :func:`_halving_needed`; ``trial`` itself where it is not."""
+    inputs = (X0, dX, G0, halvings)
 
     def again(c: _Trial):
-        return (c.count == 0) | ((c.count <= halvings) & ~decreased(c.G, G0))
+        return (c.count == 0) | _halving_needed(c, *inputs)
 
     def halved(c: _Trial):
         X = X0 + c.t * dX
-        G = _traced_full_residual(X, s0=s0, r=r, d=d, cp=cp, field=field, **residual_kw)
+        G = _trial_residual(X, s0, r, d, cp, field, residual_kw=residual_kw)
         return _Trial(0.5 * c.t, X, G, c.count + 1)
 
     return lax.while_loop(again, halved, trial)
@@ -387,13 +398,12 @@ def _batched_backtrack(segments: int, horizon_steps: int, model: Model, lanes_la
     on the lanes that need them, gathered (:func:`jaxugv.ocp.compaction.compacted`). A batch's
     step takes halvings on a few of its lanes (measured on the Tp = 1 transient, M = 40,
     B = 64, 400 samples: 265 of 2225 steps, on 14 of the 64 lanes on average, 2.3 trials each),
-    which the plain ``vmap`` runs on all: that closed loop 1.16x faster
-    (median of 7, in one process), for the residual compiled once more at the slot width (XLA
-    compile 10.0 -> 13.0-13.6 s), which a smaller batch would pay for nothing."""
+    which the plain ``vmap`` runs on all: that closed loop 1.16x faster (median of 7, in one
+    process), for the residual compiled once more at the slot width (XLA compile 10.0 ->
+    13.0-13.6 s), which a smaller batch would pay for nothing."""
     kw = dict(segments=segments, horizon_steps=horizon_steps, model=model, lanes_last=lanes_last)
     halve = partial(_halve, residual_kw=kw)
-    again = lambda c, X0, dX, G0, halvings, *problem: (c.count <= halvings) & ~decreased(c.G, G0)
-    compacted_halve = compacted(halve, again)
+    compacted_halve = compacted(halve, _halving_needed)
 
     def per_lane(X0, dX, G0, halvings, *problem):
         start = _Trial(jnp.ones((), G0.dtype), X0, G0, jnp.zeros((), jnp.int32))
@@ -401,10 +411,7 @@ def _batched_backtrack(segments: int, horizon_steps: int, model: Model, lanes_la
 
     def large(X0, dX, G0, halvings, s0, r, d, cp, field):  # every leaf [B, ...]
         X = X0 + dX
-        full_step = lambda X, s0, r, d, cp, field: _traced_full_residual(
-            X, s0=s0, r=r, d=d, cp=cp, field=field, **kw
-        )
-        G = jax.vmap(full_step)(X, s0, r, d, cp, field)
+        G = jax.vmap(partial(_trial_residual, residual_kw=kw))(X, s0, r, d, cp, field)
         first = _Trial(jnp.full(halvings.shape, 0.5, G0.dtype), X, G, jnp.ones_like(halvings))
         problem = (s0, r, d, cp, field)
         return jax.vmap(compacted_halve)(first, X0, dX, G0, halvings, *problem)
